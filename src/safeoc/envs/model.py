@@ -1,0 +1,111 @@
+"""The exact model of a finite MDP as arrays, shared by the learners and the exact evaluator."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+
+
+@dataclass(frozen=True)
+class TabularModel:
+    """A finite MDP with random rewards, as dense arrays.
+
+    Attributes:
+        P: transition tensor ``P[s, a, s'] = Pr(S_{t+1}=s' | S_t=s, A_t=a)``, shape (S, A, S).
+        reward_mean: ``E[R_{t+1} | s, a, s']``, shape (S, A, S).
+        reward_var: ``Var[R_{t+1} | s, a, s']``, shape (S, A, S). Rewards are sampled as
+            Normal(mean, sqrt(var)) by the fast engine (exact for the frozen four rooms).
+        terminal: ``terminal[s]`` is True where an episode ends on arrival, shape (S,).
+        start: start distribution over states, shape (S,).
+    """
+
+    P: np.ndarray
+    reward_mean: np.ndarray
+    reward_var: np.ndarray
+    terminal: np.ndarray
+    start: np.ndarray
+
+    def __post_init__(self) -> None:
+        n_s, _, n_s2 = self.P.shape
+        if n_s != n_s2:
+            raise ValueError(f"P must have shape (S, A, S), got {self.P.shape}")
+        for name in ("reward_mean", "reward_var"):
+            if getattr(self, name).shape != self.P.shape:
+                raise ValueError(f"{name} must have shape {self.P.shape}")
+        if self.terminal.shape != (n_s,) or self.start.shape != (n_s,):
+            raise ValueError("terminal and start must have shape (S,)")
+        if not np.allclose(self.P.sum(axis=2), 1.0):
+            raise ValueError("every row P[s, a, :] must sum to 1")
+        if not np.isclose(self.start.sum(), 1.0):
+            raise ValueError("start must sum to 1")
+
+    @property
+    def n_states(self) -> int:
+        return int(self.P.shape[0])
+
+    @property
+    def n_actions(self) -> int:
+        return int(self.P.shape[1])
+
+    def expected_reward(self) -> np.ndarray:
+        """r(s, a) = sum_{s'} P(s'|s,a) E[R | s, a, s'], shape (S, A)."""
+        return np.einsum("ijk,ijk->ij", self.P, self.reward_mean)
+
+
+def model_from_toy_text(env: gym.Env) -> TabularModel:
+    """Build the model of a Gymnasium toy-text env from its ``P[s][a] = [(p, s', r, done)]`` dict.
+
+    Several entries with the same s' and different rewards become one entry whose reward mean and
+    variance are those of the mixture. The start distribution is the env's ``initial_state_distrib``
+    when it has one, else the states a few resets reach.
+    """
+    base = env.unwrapped
+    table = base.P
+    n_s, n_a = base.observation_space.n, base.action_space.n
+    P = np.zeros((n_s, n_a, n_s))
+    first = np.zeros((n_s, n_a, n_s))
+    second = np.zeros((n_s, n_a, n_s))
+    terminal = np.zeros(n_s, dtype=bool)
+    for s in range(n_s):
+        for a in range(n_a):
+            for p, s2, r, done in table[s][a]:
+                P[s, a, s2] += p
+                first[s, a, s2] += p * r
+                second[s, a, s2] += p * r * r
+                if done and p > 0:
+                    terminal[s2] = True
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(P > 0, first / np.where(P > 0, P, 1.0), 0.0)
+        var = np.where(P > 0, second / np.where(P > 0, P, 1.0) - mean**2, 0.0)
+    var = np.maximum(var, 0.0)
+    if hasattr(base, "initial_state_distrib"):
+        start = np.asarray(base.initial_state_distrib, dtype=float)
+    else:
+        start = np.zeros(n_s)
+        start[int(base.s) if hasattr(base, "s") else 0] = 1.0
+    # Terminal states are absorbing with zero reward in the model.
+    for s in np.flatnonzero(terminal):
+        P[s] = 0.0
+        P[s, :, s] = 1.0
+        mean[s] = 0.0
+        var[s] = 0.0
+    return TabularModel(P=P, reward_mean=mean, reward_var=var, terminal=terminal, start=start)
+
+
+def tabular_model(env: gym.Env) -> TabularModel:
+    """The exact model of ``env``: its own ``model()`` if it has one, else its toy-text table.
+
+    Raises:
+        ValueError: if the env has neither (its model cannot be known exactly).
+    """
+    base = env.unwrapped
+    if hasattr(base, "model") and callable(base.model):
+        return base.model()
+    if hasattr(base, "P") and isinstance(base.P, dict):
+        return model_from_toy_text(env)
+    raise ValueError(
+        f"environment {env.spec.id if env.spec else type(base).__name__!r} exposes no exact model "
+        "(neither a model() method nor a toy-text P table)"
+    )
