@@ -20,6 +20,10 @@ app = typer.Typer(
 )
 env_app = typer.Typer(help="Inspect the environments.", no_args_is_help=True)
 app.add_typer(env_app, name="env")
+train_app = typer.Typer(help="Train agents.", no_args_is_help=True)
+app.add_typer(train_app, name="train")
+bench_app = typer.Typer(help="Benchmarks.", no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
 
 
 class UserError(Exception):
@@ -73,12 +77,131 @@ def env_show(
         typer.echo(f"wrote {write_text(out, text)}")
 
 
+class BootstrapKind(str, Enum):
+    greedy = "greedy"
+    expected = "expected"
+
+
+Opt = typer.Option
+
+
+@train_app.command("tabular")
+def train_tabular_cmd(
+    out: Annotated[Path, Opt(help="Run folder.")],
+    env: Annotated[str | None, Opt(help="Environment id [safeoc/FrozenFourRooms-v0].")] = None,
+    psi: Annotated[float | None, Opt(help="Variance penalty psi [0.0].")] = None,
+    trials: Annotated[int | None, Opt(help="Independent trials [50].")] = None,
+    episodes: Annotated[int | None, Opt(help="Episodes per trial [2000].")] = None,
+    seed: Annotated[int | None, Opt(help="Seed of all generators [0].")] = None,
+    options: Annotated[int | None, Opt(help="Number of options [4].")] = None,
+    temperature: Annotated[float | None, Opt(help="Softmax temperature T [1.0].")] = None,
+    gamma: Annotated[float | None, Opt(help="Discount [0.99].")] = None,
+    alpha_q: Annotated[float | None, Opt(help="Critic step size [0.15].")] = None,
+    alpha_sigma: Annotated[float | None, Opt(help="Variance step size [0.05].")] = None,
+    alpha_theta: Annotated[float | None, Opt(help="Intra-option step size [1e-3].")] = None,
+    alpha_nu: Annotated[float | None, Opt(help="Termination step size [5e-3].")] = None,
+    alpha_kappa: Annotated[float | None, Opt(help="Option-policy step size [5e-4].")] = None,
+    bootstrap: Annotated[BootstrapKind | None, Opt(help="Option bootstrap [greedy].")] = None,
+    q_init: Annotated[float | None, Opt(help="Initial Q [0].")] = None,
+    sigma_init: Annotated[float | None, Opt(help="Initial sigma [0].")] = None,
+    kappa_at_start: Annotated[
+        bool | None, Opt(help="Update kappa for the first option too [no].")
+    ] = None,
+    max_episode_steps: Annotated[int | None, Opt(help="Time limit [the env's].")] = None,
+    checkpoint_every: Annotated[int | None, Opt(help="Episodes between checkpoints [100].")] = None,
+    workers: Annotated[int | None, Opt(help="Threads [all cores].")] = None,
+    resume: Annotated[bool, Opt(help="Continue the run in OUT.")] = False,
+    overwrite: Annotated[bool, Opt(help="Replace the run in OUT.")] = False,
+    progress: Annotated[bool, Opt(help="Show a progress bar.")] = True,
+) -> None:
+    """Train tabular Safe Option-Critic (Algorithm 1); psi = 0 is option-critic."""
+    from safeoc.tabular.soc import SOCConfig
+    from safeoc.tabular.train import TabularRunConfig, train_tabular
+
+    if workers is not None and workers < 1:
+        raise UserError(f"--workers must be >= 1, got {workers}")
+    soc_values = {
+        "psi": psi,
+        "n_options": options,
+        "temperature": temperature,
+        "gamma": gamma,
+        "alpha_q": alpha_q,
+        "alpha_sigma": alpha_sigma,
+        "alpha_theta": alpha_theta,
+        "alpha_nu": alpha_nu,
+        "alpha_kappa": alpha_kappa,
+        "bootstrap": bootstrap.value if bootstrap else None,
+        "q_init": q_init,
+        "sigma_init": sigma_init,
+        "kappa_at_start": kappa_at_start,
+    }
+    run_values = {
+        "env": env,
+        "trials": trials,
+        "seed": seed,
+        "max_episode_steps": max_episode_steps,
+        "checkpoint_every": checkpoint_every,
+    }
+    given = {k: v for k, v in {**soc_values, **run_values}.items() if v is not None}
+    if resume:
+        if overwrite:
+            raise UserError("--resume and --overwrite exclude each other")
+        if given:
+            raise UserError(
+                f"a resumed run keeps its saved config; drop {sorted(given)} "
+                "(only --episodes may change)"
+            )
+        state = train_tabular(
+            out, resume=True, episodes=episodes, workers=workers, progress=progress
+        )
+    else:
+        soc = SOCConfig(**{k: v for k, v in soc_values.items() if v is not None})
+        run = {k: v for k, v in run_values.items() if v is not None}
+        if episodes is not None:
+            run["episodes"] = episodes
+        cfg = TabularRunConfig(**run, soc=soc)
+        state = train_tabular(out, cfg, overwrite=overwrite, workers=workers, progress=progress)
+    last = state.metrics[:, -min(100, state.episode) :, 0]
+    typer.echo(
+        f"{state.cfg.env} psi={state.cfg.soc.psi}: {state.cfg.trials} trials x "
+        f"{state.episode} episodes; mean return of the last {last.shape[1]} episodes "
+        f"{last.mean():.2f} (std across trials {last.mean(axis=1).std():.2f}); run in {out}"
+    )
+
+
+@bench_app.command("tabular")
+def bench_tabular_cmd(
+    trials: Annotated[int, Opt(help="Trials of the engine.")] = 50,
+    episodes: Annotated[int, Opt(help="Episodes per trial of the engine.")] = 300,
+    plain_seconds: Annotated[float, Opt(help="Seconds to time the plain loop.")] = 10.0,
+    workers: Annotated[int | None, Opt(help="Engine threads [all cores].")] = None,
+) -> None:
+    """Agent steps per second: compiled engine vs the plain Python loop (last line JSON)."""
+    from safeoc.experiments.bench import tabular_speed
+
+    tabular_speed(
+        trials=trials,
+        episodes=episodes,
+        plain_seconds=plain_seconds,
+        workers=workers,
+        echo=typer.echo,
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the app; a bad value prints one line ``error: ...`` and returns 2."""
     try:
-        app(args=argv, prog_name="safeoc")
-    except SystemExit as ex:
-        return ex.code if isinstance(ex.code, int) else (0 if ex.code is None else 1)
+        app(args=argv, prog_name="safeoc", standalone_mode=False)
+    except typer.TyperException as err:  # usage errors from the command-line parser
+        if type(err).__name__ == "NoArgsIsHelpError":  # the help is already printed
+            return 0
+        typer.echo(f"error: {err.format_message()}".replace("\n", " "), err=True)
+        return err.exit_code
+    except typer.Exit as ex:
+        return int(ex.exit_code or 0)
+    except typer.Abort:
+        typer.echo("error: aborted", err=True)
+        return 130
     except (UserError, ValueError) as err:
         typer.echo(f"error: {err}", err=True)
         return 2

@@ -1,0 +1,1 @@
+"""Tabular Safe Option-Critic: readable learner, compiled engine, exact evaluation."""

@@ -1,0 +1,398 @@
+"""Tabular Safe Option-Critic: the paper's Algorithm 1, readable top to bottom.
+
+Parametrisation (also the checkpoint format), with temperature T:
+
+    pi(a | s, w)  = softmax_a(theta[s, w, :] / T)      intra-option policies
+    beta(s, w)    = sigmoid(nu[s, w])                  terminations
+    mu(w | s)     = softmax_w(kappa[s, :] / T)         policy over options
+
+Critics are tables Q[s, w, a] (mean of return) and sigma[s, w, a] (variance of return), with
+Q(s, w) = sum_a pi(a|s,w) Q(s, w, a) and sigma(s, w) likewise. One step of Algorithm 1 from
+Z = (S, W) with action A, reward R and next state S':
+
+    U_Q     = (1 - beta(S',W)) Q(S',W)     + beta(S',W) max_w' Q(S',w')        (0 if S' terminal)
+    U_sigma = (1 - beta(S',W)) sigma(S',W) + beta(S',W) min_w' sigma(S',w')    (0 if S' terminal)
+    delta     = R + gamma U_Q - Q(S,W,A)
+    delta_bar = delta^2 + gamma^2 U_sigma - sigma(S,W,A)
+    Q(S,W,A)     += alpha_q delta
+    sigma(S,W,A) += alpha_sigma delta_bar
+    theta[S,W]   += alpha_theta grad log pi(A|S,W) (Q(S,W,A) - psi[S,W] sigma(S,W,A))     Thm 2
+    nu[S',W]     -= alpha_nu grad beta(S',W) (A_Q(S',W) - psi[S',W] A_sigma(S',W))        Thm 3
+    kappa[S]     += alpha_kappa grad log mu(W|S) (Q(S,W) - psi[S,W] sigma(S,W))           Thm 4,
+                    only when W was chosen at S because the previous option terminated there
+
+with A_Q(s,w) = Q(s,w) - sum_w' mu(w'|s) Q(s,w') and A_sigma likewise. With
+``bootstrap="expected"`` the max/min over w' become expectations under mu(.|S'). psi = 0 is the
+option-critic baseline. Every quantity is read from the tables as they stand when its line of
+Algorithm 1 runs (critics first, then theta, nu, kappa), exactly as the compiled engine does.
+
+Random numbers: one ``numpy.random.Generator`` per trial; every draw is ``rng.random()``
+(categorical by inverse CDF, Bernoulli by comparison) or ``rng.standard_normal()`` (reward
+noise), in the order: start state, first option; then per step action, next state, reward noise
+(only where the reward variance is positive), termination, new option. The engine draws the same
+numbers in the same order, so both give the same tables from the same seed.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal, Protocol
+
+import gymnasium as gym
+import numpy as np
+
+from safeoc.envs.model import TabularModel
+
+Bootstrap = Literal["greedy", "expected"]
+
+DEFAULT_TEMPERATURE = 0.5
+
+
+@dataclass(frozen=True)
+class SOCConfig:
+    """Hyperparameters of Algorithm 1. Step sizes, gamma, psi and options follow the paper.
+
+    Attributes:
+        n_options: number of options (paper: 4).
+        gamma: discount (paper: 0.99).
+        temperature: T of the softmax policies (paper: not given; see docs/algorithm.md).
+        alpha_q: critic step size alpha_x (paper: 0.15).
+        alpha_sigma: variance step size alpha_y (paper: 0.05).
+        alpha_theta: intra-option policy step size (paper: 1e-3).
+        alpha_nu: termination step size (paper: 5e-3).
+        alpha_kappa: policy-over-options step size (paper: 5e-4).
+        psi: variance penalty (paper: 0 for option-critic, 0.1 for Safe OC); a table over
+            (s, w) can be given to the learner instead.
+        bootstrap: ``"greedy"`` (the paper's max over w' for Q, min for sigma) or
+            ``"expected"`` (expectation under mu, on-policy).
+        q_init: initial value of every Q entry.
+        sigma_init: initial value of every sigma entry.
+        kappa_at_start: also update kappa for the first option of an episode (Algorithm 1
+            starts with ``terminated = false``, so by default it does not).
+    """
+
+    n_options: int = 4
+    gamma: float = 0.99
+    temperature: float = DEFAULT_TEMPERATURE
+    alpha_q: float = 0.15
+    alpha_sigma: float = 0.05
+    alpha_theta: float = 1e-3
+    alpha_nu: float = 5e-3
+    alpha_kappa: float = 5e-4
+    psi: float = 0.0
+    bootstrap: Bootstrap = "greedy"
+    q_init: float = 0.0
+    sigma_init: float = 0.0
+    kappa_at_start: bool = False
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.n_options, int) or self.n_options < 1:
+            raise ValueError(f"n_options must be an int >= 1, got {self.n_options!r}")
+        if not 0.0 <= self.gamma <= 1.0:
+            raise ValueError(f"gamma must be in [0, 1], got {self.gamma!r}")
+        if not self.temperature > 0.0:
+            raise ValueError(f"temperature must be > 0, got {self.temperature!r}")
+        for name in ("alpha_q", "alpha_sigma", "alpha_theta", "alpha_nu", "alpha_kappa"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        if not math.isfinite(self.psi):
+            raise ValueError(f"psi must be finite, got {self.psi!r}")
+        if self.bootstrap not in ("greedy", "expected"):
+            raise ValueError(f"bootstrap must be 'greedy' or 'expected', got {self.bootstrap!r}")
+        if self.sigma_init < 0.0:
+            raise ValueError(f"sigma_init must be >= 0, got {self.sigma_init!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class SOCTables:
+    """The learned tables, with an optional leading trial axis.
+
+    Shapes (single trial): theta (S,W,A), nu (S,W), kappa (S,W), Q (S,W,A), sigma (S,W,A).
+    """
+
+    theta: np.ndarray
+    nu: np.ndarray
+    kappa: np.ndarray
+    Q: np.ndarray
+    sigma: np.ndarray
+
+    NAMES = ("theta", "nu", "kappa", "Q", "sigma")
+
+    @classmethod
+    def initial(
+        cls, n_states: int, n_actions: int, cfg: SOCConfig, trials: int | None = None
+    ) -> SOCTables:
+        """Zero policy parameters (uniform pi and mu, beta = 1/2); critics at their init values."""
+        lead = () if trials is None else (trials,)
+        sw, swa = (*lead, n_states, cfg.n_options), (*lead, n_states, cfg.n_options, n_actions)
+        return cls(
+            theta=np.zeros(swa),
+            nu=np.zeros(sw),
+            kappa=np.zeros(sw),
+            Q=np.full(swa, float(cfg.q_init)),
+            sigma=np.full(swa, float(cfg.sigma_init)),
+        )
+
+    def trial(self, i: int) -> SOCTables:
+        """Views of trial ``i`` (updates through them change this object)."""
+        return SOCTables(*(getattr(self, name)[i] for name in self.NAMES))
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {name: getattr(self, name) for name in self.NAMES}
+
+
+def psi_table(psi: float | np.ndarray, n_states: int, n_options: int) -> np.ndarray:
+    """psi as a (S, W) table: a scalar is broadcast; a table must have that shape."""
+    table = np.broadcast_to(np.asarray(psi, dtype=float), (n_states, n_options)).copy()
+    if not np.isfinite(table).all():
+        raise ValueError("psi must be finite")
+    return table
+
+
+# -- the three policies ------------------------------------------------------------------------
+
+
+def softmax(x: np.ndarray, temperature: float) -> np.ndarray:
+    """softmax(x / T), shifted by the max for stability."""
+    z = np.exp((x - x.max()) / temperature)
+    return z / z.sum()
+
+
+def sigmoid(x: float) -> float:
+    """1 / (1 + exp(-x)), in a form that never overflows."""
+    if x >= 0.0:
+        return 1.0 / (1.0 + math.exp(-x))
+    e = math.exp(x)
+    return e / (1.0 + e)
+
+
+def pi(theta: np.ndarray, s: int, w: int, temperature: float) -> np.ndarray:
+    """pi(. | s, w) = softmax(theta[s, w, :] / T)."""
+    return softmax(theta[s, w], temperature)
+
+
+def beta(nu: np.ndarray, s: int, w: int) -> float:
+    """beta(s, w) = sigmoid(nu[s, w])."""
+    return sigmoid(float(nu[s, w]))
+
+
+def mu(kappa: np.ndarray, s: int, temperature: float) -> np.ndarray:
+    """mu(. | s) = softmax(kappa[s, :] / T)."""
+    return softmax(kappa[s], temperature)
+
+
+def option_values(table: np.ndarray, theta: np.ndarray, s: int, temperature: float) -> np.ndarray:
+    """X(s, w) = sum_a pi(a|s,w) X(s, w, a) for every w, for X = Q or sigma; shape (W,)."""
+    return np.array([pi(theta, s, w, temperature) @ table[s, w] for w in range(theta.shape[1])])
+
+
+def draw(probs: np.ndarray, u: float) -> int:
+    """Inverse-CDF draw from a categorical distribution with a uniform ``u`` in [0, 1)."""
+    return cdf_draw(np.cumsum(probs), u)
+
+
+# -- one step of Algorithm 1 -------------------------------------------------------------------
+
+
+def switch_values(
+    q_next: np.ndarray, sigma_next: np.ndarray, mu_next: np.ndarray, bootstrap: Bootstrap
+) -> tuple[float, float]:
+    """Values after a termination at S': (max_w' Q, min_w' sigma) or their mu-expectations."""
+    if bootstrap == "greedy":
+        return float(q_next.max()), float(sigma_next.min())
+    return float(mu_next @ q_next), float(mu_next @ sigma_next)
+
+
+def algorithm1_step(
+    tables: SOCTables,
+    psi: np.ndarray,
+    cfg: SOCConfig,
+    s: int,
+    w: int,
+    a: int,
+    r: float,
+    s_next: int,
+    terminal: bool,
+    option_just_chosen: bool,
+) -> float:
+    """Apply one step of Algorithm 1 to ``tables`` in place; return delta."""
+    theta, nu, kappa, Q, sigma = tables.theta, tables.nu, tables.kappa, tables.Q, tables.sigma
+    T, gamma = cfg.temperature, cfg.gamma
+
+    u_q = u_sigma = 0.0
+    if not terminal:
+        b = beta(nu, s_next, w)
+        q_next = option_values(Q, theta, s_next, T)
+        sigma_next = option_values(sigma, theta, s_next, T)
+        q_switch, sigma_switch = switch_values(
+            q_next, sigma_next, mu(kappa, s_next, T), cfg.bootstrap
+        )
+        u_q = (1.0 - b) * q_next[w] + b * q_switch
+        u_sigma = (1.0 - b) * sigma_next[w] + b * sigma_switch
+    delta = r + gamma * u_q - Q[s, w, a]
+    delta_bar = delta * delta + gamma * gamma * u_sigma - sigma[s, w, a]
+    Q[s, w, a] += cfg.alpha_q * delta
+    sigma[s, w, a] += cfg.alpha_sigma * delta_bar
+
+    # Theorem 2: grad_theta log pi(a|s,w) = (onehot(a) - pi(.|s,w)) / T.
+    grad_log_pi = -pi(theta, s, w, T)
+    grad_log_pi[a] += 1.0
+    theta[s, w] += cfg.alpha_theta * (grad_log_pi / T) * (Q[s, w, a] - psi[s, w] * sigma[s, w, a])
+
+    # Theorem 3: grad_nu beta(s',w) = beta (1 - beta); no termination happens at a terminal s'.
+    if not terminal:
+        q_next = option_values(Q, theta, s_next, T)
+        sigma_next = option_values(sigma, theta, s_next, T)
+        mu_next = mu(kappa, s_next, T)
+        advantage_q = q_next[w] - mu_next @ q_next
+        advantage_sigma = sigma_next[w] - mu_next @ sigma_next
+        b = beta(nu, s_next, w)
+        nu[s_next, w] -= (
+            cfg.alpha_nu * b * (1.0 - b) * (advantage_q - psi[s_next, w] * advantage_sigma)
+        )
+
+    # Theorem 4: grad_kappa log mu(w|s) = (onehot(w) - mu(.|s)) / T.
+    if option_just_chosen:
+        q_sw = pi(theta, s, w, T) @ Q[s, w]
+        sigma_sw = pi(theta, s, w, T) @ sigma[s, w]
+        grad_log_mu = -mu(kappa, s, T)
+        grad_log_mu[w] += 1.0
+        kappa[s] += cfg.alpha_kappa * (grad_log_mu / T) * (q_sw - psi[s, w] * sigma_sw)
+    return float(delta)
+
+
+# -- episodes ----------------------------------------------------------------------------------
+
+
+class Sampler(Protocol):
+    """Where transitions come from: the exact model or a Gymnasium environment."""
+
+    def reset(self, rng: np.random.Generator) -> int: ...
+
+    def step(self, s: int, a: int, rng: np.random.Generator) -> tuple[int, float, bool, bool]: ...
+
+
+@dataclass
+class ModelSampler:
+    """Transitions drawn from a ``TabularModel`` with the trial's generator, as the engine does."""
+
+    model: TabularModel
+    start_cdf: np.ndarray = field(init=False)
+    next_cdf: np.ndarray = field(init=False)
+    reward_std: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.start_cdf = np.cumsum(self.model.start)
+        self.next_cdf = np.cumsum(self.model.P, axis=2)
+        self.reward_std = np.sqrt(self.model.reward_var)
+
+    def reset(self, rng: np.random.Generator) -> int:
+        return cdf_draw(self.start_cdf, rng.random())
+
+    def step(self, s: int, a: int, rng: np.random.Generator) -> tuple[int, float, bool, bool]:
+        s_next = cdf_draw(self.next_cdf[s, a], rng.random())
+        r = float(self.model.reward_mean[s, a, s_next])
+        std = float(self.reward_std[s, a, s_next])
+        if std > 0.0:
+            r += std * rng.standard_normal()
+        return s_next, r, bool(self.model.terminal[s_next]), False
+
+
+def cdf_draw(cdf: np.ndarray, u: float) -> int:
+    """Index of the first cumulative probability above ``u * total`` (a categorical draw)."""
+    return int(min(np.searchsorted(cdf, u * cdf[-1], side="right"), len(cdf) - 1))
+
+
+@dataclass
+class GymSampler:
+    """Transitions from a Gymnasium environment with ``Discrete`` spaces (its own randomness)."""
+
+    env: gym.Env
+    seed: int | None = None
+
+    def reset(self, rng: np.random.Generator) -> int:
+        obs, _ = self.env.reset(seed=self.seed)
+        self.seed = None
+        return int(obs)
+
+    def step(self, s: int, a: int, rng: np.random.Generator) -> tuple[int, float, bool, bool]:
+        obs, r, terminated, truncated, _ = self.env.step(a)
+        return int(obs), float(r), bool(terminated), bool(truncated)
+
+
+METRIC_NAMES = (
+    "return",
+    "discounted_return",
+    "length",
+    "abs_td_sum",
+    "option_switches",
+    "frozen_steps",
+)
+"""Per-episode metrics, in the column order of the engine's metric arrays."""
+
+
+def run_episode(
+    tables: SOCTables,
+    psi: np.ndarray,
+    cfg: SOCConfig,
+    sampler: Sampler,
+    rng: np.random.Generator,
+    max_steps: int,
+    frozen: np.ndarray | None = None,
+) -> np.ndarray:
+    """Run one learning episode of Algorithm 1; return its metrics (see ``METRIC_NAMES``).
+
+    ``frozen[s]`` marks the states whose arrivals count as frozen steps.
+    """
+    T = cfg.temperature
+    s = sampler.reset(rng)
+    w = draw(mu(tables.kappa, s, T), rng.random())
+    option_just_chosen = cfg.kappa_at_start
+    total = discounted = abs_td = 0.0
+    switches = frozen_steps = 0
+    t = 0
+    while t < max_steps:
+        a = draw(pi(tables.theta, s, w, T), rng.random())
+        s_next, r, terminal, truncated = sampler.step(s, a, rng)
+        delta = algorithm1_step(tables, psi, cfg, s, w, a, r, s_next, terminal, option_just_chosen)
+        total += r
+        discounted += cfg.gamma**t * r
+        abs_td += abs(delta)
+        frozen_steps += int(frozen is not None and frozen[s_next])
+        t += 1
+        if terminal or truncated or t == max_steps:
+            break
+        option_just_chosen = rng.random() < beta(tables.nu, s_next, w)
+        if option_just_chosen:
+            w_next = draw(mu(tables.kappa, s_next, T), rng.random())
+            switches += int(w_next != w)
+            w = w_next
+        s = s_next
+    return np.array([total, discounted, t, abs_td, switches, frozen_steps], dtype=float)
+
+
+def train(
+    tables: SOCTables,
+    psi: np.ndarray,
+    cfg: SOCConfig,
+    sampler: Sampler,
+    rng: np.random.Generator,
+    episodes: int,
+    max_steps: int,
+    frozen: np.ndarray | None = None,
+) -> np.ndarray:
+    """Run ``episodes`` learning episodes on one trial's tables; metrics of shape (episodes, 6)."""
+    return np.stack(
+        [run_episode(tables, psi, cfg, sampler, rng, max_steps, frozen) for _ in range(episodes)]
+    )
+
+
+def trial_generators(seed: int, trials: int) -> list[np.random.Generator]:
+    """One independent generator per trial, spawned from ``seed`` (PCG64)."""
+    children = np.random.SeedSequence(seed).spawn(trials)
+    return [np.random.Generator(np.random.PCG64(child)) for child in children]

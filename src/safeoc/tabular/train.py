@@ -1,0 +1,283 @@
+"""Tabular training runs: run folders, checkpoints, per-episode metrics, resume.
+
+A run folder holds ``config.json`` (the full configuration), ``checkpoint.npz`` (the tables with
+a leading trial axis, every trial's generator state and the episode counter) and
+``metrics.parquet`` (one row per trial and episode). Every file is written atomically.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+import safeoc
+from safeoc.checkpoint import (
+    CheckpointError,
+    generator_from_state,
+    generator_state,
+    load_arrays,
+    save_arrays,
+)
+from safeoc.envs.model import TabularModel, tabular_model
+from safeoc.io import atomic_write, read_json, write_json
+from safeoc.tabular.engine import CompiledModel, run_trials
+from safeoc.tabular.soc import METRIC_NAMES, SOCConfig, SOCTables, psi_table, trial_generators
+
+CHECKPOINT_KIND = "safeoc-tabular-v1"
+CONFIG_FILE, CHECKPOINT_FILE, METRICS_FILE = "config.json", "checkpoint.npz", "metrics.parquet"
+DEFAULT_MAX_EPISODE_STEPS = 500
+
+
+@dataclass(frozen=True)
+class TabularRunConfig:
+    """Everything that determines a tabular run's result."""
+
+    env: str = "safeoc/FrozenFourRooms-v0"
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    trials: int = 50
+    episodes: int = 2000
+    seed: int = 0
+    max_episode_steps: int | None = None
+    checkpoint_every: int = 100
+    soc: SOCConfig = field(default_factory=SOCConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("trials", "episodes", "checkpoint_every"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
+        if self.max_episode_steps is not None and self.max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be >= 1, got {self.max_episode_steps!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        data = asdict(self)
+        data["trainer"] = "tabular"
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TabularRunConfig:
+        data = {k: v for k, v in data.items() if k not in ("trainer", "safeoc_version")}
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown tabular config fields {unknown}")
+        soc_data = data.pop("soc", {})
+        soc_known = {f.name for f in fields(SOCConfig)}
+        soc_unknown = sorted(set(soc_data) - soc_known)
+        if soc_unknown:
+            raise ValueError(f"unknown algorithm config fields {soc_unknown}")
+        return cls(**data, soc=SOCConfig(**soc_data))
+
+
+@dataclass(frozen=True)
+class Problem:
+    """The environment as the learner sees it: its exact model, frozen mask and time limit."""
+
+    model: TabularModel
+    frozen: np.ndarray
+    max_steps: int
+
+
+def make_problem(cfg: TabularRunConfig) -> Problem:
+    """Build the environment of ``cfg`` and read its exact model.
+
+    Raises:
+        ValueError: for an unknown id or an environment without Discrete spaces or exact model.
+    """
+    try:
+        env = gym.make(cfg.env, **cfg.env_kwargs)
+    except gym.error.Error as err:
+        raise ValueError(f"unknown environment {cfg.env!r} ({err})") from None
+    except TypeError as err:
+        raise ValueError(f"bad env_kwargs {cfg.env_kwargs!r} for {cfg.env!r} ({err})") from None
+    for name in ("observation_space", "action_space"):
+        space = getattr(env, name)
+        if not isinstance(space, gym.spaces.Discrete):
+            raise ValueError(
+                f"{cfg.env!r} has a {type(space).__name__} {name}; "
+                "the tabular learner needs Discrete spaces"
+            )
+    model = tabular_model(env)
+    base = env.unwrapped
+    frozen = np.asarray(getattr(base, "frozen_states", np.zeros(model.n_states, dtype=bool)))
+    spec_steps = env.spec.max_episode_steps if env.spec is not None else None
+    max_steps = cfg.max_episode_steps or spec_steps or DEFAULT_MAX_EPISODE_STEPS
+    return Problem(model=model, frozen=frozen, max_steps=int(max_steps))
+
+
+@dataclass
+class RunState:
+    """A run in memory: tables, generators, episode counter and the metrics so far."""
+
+    cfg: TabularRunConfig
+    tables: SOCTables
+    rngs: list[np.random.Generator]
+    episode: int
+    metrics: np.ndarray  # (trials, episode, 6)
+
+    @classmethod
+    def fresh(cls, cfg: TabularRunConfig, problem: Problem) -> RunState:
+        tables = SOCTables.initial(
+            problem.model.n_states, problem.model.n_actions, cfg.soc, trials=cfg.trials
+        )
+        return cls(
+            cfg,
+            tables,
+            trial_generators(cfg.seed, cfg.trials),
+            0,
+            np.zeros((cfg.trials, 0, len(METRIC_NAMES))),
+        )
+
+
+def metrics_frame(metrics: np.ndarray) -> pd.DataFrame:
+    """(trials, episodes, 6) metrics as a long table: trial, episode and one column per metric."""
+    trials, episodes, _ = metrics.shape
+    frame = pd.DataFrame(
+        metrics.reshape(trials * episodes, len(METRIC_NAMES)), columns=list(METRIC_NAMES)
+    )
+    frame.insert(0, "episode", np.tile(np.arange(episodes), trials))
+    frame.insert(0, "trial", np.repeat(np.arange(trials), episodes))
+    for name in ("length", "option_switches", "frozen_steps"):
+        frame[name] = frame[name].astype(np.int64)
+    return frame
+
+
+def metrics_array(frame: pd.DataFrame, trials: int, episodes: int) -> np.ndarray:
+    """Inverse of ``metrics_frame`` for the first ``episodes`` episodes."""
+    frame = frame[frame["episode"] < episodes].sort_values(["trial", "episode"])
+    values = frame[list(METRIC_NAMES)].to_numpy(dtype=float)
+    if values.shape[0] != trials * episodes:
+        raise CheckpointError(f"metrics hold {values.shape[0]} rows, expected {trials * episodes}")
+    return values.reshape(trials, episodes, len(METRIC_NAMES))
+
+
+def save_run(out: Path, state: RunState) -> None:
+    """Write metrics, then the checkpoint (a crash between them is repaired on resume)."""
+    atomic_write(
+        out / METRICS_FILE, lambda tmp: metrics_frame(state.metrics).to_parquet(tmp, index=False)
+    )
+    arrays = state.tables.arrays()
+    arrays["rng_state"] = np.stack([generator_state(rng) for rng in state.rngs])
+    arrays["episode"] = np.array(state.episode, dtype=np.int64)
+    save_arrays(out / CHECKPOINT_FILE, arrays, CHECKPOINT_KIND)
+
+
+def load_run(out: Path) -> RunState:
+    """Read a run folder written by ``save_run``."""
+    if not (out / CONFIG_FILE).is_file():
+        raise CheckpointError(f"{out} is not a safeoc run folder (no {CONFIG_FILE})")
+    cfg = TabularRunConfig.from_dict(read_json(out / CONFIG_FILE))
+    arrays = load_arrays(
+        out / CHECKPOINT_FILE, CHECKPOINT_KIND, (*SOCTables.NAMES, "rng_state", "episode")
+    )
+    tables = SOCTables(*(np.array(arrays[name], dtype=float) for name in SOCTables.NAMES))
+    if tables.theta.shape[0] != cfg.trials or arrays["rng_state"].shape != (cfg.trials, 6):
+        raise CheckpointError(f"{out / CHECKPOINT_FILE} does not hold {cfg.trials} trials")
+    episode = int(arrays["episode"])
+    frame = pd.read_parquet(out / METRICS_FILE) if episode else None
+    metrics = (
+        metrics_array(frame, cfg.trials, episode)
+        if frame is not None
+        else np.zeros((cfg.trials, 0, len(METRIC_NAMES)))
+    )
+    rngs = [generator_from_state(words) for words in arrays["rng_state"]]
+    return RunState(cfg, tables, rngs, episode, metrics)
+
+
+def prepare_run_folder(out: Path, overwrite: bool) -> None:
+    """Refuse to write into an existing folder unless ``overwrite`` (and then only into a run)."""
+    if out.exists() and any(out.iterdir()):
+        if not overwrite:
+            raise ValueError(
+                f"run folder {out} exists; pass --resume to continue it "
+                "or --overwrite to replace it"
+            )
+        if not (out / CONFIG_FILE).is_file():
+            raise ValueError(f"{out} is not a safeoc run folder; refusing to overwrite it")
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+
+
+def advance(state: RunState, problem: Problem, episodes: int, workers: int | None) -> int:
+    """Run ``episodes`` more episodes of every trial; return the number of agent steps."""
+    psi = psi_table(state.cfg.soc.psi, problem.model.n_states, state.cfg.soc.n_options)
+    compiled = CompiledModel.from_model(problem.model, problem.frozen)
+    metrics, steps = run_trials(
+        state.tables, psi, state.cfg.soc, compiled, state.rngs, episodes, problem.max_steps, workers
+    )
+    state.metrics = np.concatenate([state.metrics, metrics], axis=1)
+    state.episode += episodes
+    return steps
+
+
+def train_tabular(
+    out: str | os.PathLike[str],
+    cfg: TabularRunConfig | None = None,
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    episodes: int | None = None,
+    workers: int | None = None,
+    progress: bool = True,
+) -> RunState:
+    """Train (or resume) a tabular run in the folder ``out``; checkpoint as it goes.
+
+    Args:
+        cfg: the configuration of a new run (ignored on resume, where the folder's is used).
+        resume: continue the run in ``out`` from its checkpoint.
+        episodes: on resume, a new total number of episodes (default: the saved one).
+    """
+    folder = Path(out)
+    if resume:
+        state = load_run(folder)
+        problem = make_problem(state.cfg)
+        if episodes is not None:
+            if episodes < state.episode:
+                raise ValueError(
+                    f"--episodes {episodes} is below the {state.episode} episodes the run has done"
+                )
+            state.cfg = replace(state.cfg, episodes=episodes)
+            write_json(folder / CONFIG_FILE, config_json(state.cfg))
+    else:
+        if cfg is None:
+            raise ValueError("a new run needs a configuration")
+        problem = make_problem(cfg)  # validates before anything is written
+        prepare_run_folder(folder, overwrite)
+        write_json(folder / CONFIG_FILE, config_json(cfg))
+        state = RunState.fresh(cfg, problem)
+        save_run(folder, state)
+    bar = tqdm(
+        total=state.cfg.episodes,
+        initial=state.episode,
+        unit="ep",
+        disable=not progress,
+        desc=f"{state.cfg.env} psi={state.cfg.soc.psi}",
+        file=sys.stderr,
+        leave=False,
+    )
+    with bar:
+        while state.episode < state.cfg.episodes:
+            chunk = min(state.cfg.checkpoint_every, state.cfg.episodes - state.episode)
+            steps = advance(state, problem, chunk, workers)
+            save_run(folder, state)
+            recent = state.metrics[:, -chunk:, 0].mean()
+            bar.set_postfix(ret=f"{recent:.1f}", steps=steps)
+            bar.update(chunk)
+    return state
+
+
+def config_json(cfg: TabularRunConfig) -> dict[str, Any]:
+    data = cfg.to_dict()
+    data["safeoc_version"] = safeoc.__version__
+    return data
