@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import shutil
 import sys
+import time
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -269,10 +270,12 @@ def train_tabular(
     with bar:
         while state.episode < state.cfg.episodes:
             chunk = min(state.cfg.checkpoint_every, state.cfg.episodes - state.episode)
+            start = time.perf_counter()
             steps = advance(state, problem, chunk, workers)
+            rate = steps / max(time.perf_counter() - start, 1e-9)
             save_run(folder, state)
             recent = state.metrics[:, -chunk:, 0].mean()
-            bar.set_postfix(ret=f"{recent:.1f}", steps=steps)
+            bar.set_postfix_str(f"return {recent:.1f}, {rate / 1e6:.2f}M steps/s")
             bar.update(chunk)
     return state
 
