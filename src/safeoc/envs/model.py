@@ -109,3 +109,26 @@ def tabular_model(env: gym.Env) -> TabularModel:
         f"environment {env.spec.id if env.spec else type(base).__name__!r} exposes no exact model "
         "(neither a model() method nor a toy-text P table)"
     )
+
+
+def random_model(
+    n_states: int,
+    n_actions: int,
+    rng: np.random.Generator,
+    n_terminal: int = 1,
+    reward_std: float = 1.0,
+) -> TabularModel:
+    """A random MDP for tests: dense Dirichlet transitions, Normal rewards with random means and
+    variances, the last ``n_terminal`` states terminal, uniform start over the others."""
+    P = rng.dirichlet(np.ones(n_states), size=(n_states, n_actions))
+    terminal = np.zeros(n_states, dtype=bool)
+    terminal[n_states - n_terminal :] = True
+    mean = rng.normal(0.0, 1.0, size=P.shape)
+    var = (reward_std * rng.uniform(0.0, 1.0, size=P.shape)) ** 2
+    for s in np.flatnonzero(terminal):
+        P[s] = 0.0
+        P[s, :, s] = 1.0
+        mean[s] = 0.0
+        var[s] = 0.0
+    start = (~terminal).astype(float) / (~terminal).sum()
+    return TabularModel(P=P, reward_mean=mean, reward_var=var, terminal=terminal, start=start)

@@ -71,7 +71,7 @@ def _sigmoid(x):
 
 
 @numba.njit(cache=True, nogil=True)
-def _cdf_draw(cdf, u):
+def cdf_index(cdf, u):
     x = u * cdf[cdf.shape[0] - 1]
     i = 0
     while i < cdf.shape[0] - 1 and cdf[i] <= x:
@@ -85,7 +85,7 @@ def _draw(probs, u, cdf):
     for i in range(probs.shape[0]):
         total += probs[i]
         cdf[i] = total
-    return _cdf_draw(cdf[: probs.shape[0]], u)
+    return cdf_index(cdf[: probs.shape[0]], u)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -226,7 +226,7 @@ def run_trial(
     scratch = np.empty(max(n_options, n_actions))
     steps = 0
     for e in range(episodes):
-        s = _cdf_draw(start_cdf, rng.random())
+        s = cdf_index(start_cdf, rng.random())
         _softmax(kappa[s], T, p_w)
         w = _draw(p_w, rng.random(), scratch)
         chosen = kappa_at_start
@@ -240,7 +240,7 @@ def run_trial(
         while t < max_steps:
             _softmax(theta[s, w], T, p_a)
             a = _draw(p_a, rng.random(), scratch)
-            s2 = _cdf_draw(next_cdf[s, a], rng.random())
+            s2 = cdf_index(next_cdf[s, a], rng.random())
             r = reward_mean[s, a, s2]
             std = reward_std[s, a, s2]
             if std > 0.0:

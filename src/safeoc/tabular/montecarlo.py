@@ -1,0 +1,152 @@
+"""Monte Carlo estimates of the per-start-state mean and variance of return (compiled).
+
+For every start state s, ``n_rollouts`` episodes start in s with the first option drawn from
+mu(.|s) and follow the fixed policies pi, beta, mu on the exact model (the paper's Fig. 4 uses 100
+roll-outs per start state). The return is the discounted sum of rewards up to termination or the
+horizon. Standard errors: se(mean) = sqrt(s^2 / n); se(s^2) = sqrt((m4 - s^4 (n-3)/(n-1)) / n)
+with m4 the sample fourth central moment.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from safeoc.envs.model import TabularModel
+from safeoc.tabular.engine import cdf_index
+from safeoc.tabular.exact import OptionPolicy
+
+
+@dataclass(frozen=True)
+class MonteCarloEstimate:
+    """Per-start-state estimates, shapes (trials, S); NaN where no roll-out started."""
+
+    mean: np.ndarray
+    var: np.ndarray
+    se_mean: np.ndarray
+    se_var: np.ndarray
+    n_rollouts: int
+
+
+def default_horizon(gamma: float, tolerance: float = 1e-12) -> int:
+    """Steps after which gamma^t < tolerance: the discounted tail is negligible."""
+    if gamma <= 0.0:
+        return 1
+    if gamma >= 1.0:
+        raise ValueError("gamma = 1 needs an explicit horizon")
+    return math.ceil(math.log(tolerance) / math.log(gamma))
+
+
+@numba.njit(cache=True, nogil=True)
+def rollout_returns(
+    rng,
+    pi_cdf,
+    beta,
+    mu_cdf,
+    next_cdf,
+    reward_mean,
+    reward_std,
+    terminal,
+    starts,
+    n_rollouts,
+    gamma,
+    horizon,
+    out,
+):
+    """Fill ``out[i, k]`` with the discounted return of roll-out k from ``starts[i]``."""
+    for i in range(starts.shape[0]):
+        for k in range(n_rollouts):
+            s = starts[i]
+            w = cdf_index(mu_cdf[s], rng.random())
+            total = 0.0
+            discount = 1.0
+            for _ in range(horizon):
+                a = cdf_index(pi_cdf[s, w], rng.random())
+                s2 = cdf_index(next_cdf[s, a], rng.random())
+                r = reward_mean[s, a, s2]
+                std = reward_std[s, a, s2]
+                if std > 0.0:
+                    r += std * rng.standard_normal()
+                total += discount * r
+                discount *= gamma
+                if terminal[s2]:
+                    break
+                if rng.random() < beta[s2, w]:
+                    w = cdf_index(mu_cdf[s2], rng.random())
+                s = s2
+            out[i, k] = total
+
+
+def sample_moments(returns: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Mean, unbiased variance and their standard errors along the last axis."""
+    n = returns.shape[-1]
+    mean = returns.mean(axis=-1)
+    centred = returns - mean[..., None]
+    var = (centred**2).sum(axis=-1) / (n - 1)
+    m4 = (centred**4).mean(axis=-1)
+    se_var = np.sqrt(np.maximum(m4 - var**2 * (n - 3) / (n - 1), 0.0) / n)
+    return mean, var, np.sqrt(var / n), se_var
+
+
+def monte_carlo(
+    policy: OptionPolicy,
+    model: TabularModel,
+    gamma: float,
+    n_rollouts: int = 100,
+    seed: int = 0,
+    starts: np.ndarray | None = None,
+    horizon: int | None = None,
+    workers: int | None = None,
+) -> MonteCarloEstimate:
+    """Estimate mean and variance of return from each start state for a batch of policies.
+
+    Args:
+        policy: probabilities with a leading trial axis (pi (B,S,W,A), beta and mu (B,S,W)).
+        starts: start states (default: every state with positive start probability).
+        horizon: maximum steps per roll-out (default: until gamma^t < 1e-12).
+    """
+    if n_rollouts < 2:
+        raise ValueError(f"n_rollouts must be >= 2, got {n_rollouts}")
+    if policy.pi.ndim != 4:
+        raise ValueError("monte_carlo needs policies with a leading trial axis")
+    trials, n_s = policy.pi.shape[0], policy.pi.shape[1]
+    start_states = (
+        np.flatnonzero(model.start > 0) if starts is None else np.asarray(starts, dtype=np.int64)
+    )
+    steps = default_horizon(gamma) if horizon is None else int(horizon)
+    pi_cdf = np.cumsum(policy.pi, axis=-1)
+    mu_cdf = np.cumsum(policy.mu, axis=-1)
+    next_cdf = np.ascontiguousarray(np.cumsum(model.P, axis=2))
+    reward_std = np.sqrt(model.reward_var)
+    returns = np.zeros((trials, len(start_states), n_rollouts))
+    children = np.random.SeedSequence(seed).spawn(trials)
+
+    def one(b: int) -> None:
+        rng = np.random.Generator(np.random.PCG64(children[b]))
+        rollout_returns(
+            rng,
+            np.ascontiguousarray(pi_cdf[b]),
+            np.ascontiguousarray(policy.beta[b]),
+            np.ascontiguousarray(mu_cdf[b]),
+            next_cdf,
+            model.reward_mean,
+            reward_std,
+            model.terminal,
+            start_states,
+            n_rollouts,
+            gamma,
+            steps,
+            returns[b],
+        )
+
+    with ThreadPoolExecutor(max_workers=max(1, min(workers or os.cpu_count() or 1, trials))) as ex:
+        list(ex.map(one, range(trials)))
+    full = [np.full((trials, n_s), np.nan) for _ in range(4)]
+    for arr, est in zip(full, sample_moments(returns), strict=True):
+        arr[:, start_states] = est
+    return MonteCarloEstimate(*full, n_rollouts=n_rollouts)
