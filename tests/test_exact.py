@@ -164,12 +164,8 @@ def weighted_relative_error(estimate: np.ndarray, truth: np.ndarray, weight: np.
     return float((weight * np.abs(estimate - truth)).sum() / (weight * np.abs(truth)).sum())
 
 
-def test_td_sigma_converges_to_algorithm1_fixed_point() -> None:
-    # A fixed policy (policy step sizes 0), the on-policy bootstrap and constant critic steps
-    # 0.02 / 0.01: after 20,000 episodes x 8 trials (1.5M steps), the trial-averaged Q is within
-    # 5% and sigma within 3% of the exact fixed points (measured: 2.4% and 0.55%), in relative
-    # error weighted by expected visits (rarely visited entries keep the noise of a constant
-    # step size).
+def td_learned_tables(sigma_target: str) -> tuple[SOCTables, OptionPolicy, TabularModel]:
+    """Q and sigma learned by TD for a fixed random policy on a random MDP (see the tests)."""
     rng = np.random.default_rng(4)
     model = random_model(6, 2, rng, n_terminal=1, reward_std=0.5)
     cfg = SOCConfig(
@@ -182,6 +178,7 @@ def test_td_sigma_converges_to_algorithm1_fixed_point() -> None:
         alpha_nu=0.0,
         alpha_kappa=0.0,
         bootstrap="expected",
+        sigma_target=sigma_target,
     )
     tables = SOCTables.initial(6, 2, cfg, trials=8)
     tables.theta[:] = rng.normal(size=(6, 2, 2)) * 2
@@ -198,6 +195,25 @@ def test_td_sigma_converges_to_algorithm1_fixed_point() -> None:
         1000,
     )
     assert steps > 1_000_000
+    return tables, policy, model
+
+
+def test_td_sigma_with_total_target_converges_to_true_variance() -> None:
+    # As below, with the law-of-total-variance target: sigma learns the exact variance.
+    tables, policy, model = td_learned_tables("total")
+    exact = evaluate(policy, model, 0.9)
+    visits = occupancy(policy, model, 1.0)[..., None] * policy.pi
+    err = weighted_relative_error(tables.sigma.mean(axis=0), exact.sigma_swa, visits)
+    assert err < 0.03, err
+
+
+def test_td_sigma_converges_to_algorithm1_fixed_point() -> None:
+    # A fixed policy (policy step sizes 0), the on-policy bootstrap and constant critic steps
+    # 0.02 / 0.01: after 20,000 episodes x 8 trials (1.5M steps), the trial-averaged Q is within
+    # 5% and sigma within 3% of the exact fixed points (measured: 2.4% and 0.55%), in relative
+    # error weighted by expected visits (rarely visited entries keep the noise of a constant
+    # step size).
+    tables, policy, model = td_learned_tables("paper")
     exact = evaluate(policy, model, 0.9)
     target = variance_fixed_point(policy, model, 0.9, "algorithm1")
     visits = occupancy(policy, model, 1.0)[..., None] * policy.pi
@@ -235,3 +251,60 @@ def test_paper_direction_is_the_gradient_only_without_penalty(psi: float) -> Non
             np.testing.assert_allclose(getattr(paper, name), getattr(true, name), atol=1e-10)
         else:
             assert c < 0.999, f"{name}: the penalised direction should differ from the gradient"
+
+
+def test_true_gradient_updates_follow_the_gradient_in_expectation() -> None:
+    # Critics fixed at their exact values (critic steps 0) and tiny actor steps, so the policy
+    # barely moves: the mean update per episode, divided by the step size, estimates the
+    # expected update direction. With gradient="true" it must be dJ/dTheta (autodiff of the
+    # exact J); the paper's online update is another vector (norm 1.4-1.7x here).
+    rng = np.random.default_rng(7)
+    n_s, n_w, n_a, gamma, psi, eps = 5, 2, 2, 0.9, 0.3, 1e-9
+    model = random_model(n_s, n_a, rng, n_terminal=1, reward_std=2.0)
+    start = Params(
+        rng.normal(size=(n_s, n_w, n_a)), rng.normal(size=(n_s, n_w)), rng.normal(size=(n_s, n_w))
+    )
+    exact = evaluate(
+        OptionPolicy.from_tables(start.theta, start.nu, start.kappa, 1.0), model, gamma
+    )
+    _, true = autodiff_gradient(start, 1.0, model, gamma, psi_table(psi, n_s, n_w))
+    trials, episodes = 8, 25000
+    ratios = {}
+    for gradient in ("true", "paper"):
+        cfg = SOCConfig(
+            n_options=n_w,
+            gamma=gamma,
+            temperature=1.0,
+            alpha_q=0.0,
+            alpha_sigma=0.0,
+            alpha_theta=eps,
+            alpha_nu=eps,
+            alpha_kappa=eps,
+            psi=psi,
+            bootstrap="expected",
+            sigma_target="total",
+            gradient=gradient,
+            kappa_at_start=True,
+        )
+        tables = SOCTables.initial(n_s, n_a, cfg, trials=trials)
+        tables.theta[:], tables.nu[:], tables.kappa[:] = start.theta, start.nu, start.kappa
+        tables.Q[:], tables.sigma[:] = exact.Q_swa, exact.sigma_swa
+        run_trials(
+            tables,
+            psi_table(psi, n_s, n_w),
+            cfg,
+            CompiledModel.from_model(model),
+            trial_generators(0, trials),
+            episodes,
+            10_000,
+        )
+        for name in Params.GROUPS:
+            update = (getattr(tables, name).mean(axis=0) - getattr(start, name)) / (eps * episodes)
+            ratios[gradient, name] = (
+                cosine(update, getattr(true, name)),
+                np.linalg.norm(update) / np.linalg.norm(getattr(true, name)),
+            )
+    for name in Params.GROUPS:
+        c, norm_ratio = ratios["true", name]
+        assert c > 0.9995 and abs(norm_ratio - 1.0) < 0.02, (name, c, norm_ratio)
+        assert abs(ratios["paper", name][1] - 1.0) > 0.2

@@ -216,8 +216,18 @@ def readable_and_engine(
         SOCConfig(psi=0.1),
         SOCConfig(psi=0.1, bootstrap="expected", temperature=0.2, kappa_at_start=True),
         SOCConfig(psi=0.0, n_options=3, temperature=0.05, q_init=5.0, sigma_init=1.0),
+        SOCConfig(psi=0.1, bootstrap="expected", sigma_target="total"),
+        SOCConfig(
+            psi=0.05,
+            bootstrap="expected",
+            sigma_target="total",
+            gradient="true",
+            kappa_at_start=True,
+            alpha_theta=0.05,
+            alpha_kappa=0.05,
+        ),
     ],
-    ids=["paper", "expected", "three-options"],
+    ids=["paper", "expected", "three-options", "total-sigma", "true-gradient"],
 )
 def test_engine_matches_readable_learner_fourrooms(cfg: SOCConfig) -> None:
     env = gym.make("safeoc/FrozenFourRooms-v0").unwrapped
@@ -314,6 +324,10 @@ def test_config_validation() -> None:
         ({"psi": float("nan")}, "psi must be finite"),
         ({"bootstrap": "max"}, "bootstrap must be 'greedy' or 'expected', got 'max'"),
         ({"sigma_init": -1.0}, "sigma_init must be >= 0"),
+        ({"sigma_target": "exact"}, "sigma_target must be 'paper' or 'total'"),
+        ({"gradient": "exact"}, "gradient must be 'paper' or 'true'"),
+        ({"sigma_target": "total"}, "sigma_target='total' needs bootstrap='expected'"),
+        ({"gradient": "true", "bootstrap": "expected"}, "gradient='true' needs sigma_target"),
     ]:
         with pytest.raises(ValueError) as info:
             SOCConfig(**kwargs)

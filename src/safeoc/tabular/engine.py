@@ -109,6 +109,20 @@ def _dot(x, y):
 
 
 @numba.njit(cache=True, nogil=True)
+def _second_moments(Q, sigma, p_sa, s, out):
+    for w in range(p_sa.shape[0]):
+        acc = 0.0
+        for a in range(p_sa.shape[1]):
+            acc += p_sa[w, a] * (sigma[s, w, a] + Q[s, w, a] * Q[s, w, a])
+        out[w] = acc
+
+
+@numba.njit(cache=True, nogil=True)
+def _true_weight(x, x2, discount, reward_sum, q0, psi0):
+    return discount * x * (1.0 + 2.0 * psi0 * (q0 - reward_sum)) - psi0 * discount**2 * x2
+
+
+@numba.njit(cache=True, nogil=True)
 def _step(
     theta,
     nu,
@@ -117,7 +131,7 @@ def _step(
     sigma,
     psi,
     hyper,
-    expected,
+    modes,
     s,
     w,
     a,
@@ -125,14 +139,18 @@ def _step(
     s2,
     terminal,
     chosen,
+    ctx,
     p_a,
     p_next,
     p_w,
     q_n,
     s_n,
+    m_n,
     scratch,
 ):
-    """One step of Algorithm 1 (see soc.algorithm1_step). ``p_a`` holds pi(.|s,w) on entry.
+    """One step of Algorithm 1 (see soc.algorithm1_step). ``p_a`` holds pi(.|s,w) on entry;
+    ``modes`` = (expected bootstrap, total sigma target, true gradient); ``ctx`` = (t, gamma^t,
+    C_t, Q(z0), psi(z0)).
 
     Only the rows of state s change before the nu update, so the policies and option values at
     s2 are recomputed for it only when s2 == s; the numbers are those of the readable learner.
@@ -145,6 +163,8 @@ def _step(
         hyper[5],
         hyper[6],
     )
+    expected, total, true = modes[0], modes[1], modes[2]
+    t, discount, reward_sum, q0, psi0 = int(ctx[0]), ctx[1], ctx[2], ctx[3], ctx[4]
     u_q = 0.0
     u_sigma = 0.0
     if not terminal:
@@ -160,13 +180,22 @@ def _step(
             q_switch = q_n.max()
             sigma_switch = s_n.min()
         u_q = (1.0 - b) * q_n[w] + b * q_switch
-        u_sigma = (1.0 - b) * s_n[w] + b * sigma_switch
+        if total:
+            _second_moments(Q, sigma, p_next, s2, m_n)
+            u_sigma = (1.0 - b) * m_n[w] + b * _dot(p_w, m_n) - u_q * u_q
+        else:
+            u_sigma = (1.0 - b) * s_n[w] + b * sigma_switch
     delta = r + gamma * u_q - Q[s, w, a]
     delta_bar = delta * delta + gamma * gamma * u_sigma - sigma[s, w, a]
     Q[s, w, a] += alpha_q * delta
     sigma[s, w, a] += alpha_sigma * delta_bar
 
-    weight = Q[s, w, a] - psi[s, w] * sigma[s, w, a]
+    if true:
+        weight = _true_weight(
+            Q[s, w, a], sigma[s, w, a] + Q[s, w, a] ** 2, discount, reward_sum, q0, psi0
+        )
+    else:
+        weight = Q[s, w, a] - psi[s, w] * sigma[s, w, a]
     for b_ in range(p_a.shape[0]):
         grad = (1.0 if b_ == a else 0.0) - p_a[b_]
         theta[s, w, b_] += alpha_theta * (grad / T) * weight
@@ -176,17 +205,33 @@ def _step(
             _policies_at(theta, s2, T, p_next)
             _option_values(Q, p_next, s2, q_n)
             _option_values(sigma, p_next, s2, s_n)
-        advantage_q = q_n[w] - _dot(p_w, q_n)
-        advantage_sigma = s_n[w] - _dot(p_w, s_n)
+        if true:
+            if s2 == s:
+                _second_moments(Q, sigma, p_next, s2, m_n)
+            d1 = discount * gamma
+            c1 = reward_sum + discount * r
+            advantage = _true_weight(q_n[w], m_n[w], d1, c1, q0, psi0) - _true_weight(
+                _dot(p_w, q_n), _dot(p_w, m_n), d1, c1, q0, psi0
+            )
+        else:
+            advantage = (q_n[w] - _dot(p_w, q_n)) - psi[s2, w] * (s_n[w] - _dot(p_w, s_n))
         b = _sigmoid(nu[s2, w])
-        nu[s2, w] -= alpha_nu * b * (1.0 - b) * (advantage_q - psi[s2, w] * advantage_sigma)
+        nu[s2, w] -= alpha_nu * b * (1.0 - b) * advantage
 
     if chosen:
         _softmax(theta[s, w], T, p_a)
         q_sw = _dot(p_a, Q[s, w])
-        sigma_sw = _dot(p_a, sigma[s, w])
+        if true:
+            second_sw = 0.0
+            for b_ in range(p_a.shape[0]):
+                second_sw += p_a[b_] * (sigma[s, w, b_] + Q[s, w, b_] ** 2)
+            if t == 0:
+                weight = q_sw - psi0 * (second_sw - q_sw * q_sw)
+            else:
+                weight = _true_weight(q_sw, second_sw, discount, reward_sum, q0, psi0)
+        else:
+            weight = q_sw - psi[s, w] * _dot(p_a, sigma[s, w])
         _softmax(kappa[s], T, scratch)
-        weight = q_sw - psi[s, w] * sigma_sw
         for v in range(p_w.shape[0]):
             grad = (1.0 if v == w else 0.0) - scratch[v]
             kappa[s, v] += alpha_kappa * (grad / T) * weight
@@ -209,13 +254,15 @@ def run_trial(
     terminal,
     frozen,
     hyper,
-    expected,
-    kappa_at_start,
+    modes,
     episodes,
     max_steps,
     metrics,
 ):
-    """Run ``episodes`` episodes of Algorithm 1 on one trial's tables; fill ``metrics``."""
+    """Run ``episodes`` episodes of Algorithm 1 on one trial's tables; fill ``metrics``.
+
+    ``modes`` = (expected bootstrap, total sigma target, true gradient, kappa at start).
+    """
     n_options, n_actions = theta.shape[1], theta.shape[2]
     gamma, T = hyper[0], hyper[1]
     p_a = np.empty(n_actions)
@@ -223,17 +270,23 @@ def run_trial(
     p_w = np.empty(n_options)
     q_n = np.empty(n_options)
     s_n = np.empty(n_options)
+    m_n = np.empty(n_options)
     scratch = np.empty(max(n_options, n_actions))
+    ctx = np.zeros(5)
     steps = 0
     for e in range(episodes):
         s = cdf_index(start_cdf, rng.random())
         _softmax(kappa[s], T, p_w)
         w = _draw(p_w, rng.random(), scratch)
-        chosen = kappa_at_start
+        chosen = modes[3]
+        _softmax(theta[s, w], T, p_a)
+        ctx[0] = 0.0
+        ctx[1] = 1.0
+        ctx[2] = 0.0
+        ctx[3] = _dot(p_a, Q[s, w])
+        ctx[4] = psi[s, w]
         total = 0.0
-        discounted = 0.0
         abs_td = 0.0
-        discount = 1.0
         switches = 0
         frozen_steps = 0
         t = 0
@@ -254,7 +307,7 @@ def run_trial(
                 sigma,
                 psi,
                 hyper,
-                expected,
+                modes,
                 s,
                 w,
                 a,
@@ -262,20 +315,23 @@ def run_trial(
                 s2,
                 done,
                 chosen,
+                ctx,
                 p_a,
                 p_next,
                 p_w,
                 q_n,
                 s_n,
+                m_n,
                 scratch,
             )
+            ctx[2] += ctx[1] * r
+            ctx[1] *= gamma
             total += r
-            discounted += discount * r
-            discount *= gamma
             abs_td += abs(delta)
             if frozen[s2]:
                 frozen_steps += 1
             t += 1
+            ctx[0] = t
             if done or t == max_steps:
                 break
             chosen = rng.random() < _sigmoid(nu[s2, w])
@@ -287,7 +343,7 @@ def run_trial(
                 w = w2
             s = s2
         metrics[e, 0] = total
-        metrics[e, 1] = discounted
+        metrics[e, 1] = ctx[2]
         metrics[e, 2] = t
         metrics[e, 3] = abs_td
         metrics[e, 4] = switches
@@ -337,7 +393,15 @@ def run_trials(
     psi_all = np.broadcast_to(psi, (trials, *tables.nu.shape[1:]))
     metrics = np.zeros((trials, episodes, N_METRICS))
     hyper = hyper_array(cfg)
-    expected = cfg.bootstrap == "expected"
+    modes = np.array(
+        [
+            cfg.bootstrap == "expected",
+            cfg.sigma_target == "total",
+            cfg.gradient == "true",
+            cfg.kappa_at_start,
+        ],
+        dtype=np.bool_,
+    )
 
     def one(i: int) -> int:
         return int(
@@ -356,8 +420,7 @@ def run_trials(
                 model.terminal,
                 model.frozen,
                 hyper,
-                expected,
-                cfg.kappa_at_start,
+                modes,
                 episodes,
                 max_steps,
                 metrics[i],

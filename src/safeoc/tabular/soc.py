@@ -45,6 +45,8 @@ import numpy as np
 from safeoc.envs.model import TabularModel
 
 Bootstrap = Literal["greedy", "expected"]
+SigmaTarget = Literal["paper", "total"]
+Gradient = Literal["paper", "true"]
 
 DEFAULT_TEMPERATURE = 0.5
 
@@ -70,6 +72,13 @@ class SOCConfig:
         sigma_init: initial value of every sigma entry.
         kappa_at_start: also update kappa for the first option of an episode (Algorithm 1
             starts with ``terminated = false``, so by default it does not).
+        sigma_target: ``"paper"`` bootstraps sigma with (1-beta) sigma(S',W) + beta
+            [min or mean] sigma(S',w'), sigma(s,w) = sum_a pi sigma(s,w,a); ``"total"`` uses the
+            variance of the return from arrival at (S', W) by the law of total variance,
+            sum_{w',a'} O(w'|S',W) pi(a'|S',w') [sigma + Q^2](S',w',a') - U(S',W)^2, so that
+            sigma learns the true variance (needs ``bootstrap="expected"``; docs/theory.md).
+        gradient: ``"paper"`` (Theorems 2-4) or ``"true"``: the likelihood-ratio gradient of
+            J = E_d[Q - psi sigma] (needs ``sigma_target="total"``; docs/theory.md).
     """
 
     n_options: int = 4
@@ -85,6 +94,8 @@ class SOCConfig:
     q_init: float = 0.0
     sigma_init: float = 0.0
     kappa_at_start: bool = False
+    sigma_target: SigmaTarget = "paper"
+    gradient: Gradient = "paper"
 
     def __post_init__(self) -> None:
         if not isinstance(self.n_options, int) or self.n_options < 1:
@@ -103,6 +114,16 @@ class SOCConfig:
             raise ValueError(f"bootstrap must be 'greedy' or 'expected', got {self.bootstrap!r}")
         if self.sigma_init < 0.0:
             raise ValueError(f"sigma_init must be >= 0, got {self.sigma_init!r}")
+        if self.sigma_target not in ("paper", "total"):
+            raise ValueError(f"sigma_target must be 'paper' or 'total', got {self.sigma_target!r}")
+        if self.gradient not in ("paper", "true"):
+            raise ValueError(f"gradient must be 'paper' or 'true', got {self.gradient!r}")
+        if self.sigma_target == "total" and self.bootstrap != "expected":
+            raise ValueError("sigma_target='total' needs bootstrap='expected'")
+        if self.gradient == "true" and self.sigma_target != "total":
+            raise ValueError(
+                "gradient='true' needs sigma_target='total' (and bootstrap='expected')"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -191,6 +212,15 @@ def option_values(table: np.ndarray, theta: np.ndarray, s: int, temperature: flo
     return np.array([pi(theta, s, w, temperature) @ table[s, w] for w in range(theta.shape[1])])
 
 
+def option_second_moments(
+    Q: np.ndarray, sigma: np.ndarray, theta: np.ndarray, s: int, temperature: float
+) -> np.ndarray:
+    """E[G^2 | s, w] = sum_a pi(a|s,w) (sigma(s,w,a) + Q(s,w,a)^2) for every w; shape (W,)."""
+    return np.array(
+        [pi(theta, s, w, temperature) @ (sigma[s, w] + Q[s, w] ** 2) for w in range(theta.shape[1])]
+    )
+
+
 def draw(probs: np.ndarray, u: float) -> int:
     """Inverse-CDF draw from a categorical distribution with a uniform ``u`` in [0, 1)."""
     return cdf_draw(np.cumsum(probs), u)
@@ -208,6 +238,76 @@ def switch_values(
     return float(mu_next @ q_next), float(mu_next @ sigma_next)
 
 
+@dataclass
+class EpisodeContext:
+    """What the true-gradient updates need from the episode so far (time t of the transition).
+
+    Attributes:
+        t: index of the current transition.
+        discount: gamma^t.
+        reward_sum: C_t = sum_{k<t} gamma^k R_{k+1}.
+        q0: Q(s0, w0) at the start of the episode.
+        psi0: psi(s0, w0), the penalty of the start state-option.
+    """
+
+    t: int = 0
+    discount: float = 1.0
+    reward_sum: float = 0.0
+    q0: float = 0.0
+    psi0: float = 0.0
+
+    def advance(self, r: float, gamma: float) -> None:
+        self.reward_sum += self.discount * r
+        self.discount *= gamma
+        self.t += 1
+
+
+def critic_update(
+    tables: SOCTables,
+    cfg: SOCConfig,
+    s: int,
+    w: int,
+    a: int,
+    r: float,
+    s_next: int,
+    terminal: bool,
+) -> float:
+    """Update Q(S,W,A) with delta and sigma(S,W,A) with delta_bar; return delta."""
+    theta, nu, kappa, Q, sigma = tables.theta, tables.nu, tables.kappa, tables.Q, tables.sigma
+    T, gamma = cfg.temperature, cfg.gamma
+    u_q = u_sigma = 0.0
+    if not terminal:
+        b = beta(nu, s_next, w)
+        q_next = option_values(Q, theta, s_next, T)
+        sigma_next = option_values(sigma, theta, s_next, T)
+        mu_next = mu(kappa, s_next, T)
+        q_switch, sigma_switch = switch_values(q_next, sigma_next, mu_next, cfg.bootstrap)
+        u_q = (1.0 - b) * q_next[w] + b * q_switch
+        if cfg.sigma_target == "total":
+            second = option_second_moments(Q, sigma, theta, s_next, T)
+            u_sigma = (1.0 - b) * second[w] + b * (mu_next @ second) - u_q * u_q
+        else:
+            u_sigma = (1.0 - b) * sigma_next[w] + b * sigma_switch
+    delta = r + gamma * u_q - Q[s, w, a]
+    delta_bar = delta * delta + gamma * gamma * u_sigma - sigma[s, w, a]
+    Q[s, w, a] += cfg.alpha_q * delta
+    sigma[s, w, a] += cfg.alpha_sigma * delta_bar
+    return float(delta)
+
+
+def true_weight(
+    x: float, x2: float, discount: float, reward_sum: float, ctx: EpisodeContext
+) -> float:
+    """d/dTheta weight of a decision whose return from here has mean x and second moment x2.
+
+    E[G_0^2 | history, decision] = C^2 + 2 C d x + d^2 x2 with d = gamma^t and C the reward so
+    far; with J = Q(z0) - psi0 (E[G_0^2] - Q(z0)^2) the weight is
+    d x (1 + 2 psi0 (Q(z0) - C)) - psi0 d^2 x2.
+    """
+    psi0 = ctx.psi0
+    return discount * x * (1.0 + 2.0 * psi0 * (ctx.q0 - reward_sum)) - psi0 * discount**2 * x2
+
+
 def algorithm1_step(
     tables: SOCTables,
     psi: np.ndarray,
@@ -219,51 +319,63 @@ def algorithm1_step(
     s_next: int,
     terminal: bool,
     option_just_chosen: bool,
+    ctx: EpisodeContext | None = None,
 ) -> float:
-    """Apply one step of Algorithm 1 to ``tables`` in place; return delta."""
+    """Apply one step of Algorithm 1 to ``tables`` in place; return delta.
+
+    With ``cfg.gradient == "true"`` the actor steps use ``true_weight`` and need ``ctx``.
+    """
     theta, nu, kappa, Q, sigma = tables.theta, tables.nu, tables.kappa, tables.Q, tables.sigma
     T, gamma = cfg.temperature, cfg.gamma
-
-    u_q = u_sigma = 0.0
-    if not terminal:
-        b = beta(nu, s_next, w)
-        q_next = option_values(Q, theta, s_next, T)
-        sigma_next = option_values(sigma, theta, s_next, T)
-        q_switch, sigma_switch = switch_values(
-            q_next, sigma_next, mu(kappa, s_next, T), cfg.bootstrap
-        )
-        u_q = (1.0 - b) * q_next[w] + b * q_switch
-        u_sigma = (1.0 - b) * sigma_next[w] + b * sigma_switch
-    delta = r + gamma * u_q - Q[s, w, a]
-    delta_bar = delta * delta + gamma * gamma * u_sigma - sigma[s, w, a]
-    Q[s, w, a] += cfg.alpha_q * delta
-    sigma[s, w, a] += cfg.alpha_sigma * delta_bar
+    true = cfg.gradient == "true"
+    if true and ctx is None:
+        raise ValueError("gradient='true' needs the episode context")
+    delta = critic_update(tables, cfg, s, w, a, r, s_next, terminal)
 
     # Theorem 2: grad_theta log pi(a|s,w) = (onehot(a) - pi(.|s,w)) / T.
+    if true:
+        weight = true_weight(
+            Q[s, w, a], sigma[s, w, a] + Q[s, w, a] ** 2, ctx.discount, ctx.reward_sum, ctx
+        )
+    else:
+        weight = Q[s, w, a] - psi[s, w] * sigma[s, w, a]
     grad_log_pi = -pi(theta, s, w, T)
     grad_log_pi[a] += 1.0
-    theta[s, w] += cfg.alpha_theta * (grad_log_pi / T) * (Q[s, w, a] - psi[s, w] * sigma[s, w, a])
+    theta[s, w] += cfg.alpha_theta * (grad_log_pi / T) * weight
 
     # Theorem 3: grad_nu beta(s',w) = beta (1 - beta); no termination happens at a terminal s'.
     if not terminal:
         q_next = option_values(Q, theta, s_next, T)
-        sigma_next = option_values(sigma, theta, s_next, T)
         mu_next = mu(kappa, s_next, T)
-        advantage_q = q_next[w] - mu_next @ q_next
-        advantage_sigma = sigma_next[w] - mu_next @ sigma_next
+        if true:
+            second = option_second_moments(Q, sigma, theta, s_next, T)
+            d1, c1 = ctx.discount * gamma, ctx.reward_sum + ctx.discount * r
+            advantage = true_weight(q_next[w], second[w], d1, c1, ctx) - true_weight(
+                mu_next @ q_next, mu_next @ second, d1, c1, ctx
+            )
+        else:
+            sigma_next = option_values(sigma, theta, s_next, T)
+            advantage = (q_next[w] - mu_next @ q_next) - psi[s_next, w] * (
+                sigma_next[w] - mu_next @ sigma_next
+            )
         b = beta(nu, s_next, w)
-        nu[s_next, w] -= (
-            cfg.alpha_nu * b * (1.0 - b) * (advantage_q - psi[s_next, w] * advantage_sigma)
-        )
+        nu[s_next, w] -= cfg.alpha_nu * b * (1.0 - b) * advantage
 
     # Theorem 4: grad_kappa log mu(w|s) = (onehot(w) - mu(.|s)) / T.
     if option_just_chosen:
         q_sw = pi(theta, s, w, T) @ Q[s, w]
-        sigma_sw = pi(theta, s, w, T) @ sigma[s, w]
+        if true:
+            second_sw = pi(theta, s, w, T) @ (sigma[s, w] + Q[s, w] ** 2)
+            if ctx.t == 0:  # the first option: its own Q(z0) and sigma(z0) are at stake
+                weight = q_sw - ctx.psi0 * (second_sw - q_sw * q_sw)
+            else:
+                weight = true_weight(q_sw, second_sw, ctx.discount, ctx.reward_sum, ctx)
+        else:
+            weight = q_sw - psi[s, w] * (pi(theta, s, w, T) @ sigma[s, w])
         grad_log_mu = -mu(kappa, s, T)
         grad_log_mu[w] += 1.0
-        kappa[s] += cfg.alpha_kappa * (grad_log_mu / T) * (q_sw - psi[s, w] * sigma_sw)
-    return float(delta)
+        kappa[s] += cfg.alpha_kappa * (grad_log_mu / T) * weight
+    return delta
 
 
 # -- episodes ----------------------------------------------------------------------------------
@@ -353,19 +465,20 @@ def run_episode(
     s = sampler.reset(rng)
     w = draw(mu(tables.kappa, s, T), rng.random())
     option_just_chosen = cfg.kappa_at_start
-    total = discounted = abs_td = 0.0
+    ctx = EpisodeContext(q0=float(pi(tables.theta, s, w, T) @ tables.Q[s, w]), psi0=psi[s, w])
+    total = abs_td = 0.0
     switches = frozen_steps = 0
-    t = 0
-    while t < max_steps:
+    while ctx.t < max_steps:
         a = draw(pi(tables.theta, s, w, T), rng.random())
         s_next, r, terminal, truncated = sampler.step(s, a, rng)
-        delta = algorithm1_step(tables, psi, cfg, s, w, a, r, s_next, terminal, option_just_chosen)
+        delta = algorithm1_step(
+            tables, psi, cfg, s, w, a, r, s_next, terminal, option_just_chosen, ctx
+        )
+        ctx.advance(r, cfg.gamma)
         total += r
-        discounted += cfg.gamma**t * r
         abs_td += abs(delta)
         frozen_steps += int(frozen is not None and frozen[s_next])
-        t += 1
-        if terminal or truncated or t == max_steps:
+        if terminal or truncated or ctx.t == max_steps:
             break
         option_just_chosen = rng.random() < beta(tables.nu, s_next, w)
         if option_just_chosen:
@@ -373,7 +486,7 @@ def run_episode(
             switches += int(w_next != w)
             w = w_next
         s = s_next
-    return np.array([total, discounted, t, abs_td, switches, frozen_steps], dtype=float)
+    return np.array([total, ctx.reward_sum, ctx.t, abs_td, switches, frozen_steps], dtype=float)
 
 
 def train(
