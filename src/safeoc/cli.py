@@ -24,6 +24,8 @@ train_app = typer.Typer(help="Train agents.", no_args_is_help=True)
 app.add_typer(train_app, name="train")
 bench_app = typer.Typer(help="Benchmarks.", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
+theory_app = typer.Typer(help="Numerical checks of the paper's theorems.", no_args_is_help=True)
+app.add_typer(theory_app, name="theory")
 
 
 class UserError(Exception):
@@ -82,6 +84,16 @@ class BootstrapKind(str, Enum):
     expected = "expected"
 
 
+class SigmaTargetKind(str, Enum):
+    paper = "paper"
+    total = "total"
+
+
+class GradientKind(str, Enum):
+    paper = "paper"
+    true = "true"
+
+
 Opt = typer.Option
 
 
@@ -102,6 +114,12 @@ def train_tabular_cmd(
     alpha_nu: Annotated[float | None, Opt(help="Termination step size [5e-3].")] = None,
     alpha_kappa: Annotated[float | None, Opt(help="Option-policy step size [5e-4].")] = None,
     bootstrap: Annotated[BootstrapKind | None, Opt(help="Option bootstrap [greedy].")] = None,
+    sigma_target: Annotated[
+        SigmaTargetKind | None, Opt(help="Variance bootstrap: paper or total [paper].")
+    ] = None,
+    gradient: Annotated[
+        GradientKind | None, Opt(help="Actor update: paper (Thms 2-4) or true [paper].")
+    ] = None,
     q_init: Annotated[float | None, Opt(help="Initial Q [0].")] = None,
     sigma_init: Annotated[float | None, Opt(help="Initial sigma [0].")] = None,
     kappa_at_start: Annotated[
@@ -131,6 +149,8 @@ def train_tabular_cmd(
         "alpha_nu": alpha_nu,
         "alpha_kappa": alpha_kappa,
         "bootstrap": bootstrap.value if bootstrap else None,
+        "sigma_target": sigma_target.value if sigma_target else None,
+        "gradient": gradient.value if gradient else None,
         "q_init": q_init,
         "sigma_init": sigma_init,
         "kappa_at_start": kappa_at_start,
@@ -186,6 +206,59 @@ def bench_tabular_cmd(
         workers=workers,
         echo=typer.echo,
     )
+
+
+@app.command("evaluate")
+def evaluate_cmd(
+    run: Annotated[Path, typer.Argument(help="Run folder of `safeoc train tabular`.")],
+    exact: Annotated[bool, Opt("--exact", help="Exact evaluation by linear solves.")] = False,
+    monte_carlo: Annotated[
+        int | None, Opt("--monte-carlo", help="Monte Carlo with N roll-outs per start state.")
+    ] = None,
+    horizon: Annotated[int | None, Opt(help="Roll-out horizon [the env's time limit].")] = None,
+    seed: Annotated[int, Opt(help="Seed of the roll-outs.")] = 0,
+    out: Annotated[Path | None, Opt(help="Output folder [RUN/eval_exact or RUN/eval_mc].")] = None,
+) -> None:
+    """Mean and variance of return per start state of every trial of a tabular run."""
+    from safeoc.experiments.evaluation import evaluate_run, summary_table
+
+    if exact == (monte_carlo is not None):
+        raise UserError("give exactly one of --exact and --monte-carlo N")
+    if monte_carlo is not None and monte_carlo < 2:
+        raise UserError(f"--monte-carlo must be >= 2, got {monte_carlo}")
+    if horizon is not None and horizon < 1:
+        raise UserError(f"--horizon must be >= 1, got {horizon}")
+    if not (run / "config.json").is_file():
+        raise UserError(f"{run} is not a safeoc run folder (no config.json)")
+    summary = evaluate_run(
+        run,
+        "exact" if exact else "monte-carlo",
+        n_rollouts=monte_carlo or 100,
+        seed=seed,
+        horizon=horizon,
+        out=out,
+    )
+    typer.echo(summary_table(summary))
+    typer.echo(f"wrote {summary['folder']}/variance_map.npz, variance_map.json and heat maps")
+
+
+@theory_app.command("check")
+def theory_check_cmd(
+    partly: Annotated[int, Opt(help="Episodes of the partly trained policy.")] = 100,
+    trained: Annotated[int, Opt(help="Episodes of the trained policy.")] = 2000,
+    seed: Annotated[int, Opt(help="Seed of the training.")] = 0,
+    out: Annotated[Path | None, Opt(help="Also write the tables as JSON here.")] = None,
+) -> None:
+    """Theorem 1 (which TD error makes the variance equation exact) and the gradient check."""
+    from safeoc.experiments.theory import theory_check
+
+    if not 1 <= partly < trained:
+        raise UserError(f"need 1 <= --partly < --trained, got {partly} and {trained}")
+    result = theory_check(partly=partly, trained=trained, seed=seed, echo=typer.echo)
+    if out is not None:
+        from safeoc.io import write_json
+
+        typer.echo(f"wrote {write_json(out, result)}")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import matplotlib.image
 import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.axes import Axes
@@ -51,6 +52,54 @@ def save_environment_figure(
     if title:
         ax.set_title(title)
     fig.tight_layout()
+    try:
+        return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
+    finally:
+        plt.close(fig)
+
+
+def draw_value_map(
+    ax: Axes,
+    grid: GridLayout,
+    values: np.ndarray,
+    vmin: float,
+    vmax: float,
+    cmap: str = "Reds",
+    title: str | None = None,
+) -> matplotlib.image.AxesImage:
+    """Heat map of one value per free cell (``values[s]``, NaN drawn blank); walls in grey."""
+    image = np.full(grid.shape, np.nan)
+    for s, cell in enumerate(grid.cells):
+        image[cell] = values[s]
+    ax.imshow(np.where(grid.walls, 1.0, np.nan), cmap=ListedColormap(["#3c3c3c"]), vmin=0, vmax=1)
+    shown = ax.imshow(image, cmap=cmap, vmin=vmin, vmax=vmax, interpolation="nearest")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    if title:
+        ax.set_title(title, fontsize=9)
+    return shown
+
+
+def save_value_maps(
+    path: str | os.PathLike[str],
+    grid: GridLayout,
+    maps: dict[str, np.ndarray],
+    label: str,
+    goal_state: int | None = None,
+) -> Path:
+    """Side-by-side heat maps on a shared colour scale, one panel per entry of ``maps``."""
+    finite = np.concatenate([m[np.isfinite(m)] for m in maps.values()])
+    vmin, vmax = 0.0, float(finite.max()) if finite.size else 1.0
+    fig, axes = plt.subplots(
+        1, len(maps), figsize=(3.6 * len(maps) + 0.8, 3.6), dpi=100, squeeze=False
+    )
+    shown = None
+    for ax, (title, values) in zip(axes[0], maps.items(), strict=True):
+        shown = draw_value_map(ax, grid, values, vmin, vmax, title=title)
+        if goal_state is not None:
+            r, c = grid.cells[goal_state]
+            ax.text(c, r, "G", ha="center", va="center", fontsize=8, weight="bold")
+    fig.colorbar(shown, ax=axes[0].tolist(), label=label, shrink=0.85)
     try:
         return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
     finally:

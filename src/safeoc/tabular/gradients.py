@@ -113,12 +113,24 @@ def cosine(a: np.ndarray, b: np.ndarray) -> float:
 def compare_directions(
     params: Params, temperature: float, model: TabularModel, gamma: float, psi: np.ndarray
 ) -> dict[str, dict[str, float]]:
-    """Per parameter group: cosine of the paper's direction with the true gradient, and norms."""
+    """Per parameter group: cosine of the paper's direction with the true gradient, and norms.
+
+    Where both vectors are at round-off level (e.g. nu and kappa when all options are equal,
+    so every option advantage is 0), the cosine is NaN: there is no direction to compare.
+    """
     paper = paper_direction(params, temperature, model, gamma, psi)
     _, true = autodiff_gradient(params, temperature, model, gamma, psi)
+    scale = max(float(np.linalg.norm(getattr(true, name))) for name in Params.GROUPS)
+
+    def cos(name: str) -> float:
+        a, b = getattr(paper, name), getattr(true, name)
+        if max(np.linalg.norm(a), np.linalg.norm(b)) < 1e-9 * scale:
+            return float("nan")
+        return cosine(a, b)
+
     return {
         name: {
-            "cosine": cosine(getattr(paper, name), getattr(true, name)),
+            "cosine": cos(name),
             "paper_norm": float(np.linalg.norm(getattr(paper, name))),
             "true_norm": float(np.linalg.norm(getattr(true, name))),
         }
