@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import time
 from enum import Enum
 from pathlib import Path
 from typing import Annotated
@@ -26,6 +27,8 @@ bench_app = typer.Typer(help="Benchmarks.", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
 theory_app = typer.Typer(help="Numerical checks of the paper's theorems.", no_args_is_help=True)
 app.add_typer(theory_app, name="theory")
+reproduce_app = typer.Typer(help="Reproduce the paper's experiments.", no_args_is_help=True)
+app.add_typer(reproduce_app, name="reproduce")
 
 
 class UserError(Exception):
@@ -259,6 +262,56 @@ def theory_check_cmd(
         from safeoc.io import write_json
 
         typer.echo(f"wrote {write_json(out, result)}")
+
+
+@reproduce_app.command("fourrooms")
+def reproduce_fourrooms_cmd(
+    out: Annotated[Path, Opt(help="Output folder (figures, report.md, summary.json).")],
+    quick: Annotated[bool, Opt(help="Small preset for smoke tests and CI.")] = False,
+    trials: Annotated[int | None, Opt(help="Trials per algorithm [50].")] = None,
+    episodes: Annotated[int | None, Opt(help="Episodes per trial [5000].")] = None,
+    psi: Annotated[float | None, Opt(help="psi of Safe OC [0.1].")] = None,
+    seed: Annotated[int | None, Opt(help="Seed [0].")] = None,
+    temperature: Annotated[
+        float | None, Opt(help="Temperature; skips the sweep [chosen by the sweep].")
+    ] = None,
+    policies: Annotated[int | None, Opt(help="Policies evaluated for Fig. 4 [25].")] = None,
+    rollouts: Annotated[int | None, Opt(help="Roll-outs per start state [100].")] = None,
+    bootstrap: Annotated[BootstrapKind | None, Opt(help="Option bootstrap [greedy].")] = None,
+    workers: Annotated[int | None, Opt(help="Threads [all cores].")] = None,
+    overwrite: Annotated[bool, Opt(help="Replace an existing OUT.")] = False,
+) -> None:
+    """Figures 1-4 of the paper, a report and a summary, for option-critic and Safe OC."""
+    from dataclasses import replace
+
+    from safeoc.experiments.fourrooms import FourRoomsSettings, reproduce_fourrooms
+
+    if workers is not None and workers < 1:
+        raise UserError(f"--workers must be >= 1, got {workers}")
+    base = FourRoomsSettings.quick() if quick else FourRoomsSettings()
+    given = {
+        "trials": trials,
+        "episodes": episodes,
+        "psi": psi,
+        "seed": seed,
+        "temperature": temperature,
+        "eval_policies": policies,
+        "rollouts": rollouts,
+        "bootstrap": bootstrap.value if bootstrap else None,
+        "workers": workers,
+    }
+    settings = replace(base, **{k: v for k, v in given.items() if v is not None})
+    start = time.perf_counter()
+    summary = reproduce_fourrooms(out, settings, overwrite=overwrite, echo=typer.echo)
+    for c in summary["claims"].values():
+        typer.echo(
+            f"{'reproduced' if c['reproduced'] else 'NOT reproduced'}: {c['claim']} "
+            f"(ratio {c['ratio_safe_over_oc']:.3g}, 95% CI [{c['ratio_ci95'][0]:.3g}, "
+            f"{c['ratio_ci95'][1]:.3g}])"
+        )
+    typer.echo(
+        f"wrote {out}/report.md, summary.json and 5 figures in {time.perf_counter() - start:.1f} s"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

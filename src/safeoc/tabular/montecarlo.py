@@ -20,6 +20,7 @@ import numpy as np
 from safeoc.envs.model import TabularModel
 from safeoc.tabular.engine import cdf_index
 from safeoc.tabular.exact import OptionPolicy
+from safeoc.tabular.soc import draw
 
 
 @dataclass(frozen=True)
@@ -150,3 +151,30 @@ def monte_carlo(
     for arr, est in zip(full, sample_moments(returns), strict=True):
         arr[:, start_states] = est
     return MonteCarloEstimate(*full, n_rollouts=n_rollouts)
+
+
+def sample_trajectory(
+    policy: OptionPolicy,
+    model: TabularModel,
+    start: int,
+    rng: np.random.Generator,
+    max_steps: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One test-time episode of a single (unbatched) policy from ``start``.
+
+    Returns the visited states (length T+1) and the option in control of each move (length T).
+    """
+    states, options = [start], []
+    s = start
+    w = draw(policy.mu[s], rng.random())
+    for _ in range(max_steps):
+        a = draw(policy.pi[s, w], rng.random())
+        s_next = draw(model.P[s, a], rng.random())
+        options.append(w)
+        states.append(s_next)
+        if model.terminal[s_next]:
+            break
+        if rng.random() < policy.beta[s_next, w]:
+            w = draw(policy.mu[s_next], rng.random())
+        s = s_next
+    return np.array(states), np.array(options)

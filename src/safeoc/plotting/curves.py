@@ -1,0 +1,56 @@
+"""Learning curves: mean over trials per episode with +-std bands."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+
+from safeoc.io import atomic_write
+
+ALGORITHM_COLOURS = {"option-critic": "black", "Safe OC": "tab:red"}
+
+
+def moving_average(x: np.ndarray, window: int) -> np.ndarray:
+    """Trailing moving average along the last axis (shorter windows at the start)."""
+    if window <= 1:
+        return x.astype(float)
+    c = np.cumsum(np.asarray(x, dtype=float), axis=-1)
+    out = c.copy()
+    out[..., window:] = c[..., window:] - c[..., :-window]
+    counts = np.minimum(np.arange(1, x.shape[-1] + 1), window)
+    return out / counts
+
+
+def save_learning_curves(
+    path: str | os.PathLike[str],
+    curves: dict[str, np.ndarray],
+    ylabel: str,
+    window: int = 20,
+    title: str | None = None,
+) -> Path:
+    """Plot, for each algorithm, per-episode values (trials, episodes): mean +- std over trials.
+
+    Each trial's curve is first smoothed by a trailing moving average over ``window`` episodes.
+    """
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
+    for name, values in curves.items():
+        smooth = moving_average(values, window)
+        mean, std = smooth.mean(axis=0), smooth.std(axis=0)
+        episodes = np.arange(1, values.shape[1] + 1)
+        colour = ALGORITHM_COLOURS.get(name)
+        ax.plot(episodes, mean, color=colour, label=f"{name} ({values.shape[0]} trials)", lw=1.2)
+        ax.fill_between(episodes, mean - std, mean + std, color=colour, alpha=0.2, lw=0)
+    ax.set_xlabel("episode")
+    ax.set_ylabel(ylabel)
+    ax.set_title(
+        title or f"{ylabel}: mean +- std over trials (moving average of {window})", fontsize=9
+    )
+    ax.legend(frameon=False)
+    fig.tight_layout()
+    try:
+        return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
+    finally:
+        plt.close(fig)
