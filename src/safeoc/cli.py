@@ -192,6 +192,77 @@ def train_tabular_cmd(
     )
 
 
+@train_app.command("deep")
+def train_deep_cmd(
+    out: Annotated[Path, Opt(help="Run folder.")],
+    env: Annotated[str | None, Opt(help="Gymnasium id [Hopper-v5].")] = None,
+    psi: Annotated[float | None, Opt(help="Variance penalty, in scaled-reward units [0].")] = None,
+    options: Annotated[int | None, Opt(help="Options; 1 is plain PPO [2].")] = None,
+    steps: Annotated[int | None, Opt(help="Environment steps [1000000].")] = None,
+    seed: Annotated[int | None, Opt(help="Seed [0].")] = None,
+    num_envs: Annotated[int | None, Opt(help="Parallel environments [1].")] = None,
+    n_steps: Annotated[int | None, Opt(help="Rollout length per environment [2048].")] = None,
+    epochs: Annotated[int | None, Opt(help="Epochs per update [10].")] = None,
+    minibatches: Annotated[int | None, Opt(help="Minibatches per epoch [32].")] = None,
+    lr: Annotated[float | None, Opt(help="Adam learning rate [3e-4].")] = None,
+    ent_coef: Annotated[float | None, Opt(help="Action entropy bonus [0].")] = None,
+    deliberation_cost: Annotated[float | None, Opt(help="Termination cost xi [0].")] = None,
+    normalize_obs: Annotated[bool | None, Opt(help="Normalise observations [yes].")] = None,
+    scale_rewards: Annotated[bool | None, Opt(help="Scale rewards by return std [yes].")] = None,
+    checkpoint_every: Annotated[int | None, Opt(help="Updates between checkpoints [10].")] = None,
+    resume: Annotated[bool, Opt(help="Continue the run in OUT.")] = False,
+    overwrite: Annotated[bool, Opt(help="Replace the run in OUT.")] = False,
+    progress: Annotated[bool, Opt(help="Show a progress bar.")] = True,
+    tensorboard: Annotated[bool, Opt(help="Write TensorBoard logs to OUT/tb.")] = True,
+) -> None:
+    """Train Safe-PPOC (psi > 0), PPOC (psi = 0) or PPO (--options 1)."""
+    try:
+        from safeoc.deep.ppoc import PPOCConfig, train_deep
+    except ImportError as err:
+        raise UserError(
+            f"the deep trainer needs the 'deep' extra: pip install -e '.[deep]' ({err})"
+        ) from None
+    values = {
+        "env": env,
+        "psi": psi,
+        "n_options": options,
+        "total_steps": steps,
+        "seed": seed,
+        "num_envs": num_envs,
+        "n_steps": n_steps,
+        "n_epochs": epochs,
+        "n_minibatches": minibatches,
+        "learning_rate": lr,
+        "ent_coef": ent_coef,
+        "deliberation_cost": deliberation_cost,
+        "normalize_obs": normalize_obs,
+        "scale_rewards": scale_rewards,
+        "checkpoint_every": checkpoint_every,
+    }
+    given = {k: v for k, v in values.items() if v is not None}
+    if resume:
+        if overwrite:
+            raise UserError("--resume and --overwrite exclude each other")
+        if given:
+            raise UserError(f"a resumed run keeps its saved config; drop {sorted(given)}")
+        agent = train_deep(out, resume=True, progress=progress, tensorboard=tensorboard)
+    else:
+        agent = train_deep(
+            out,
+            PPOCConfig(**given),
+            overwrite=overwrite,
+            progress=progress,
+            tensorboard=tensorboard,
+        )
+    recent = agent.recent_returns
+    mean = sum(recent) / len(recent) if recent else float("nan")
+    typer.echo(
+        f"{agent.cfg.env} psi={agent.cfg.psi} options={agent.cfg.n_options}: "
+        f"{agent.global_step} steps; mean return of the last {len(recent)} episodes "
+        f"{mean:.1f}; run in {out}"
+    )
+
+
 @bench_app.command("tabular")
 def bench_tabular_cmd(
     trials: Annotated[int, Opt(help="Trials of the engine.")] = 50,

@@ -1,0 +1,138 @@
+"""Networks of Safe-PPOC: option critic, variance critic, terminations, options and actors.
+
+Layout (the PPOC reference design, with a variance trunk added):
+- critic trunk 2x64 tanh -> Q(s, w) for every option (linear heads);
+- variance trunk 2x64 tanh -> sigma(s, w) >= 0 (softplus heads);
+- termination heads beta_w(s) = sigmoid(linear(critic trunk)), on a stopped gradient of the
+  trunk, so terminations never move the critic;
+- actor trunk 2x64 tanh -> mu(w|s) = softmax(linear) and, per option, a Gaussian mean with a
+  state-independent log-std (``Box`` actions) or logits (``Discrete`` actions).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+from torch.distributions import Categorical, Distribution, Normal
+
+
+def layer(n_in: int, n_out: int, std: float = math.sqrt(2.0), bias: float = 0.0) -> nn.Linear:
+    """A linear layer with orthogonal weights of gain ``std`` and constant bias."""
+    lin = nn.Linear(n_in, n_out)
+    nn.init.orthogonal_(lin.weight, std)
+    nn.init.constant_(lin.bias, bias)
+    return lin
+
+
+def trunk(n_in: int, hidden: int) -> nn.Sequential:
+    return nn.Sequential(layer(n_in, hidden), nn.Tanh(), layer(hidden, hidden), nn.Tanh())
+
+
+class OptionCriticNet(nn.Module):
+    """All heads of Safe-PPOC for ``n_options`` options."""
+
+    def __init__(
+        self, obs_dim: int, n_options: int, action_dim: int, discrete: bool, hidden: int = 64
+    ) -> None:
+        super().__init__()
+        self.n_options, self.action_dim, self.discrete = n_options, action_dim, discrete
+        self.critic = trunk(obs_dim, hidden)
+        self.q_head = layer(hidden, n_options, std=1.0)
+        self.variance = trunk(obs_dim, hidden)
+        self.sigma_head = layer(hidden, n_options, std=1.0)
+        self.beta_head = layer(hidden, n_options, std=0.01)
+        self.actor = trunk(obs_dim, hidden)
+        self.actor_head = layer(hidden, n_options + n_options * action_dim, std=0.01)
+        self.log_std = nn.Parameter(torch.zeros(n_options, action_dim))
+
+    def variance_parameters(self) -> list[nn.Parameter]:
+        """The variance critic's weights (clipped on their own: learning sigma must not change
+        the step of the other parts, so psi = 0 stays PPOC)."""
+        return [*self.variance.parameters(), *self.sigma_head.parameters()]
+
+    def other_parameters(self) -> list[nn.Parameter]:
+        ids = {id(p) for p in self.variance_parameters()}
+        return [p for p in self.parameters() if id(p) not in ids]
+
+    def heads(self, obs: torch.Tensor, with_beta: bool = True) -> dict[str, torch.Tensor]:
+        """q (B,W), sigma (B,W), option_logits (B,W), pi_out (B,W,A) and beta (B,W)."""
+        W = self.n_options
+        c = self.critic(obs)
+        actor = self.actor_head(self.actor(obs))
+        out = {
+            "q": self.q_head(c),
+            "sigma": nn.functional.softplus(self.sigma_head(self.variance(obs))),
+            "option_logits": actor[:, :W],
+            "pi_out": actor[:, W:].reshape(-1, W, self.action_dim),
+        }
+        if with_beta:
+            out["beta"] = torch.sigmoid(self.beta_head(c.detach()))
+        return out
+
+    def beta(self, obs: torch.Tensor) -> torch.Tensor:
+        """beta_w(s), shape (B, W); the gradient reaches the termination heads only."""
+        with torch.no_grad():
+            features = self.critic(obs)
+        return torch.sigmoid(self.beta_head(features))
+
+    def policy_from(self, pi_out: torch.Tensor, option: torch.Tensor) -> Distribution:
+        """pi(. | s, w) from the actor outputs for the option of each row."""
+        head = pi_out[torch.arange(pi_out.shape[0]), option]
+        if self.discrete:
+            return Categorical(logits=head, validate_args=False)
+        return Normal(head, self.log_std[option].exp(), validate_args=False)
+
+    def log_prob(self, dist: Distribution, action: torch.Tensor) -> torch.Tensor:
+        lp = dist.log_prob(action)
+        return lp if self.discrete else lp.sum(-1)
+
+    def entropy(self, dist: Distribution) -> torch.Tensor:
+        ent = dist.entropy()
+        return ent if self.discrete else ent.sum(-1)
+
+
+class NumpyHeads:
+    """A float64 NumPy copy of the forward pass, for fast acting one step at a time (taken once
+    per rollout; the policy does not change inside a rollout)."""
+
+    def __init__(self, net: OptionCriticNet) -> None:
+        def linears(module: nn.Module) -> list[tuple[np.ndarray, np.ndarray]]:
+            return [
+                (
+                    m.weight.detach().double().numpy().T.copy(),
+                    m.bias.detach().double().numpy().copy(),
+                )
+                for m in module.modules()
+                if isinstance(m, nn.Linear)
+            ]
+
+        self.critic, self.variance, self.actor = (
+            linears(net.critic),
+            linears(net.variance),
+            linears(net.actor),
+        )
+        (self.q_head,), (self.sigma_head,) = linears(net.q_head), linears(net.sigma_head)
+        (self.beta_head,), (self.actor_head,) = linears(net.beta_head), linears(net.actor_head)
+        self.std = np.exp(net.log_std.detach().double().numpy())
+        self.W, self.A = net.n_options, net.action_dim
+
+    @staticmethod
+    def _trunk(x: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+        for w, b in layers:
+            x = np.tanh(x @ w + b)
+        return x
+
+    def __call__(self, obs: np.ndarray) -> dict[str, np.ndarray]:
+        c = self._trunk(obs, self.critic)
+        actor = self._trunk(obs, self.actor) @ self.actor_head[0] + self.actor_head[1]
+        sigma = self._trunk(obs, self.variance) @ self.sigma_head[0] + self.sigma_head[1]
+        return {
+            "q": c @ self.q_head[0] + self.q_head[1],
+            "sigma": np.logaddexp(0.0, sigma),
+            "beta": 1.0 / (1.0 + np.exp(-(c @ self.beta_head[0] + self.beta_head[1]))),
+            "option_logits": actor[:, : self.W],
+            "pi_out": actor[:, self.W :].reshape(-1, self.W, self.A),
+        }

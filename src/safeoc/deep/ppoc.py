@@ -1,0 +1,647 @@
+"""Safe-PPOC: proximal policy option-critic with a variance critic, in one readable file.
+
+psi = 0 is PPOC; ``n_options = 1`` is plain PPO. The equations and their map to this code are
+in docs/deep.md. Per rollout of T steps in N environments, with the sampled next option:
+
+    delta_t     = r_t + gamma (1 - term_t) Q(s_{t+1}, w_{t+1}) - Q(s_t, w_t)
+    delta_bar_t = delta_t^2 + gamma^2 (1 - term_t) sigma(s_{t+1}, w_{t+1}) - sigma(s_t, w_t)
+    A_Q = GAE(delta; gamma, lambda),  A_sigma = GAE(delta_bar; gamma^2, lambda)
+    A_t = A_Q - psi A_sigma                                   (intra-option policy)
+    A^mu_t = [A_Q + Q(s,w) - V(s)] - psi [A_sigma + sigma(s,w) - V_sigma(s)]   (option choice)
+    L_beta = beta(s_{t+1}, w_t) ([Q - V](s_{t+1}, w_t) - psi [sigma - V_sigma](s_{t+1}, w_t) + xi)
+
+with V(s) = sum_w mu(w|s) Q(s,w) and V_sigma likewise. At the end of a rollout and at a
+truncation the next option is not sampled: the bootstrap is its expectation,
+(1 - beta) X(s', w) + beta sum_w' mu X(s', w'). Truncation bootstraps; termination does not.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+import safeoc
+from safeoc.checkpoint import CheckpointError, generator_from_state, generator_state
+from safeoc.deep.envstate import restore, snapshot
+from safeoc.deep.networks import NumpyHeads, OptionCriticNet
+from safeoc.io import atomic_write, read_json, write_json
+from safeoc.returns import gae, td_errors, variance_rewards
+
+CHECKPOINT_KIND = "safeoc-ppoc-v1"
+
+
+@dataclass(frozen=True)
+class PPOCConfig:
+    """Settings of Safe-PPOC (defaults: the PPOC reference, 2 options, psi 0)."""
+
+    env: str = "Hopper-v5"
+    num_envs: int = 1
+    total_steps: int = 1_000_000
+    seed: int = 0
+    n_options: int = 2
+    psi: float = 0.0
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    n_steps: int = 2048
+    n_epochs: int = 10
+    n_minibatches: int = 32
+    learning_rate: float = 3e-4
+    anneal_lr: bool = True
+    clip: float = 0.2
+    vf_coef: float = 0.5
+    sigma_coef: float = 0.5
+    ent_coef: float = 0.0
+    option_ent_coef: float = 0.01
+    deliberation_cost: float = 0.0
+    max_grad_norm: float = 0.5
+    norm_adv: bool = True
+    normalize_obs: bool = True
+    obs_clip: float = 5.0
+    scale_rewards: bool = True
+    reward_clip: float = 10.0
+    threads: int = 1
+    checkpoint_every: int = 10
+
+    def __post_init__(self) -> None:
+        for name in (
+            "num_envs",
+            "total_steps",
+            "n_options",
+            "n_steps",
+            "n_epochs",
+            "n_minibatches",
+            "threads",
+            "checkpoint_every",
+        ):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed!r}")
+        if not 0.0 <= self.gamma <= 1.0 or not 0.0 <= self.gae_lambda <= 1.0:
+            raise ValueError(
+                f"gamma and gae_lambda must be in [0, 1], got {self.gamma!r}, {self.gae_lambda!r}"
+            )
+        if not math.isfinite(self.psi) or self.psi < 0:
+            raise ValueError(f"psi must be a finite number >= 0, got {self.psi!r}")
+        if not self.learning_rate > 0 or not self.clip > 0:
+            raise ValueError("learning_rate and clip must be > 0")
+        if (self.n_steps * self.num_envs) % self.n_minibatches:
+            raise ValueError(
+                f"n_steps x num_envs ({self.n_steps * self.num_envs}) must be a "
+                f"multiple of n_minibatches ({self.n_minibatches})"
+            )
+
+    @property
+    def batch_size(self) -> int:
+        return self.n_steps * self.num_envs
+
+    @property
+    def n_updates(self) -> int:
+        return max(1, self.total_steps // self.batch_size)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PPOCConfig:
+        data = {k: v for k, v in data.items() if k not in ("trainer", "safeoc_version")}
+        unknown = sorted(set(data) - {f.name for f in fields(cls)})
+        if unknown:
+            raise ValueError(f"unknown deep config fields {unknown}")
+        return cls(**data)
+
+
+def softmax(x: np.ndarray) -> np.ndarray:
+    """Row-wise softmax."""
+    z = np.exp(x - x.max(axis=-1, keepdims=True))
+    return z / z.sum(axis=-1, keepdims=True)
+
+
+class RunningMeanStd:
+    """Running mean and variance of batches (Chan et al.'s parallel update)."""
+
+    def __init__(self, shape: tuple[int, ...]) -> None:
+        self.mean, self.var, self.count = np.zeros(shape), np.ones(shape), 1e-4
+
+    def update(self, x: np.ndarray) -> None:
+        batch_mean, batch_var, n = x.mean(axis=0), x.var(axis=0), x.shape[0]
+        delta, total = batch_mean - self.mean, self.count + n
+        self.mean = self.mean + delta * n / total
+        m2 = self.var * self.count + batch_var * n + delta**2 * self.count * n / total
+        self.var, self.count = m2 / total, total
+
+    def state(self) -> dict[str, torch.Tensor]:
+        return {
+            "mean": torch.as_tensor(self.mean),
+            "var": torch.as_tensor(self.var),
+            "count": torch.tensor(self.count, dtype=torch.float64),
+        }
+
+    def load(self, state: dict[str, torch.Tensor]) -> None:
+        self.mean, self.var = state["mean"].numpy().copy(), state["var"].numpy().copy()
+        self.count = float(state["count"])
+
+
+def make_envs(cfg: PPOCConfig) -> gym.vector.SyncVectorEnv:
+    """``num_envs`` copies in a synchronous vector env that resets in the same step."""
+    try:
+        gym.spec(cfg.env)
+    except gym.error.Error as err:
+        raise ValueError(f"unknown environment {cfg.env!r} ({err})") from None
+    envs = gym.vector.SyncVectorEnv(
+        [lambda: gym.make(cfg.env) for _ in range(cfg.num_envs)],
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
+    obs_space, act_space = envs.single_observation_space, envs.single_action_space
+    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+        raise ValueError(f"{cfg.env!r}: Safe-PPOC needs a flat Box observation space")
+    if not isinstance(act_space, (gym.spaces.Box, gym.spaces.Discrete)):
+        raise ValueError(f"{cfg.env!r}: actions must be Box or Discrete")
+    return envs
+
+
+@dataclass
+class Rollout:
+    """One rollout, arrays of shape (T, N, ...)."""
+
+    obs: np.ndarray
+    next_obs: np.ndarray
+    actions: np.ndarray
+    logp_a: np.ndarray
+    options: np.ndarray
+    chosen: np.ndarray
+    logp_w: np.ndarray
+    rewards: np.ndarray
+    terminated: np.ndarray
+    cut: np.ndarray
+    q: np.ndarray
+    sigma: np.ndarray
+    v: np.ndarray
+    v_sigma: np.ndarray
+    next_q: np.ndarray
+    next_sigma: np.ndarray
+    term_adv: np.ndarray
+
+
+class SafePPOC:
+    """The agent: network, optimiser, normalisers, environments and the training state."""
+
+    def __init__(self, cfg: PPOCConfig) -> None:
+        self.cfg = cfg
+        torch.set_num_threads(cfg.threads)
+        self.envs = make_envs(cfg)
+        obs_dim = self.envs.single_observation_space.shape[0]
+        act_space = self.envs.single_action_space
+        self.discrete = isinstance(act_space, gym.spaces.Discrete)
+        action_dim = int(act_space.n) if self.discrete else int(act_space.shape[0])
+        torch.manual_seed(cfg.seed)
+        self.net = OptionCriticNet(obs_dim, cfg.n_options, action_dim, self.discrete)
+        self.optimizer = torch.optim.Adam(
+            self.net.parameters(), lr=cfg.learning_rate, eps=1e-5, foreach=True
+        )
+        self.clip_groups = (self.net.other_parameters(), self.net.variance_parameters())
+        self.generator = torch.Generator().manual_seed(cfg.seed)
+        self.rng = np.random.default_rng(cfg.seed)
+        self.obs_rms = RunningMeanStd((obs_dim,))
+        self.ret_rms = RunningMeanStd(())
+        self.running_return = np.zeros(cfg.num_envs)
+        raw, _ = self.envs.reset(seed=[cfg.seed + i for i in range(cfg.num_envs)])
+        self.obs = self.normalise(raw, update=True)
+        self.option = np.zeros(cfg.num_envs, dtype=np.int64)
+        self.episode_start = np.ones(cfg.num_envs, dtype=bool)
+        self.episode_return = np.zeros(cfg.num_envs)
+        self.global_step = 0
+        self.update = 0
+        self.recent_returns: list[float] = []
+
+    # -- normalisation -------------------------------------------------------------------
+
+    def normalise(self, raw: np.ndarray, update: bool) -> np.ndarray:
+        if not self.cfg.normalize_obs:
+            return raw.astype(np.float64)
+        if update:
+            self.obs_rms.update(raw)
+        z = (raw - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + 1e-8)
+        return np.clip(z, -self.cfg.obs_clip, self.cfg.obs_clip)
+
+    def scale(self, reward: np.ndarray, done: np.ndarray) -> np.ndarray:
+        """Reward divided by the std of the discounted return (psi acts in this scale)."""
+        if not self.cfg.scale_rewards:
+            return reward
+        self.running_return = self.running_return * self.cfg.gamma + reward
+        self.ret_rms.update(self.running_return)
+        self.running_return[done] = 0.0
+        scaled = reward / np.sqrt(self.ret_rms.var + 1e-8)
+        return np.clip(scaled, -self.cfg.reward_clip, self.cfg.reward_clip)
+
+    # -- acting --------------------------------------------------------------------------
+
+    def act(self, heads: NumpyHeads, obs: np.ndarray) -> dict[str, np.ndarray]:
+        """One step of the option policy in every environment: terminate the running options
+        with beta, draw new ones from mu where needed, then an action from pi."""
+        h, rng = heads(obs), self.rng
+        rows = np.arange(obs.shape[0])
+        beta = h["beta"][rows, self.option]
+        chosen = self.episode_start.copy()
+        if self.cfg.n_options > 1:  # with one option PPO acts: nothing terminates
+            chosen |= rng.random(beta.shape) < beta
+        mu = softmax(h["option_logits"])
+        draw = (rng.random((len(rows), 1)) > np.cumsum(mu, axis=1)[:, :-1]).sum(axis=1)
+        option = np.where(chosen, draw, self.option)
+        out = h["pi_out"][rows, option]
+        if self.discrete:
+            p = softmax(out)
+            action = (rng.random((len(rows), 1)) > np.cumsum(p, axis=1)[:, :-1]).sum(axis=1)
+            logp_a = np.log(p[rows, action])
+        else:
+            std = heads.std[option]
+            noise = rng.standard_normal(out.shape)
+            action = out + std * noise
+            logp_a = (-0.5 * noise**2 - np.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
+        q, sig = h["q"], h["sigma"]
+        return {
+            "option": option,
+            "chosen": chosen,
+            "logp_w": np.log(mu[rows, option]),
+            "action": action,
+            "logp_a": logp_a,
+            "q": q[rows, option],
+            "sigma": sig[rows, option],
+            "v": (mu * q).sum(-1),
+            "v_sigma": (mu * sig).sum(-1),
+        }
+
+    def at_arrival(self, obs: np.ndarray, option: np.ndarray) -> tuple[np.ndarray, ...]:
+        """At s' with the running option w: the expected bootstraps
+        (1 - beta) X(s', w) + beta sum mu X(s', .) for X = Q and sigma, and the termination
+        advantage [Q - V](s', w) - psi [sigma - V_sigma](s', w)."""
+        h = NumpyHeads(self.net)(obs)
+        mu = softmax(h["option_logits"])
+        rows = np.arange(len(option))
+        b = h["beta"][rows, option]
+        q_w, s_w = h["q"][rows, option], h["sigma"][rows, option]
+        v, v_s = (mu * h["q"]).sum(-1), (mu * h["sigma"]).sum(-1)
+        advantage = (q_w - v) - self.cfg.psi * (s_w - v_s)
+        return (1 - b) * q_w + b * v, (1 - b) * s_w + b * v_s, advantage
+
+    def collect(self) -> Rollout:
+        """Run the policy for ``n_steps`` steps in every environment."""
+        n, T = self.cfg.num_envs, self.cfg.n_steps
+        obs_dim = self.obs.shape[1]
+        keys = ("logp_a", "chosen", "logp_w", "q", "sigma", "v", "v_sigma")
+        buf = {k: np.zeros((T, n)) for k in (*keys, "rewards", "terminated", "cut")}
+        obs_b, next_b = np.zeros((T, n, obs_dim)), np.zeros((T, n, obs_dim))
+        act_shape = () if self.discrete else self.envs.single_action_space.shape
+        actions = np.zeros((T, n, *act_shape))
+        options = np.zeros((T, n), dtype=np.int64)
+        space = self.envs.single_action_space
+        heads = NumpyHeads(self.net)
+        for t in range(T):
+            step = self.act(heads, self.obs)
+            self.option = step["option"]
+            env_action = (
+                step["action"] if self.discrete else np.clip(step["action"], space.low, space.high)
+            )
+            raw_next, reward, term, trunc, info = self.envs.step(env_action)
+            done = term | trunc
+            next_raw = raw_next
+            if done.any():
+                next_raw = raw_next.copy()
+                for i in np.flatnonzero(done):
+                    next_raw[i] = info["final_obs"][i]
+            self.episode_return += reward
+            for i in np.flatnonzero(done):
+                self.recent_returns = [*self.recent_returns[-99:], float(self.episode_return[i])]
+            obs_b[t], actions[t], options[t] = self.obs, step["action"], step["option"]
+            for k in keys:
+                buf[k][t] = step[k]
+            buf["rewards"][t] = self.scale(reward, done)
+            buf["terminated"][t], buf["cut"][t] = term, done
+            next_b[t] = self.normalise(next_raw, update=False)
+            self.obs = self.normalise(raw_next, update=True)
+            self.episode_start = done
+            self.episode_return[done] = 0.0
+            self.global_step += n
+        # Bootstraps: the sampled next option inside a segment, its expectation at the ends.
+        eq, es, adv_beta = (
+            x.reshape(T, n)
+            for x in self.at_arrival(next_b.reshape(T * n, obs_dim), options.reshape(-1))
+        )
+        buf["term_adv"] = adv_beta
+        inside = np.zeros((T, n), dtype=bool)
+        inside[:-1] = buf["cut"][:-1] == 0
+        buf["next_q"] = np.where(inside, np.roll(buf["q"], -1, axis=0), eq)
+        buf["next_sigma"] = np.where(inside, np.roll(buf["sigma"], -1, axis=0), es)
+        return Rollout(obs=obs_b, next_obs=next_b, actions=actions, options=options, **buf)
+
+    # -- learning ------------------------------------------------------------------------
+
+    def advantages(self, ro: Rollout) -> dict[str, np.ndarray]:
+        """A_Q, A_sigma, their targets and the policy and option advantages (module doc)."""
+        cfg = self.cfg
+        live = 1.0 - ro.terminated
+        delta = td_errors(ro.rewards, cfg.gamma * live, ro.q, ro.next_q)
+        a_q = gae(delta, cfg.gamma * live, cfg.gae_lambda, ro.cut)
+        delta_bar = td_errors(variance_rewards(delta), cfg.gamma**2 * live, ro.sigma, ro.next_sigma)
+        a_sigma = gae(delta_bar, cfg.gamma**2 * live, cfg.gae_lambda, ro.cut)
+        return {
+            "adv": a_q - cfg.psi * a_sigma,
+            "adv_option": (a_q + ro.q - ro.v) - cfg.psi * (a_sigma + ro.sigma - ro.v_sigma),
+            "ret_q": a_q + ro.q,
+            "ret_sigma": a_sigma + ro.sigma,
+            "delta": delta,
+        }
+
+    def losses(self, mb: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """All loss terms of one minibatch (see docs/deep.md)."""
+        cfg, net = self.cfg, self.net
+        h = net.heads(mb["obs"], with_beta=False)
+        dist = net.policy_from(h["pi_out"], mb["options"])
+        ratio = (net.log_prob(dist, mb["actions"]) - mb["logp_a"]).exp()
+        pg = clipped_surrogate(ratio, mb["adv"], cfg.clip, cfg.norm_adv)
+
+        mu = torch.distributions.Categorical(logits=h["option_logits"], validate_args=False)
+        chosen = mb["chosen"] > 0
+        option_pg = torch.zeros(())
+        if chosen.any() and cfg.n_options > 1:
+            logp_w = torch.log_softmax(h["option_logits"][chosen], -1).gather(
+                1, mb["options"][chosen][:, None]
+            )[:, 0]
+            ratio_w = (logp_w - mb["logp_w"][chosen]).exp()
+            option_pg = clipped_surrogate(ratio_w, mb["adv_option"][chosen], cfg.clip, cfg.norm_adv)
+
+        rows = torch.arange(mb["obs"].shape[0])
+        value = 0.5 * ((h["q"][rows, mb["options"]] - mb["ret_q"]) ** 2).mean()
+        variance = 0.5 * ((h["sigma"][rows, mb["options"]] - mb["ret_sigma"]) ** 2).mean()
+
+        term = torch.zeros(())
+        live = mb["terminated"] == 0
+        if live.any() and cfg.n_options > 1:
+            w = mb["options"][live]
+            beta = net.beta(mb["next_obs"][live])[torch.arange(w.shape[0]), w]
+            term = (beta * (mb["term_adv"][live] + cfg.deliberation_cost)).mean()
+
+        entropy = net.entropy(dist).mean()
+        option_entropy = mu.entropy().mean()
+        total = (
+            pg
+            + option_pg
+            + cfg.vf_coef * value
+            + term
+            - cfg.ent_coef * entropy
+            - cfg.option_ent_coef * option_entropy
+        )
+        return {
+            "total": total,
+            "variance": cfg.sigma_coef * variance,
+            "policy": pg,
+            "option_policy": option_pg,
+            "value": value,
+            "variance_raw": variance,
+            "termination": term,
+            "entropy": entropy,
+            "option_entropy": option_entropy,
+        }
+
+    def learn(self, ro: Rollout) -> dict[str, float]:
+        """``n_epochs`` epochs of minibatch updates on one rollout."""
+        cfg = self.cfg
+        if cfg.anneal_lr:
+            for group in self.optimizer.param_groups:
+                group["lr"] = cfg.learning_rate * (1.0 - self.update / cfg.n_updates)
+        extra = self.advantages(ro)
+        flat = {
+            "obs": ro.obs.reshape(cfg.batch_size, -1),
+            "next_obs": ro.next_obs.reshape(cfg.batch_size, -1),
+            "actions": ro.actions.reshape(cfg.batch_size, *ro.actions.shape[2:]),
+            "options": ro.options.reshape(-1),
+            "logp_a": ro.logp_a.reshape(-1),
+            "chosen": ro.chosen.reshape(-1),
+            "logp_w": ro.logp_w.reshape(-1),
+            "terminated": ro.terminated.reshape(-1),
+            "term_adv": ro.term_adv.reshape(-1),
+            **{k: v.reshape(-1) for k, v in extra.items() if k != "delta"},
+        }
+        data = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in flat.items()}
+        data["options"] = data["options"].long()
+        if self.discrete:
+            data["actions"] = data["actions"].long()
+        size = cfg.batch_size // cfg.n_minibatches
+        stats: dict[str, float] = {}
+        for _ in range(cfg.n_epochs):
+            order = torch.randperm(cfg.batch_size, generator=self.generator)
+            for start in range(0, cfg.batch_size, size):
+                idx = order[start : start + size]
+                terms = self.losses({k: v[idx] for k, v in data.items()})
+                self.optimizer.zero_grad()
+                (terms["total"] + terms["variance"]).backward()
+                for group in self.clip_groups:
+                    nn.utils.clip_grad_norm_(group, cfg.max_grad_norm)
+                self.optimizer.step()
+                stats = {k: float(v.detach()) for k, v in terms.items()}
+        self.update += 1
+        stats["sigma_mean"] = float(ro.sigma.mean())
+        stats["termination_rate"] = float(ro.chosen.mean())
+        stats["mean_option_duration"] = float(1.0 / max(ro.chosen.mean(), 1e-9))
+        for w in range(cfg.n_options):
+            stats[f"option_{w}_share"] = float((ro.options == w).mean())
+        stats["abs_td_mean"] = float(np.abs(extra["delta"]).mean())
+        return stats
+
+    # -- checkpoints ---------------------------------------------------------------------
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "format": CHECKPOINT_KIND,
+            "safeoc_version": safeoc.__version__,
+            "model": self.net.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "obs_rms": self.obs_rms.state(),
+            "ret_rms": self.ret_rms.state(),
+            "running_return": torch.as_tensor(self.running_return),
+            "torch_rng": self.generator.get_state(),
+            "rng": torch.as_tensor(generator_state(self.rng).astype(np.int64)),
+            "envs": [
+                {k: torch.as_tensor(v) for k, v in snapshot(e).items()} for e in self.envs.envs
+            ],
+            "obs": torch.as_tensor(self.obs),
+            "option": torch.as_tensor(self.option),
+            "episode_start": torch.as_tensor(self.episode_start),
+            "episode_return": torch.as_tensor(self.episode_return),
+            "recent_returns": torch.tensor(self.recent_returns, dtype=torch.float64),
+            "global_step": torch.tensor(self.global_step),
+            "update": torch.tensor(self.update),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.net.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.obs_rms.load(state["obs_rms"])
+        self.ret_rms.load(state["ret_rms"])
+        self.running_return = state["running_return"].numpy().copy()
+        self.generator.set_state(state["torch_rng"])
+        self.rng = generator_from_state(state["rng"].numpy().astype(np.uint64))
+        for env, snap in zip(self.envs.envs, state["envs"], strict=True):
+            restore(env, {k: v.numpy() for k, v in snap.items()})
+        self.obs = state["obs"].numpy().copy()
+        self.option = state["option"].numpy().copy()
+        self.episode_start = state["episode_start"].numpy().copy()
+        self.episode_return = state["episode_return"].numpy().copy()
+        self.recent_returns = state["recent_returns"].tolist()
+        self.global_step, self.update = int(state["global_step"]), int(state["update"])
+
+
+def clipped_surrogate(
+    ratio: torch.Tensor, adv: torch.Tensor, clip: float, normalise: bool
+) -> torch.Tensor:
+    """PPO's loss -E[min(ratio A, clip(ratio, 1 - eps, 1 + eps) A)], A normalised if asked."""
+    if normalise and adv.numel() > 1:
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    return -torch.min(ratio * adv, ratio.clamp(1 - clip, 1 + clip) * adv).mean()
+
+
+def save_checkpoint(path: Path, agent: SafePPOC) -> None:
+    atomic_write(path, lambda tmp: torch.save(agent.state_dict(), tmp))
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    """Load a Safe-PPOC checkpoint with ``weights_only=True``; refuse foreign or damaged files."""
+    if not path.is_file():
+        raise CheckpointError(f"no checkpoint at {path}")
+    try:
+        state = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as err:  # torch raises several types for damaged or foreign files
+        raise CheckpointError(
+            f"{path} is not a readable safeoc checkpoint ({type(err).__name__})"
+        ) from None
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_KIND:
+        raise CheckpointError(f"{path} is not a {CHECKPOINT_KIND} checkpoint")
+    return state
+
+
+CONFIG_FILE, CHECKPOINT_FILE, PROGRESS_FILE = "config.json", "checkpoint.pt", "progress.csv"
+
+
+def train_deep(
+    out: str | os.PathLike[str],
+    cfg: PPOCConfig | None = None,
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+    tensorboard: bool = True,
+    max_updates: int | None = None,
+) -> SafePPOC:
+    """Train (or resume) Safe-PPOC in the run folder ``out``.
+
+    ``max_updates`` stops this call after that many updates (with a checkpoint), for
+    time-boxed jobs; ``resume=True`` continues from there.
+    """
+    from safeoc.tabular.train import prepare_run_folder
+
+    folder = Path(out)
+    if resume:
+        if not (folder / CONFIG_FILE).is_file():
+            raise CheckpointError(f"{folder} is not a safeoc run folder (no {CONFIG_FILE})")
+        cfg = PPOCConfig.from_dict(read_json(folder / CONFIG_FILE))
+        state = load_checkpoint(folder / CHECKPOINT_FILE)
+        agent = SafePPOC(cfg)
+        agent.load_state_dict(state)
+        truncate_progress(folder / PROGRESS_FILE, agent.update)
+    else:
+        if cfg is None:
+            raise ValueError("a new run needs a configuration")
+        make_envs(cfg).close()  # validate before anything is written
+        prepare_run_folder(folder, overwrite)
+        write_json(
+            folder / CONFIG_FILE,
+            {**asdict(cfg), "trainer": "deep", "safeoc_version": safeoc.__version__},
+        )
+        agent = SafePPOC(cfg)
+    writer = None
+    if tensorboard:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(folder / "tb"))
+    bar = tqdm(
+        total=cfg.n_updates * cfg.batch_size,
+        initial=agent.global_step,
+        unit="step",
+        disable=not progress,
+        file=sys.stderr,
+        desc=f"{cfg.env} psi={cfg.psi} W={cfg.n_options}",
+        leave=False,
+    )
+    with bar:
+        stop = (
+            cfg.n_updates if max_updates is None else min(cfg.n_updates, agent.update + max_updates)
+        )
+        while agent.update < stop:
+            start = time.perf_counter()
+            rollout = agent.collect()
+            stats = agent.learn(rollout)
+            sps = cfg.batch_size / (time.perf_counter() - start)
+            recent = float(np.mean(agent.recent_returns)) if agent.recent_returns else float("nan")
+            row = {
+                "update": agent.update,
+                "global_step": agent.global_step,
+                "episodic_return": recent,
+                "steps_per_second": sps,
+                **stats,
+            }
+            append_progress(folder / PROGRESS_FILE, row)
+            if writer is not None:
+                for key, value in row.items():
+                    group = "charts" if key in ("episodic_return", "steps_per_second") else "losses"
+                    writer.add_scalar(f"{group}/{key}", value, agent.global_step)
+            if agent.update % cfg.checkpoint_every == 0 or agent.update == stop:
+                save_checkpoint(folder / CHECKPOINT_FILE, agent)
+            bar.set_postfix_str(f"return {recent:.1f}, {sps:.0f} steps/s")
+            bar.update(cfg.batch_size)
+    if writer is not None:
+        writer.close()
+    agent.envs.close()
+    return agent
+
+
+def append_progress(path: Path, row: dict[str, Any]) -> None:
+    """Append one row to the CSV log (header on first write)."""
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+
+
+def truncate_progress(path: Path, update: int) -> None:
+    """Drop log rows written after the checkpoint (a run killed between checkpoints)."""
+    if not path.exists():
+        return
+    with path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    kept = [r for r in rows if int(r["update"]) <= update]
+    if len(kept) != len(rows) and rows:
+
+        def write(tmp: Path) -> None:
+            with tmp.open("w", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+                writer.writeheader()
+                writer.writerows(kept)
+
+        atomic_write(path, write)
+
+
+def config_from_run(folder: Path) -> PPOCConfig:
+    return PPOCConfig.from_dict(json.loads((folder / CONFIG_FILE).read_text()))

@@ -1,0 +1,263 @@
+"""Safe-PPOC: networks, returns, losses against PPOC and PPO, learning, checkpoints."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from safeoc.checkpoint import CheckpointError
+from safeoc.cli import main
+from safeoc.deep.networks import OptionCriticNet
+from safeoc.deep.ppoc import (
+    CHECKPOINT_FILE,
+    PPOCConfig,
+    SafePPOC,
+    clipped_surrogate,
+    load_checkpoint,
+    train_deep,
+)
+from safeoc.returns import gae, td_errors, variance_rewards
+
+SMALL = dict(n_steps=64, num_envs=2, n_minibatches=4, n_epochs=2)
+
+
+def test_network_shapes_and_finite_gradients() -> None:
+    net = OptionCriticNet(obs_dim=5, n_options=3, action_dim=2, discrete=False)
+    obs = torch.randn(7, 5)
+    h = net.heads(obs)
+    assert h["q"].shape == h["sigma"].shape == h["beta"].shape == (7, 3)
+    assert h["option_logits"].shape == (7, 3) and h["pi_out"].shape == (7, 3, 2)
+    assert (h["sigma"] >= 0).all() and ((h["beta"] > 0) & (h["beta"] < 1)).all()
+    option = torch.tensor([0, 1, 2, 0, 1, 2, 0])
+    dist = net.policy_from(h["pi_out"], option)
+    loss = (
+        net.log_prob(dist, torch.randn(7, 2)).sum()
+        + h["q"].sum()
+        + h["sigma"].sum()
+        + net.beta(obs).sum()
+    )
+    loss.backward()
+    grads = [p.grad for p in net.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+    # The termination heads do not move the critic trunk.
+    net.zero_grad()
+    net.beta(obs).sum().backward()
+    assert all(p.grad is None or (p.grad == 0).all() for p in net.critic.parameters())
+
+
+def test_gae_by_hand() -> None:
+    delta = np.array([[1.0], [2.0], [3.0]])
+    disc = np.full((3, 1), 0.9)
+    no_cut = np.zeros((3, 1))
+    a = gae(delta, disc, 0.5, no_cut)[:, 0]
+    np.testing.assert_allclose(a, [1 + 0.45 * (2 + 0.45 * 3), 2 + 0.45 * 3, 3])
+    cut = np.array([[0.0], [1.0], [0.0]])
+    np.testing.assert_allclose(gae(delta, disc, 0.5, cut)[:, 0], [1 + 0.45 * 2, 2, 3])
+    # The variance GAE: delta^2 as reward with discount gamma^2.
+    r2 = variance_rewards(np.array([[2.0], [-1.0]]))
+    d2 = td_errors(r2, np.full((2, 1), 0.81), np.array([[0.5], [0.2]]), np.array([[0.2], [0.0]]))
+    np.testing.assert_allclose(d2[:, 0], [4 + 0.81 * 0.2 - 0.5, 1 - 0.2])
+
+
+def naive_gae(delta: np.ndarray, disc: np.ndarray, lam: float, cut: np.ndarray) -> np.ndarray:
+    out = np.zeros_like(delta)
+    T, N = delta.shape
+    for n in range(N):
+        for t in range(T):
+            total, weight = 0.0, 1.0
+            for k in range(t, T):
+                total += weight * delta[k, n]
+                if cut[k, n]:
+                    break
+                weight *= disc[k, n] * lam
+            out[t, n] = total
+    return out
+
+
+def test_gae_matches_a_naive_loop() -> None:
+    rng = np.random.default_rng(0)
+    delta = rng.normal(size=(50, 3))
+    term = rng.random((50, 3)) < 0.05
+    cut = term | (rng.random((50, 3)) < 0.05)
+    for gamma in (0.99, 0.99**2):
+        disc = gamma * (1.0 - term)
+        np.testing.assert_allclose(
+            gae(delta, disc, 0.95, cut.astype(float)), naive_gae(delta, disc, 0.95, cut), rtol=1e-12
+        )
+
+
+def rollout_and_batch(cfg: PPOCConfig) -> tuple[SafePPOC, dict[str, torch.Tensor], object]:
+    agent = SafePPOC(cfg)
+    ro = agent.collect()
+    extra = agent.advantages(ro)
+    B = cfg.batch_size
+    mb = {
+        "obs": ro.obs.reshape(B, -1),
+        "next_obs": ro.next_obs.reshape(B, -1),
+        "actions": ro.actions.reshape(B, *ro.actions.shape[2:]),
+        "options": ro.options.reshape(-1),
+        "logp_a": ro.logp_a.reshape(-1),
+        "chosen": ro.chosen.reshape(-1),
+        "logp_w": ro.logp_w.reshape(-1),
+        "terminated": ro.terminated.reshape(-1),
+        "term_adv": ro.term_adv.reshape(-1),
+        **{k: v.reshape(-1) for k, v in extra.items() if k != "delta"},
+    }
+    batch = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in mb.items()}
+    batch["options"] = batch["options"].long()
+    if agent.discrete:
+        batch["actions"] = batch["actions"].long()
+    return agent, batch, ro
+
+
+def test_psi_zero_is_ppoc() -> None:
+    cfg = PPOCConfig(env="Pendulum-v1", psi=0.0, n_options=2, **SMALL)
+    agent, mb, ro = rollout_and_batch(cfg)
+    # The advantages do not depend on sigma when psi = 0 ...
+    ro.sigma[:] = 123.0
+    ro.next_sigma[:] = -7.0
+    again = agent.advantages(ro)
+    np.testing.assert_allclose(again["adv"].reshape(-1), mb["adv"].numpy(), rtol=1e-5, atol=1e-5)
+    # ... and the loss equals a PPOC loss written without any variance part.
+    terms = agent.losses(mb)
+    net, h = agent.net, agent.net.heads(mb["obs"])
+    dist = net.policy_from(h["pi_out"], mb["options"])
+    ratio = (net.log_prob(dist, mb["actions"]) - mb["logp_a"]).exp()
+    adv = (mb["adv"] - mb["adv"].mean()) / (mb["adv"].std() + 1e-8)
+    pg = -torch.min(ratio * adv, ratio.clamp(0.8, 1.2) * adv).mean()
+    chosen = mb["chosen"] > 0
+    logp_w = torch.log_softmax(h["option_logits"], -1)[chosen].gather(
+        1, mb["options"][chosen][:, None]
+    )[:, 0]
+    adv_w = mb["adv_option"][chosen]
+    adv_w = (adv_w - adv_w.mean()) / (adv_w.std() + 1e-8)
+    r_w = (logp_w - mb["logp_w"][chosen]).exp()
+    option_pg = -torch.min(r_w * adv_w, r_w.clamp(0.8, 1.2) * adv_w).mean()
+    rows = torch.arange(len(mb["options"]))
+    value = 0.5 * ((h["q"][rows, mb["options"]] - mb["ret_q"]) ** 2).mean()
+    live = mb["terminated"] == 0
+    beta = net.beta(mb["next_obs"][live])[torch.arange(int(live.sum())), mb["options"][live]]
+    term = (beta * mb["term_adv"][live]).mean()
+    ent = torch.distributions.Categorical(logits=h["option_logits"]).entropy().mean()
+    ppoc = pg + option_pg + 0.5 * value + term - 0.01 * ent
+    torch.testing.assert_close(terms["total"], ppoc)
+    # psi = 0 means the termination advantage is the plain Q - V advantage.
+    assert np.isfinite(ro.term_adv).all()
+
+
+def test_one_option_is_ppo() -> None:
+    cfg = PPOCConfig(env="Pendulum-v1", psi=0.0, n_options=1, ent_coef=0.01, **SMALL)
+    agent, mb, _ = rollout_and_batch(cfg)
+    assert mb["chosen"].sum() == cfg.num_envs  # the one option is chosen at episode starts only
+    net = agent.net
+    net.zero_grad()
+    agent.losses(mb)["total"].backward()
+    ours = [p.grad.clone() if p.grad is not None else torch.zeros_like(p) for p in net.parameters()]
+    net.zero_grad()
+    h = net.heads(mb["obs"])
+    dist = net.policy_from(h["pi_out"], mb["options"])
+    ratio = (net.log_prob(dist, mb["actions"]) - mb["logp_a"]).exp()
+    ppo = (
+        clipped_surrogate(ratio, mb["adv"], 0.2, True)
+        + 0.5 * 0.5 * ((h["q"][:, 0] - mb["ret_q"]) ** 2).mean()
+        - 0.01 * net.entropy(dist).mean()
+    )
+    ppo.backward()
+    for a, p in zip(ours, net.parameters(), strict=True):
+        b = p.grad if p.grad is not None else torch.zeros_like(p)
+        torch.testing.assert_close(a, b)
+
+
+def test_cartpole_learns() -> None:
+    # A uniform random policy lasts about 22 steps on CartPole; 40,960 steps of PPOC must bring
+    # the mean of the last 20 episodes above 195 (the classic "solved" level). Measured: 500.
+    cfg = PPOCConfig(
+        env="CartPole-v1",
+        n_options=2,
+        total_steps=40960,
+        n_steps=512,
+        num_envs=4,
+        n_minibatches=8,
+        n_epochs=4,
+        learning_rate=1e-3,
+        ent_coef=0.01,
+        seed=1,
+    )
+    agent = SafePPOC(cfg)
+    while agent.update < cfg.n_updates:
+        agent.learn(agent.collect())
+    assert np.mean(agent.recent_returns[-20:]) > 195
+
+
+@pytest.mark.parametrize("env", ["CartPole-v1", "Hopper-v5"])
+def test_resume_equals_uninterrupted(tmp_path: Path, env: str) -> None:
+    cfg = PPOCConfig(
+        env=env,
+        psi=0.1,
+        total_steps=4 * 128,
+        seed=3,
+        checkpoint_every=1,
+        **{**SMALL, "n_steps": 64},
+    )
+    whole = train_deep(tmp_path / "whole", cfg, progress=False, tensorboard=False)
+    train_deep(tmp_path / "split", cfg, progress=False, tensorboard=False, max_updates=2)
+    assert load_checkpoint(tmp_path / "split" / CHECKPOINT_FILE)["update"] == 2
+    resumed = train_deep(tmp_path / "split", resume=True, progress=False, tensorboard=False)
+    assert resumed.update == whole.update == 4
+    for a, b in zip(
+        whole.net.state_dict().values(), resumed.net.state_dict().values(), strict=True
+    ):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    rows = lambda p: (p / "progress.csv").read_text().count("\n")  # noqa: E731
+    assert rows(tmp_path / "whole") == rows(tmp_path / "split") == 5
+
+
+def test_foreign_and_damaged_checkpoints_are_refused(tmp_path: Path) -> None:
+    cfg = PPOCConfig(env="CartPole-v1", total_steps=128, **{**SMALL, "n_steps": 64})
+    train_deep(tmp_path / "run", cfg, progress=False, tensorboard=False)
+    path = tmp_path / "run" / CHECKPOINT_FILE
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 3])
+    with pytest.raises(CheckpointError, match="not a readable safeoc checkpoint"):
+        load_checkpoint(path)
+    torch.save({"weights": torch.zeros(3)}, path)
+    with pytest.raises(CheckpointError, match="is not a safeoc-ppoc-v1 checkpoint"):
+        load_checkpoint(path)
+    path.write_text("not a checkpoint at all")
+    with pytest.raises(CheckpointError):
+        load_checkpoint(path)
+
+
+def test_cli_train_deep(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = str(tmp_path / "run")
+    args = [
+        "train",
+        "deep",
+        "--env",
+        "CartPole-v1",
+        "--steps",
+        "256",
+        "--n-steps",
+        "128",
+        "--minibatches",
+        "4",
+        "--out",
+        out,
+        "--no-progress",
+        "--no-tensorboard",
+    ]
+    assert main(args) == 0
+    assert "256 steps" in capsys.readouterr().out
+    assert main(args) == 2
+    assert "exists; pass --resume" in capsys.readouterr().err
+    for extra, message in [
+        (["--psi", "-1"], "psi must be a finite number >= 0, got -1.0"),
+        (["--env", "FrozenLake-v1"], "needs a flat Box observation space"),
+        (["--options", "0"], "n_options must be an int >= 1, got 0"),
+    ]:
+        assert main([*args[:-4], "--out", str(tmp_path / "bad"), *extra]) == 2
+        err = capsys.readouterr().err
+        assert message in err and err.count("\n") == 1
