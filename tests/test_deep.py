@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -261,3 +262,64 @@ def test_cli_train_deep(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
         assert main([*args[:-4], "--out", str(tmp_path / "bad"), *extra]) == 2
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1
+
+
+def test_evaluate_deep_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    assert (
+        main(
+            [
+                "train",
+                "deep",
+                "--env",
+                "CartPole-v1",
+                "--steps",
+                "256",
+                "--n-steps",
+                "128",
+                "--minibatches",
+                "4",
+                "--out",
+                str(out),
+                "--no-progress",
+                "--no-tensorboard",
+            ]
+        )
+        == 0
+    )
+    assert main(["evaluate", str(out), "--episodes", "2"]) == 0
+    printed = capsys.readouterr().out
+    assert "deterministic" in printed and "stochastic" in printed
+    result = json.loads((out / "eval" / "evaluation.json").read_text())
+    for mode in ("deterministic", "stochastic"):
+        assert len(result[mode]["returns"]) == 2 and result[mode]["mean_return"] > 0
+        steps = sum(n for _, n in result[mode]["first_episode_option_segments"])
+        assert steps == result[mode]["returns"][0]  # CartPole pays 1 per step
+    assert main(["evaluate", str(out), "--exact"]) == 2
+    assert "for tabular runs" in capsys.readouterr().err
+
+
+def test_reproduce_mujoco_small(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "fig5"
+    args = [
+        "reproduce",
+        "mujoco",
+        "--env",
+        "CartPole-v1",
+        "--seeds",
+        "2",
+        "--steps",
+        "4096",
+        "--out",
+        str(out),
+    ]
+    assert main(args) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert set(summary["algorithms"]) == {"ppo", "ppoc", "safe_ppoc"}
+    assert all(a["seeds_done"] == 2 for a in summary["algorithms"].values())
+    assert (out / "fig5_cartpole_v1.png").is_file() and "Safe-PPOC" in (
+        out / "report.md"
+    ).read_text()
+    capsys.readouterr()
+    assert main(args) == 0  # finished runs are kept, not trained again
+    assert capsys.readouterr().out.count("kept") == 6

@@ -284,16 +284,42 @@ def bench_tabular_cmd(
 
 @app.command("evaluate")
 def evaluate_cmd(
-    run: Annotated[Path, typer.Argument(help="Run folder of `safeoc train tabular`.")],
-    exact: Annotated[bool, Opt("--exact", help="Exact evaluation by linear solves.")] = False,
+    run: Annotated[Path, typer.Argument(help="Run folder of `safeoc train`.")],
+    exact: Annotated[bool, Opt("--exact", help="Tabular: exact evaluation.")] = False,
     monte_carlo: Annotated[
-        int | None, Opt("--monte-carlo", help="Monte Carlo with N roll-outs per start state.")
+        int | None, Opt("--monte-carlo", help="Tabular: N roll-outs per start state.")
     ] = None,
-    horizon: Annotated[int | None, Opt(help="Roll-out horizon [the env's time limit].")] = None,
+    horizon: Annotated[int | None, Opt(help="Tabular roll-out horizon [time limit].")] = None,
+    episodes: Annotated[int, Opt(help="Deep: episodes per mode.")] = 10,
+    gif: Annotated[bool, Opt(help="Deep: also write a GIF where rendering works.")] = False,
     seed: Annotated[int, Opt(help="Seed of the roll-outs.")] = 0,
-    out: Annotated[Path | None, Opt(help="Output folder [RUN/eval_exact or RUN/eval_mc].")] = None,
+    out: Annotated[Path | None, Opt(help="Tabular output folder [RUN/eval_*].")] = None,
 ) -> None:
-    """Mean and variance of return per start state of every trial of a tabular run."""
+    """Evaluate a run: tabular runs exactly or by Monte Carlo, deep runs by roll-outs."""
+    import json
+
+    if not (run / "config.json").is_file():
+        raise UserError(f"{run} is not a safeoc run folder (no config.json)")
+    trainer = json.loads((run / "config.json").read_text()).get("trainer")
+    if trainer == "deep":
+        if exact or monte_carlo is not None:
+            raise UserError("--exact and --monte-carlo are for tabular runs")
+        if episodes < 1:
+            raise UserError(f"--episodes must be >= 1, got {episodes}")
+        from safeoc.deep.evaluate import evaluate_deep
+
+        result = evaluate_deep(run, episodes=episodes, seed=10_000 + seed, gif=gif)
+        for mode in ("deterministic", "stochastic"):
+            r = result[mode]
+            typer.echo(
+                f"{mode:13s}: return {r['mean_return']:.1f} +- {r['std_return']:.1f} "
+                f"over {episodes} episodes; option share {r['option_share']}; first "
+                f"episode options {r['first_episode_option_segments'][:8]}"
+            )
+        if gif:
+            typer.echo(f"gif: {result['gif']}")
+        typer.echo(f"wrote {run}/eval/evaluation.json")
+        return
     from safeoc.experiments.evaluation import evaluate_run, summary_table
 
     if exact == (monte_carlo is not None):
@@ -302,8 +328,6 @@ def evaluate_cmd(
         raise UserError(f"--monte-carlo must be >= 2, got {monte_carlo}")
     if horizon is not None and horizon < 1:
         raise UserError(f"--horizon must be >= 1, got {horizon}")
-    if not (run / "config.json").is_file():
-        raise UserError(f"{run} is not a safeoc run folder (no config.json)")
     summary = evaluate_run(
         run,
         "exact" if exact else "monte-carlo",
@@ -383,6 +407,31 @@ def reproduce_fourrooms_cmd(
     typer.echo(
         f"wrote {out}/report.md, summary.json and 5 figures in {time.perf_counter() - start:.1f} s"
     )
+
+
+@reproduce_app.command("mujoco")
+def reproduce_mujoco_cmd(
+    out: Annotated[Path, Opt(help="Output folder (runs/, figure, report.md, summary.json).")],
+    env: Annotated[str, Opt(help="MuJoCo task.")] = "Hopper-v5",
+    seeds: Annotated[int, Opt(help="Seeds per algorithm.")] = 10,
+    steps: Annotated[int, Opt(help="Environment steps per run.")] = 1_000_000,
+    psi: Annotated[float, Opt(help="psi of Safe-PPOC (scaled-reward units).")] = 0.1,
+    workers: Annotated[int, Opt(help="Runs in parallel (one process, one thread each).")] = 1,
+) -> None:
+    """The paper's Fig. 5: PPO, PPOC and Safe-PPOC, mean +- std over seeds."""
+    try:
+        from safeoc.experiments.mujoco import MujocoSettings, reproduce_mujoco
+    except ImportError as err:
+        raise UserError(f"needs the 'deep' extra: pip install -e '.[deep]' ({err})") from None
+    settings = MujocoSettings(env=env, seeds=seeds, steps=steps, psi=psi, workers=workers)
+    summary = reproduce_mujoco(out, settings, echo=typer.echo)
+    for info in summary["algorithms"].values():
+        typer.echo(
+            f"{info['name']:10s} final return {info['final_return_mean']:.1f} "
+            f"(std across {info['seeds_done']} seeds "
+            f"{info['final_return_std_across_seeds']:.1f})"
+        )
+    typer.echo(f"wrote {out}/report.md and the figure")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,133 @@
+"""Running a saved Safe-PPOC policy: returns, their spread and the option trace.
+
+Stochastic: options, terminations and actions are sampled as in training. Deterministic: the
+option with the largest mu, termination when beta > 1/2, the mean (or most likely) action.
+Observations are normalised with the statistics saved in the checkpoint, which stay fixed.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from safeoc.deep.networks import NumpyHeads
+from safeoc.deep.ppoc import CHECKPOINT_FILE, SafePPOC, config_from_run, load_checkpoint, softmax
+from safeoc.io import write_json
+
+
+def load_agent(run: Path) -> SafePPOC:
+    """The agent of a deep run folder, restored from its checkpoint."""
+    cfg = config_from_run(run)
+    agent = SafePPOC(cfg)
+    agent.load_state_dict(load_checkpoint(run / CHECKPOINT_FILE))
+    agent.envs.close()
+    return agent
+
+
+def run_episode(
+    agent: SafePPOC,
+    env: gym.Env,
+    heads: NumpyHeads,
+    deterministic: bool,
+    rng: np.random.Generator,
+    seed: int,
+    frames: list[np.ndarray] | None = None,
+) -> tuple[float, list[int]]:
+    """One episode; returns the undiscounted return and the option of every step."""
+    raw, _ = env.reset(seed=seed)
+    option, total, trace, done = -1, 0.0, [], False
+    while not done:
+        obs = agent.normalise(raw[None, :], update=False)
+        h = heads(obs)
+        mu = softmax(h["option_logits"])[0]
+        if option < 0 or (
+            h["beta"][0, option] > 0.5 if deterministic else rng.random() < h["beta"][0, option]
+        ):
+            option = int(mu.argmax()) if deterministic else int(rng.choice(len(mu), p=mu))
+        out = h["pi_out"][0, option]
+        if agent.discrete:
+            action = (
+                int(out.argmax()) if deterministic else int(rng.choice(len(out), p=softmax(out)))
+            )
+        else:
+            action = (
+                out if deterministic else out + heads.std[option] * rng.standard_normal(out.shape)
+            )
+            space = env.action_space
+            action = np.clip(action, space.low, space.high)
+        raw, reward, terminated, truncated, _ = env.step(action)
+        if frames is not None:
+            frames.append(env.render())
+        total += float(reward)
+        trace.append(option)
+        done = terminated or truncated
+    return total, trace
+
+
+def option_segments(trace: list[int]) -> list[list[int]]:
+    """Run-length encoding of an option trace: [[option, steps], ...]."""
+    segments: list[list[int]] = []
+    for w in trace:
+        if segments and segments[-1][0] == w:
+            segments[-1][1] += 1
+        else:
+            segments.append([w, 1])
+    return segments
+
+
+def evaluate_deep(
+    run: str | Path, episodes: int = 10, seed: int = 10_000, gif: bool = False
+) -> dict[str, Any]:
+    """Evaluate the saved policy of ``run`` both ways; write ``RUN/eval/evaluation.json``."""
+    folder = Path(run)
+    agent = load_agent(folder)
+    heads = NumpyHeads(agent.net)
+    out: dict[str, Any] = {
+        "env": agent.cfg.env,
+        "global_step": agent.global_step,
+        "episodes": episodes,
+    }
+    for mode in ("deterministic", "stochastic"):
+        env = gym.make(agent.cfg.env)
+        rng = np.random.default_rng(seed)
+        results = [
+            run_episode(agent, env, heads, mode == "deterministic", rng, seed + k)
+            for k in range(episodes)
+        ]
+        returns = np.array([r for r, _ in results])
+        traces = [t for _, t in results]
+        out[mode] = {
+            "mean_return": float(returns.mean()),
+            "std_return": float(returns.std()),
+            "returns": returns.tolist(),
+            "option_share": np.bincount(
+                np.concatenate(traces), minlength=agent.cfg.n_options
+            ).tolist(),
+            "first_episode_option_segments": option_segments(traces[0]),
+        }
+        env.close()
+    eval_dir = folder / "eval"
+    eval_dir.mkdir(exist_ok=True)
+    if gif:
+        out["gif"] = write_gif(agent, heads, eval_dir / "episode.gif", seed)
+    write_json(eval_dir / "evaluation.json", out)
+    return out
+
+
+def write_gif(agent: SafePPOC, heads: NumpyHeads, path: Path, seed: int) -> str:
+    """A GIF of one deterministic episode, or the reason why rendering did not work."""
+    try:
+        env = gym.make(agent.cfg.env, render_mode="rgb_array")
+        frames: list[np.ndarray] = []
+        run_episode(agent, env, heads, True, np.random.default_rng(seed), seed, frames)
+        env.close()
+        from PIL import Image
+
+        images = [Image.fromarray(f) for f in frames[::2]]
+        images[0].save(path, save_all=True, append_images=images[1:], duration=40, loop=0)
+        return str(path)
+    except Exception as err:  # rendering needs an OpenGL context that headless machines lack
+        return f"not written: rendering failed ({type(err).__name__}: {err})"
