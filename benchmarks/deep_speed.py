@@ -16,10 +16,10 @@ import time
 import torch
 
 
-def safeoc_rate(env: str, steps: int, psi: float, options: int) -> float:
+def safeoc_rate(env: str, steps: int, psi: float, options: int, compile: bool) -> float:
     from safeoc.deep.ppoc import PPOCConfig, SafePPOC
 
-    cfg = PPOCConfig(env=env, psi=psi, n_options=options, total_steps=steps + 2048)
+    cfg = PPOCConfig(env=env, psi=psi, n_options=options, total_steps=steps + 2048, compile=compile)
     agent = SafePPOC(cfg)
     agent.learn(agent.collect())  # warm-up
     start, done = time.perf_counter(), 0
@@ -70,22 +70,24 @@ def main() -> None:
     parser.add_argument("--options", type=int, default=2)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    ours = safeoc_rate(args.env, args.steps, args.psi, args.options)
-    print(f"safeoc Safe-PPOC ({args.options} options, psi {args.psi}): {ours:,.0f} steps/s")
+    label = f"safeoc Safe-PPOC ({args.options} options, psi {args.psi})"
+    eager = safeoc_rate(args.env, args.steps, args.psi, args.options, compile=False)
+    print(f"{label}: {eager:,.0f} steps/s")
+    compiled = safeoc_rate(args.env, args.steps, args.psi, args.options, compile=True)
+    print(f"{label}, compile=True: {compiled:,.0f} steps/s")
     theirs = sb3_rate(args.env, args.steps)
     print(f"Stable-Baselines3 PPO: {theirs:,.0f} steps/s")
-    print(f"ratio: {ours / theirs:.2f}x")
-    print(
-        json.dumps(
-            {
-                "safeoc_steps_per_s": round(ours, 1),
-                "sb3_steps_per_s": round(theirs, 1),
-                "ratio": round(ours / theirs, 3),
-                "env": args.env,
-                "threads": 1,
-            }
-        )
-    )
+    print(f"ratio: {eager / theirs:.2f}x (eager), {compiled / theirs:.2f}x (compile=True)")
+    result = {
+        "safeoc_steps_per_s": round(eager, 1),
+        "safeoc_compiled_steps_per_s": round(compiled, 1),
+        "sb3_steps_per_s": round(theirs, 1),
+        "ratio": round(eager / theirs, 3),
+        "ratio_compiled": round(compiled / theirs, 3),
+        "env": args.env,
+        "threads": 1,
+    }
+    print(json.dumps(result))
 
 
 if __name__ == "__main__":

@@ -323,3 +323,17 @@ def test_reproduce_mujoco_small(tmp_path: Path, capsys: pytest.CaptureFixture[st
     capsys.readouterr()
     assert main(args) == 0  # finished runs are kept, not trained again
     assert capsys.readouterr().out.count("kept") == 6
+
+
+def test_compiled_loss_equals_eager_loss() -> None:
+    cfg = PPOCConfig(env="Pendulum-v1", psi=0.1, compile=True, **SMALL)
+    agent, mb, _ = rollout_and_batch(cfg)
+    prepared = agent.prepare(mb)
+    eager = agent.losses(prepared)
+    compiled = agent.loss_fn(prepared)
+    for key in ("total", "variance", "termination", "option_policy"):
+        torch.testing.assert_close(compiled[key], eager[key], rtol=1e-5, atol=1e-6)
+    for _ in range(2):  # the compiled step runs; the learning rate is annealed after update 0
+        stats = agent.learn(agent.collect())
+    assert np.isfinite(list(stats.values())).all()
+    assert float(agent.optimizer.param_groups[0]["lr"]) < cfg.learning_rate

@@ -210,6 +210,7 @@ def train_deep_cmd(
     normalize_obs: Annotated[bool | None, Opt(help="Normalise observations [yes].")] = None,
     scale_rewards: Annotated[bool | None, Opt(help="Scale rewards by return std [yes].")] = None,
     checkpoint_every: Annotated[int | None, Opt(help="Updates between checkpoints [10].")] = None,
+    compile: Annotated[bool | None, Opt(help="torch.compile the loss [no].")] = None,
     resume: Annotated[bool, Opt(help="Continue the run in OUT.")] = False,
     overwrite: Annotated[bool, Opt(help="Replace the run in OUT.")] = False,
     progress: Annotated[bool, Opt(help="Show a progress bar.")] = True,
@@ -238,6 +239,7 @@ def train_deep_cmd(
         "normalize_obs": normalize_obs,
         "scale_rewards": scale_rewards,
         "checkpoint_every": checkpoint_every,
+        "compile": compile,
     }
     given = {k: v for k, v in values.items() if v is not None}
     if resume:

@@ -74,6 +74,7 @@ class PPOCConfig:
     reward_clip: float = 10.0
     threads: int = 1
     checkpoint_every: int = 10
+    compile: bool = False
 
     def __post_init__(self) -> None:
         for name in (
@@ -135,7 +136,11 @@ class RunningMeanStd:
         self.mean, self.var, self.count = np.zeros(shape), np.ones(shape), 1e-4
 
     def update(self, x: np.ndarray) -> None:
-        batch_mean, batch_var, n = x.mean(axis=0), x.var(axis=0), x.shape[0]
+        n = x.shape[0]
+        if n == 1:  # one environment: the batch is a single row (the common, hot case)
+            batch_mean, batch_var = x[0], 0.0
+        else:
+            batch_mean, batch_var = x.mean(axis=0), x.var(axis=0)
         delta, total = batch_mean - self.mean, self.count + n
         self.mean = self.mean + delta * n / total
         m2 = self.var * self.count + batch_var * n + delta**2 * self.count * n / total
@@ -153,16 +158,52 @@ class RunningMeanStd:
         self.count = float(state["count"])
 
 
-def make_envs(cfg: PPOCConfig) -> gym.vector.SyncVectorEnv:
-    """``num_envs`` copies in a synchronous vector env that resets in the same step."""
+class EnvBatch:
+    """N environments stepped in turn. An episode that ends resets in the same step, and its
+    last observation is returned apart (Gymnasium's ``SyncVectorEnv`` in same-step autoreset
+    mode does the same; this loop saves its batching overhead, a tenth of a rollout's time
+    with one MuJoCo environment)."""
+
+    def __init__(self, env_id: str, n: int) -> None:
+        self.envs = [gym.make(env_id) for _ in range(n)]
+        self.single_observation_space = self.envs[0].observation_space
+        self.single_action_space = self.envs[0].action_space
+
+    def reset(self, seed: list[int]) -> np.ndarray:
+        return np.stack([env.reset(seed=s)[0] for env, s in zip(self.envs, seed, strict=True)])
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Observations (after any reset), rewards, terminated, truncated, final observations
+        (rows of ended episodes; the others are a copy of the observations)."""
+        n = len(self.envs)
+        obs = np.empty((n, *self.single_observation_space.shape))
+        reward, term, trunc = np.empty(n), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+        final = None
+        for i, env in enumerate(self.envs):
+            o, reward[i], term[i], trunc[i], _ = env.step(actions[i])
+            if term[i] or trunc[i]:
+                final = obs.copy() if final is None else final
+                final[i] = o
+                o, _ = env.reset()
+            obs[i] = o
+        if final is None:
+            return obs, reward, term, trunc, obs
+        done = term | trunc
+        final[~done] = obs[~done]
+        return obs, reward, term, trunc, final
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+def make_envs(cfg: PPOCConfig) -> EnvBatch:
+    """``num_envs`` copies of the environment, checked for the spaces Safe-PPOC handles."""
     try:
         gym.spec(cfg.env)
     except gym.error.Error as err:
         raise ValueError(f"unknown environment {cfg.env!r} ({err})") from None
-    envs = gym.vector.SyncVectorEnv(
-        [lambda: gym.make(cfg.env) for _ in range(cfg.num_envs)],
-        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
-    )
+    envs = EnvBatch(cfg.env, cfg.num_envs)
     obs_space, act_space = envs.single_observation_space, envs.single_action_space
     if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
         raise ValueError(f"{cfg.env!r}: Safe-PPOC needs a flat Box observation space")
@@ -207,16 +248,26 @@ class SafePPOC:
         action_dim = int(act_space.n) if self.discrete else int(act_space.shape[0])
         torch.manual_seed(cfg.seed)
         self.net = OptionCriticNet(obs_dim, cfg.n_options, action_dim, self.discrete)
-        self.optimizer = torch.optim.Adam(
-            self.net.parameters(), lr=cfg.learning_rate, eps=1e-5, foreach=True
-        )
+        if cfg.compile:  # a tensor learning rate lets the compiled step survive annealing
+            self.optimizer = torch.optim.Adam(
+                self.net.parameters(), lr=torch.tensor(cfg.learning_rate), eps=1e-5, foreach=False
+            )
+            self.optimizer_step = torch.compile(self.optimizer.step)
+        else:
+            self.optimizer = torch.optim.Adam(
+                self.net.parameters(), lr=cfg.learning_rate, eps=1e-5, foreach=True
+            )
+            self.optimizer_step = self.optimizer.step
         self.clip_groups = (self.net.other_parameters(), self.net.variance_parameters())
+        # torch.compile fuses the loss's forward and backward (same equations, about 1.6x
+        # faster updates on CPU after a one-off compilation of some seconds).
+        self.loss_fn = torch.compile(self.losses, dynamic=False) if cfg.compile else self.losses
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
         self.obs_rms = RunningMeanStd((obs_dim,))
         self.ret_rms = RunningMeanStd(())
         self.running_return = np.zeros(cfg.num_envs)
-        raw, _ = self.envs.reset(seed=[cfg.seed + i for i in range(cfg.num_envs)])
+        raw = self.envs.reset(seed=[cfg.seed + i for i in range(cfg.num_envs)])
         self.obs = self.normalise(raw, update=True)
         self.option = np.zeros(cfg.num_envs, dtype=np.int64)
         self.episode_start = np.ones(cfg.num_envs, dtype=bool)
@@ -313,13 +364,8 @@ class SafePPOC:
             env_action = (
                 step["action"] if self.discrete else np.clip(step["action"], space.low, space.high)
             )
-            raw_next, reward, term, trunc, info = self.envs.step(env_action)
+            raw_next, reward, term, trunc, next_raw = self.envs.step(env_action)
             done = term | trunc
-            next_raw = raw_next
-            if done.any():
-                next_raw = raw_next.copy()
-                for i in np.flatnonzero(done):
-                    next_raw[i] = info["final_obs"][i]
             self.episode_return += reward
             for i in np.flatnonzero(done):
                 self.recent_returns = [*self.recent_returns[-99:], float(self.episode_return[i])]
@@ -328,8 +374,8 @@ class SafePPOC:
                 buf[k][t] = step[k]
             buf["rewards"][t] = self.scale(reward, done)
             buf["terminated"][t], buf["cut"][t] = term, done
-            next_b[t] = self.normalise(next_raw, update=False)
             self.obs = self.normalise(raw_next, update=True)
+            next_b[t] = self.normalise(next_raw, update=False) if done.any() else self.obs
             self.episode_start = done
             self.episode_return[done] = 0.0
             self.global_step += n
@@ -363,37 +409,56 @@ class SafePPOC:
             "delta": delta,
         }
 
+    def prepare(self, mb: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Per-minibatch constants: normalised advantages and the masks of choice steps and of
+        non-terminal next states (masks rather than indexing keep every shape fixed)."""
+        out = dict(mb)
+        out["adv_n"] = normalised(mb["adv"], torch.ones_like(mb["adv"]), self.cfg.norm_adv)
+        chosen = (mb["chosen"] > 0).float()
+        out["chosen_f"] = chosen
+        out["adv_option_n"] = normalised(mb["adv_option"], chosen, self.cfg.norm_adv)
+        out["live_f"] = (mb["terminated"] == 0).float()
+        out["rows"] = torch.arange(mb["obs"].shape[0])
+        return out
+
     def losses(self, mb: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """All loss terms of one minibatch (see docs/deep.md)."""
         cfg, net = self.cfg, self.net
+        if "rows" not in mb:
+            mb = self.prepare(mb)
+        rows, options = mb["rows"], mb["options"]
         h = net.heads(mb["obs"], with_beta=False)
-        dist = net.policy_from(h["pi_out"], mb["options"])
-        ratio = (net.log_prob(dist, mb["actions"]) - mb["logp_a"]).exp()
-        pg = clipped_surrogate(ratio, mb["adv"], cfg.clip, cfg.norm_adv)
+        if net.discrete:
+            log_pi = torch.log_softmax(h["pi_out"][rows, options], -1)
+            logp = log_pi.gather(1, mb["actions"][:, None])[:, 0]
+            entropy = -(log_pi.exp() * log_pi).sum(-1).mean()
+        else:
+            log_std = net.log_std[options]
+            z = (mb["actions"] - h["pi_out"][rows, options]) / log_std.exp()
+            logp = (-0.5 * z * z - log_std).sum(-1) - 0.5 * net.action_dim * LOG_2PI
+            entropy = log_std.sum(-1).mean() + 0.5 * net.action_dim * (1.0 + LOG_2PI)
+        pg = surrogate(logp - mb["logp_a"], mb["adv_n"], cfg.clip, None)
 
-        mu = torch.distributions.Categorical(logits=h["option_logits"], validate_args=False)
-        chosen = mb["chosen"] > 0
+        log_mu = torch.log_softmax(h["option_logits"], -1)
+        option_entropy = -(log_mu.exp() * log_mu).sum(-1).mean()
         option_pg = torch.zeros(())
-        if chosen.any() and cfg.n_options > 1:
-            logp_w = torch.log_softmax(h["option_logits"][chosen], -1).gather(
-                1, mb["options"][chosen][:, None]
-            )[:, 0]
-            ratio_w = (logp_w - mb["logp_w"][chosen]).exp()
-            option_pg = clipped_surrogate(ratio_w, mb["adv_option"][chosen], cfg.clip, cfg.norm_adv)
+        if cfg.n_options > 1:
+            logp_w = log_mu.gather(1, options[:, None])[:, 0]
+            option_pg = surrogate(
+                logp_w - mb["logp_w"], mb["adv_option_n"], cfg.clip, mb["chosen_f"]
+            )
 
-        rows = torch.arange(mb["obs"].shape[0])
-        value = 0.5 * ((h["q"][rows, mb["options"]] - mb["ret_q"]) ** 2).mean()
-        variance = 0.5 * ((h["sigma"][rows, mb["options"]] - mb["ret_sigma"]) ** 2).mean()
+        value = 0.5 * ((h["q"][rows, options] - mb["ret_q"]) ** 2).mean()
+        variance = 0.5 * ((h["sigma"][rows, options] - mb["ret_sigma"]) ** 2).mean()
 
         term = torch.zeros(())
-        live = mb["terminated"] == 0
-        if live.any() and cfg.n_options > 1:
-            w = mb["options"][live]
-            beta = net.beta(mb["next_obs"][live])[torch.arange(w.shape[0]), w]
-            term = (beta * (mb["term_adv"][live] + cfg.deliberation_cost)).mean()
+        if cfg.n_options > 1:
+            beta = net.beta(mb["next_obs"])[rows, options]
+            live = mb["live_f"]
+            term = (
+                live * beta * (mb["term_adv"] + cfg.deliberation_cost)
+            ).sum() / live.sum().clamp(min=1.0)
 
-        entropy = net.entropy(dist).mean()
-        option_entropy = mu.entropy().mean()
         total = (
             pg
             + option_pg
@@ -419,7 +484,11 @@ class SafePPOC:
         cfg = self.cfg
         if cfg.anneal_lr:
             for group in self.optimizer.param_groups:
-                group["lr"] = cfg.learning_rate * (1.0 - self.update / cfg.n_updates)
+                lr = cfg.learning_rate * (1.0 - self.update / cfg.n_updates)
+                if isinstance(group["lr"], torch.Tensor):
+                    group["lr"].fill_(lr)
+                else:
+                    group["lr"] = lr
         extra = self.advantages(ro)
         flat = {
             "obs": ro.obs.reshape(cfg.batch_size, -1),
@@ -443,12 +512,12 @@ class SafePPOC:
             order = torch.randperm(cfg.batch_size, generator=self.generator)
             for start in range(0, cfg.batch_size, size):
                 idx = order[start : start + size]
-                terms = self.losses({k: v[idx] for k, v in data.items()})
+                terms = self.loss_fn(self.prepare({k: v[idx] for k, v in data.items()}))
                 self.optimizer.zero_grad()
                 (terms["total"] + terms["variance"]).backward()
                 for group in self.clip_groups:
                     nn.utils.clip_grad_norm_(group, cfg.max_grad_norm)
-                self.optimizer.step()
+                self.optimizer_step()
                 stats = {k: float(v.detach()) for k, v in terms.items()}
         self.update += 1
         stats["sigma_mean"] = float(ro.sigma.mean())
@@ -502,13 +571,37 @@ class SafePPOC:
         self.global_step, self.update = int(state["global_step"]), int(state["update"])
 
 
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+def normalised(adv: torch.Tensor, mask: torch.Tensor, normalise: bool) -> torch.Tensor:
+    """(adv - mean) / (std + 1e-8) over the rows where ``mask`` is 1 (unbiased std; unchanged
+    when fewer than two rows or ``normalise`` is off); rows outside the mask become 0."""
+    n = mask.sum()
+    if not normalise or n < 2:
+        return adv * mask
+    mean = (mask * adv).sum() / n
+    std = ((mask * (adv - mean) ** 2).sum() / (n - 1)).sqrt()
+    return mask * (adv - mean) / (std + 1e-8)
+
+
+def surrogate(
+    log_ratio: torch.Tensor, adv: torch.Tensor, clip: float, mask: torch.Tensor | None
+) -> torch.Tensor:
+    """PPO's loss -E[min(rho A, clip(rho, 1 - eps, 1 + eps) A)], rho = exp(log_ratio), the mean
+    taken over the rows of ``mask`` (all rows if None)."""
+    ratio = log_ratio.exp()
+    loss = -torch.min(ratio * adv, ratio.clamp(1 - clip, 1 + clip) * adv)
+    if mask is None:
+        return loss.mean()
+    return (mask * loss).sum() / mask.sum().clamp(min=1.0)
+
+
 def clipped_surrogate(
     ratio: torch.Tensor, adv: torch.Tensor, clip: float, normalise: bool
 ) -> torch.Tensor:
-    """PPO's loss -E[min(ratio A, clip(ratio, 1 - eps, 1 + eps) A)], A normalised if asked."""
-    if normalise and adv.numel() > 1:
-        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
-    return -torch.min(ratio * adv, ratio.clamp(1 - clip, 1 + clip) * adv).mean()
+    """PPO's clipped surrogate with the advantage normalised over the minibatch."""
+    return surrogate(ratio.log(), normalised(adv, torch.ones_like(adv), normalise), clip, None)
 
 
 def save_checkpoint(path: Path, agent: SafePPOC) -> None:
