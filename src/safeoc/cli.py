@@ -29,6 +29,8 @@ theory_app = typer.Typer(help="Numerical checks of the paper's theorems.", no_ar
 app.add_typer(theory_app, name="theory")
 reproduce_app = typer.Typer(help="Reproduce the paper's experiments.", no_args_is_help=True)
 app.add_typer(reproduce_app, name="reproduce")
+plot_app = typer.Typer(help="Figures of finished work.", no_args_is_help=True)
+app.add_typer(plot_app, name="plot")
 
 
 class UserError(Exception):
@@ -434,6 +436,58 @@ def reproduce_mujoco_cmd(
             f"{info['final_return_std_across_seeds']:.1f})"
         )
     typer.echo(f"wrote {out}/report.md and the figure")
+
+
+class BackendKind(str, Enum):
+    local = "local"
+    ray = "ray"
+
+
+@app.command("sweep")
+def sweep_cmd(
+    sweep_file: Annotated[Path, typer.Argument(help="Sweep file (TOML); see docs/sweeps.md.")],
+    out: Annotated[Path | None, Opt(help="Sweep folder [runs/sweeps/NAME].")] = None,
+    backend: Annotated[BackendKind, Opt(help="Where the runs execute.")] = BackendKind.local,
+    workers: Annotated[int, Opt(help="Local processes (one thread each).")] = 1,
+    address: Annotated[str | None, Opt(help="Ray cluster address HOST:PORT.")] = None,
+    retries: Annotated[int, Opt(help="Ray: retries of a failed or lost run.")] = 3,
+) -> None:
+    """Run a grid of settings x seeds; finished runs are skipped, so it can be relaunched."""
+    from safeoc.experiments.sweeps import run_sweep
+
+    outcome = run_sweep(sweep_file, out, backend.value, workers, address, retries, echo=typer.echo)
+    typer.echo(
+        f"{len(outcome.rows)} runs finished ({outcome.skipped} were already), "
+        f"{len(outcome.failures)} failed"
+    )
+    for name, why in outcome.failures:
+        typer.echo(f"  failed {name}: {why}")
+    if outcome.failures:
+        raise typer.Exit(1)
+
+
+@app.command("aggregate")
+def aggregate_cmd(
+    sweep_dir: Annotated[Path, typer.Argument(help="Folder of a finished sweep.")],
+) -> None:
+    """Mean, 95% bootstrap interval and IQM over seeds of every metric, per setting."""
+    from safeoc.experiments.sweeps import aggregate
+
+    aggregate(sweep_dir)
+    typer.echo((sweep_dir / "aggregate.md").read_text(), nl=False)
+    typer.echo(f"wrote {sweep_dir}/aggregate.parquet and aggregate.md")
+
+
+@plot_app.command("curves")
+def plot_curves_cmd(
+    sweep_dir: Annotated[Path, typer.Argument(help="Folder of a finished sweep.")],
+) -> None:
+    """Learning curves per setting with bootstrap bands (and a risk-return plot for four
+    rooms)."""
+    from safeoc.experiments.sweeps import plot_curves
+
+    for path in plot_curves(sweep_dir):
+        typer.echo(f"wrote {path}")
 
 
 def main(argv: list[str] | None = None) -> int:

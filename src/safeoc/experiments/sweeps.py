@@ -1,0 +1,526 @@
+"""Sweeps over settings and seeds, on a local process pool or on a Ray cluster.
+
+A sweep file (TOML) names the trainer, fixed settings, a grid and/or a list of settings, and
+the seeds::
+
+    trainer = "tabular"            # or "deep"
+    name = "psi_grid"              # optional; the default output is runs/sweeps/<name>
+    seeds = [0, 1, 2]
+    [base]                         # settings shared by every run
+    episodes = 1000
+    trials = 10
+    [grid]                         # the Cartesian product of these lists
+    psi = [0.0, 0.05, 0.1]
+    [[runs]]                       # optional explicit settings, combined with the grid
+    temperature = 0.5
+
+Any field of the trainer's configuration can be set (tabular: ``TabularRunConfig`` and
+``SOCConfig`` fields, e.g. ``psi``, ``temperature``, ``bootstrap``, ``alpha_theta``; deep:
+``PPOCConfig`` fields, e.g. ``psi``, ``n_options``, ``env``). Every run gets a folder named
+from its settings and a hash of its whole configuration; a finished run has ``result.json``
+and is skipped when the sweep is launched again, an unfinished one is resumed from its
+checkpoint. Results are gathered in ``results.parquet``, one column per setting.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import os
+import sys
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+from safeoc.io import atomic_write, read_json, write_json, write_text
+
+TRAINERS = ("tabular", "deep")
+TOP_KEYS = {"trainer", "name", "seeds", "base", "grid", "runs"}
+RESULT_FILE = "result.json"
+
+
+class SweepError(ValueError):
+    """A sweep file that cannot run; raised before any run starts."""
+
+
+def field_types(trainer: str) -> dict[str, type]:
+    """Settable fields of a trainer and the Python type of their defaults."""
+    if trainer == "tabular":
+        from safeoc.tabular.soc import SOCConfig
+        from safeoc.tabular.train import TabularRunConfig
+
+        types = {
+            f.name: type(getattr(TabularRunConfig(), f.name))
+            for f in fields(TabularRunConfig)
+            if f.name != "soc"
+        }
+        types |= {f.name: type(getattr(SOCConfig(), f.name)) for f in fields(SOCConfig)}
+        types["max_episode_steps"] = int
+    else:
+        from safeoc.deep.ppoc import PPOCConfig
+
+        types = {f.name: type(getattr(PPOCConfig(), f.name)) for f in fields(PPOCConfig)}
+    return types
+
+
+def check_value(name: str, value: Any, expected: type, where: str) -> None:
+    ok = (isinstance(value, expected) and not (expected is int and isinstance(value, bool))) or (
+        expected is float and isinstance(value, int) and not isinstance(value, bool)
+    )
+    if not ok:
+        raise SweepError(f"{where}: {name} must be {expected.__name__}, got {value!r}")
+
+
+def build_config(trainer: str, flat: dict[str, Any]) -> Any:
+    """The trainer's configuration object from flat settings."""
+    if trainer == "tabular":
+        from safeoc.tabular.soc import SOCConfig
+        from safeoc.tabular.train import TabularRunConfig
+
+        soc_names = {f.name for f in fields(SOCConfig)}
+        soc = {k: v for k, v in flat.items() if k in soc_names}
+        run = {k: v for k, v in flat.items() if k not in soc_names}
+        return TabularRunConfig(**run, soc=SOCConfig(**soc))
+    from safeoc.deep.ppoc import PPOCConfig
+
+    return PPOCConfig(**flat)
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of a sweep."""
+
+    trainer: str
+    settings: dict[str, Any]
+    config: dict[str, Any]
+    folder: str
+
+
+@dataclass(frozen=True)
+class Sweep:
+    name: str
+    trainer: str
+    setting_names: tuple[str, ...]
+    runs: tuple[RunSpec, ...]
+
+
+def run_name(settings: dict[str, Any], config: dict[str, Any]) -> str:
+    """A folder name from the settings that vary, plus a hash of the whole configuration."""
+    digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:8]
+    label = "_".join(f"{k}={v}" for k, v in sorted(settings.items()))
+    safe = "".join(c if c.isalnum() or c in "=._-" else "-" for c in label)
+    return f"{safe}_{digest}"
+
+
+def load_sweep(path: str | os.PathLike[str], out: str | os.PathLike[str] | None = None) -> Sweep:
+    """Parse and check a sweep file; every run's configuration is built (and so validated)."""
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise SweepError(f"no sweep file at {p}") from None
+    except tomllib.TOMLDecodeError as err:
+        raise SweepError(f"{p} is not valid TOML ({err})") from None
+    unknown = sorted(set(data) - TOP_KEYS)
+    if unknown:
+        raise SweepError(f"{p}: unknown keys {unknown} (allowed: {sorted(TOP_KEYS)})")
+    trainer = data.get("trainer")
+    if trainer not in TRAINERS:
+        raise SweepError(f"{p}: trainer must be one of {list(TRAINERS)}, got {trainer!r}")
+    seeds = data.get("seeds", [0])
+    if (
+        not isinstance(seeds, list)
+        or not seeds
+        or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds)
+    ):
+        raise SweepError(f"{p}: seeds must be a non-empty list of ints >= 0, got {seeds!r}")
+    types = field_types(trainer)
+
+    def check(table: dict[str, Any], where: str, is_grid: bool = False) -> None:
+        for name, value in table.items():
+            if name == "seed":
+                raise SweepError(f"{where}: set seeds with the top-level 'seeds' list")
+            if name not in types:
+                raise SweepError(f"{where}: unknown field {name!r} for the {trainer} trainer")
+            values = value if is_grid else [value]
+            if is_grid and (not isinstance(value, list) or not value):
+                raise SweepError(f"{where}: {name} must be a non-empty list, got {value!r}")
+            for v in values:
+                check_value(name, v, types[name], where)
+
+    base = data.get("base", {})
+    grid = data.get("grid", {})
+    listed = data.get("runs", [{}])
+    for table, where in ((base, "[base]"), (grid, "[grid]")):
+        if not isinstance(table, dict):
+            raise SweepError(f"{p}: {where} must be a table")
+    if not isinstance(listed, list) or not listed:
+        raise SweepError(f"{p}: [[runs]] must be a non-empty list of tables")
+    check(base, "[base]")
+    check(grid, "[grid]", is_grid=True)
+    for i, entry in enumerate(listed):
+        check(entry, f"[[runs]] #{i + 1}")
+    name = str(data.get("name", p.stem))
+    folder = Path(out) if out is not None else Path("runs") / "sweeps" / name
+    names = sorted(set(grid) | {k for e in listed for k in e} | {"seed"})
+    runs = []
+    for entry in listed:
+        for combo in itertools.product(*grid.values()):
+            for seed in seeds:
+                settings = {**entry, **dict(zip(grid, combo, strict=True)), "seed": seed}
+                config = {**base, **settings}
+                try:
+                    build_config(trainer, config)
+                except (TypeError, ValueError) as err:
+                    raise SweepError(f"{p}: the run {settings} is invalid: {err}") from None
+                runs.append(
+                    RunSpec(
+                        trainer,
+                        settings,
+                        config,
+                        str(folder.resolve() / run_name(settings, config)),
+                    )
+                )
+    return Sweep(name, trainer, tuple(names), tuple(runs))
+
+
+# -- one run -----------------------------------------------------------------------------------
+
+
+def run_one(spec: RunSpec) -> dict[str, Any]:
+    """Train (or resume, or skip) one run and return its result row."""
+    folder = Path(spec.folder)
+    if (folder / RESULT_FILE).is_file():
+        return read_json(folder / RESULT_FILE)
+    start = time.perf_counter()
+    cfg = build_config(spec.trainer, spec.config)
+    metrics = (
+        train_tabular_run(folder, cfg) if spec.trainer == "tabular" else train_deep_run(folder, cfg)
+    )
+    row = {
+        **spec.settings,
+        **metrics,
+        "seconds": time.perf_counter() - start,
+        "folder": folder.name,
+    }
+    write_json(folder / RESULT_FILE, row)
+    return row
+
+
+def train_tabular_run(folder: Path, cfg: Any) -> dict[str, float]:
+    from safeoc.tabular.exact import OptionPolicy, evaluate
+    from safeoc.tabular.train import CHECKPOINT_FILE, make_problem, train_tabular
+
+    resume = (folder / CHECKPOINT_FILE).is_file()
+    state = train_tabular(
+        folder, None if resume else cfg, resume=resume, overwrite=True, progress=False, workers=1
+    )
+    window = max(1, min(100, cfg.episodes // 10))
+    last = state.metrics[:, -window:]
+    problem = make_problem(cfg)
+    t = state.tables
+    policy = OptionPolicy.from_tables(t.theta, t.nu, t.kappa, cfg.soc.temperature)
+    values = evaluate(policy, problem.model, cfg.soc.gamma)
+    starts = np.flatnonzero(problem.model.start > 0)
+    return {
+        "final_return": float(last[:, :, 0].mean()),
+        "final_discounted_return": float(last[:, :, 1].mean()),
+        "return_std_across_trials": float(last[:, :, 0].mean(axis=1).std()),
+        "frozen_share": float(last[:, :, 5].sum() / max(last[:, :, 2].sum(), 1)),
+        "exact_mean_return": float(values.start_mean[:, starts].mean()),
+        "exact_variance": float(values.start_var[:, starts].mean()),
+    }
+
+
+def train_deep_run(folder: Path, cfg: Any) -> dict[str, float]:
+    from safeoc.deep.ppoc import CHECKPOINT_FILE, train_deep
+
+    resume = (folder / CHECKPOINT_FILE).is_file()
+    train_deep(
+        folder,
+        None if resume else cfg,
+        resume=resume,
+        overwrite=True,
+        progress=False,
+        tensorboard=False,
+    )
+    progress = pd.read_csv(folder / "progress.csv")
+    tail = progress["episodic_return"].tail(10)
+    return {"final_return": float(tail.mean()), "steps": int(progress["global_step"].iloc[-1])}
+
+
+def single_thread() -> None:
+    """Worker initialiser: one thread per worker."""
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS"):
+        os.environ[var] = "1"
+
+
+# -- backends ----------------------------------------------------------------------------------
+
+
+@dataclass
+class SweepOutcome:
+    rows: list[dict[str, Any]]
+    failures: list[tuple[str, str]]
+    skipped: int
+
+
+def run_local(
+    runs: list[RunSpec], workers: int, echo: Callable[[str], None]
+) -> tuple[list[dict[str, Any]], list[tuple[str, str]]]:
+    rows, failures = [], []
+    with ProcessPoolExecutor(max_workers=workers, initializer=single_thread) as pool:
+        futures = {pool.submit(run_one, spec): spec for spec in runs}
+        for n, future in enumerate(as_completed(futures), start=1):
+            spec = futures[future]
+            try:
+                rows.append(future.result())
+                echo(f"[{n}/{len(runs)}] done {Path(spec.folder).name}")
+            except Exception as err:  # a failed run is reported, the others go on
+                failures.append((Path(spec.folder).name, f"{type(err).__name__}: {err}"))
+                echo(f"[{n}/{len(runs)}] FAILED {Path(spec.folder).name}: {err}")
+    return rows, failures
+
+
+def run_ray(
+    runs: list[RunSpec], address: str, retries: int, echo: Callable[[str], None]
+) -> tuple[list[dict[str, Any]], list[tuple[str, str]]]:
+    try:
+        import ray
+    except ImportError:
+        raise SweepError("the ray backend needs the 'ray' extra: pip install -e '.[ray]'") from None
+    try:
+        ray.init(address=address, log_to_driver=False, ignore_reinit_error=True)
+    except Exception as err:  # connection, authentication: one line for the user
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise SweepError(f"cannot connect to the Ray cluster at {address}: {first}") from None
+    try:
+        task = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=True)(run_one)
+        pending = {task.remote(spec): spec for spec in runs}
+        rows, failures, n = [], [], 0
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            spec = pending.pop(done[0])
+            n += 1
+            try:
+                rows.append(ray.get(done[0]))
+                echo(f"[{n}/{len(runs)}] done {Path(spec.folder).name}")
+            except Exception as err:  # raised after the retries are spent
+                failures.append((Path(spec.folder).name, f"{type(err).__name__}: {err}"))
+                echo(f"[{n}/{len(runs)}] FAILED {Path(spec.folder).name}: {err}")
+        return rows, failures
+    finally:
+        ray.shutdown()
+
+
+def run_sweep(
+    sweep_file: str | os.PathLike[str],
+    out: str | os.PathLike[str] | None = None,
+    backend: str = "local",
+    workers: int = 1,
+    address: str | None = None,
+    retries: int = 3,
+    echo: Callable[[str], None] = print,
+) -> SweepOutcome:
+    """Run every unfinished run of a sweep; write ``results.parquet`` and the sweep file."""
+    if backend not in ("local", "ray"):
+        raise SweepError(f"backend must be 'local' or 'ray', got {backend!r}")
+    if backend == "ray" and not address:
+        raise SweepError("the ray backend needs --address HOST:PORT of a running cluster")
+    if workers < 1 or retries < 0:
+        raise SweepError(f"workers must be >= 1 and retries >= 0, got {workers}, {retries}")
+    sweep = load_sweep(sweep_file, out)
+    folder = Path(sweep.runs[0].folder).parent
+    folder.mkdir(parents=True, exist_ok=True)
+    write_text(folder / "sweep.toml", Path(sweep_file).read_text())
+    write_json(
+        folder / "sweep.json",
+        {"name": sweep.name, "trainer": sweep.trainer, "settings": list(sweep.setting_names)},
+    )
+    todo = [s for s in sweep.runs if not (Path(s.folder) / RESULT_FILE).is_file()]
+    echo(
+        f"sweep {sweep.name}: {len(sweep.runs)} runs, {len(sweep.runs) - len(todo)} already "
+        f"finished, {len(todo)} to run on the {backend} backend"
+    )
+    failures: list[tuple[str, str]] = []
+    if todo:
+        runner = run_local if backend == "local" else None
+        _, failures = (
+            runner(todo, workers, echo)
+            if runner is not None
+            else run_ray(todo, address or "", retries, echo)
+        )
+    all_rows = [
+        read_json(Path(s.folder) / RESULT_FILE)
+        for s in sweep.runs
+        if (Path(s.folder) / RESULT_FILE).is_file()
+    ]
+    if all_rows:
+        frame = pd.DataFrame(all_rows)
+        atomic_write(folder / "results.parquet", lambda tmp: frame.to_parquet(tmp, index=False))
+    return SweepOutcome(rows=all_rows, failures=failures, skipped=len(sweep.runs) - len(todo))
+
+
+# -- aggregation and plots ---------------------------------------------------------------------
+
+
+def iqm(x: np.ndarray) -> float:
+    """Interquartile mean: the mean of the middle 50% of the values."""
+    from scipy import stats
+
+    return float(stats.trim_mean(np.asarray(x, dtype=float), 0.25))
+
+
+def bootstrap_ci(x: np.ndarray, resamples: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """95% percentile bootstrap interval of the mean (NaN for fewer than 2 values)."""
+    x = np.asarray(x, dtype=float)
+    if x.size < 2:
+        return (float("nan"), float("nan"))
+    rng = np.random.default_rng(seed)
+    means = rng.choice(x, size=(resamples, x.size), replace=True).mean(axis=1)
+    return (float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975)))
+
+
+def load_results(sweep_dir: str | os.PathLike[str]) -> tuple[pd.DataFrame, dict[str, Any]]:
+    folder = Path(sweep_dir)
+    if not (folder / "sweep.json").is_file() or not (folder / "results.parquet").is_file():
+        raise SweepError(f"{folder} is not a sweep folder with results (run `safeoc sweep` first)")
+    return pd.read_parquet(folder / "results.parquet"), read_json(folder / "sweep.json")
+
+
+def aggregate(sweep_dir: str | os.PathLike[str]) -> pd.DataFrame:
+    """Per setting (all settings but the seed): mean, 95% bootstrap interval and IQM of each
+    metric over seeds; written to ``aggregate.parquet`` and ``aggregate.md``."""
+    frame, meta = load_results(sweep_dir)
+    groups = [s for s in meta["settings"] if s != "seed" and s in frame.columns]
+    metrics = [
+        c
+        for c in frame.columns
+        if c not in (*meta["settings"], "folder", "seconds")
+        and pd.api.types.is_numeric_dtype(frame[c])
+    ]
+    records = []
+    grouped = frame.groupby(groups, dropna=False) if groups else [((), frame)]
+    for key, sub in grouped:
+        key = key if isinstance(key, tuple) else (key,)
+        rec: dict[str, Any] = dict(zip(groups, key, strict=True))
+        rec["seeds"] = len(sub)
+        for m in metrics:
+            lo, hi = bootstrap_ci(sub[m].to_numpy())
+            rec[f"{m}_mean"], rec[f"{m}_ci_low"], rec[f"{m}_ci_high"] = (
+                float(sub[m].mean()),
+                lo,
+                hi,
+            )
+            rec[f"{m}_iqm"] = iqm(sub[m].to_numpy())
+        records.append(rec)
+    table = pd.DataFrame(records)
+    folder = Path(sweep_dir)
+    atomic_write(folder / "aggregate.parquet", lambda tmp: table.to_parquet(tmp, index=False))
+    write_text(folder / "aggregate.md", markdown_table(table, groups, metrics))
+    return table
+
+
+def markdown_table(table: pd.DataFrame, groups: list[str], metrics: list[str]) -> str:
+    head = [*groups, "seeds", *(f"{m} mean [95% CI] (IQM)" for m in metrics)]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for _, r in table.iterrows():
+        cells = [str(r[g]) for g in groups] + [str(int(r["seeds"]))]
+        cells += [
+            f"{r[f'{m}_mean']:.4g} [{r[f'{m}_ci_low']:.4g}, {r[f'{m}_ci_high']:.4g}] "
+            f"({r[f'{m}_iqm']:.4g})"
+            for m in metrics
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_curves(sweep_dir: str | os.PathLike[str], window: int = 20) -> list[Path]:
+    """``curves.png``: per setting, the mean over seeds of each run's learning curve with a 95%
+    bootstrap band; for four-rooms tabular sweeps also ``risk_return.png`` (exact mean return
+    against exact variance of return, one point per setting, labelled by psi)."""
+    import matplotlib.pyplot as plt
+
+    from safeoc.plotting.curves import moving_average
+
+    frame, meta = load_results(sweep_dir)
+    folder = Path(sweep_dir)
+    groups = [s for s in meta["settings"] if s != "seed" and s in frame.columns]
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
+    grouped = frame.groupby(groups, dropna=False) if groups else [((), frame)]
+    rng = np.random.default_rng(0)
+    for key, sub in grouped:
+        key = key if isinstance(key, tuple) else (key,)
+        curves, xs = [], None
+        for run in sub["folder"]:
+            x, y = run_curve(folder / run, meta["trainer"])
+            curves.append(moving_average(y, window))
+            xs = x if xs is None or len(x) < len(xs) else xs
+        n = min(len(c) for c in curves)
+        stack = np.stack([c[:n] for c in curves])
+        mean = stack.mean(axis=0)
+        boot = stack[rng.integers(0, len(stack), size=(500, len(stack)))].mean(axis=1)
+        lo, hi = np.quantile(boot, [0.025, 0.975], axis=0)
+        label = ", ".join(f"{g}={v}" for g, v in zip(groups, key, strict=True)) or "all"
+        (line,) = ax.plot(xs[:n], mean, lw=1.2, label=f"{label} ({len(stack)} seeds)")
+        ax.fill_between(xs[:n], lo, hi, color=line.get_color(), alpha=0.2, lw=0)
+    ax.set_xlabel("episode" if meta["trainer"] == "tabular" else "environment steps")
+    ax.set_ylabel("return")
+    ax.set_title(f"{meta['name']}: mean over seeds, 95% bootstrap band", fontsize=9)
+    ax.legend(frameon=False, fontsize=7)
+    fig.tight_layout()
+    paths = [folder / "curves.png"]
+    try:
+        atomic_write(paths[0], lambda tmp: fig.savefig(tmp, format="png"))
+    finally:
+        plt.close(fig)
+    if meta["trainer"] == "tabular" and "exact_variance" in frame.columns:
+        paths.append(plot_risk_return(folder, frame, groups))
+    return paths
+
+
+def run_curve(run: Path, trainer: str) -> tuple[np.ndarray, np.ndarray]:
+    """One run's learning curve: tabular mean over trials per episode, deep recent return."""
+    if trainer == "tabular":
+        metrics = pd.read_parquet(run / "metrics.parquet")
+        curve = metrics.groupby("episode")["return"].mean()
+        return curve.index.to_numpy() + 1, curve.to_numpy()
+    progress = pd.read_csv(run / "progress.csv")
+    return progress["global_step"].to_numpy(), progress["episodic_return"].to_numpy()
+
+
+def plot_risk_return(folder: Path, frame: pd.DataFrame, groups: list[str]) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.2, 4.0), dpi=100)
+    grouped = frame.groupby(groups, dropna=False) if groups else [((), frame)]
+    for key, sub in grouped:
+        key = key if isinstance(key, tuple) else (key,)
+        x, y = sub["exact_variance"].to_numpy(), sub["exact_mean_return"].to_numpy()
+        ax.errorbar(x.mean(), y.mean(), xerr=x.std(), yerr=y.std(), fmt="o", capsize=3)
+        label = ", ".join(f"{g}={v}" for g, v in zip(groups, key, strict=True))
+        ax.annotate(
+            label, (x.mean(), y.mean()), textcoords="offset points", xytext=(5, 5), fontsize=7
+        )
+    ax.set_xlabel("variance of return (exact, mean over start states)")
+    ax.set_ylabel("mean return (exact, mean over start states)")
+    ax.set_title("risk against return (mean +- std over seeds)", fontsize=9)
+    fig.tight_layout()
+    path = folder / "risk_return.png"
+    try:
+        atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
+    finally:
+        plt.close(fig)
+    return path

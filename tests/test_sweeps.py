@@ -1,0 +1,237 @@
+"""Sweeps: the sweep file, the local backend, a real local Ray cluster, a killed worker."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from safeoc.cli import main
+from safeoc.experiments.sweeps import SweepError, load_sweep, run_sweep
+
+TINY = """
+trainer = "tabular"
+seeds = [0, 1]
+[base]
+trials = 2
+episodes = 40
+[grid]
+psi = [0.0, 0.1]
+"""
+
+
+def write(tmp_path: Path, text: str, name: str = "sweep.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ('trainer = "tabular"\n[grid]\npsy = [0.1]', "unknown field 'psy' for the tabular"),
+        ('trainer = "tabular"\n[grid]\npsi = []', "psi must be a non-empty list"),
+        ('trainer = "tabular"\n[grid]\npsi = ["high"]', "psi must be float, got 'high'"),
+        ('trainer = "tabular"\n[base]\ntrials = 2.5', "trials must be int, got 2.5"),
+        ('trainer = "tabular"\n[base]\nkappa_at_start = 1', "kappa_at_start must be bool"),
+        ('trainer = "forest"', "trainer must be one of ['tabular', 'deep'], got 'forest'"),
+        ('trainer = "tabular"\nseeds = []', "seeds must be a non-empty list"),
+        ('trainer = "tabular"\n[grid]\nseed = [1, 2]', "set seeds with the top-level"),
+        ('trainer = "tabular"\ncolour = "red"', "unknown keys ['colour']"),
+        ('trainer = "tabular"\n[base]\ntrials = 0', "is invalid: trials must be an int >= 1"),
+        ('trainer = "deep"\n[grid]\nn_options = [0]', "n_options must be an int >= 1"),
+        ('trainer = "tabular"\n[grid\npsi = 1', "is not valid TOML"),
+    ],
+)
+def test_bad_sweep_files_are_rejected_before_any_run(
+    tmp_path: Path, text: str, message: str
+) -> None:
+    path = write(tmp_path, text)
+    out = tmp_path / "out"
+    with pytest.raises(SweepError) as info:
+        run_sweep(path, out)
+    assert message in str(info.value)
+    assert not out.exists()
+
+
+def test_cli_rejects_a_bad_file_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = write(tmp_path, 'trainer = "tabular"\n[grid]\npsy = [0.1]')
+    assert main(["sweep", str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "unknown field 'psy'" in err and err.count("\n") == 1
+    assert main(["sweep", str(path), "--backend", "ray"]) == 2
+
+
+def test_run_names_are_deterministic(tmp_path: Path) -> None:
+    a = load_sweep(write(tmp_path, TINY), tmp_path / "x")
+    b = load_sweep(write(tmp_path, TINY, "again.toml"), tmp_path / "x")
+    assert [r.folder for r in a.runs] == [r.folder for r in b.runs]
+    assert len({r.folder for r in a.runs}) == 4
+    assert Path(a.runs[0].folder).name.startswith("psi=0.0_seed=0_")
+    changed = load_sweep(
+        write(tmp_path, TINY.replace("episodes = 40", "episodes = 41")), tmp_path / "x"
+    )
+    assert {r.folder for r in changed.runs}.isdisjoint({r.folder for r in a.runs})
+
+
+@pytest.fixture(scope="module")
+def local_sweep(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    tmp = tmp_path_factory.mktemp("local")
+    out = tmp / "sweep"
+    assert main(["sweep", str(write(tmp, TINY)), "--out", str(out), "--workers", "2"]) == 0
+    return out
+
+
+def test_local_sweep_results_and_skip(
+    local_sweep: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    frame = pd.read_parquet(local_sweep / "results.parquet")
+    assert len(frame) == 4 and set(frame["psi"]) == {0.0, 0.1} and set(frame["seed"]) == {0, 1}
+    assert {"final_return", "exact_variance", "frozen_share"} <= set(frame.columns)
+    assert np.isfinite(frame["exact_variance"]).all()
+    before = {p: p.stat().st_mtime for p in local_sweep.glob("*/result.json")}
+    assert main(["sweep", str(local_sweep / "sweep.toml"), "--out", str(local_sweep)]) == 0
+    assert "4 already finished, 0 to run" in capsys.readouterr().out
+    assert before == {p: p.stat().st_mtime for p in local_sweep.glob("*/result.json")}
+
+
+def test_aggregate_and_plots(local_sweep: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["aggregate", str(local_sweep)]) == 0
+    table = pd.read_parquet(local_sweep / "aggregate.parquet")
+    assert list(table["psi"]) == [0.0, 0.1] and list(table["seeds"]) == [2, 2]
+    frame = pd.read_parquet(local_sweep / "results.parquet")
+    for psi, row in table.set_index("psi").iterrows():
+        values = frame[frame["psi"] == psi]["final_return"]
+        assert row["final_return_mean"] == pytest.approx(values.mean())
+        assert row["final_return_ci_low"] <= row["final_return_mean"] <= row["final_return_ci_high"]
+    assert "final_return mean [95% CI] (IQM)" in capsys.readouterr().out
+    assert main(["plot", "curves", str(local_sweep)]) == 0
+    assert (local_sweep / "curves.png").is_file() and (local_sweep / "risk_return.png").is_file()
+    assert main(["aggregate", str(local_sweep.parent)]) == 2
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def ray_cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """A real Ray cluster on 127.0.0.1: a head node and one worker node, one CPU each."""
+    if shutil.which("ray") is None:
+        pytest.skip("ray is not installed (pip install -e '.[ray]')")
+    os.environ["RAY_AUTH_MODE"] = "disabled"  # a loopback test cluster; see docs/sweeps.md
+    temp = tmp_path_factory.mktemp("ray")
+    port = free_port()
+    address = f"127.0.0.1:{port}"
+    env = {**os.environ, "RAY_AUTH_MODE": "disabled"}
+    common = ["--num-cpus=1", "--disable-usage-stats"]
+    subprocess.run(
+        [
+            "ray",
+            "start",
+            "--head",
+            "--node-ip-address=127.0.0.1",
+            f"--port={port}",
+            "--include-dashboard=false",
+            f"--temp-dir={temp}",
+            *common,
+        ],
+        check=True,
+        env=env,
+        capture_output=True,
+    )
+    subprocess.run(
+        ["ray", "start", f"--address={address}", *common], check=True, env=env, capture_output=True
+    )
+    try:
+        yield address
+    finally:
+        subprocess.run(["ray", "stop", "--force"], env=env, capture_output=True)
+
+
+def numeric(frame: pd.DataFrame) -> pd.DataFrame:
+    return frame.sort_values("folder").drop(columns=["seconds"]).reset_index(drop=True)
+
+
+def test_same_sweep_on_ray(ray_cluster: str, local_sweep: Path, tmp_path: Path) -> None:
+    out = tmp_path / "ray"
+    assert (
+        main(
+            [
+                "sweep",
+                str(local_sweep / "sweep.toml"),
+                "--out",
+                str(out),
+                "--backend",
+                "ray",
+                "--address",
+                ray_cluster,
+            ]
+        )
+        == 0
+    )
+    a = numeric(pd.read_parquet(local_sweep / "results.parquet"))
+    b = numeric(pd.read_parquet(out / "results.parquet"))
+    assert list(a["folder"]) == list(b["folder"])
+    pd.testing.assert_frame_equal(a, b, rtol=1e-9)  # training is bit-identical; BLAS may round
+
+
+def test_killed_worker_does_not_lose_runs(ray_cluster: str, tmp_path: Path) -> None:
+    text = TINY.replace("episodes = 40", "episodes = 4000").replace("trials = 2", "trials = 3")
+    text = text.replace("seeds = [0, 1]", "seeds = [0]")
+    path = write(tmp_path, text + "\n[[runs]]\ncheckpoint_every = 100\n")
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [
+            "safeoc",
+            "sweep",
+            str(path),
+            "--out",
+            str(out),
+            "--backend",
+            "ray",
+            "--address",
+            ray_cluster,
+        ],
+        env={**os.environ, "RAY_AUTH_MODE": "disabled"},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    killed = False
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline and proc.poll() is None and not killed:
+        started = [p for p in out.glob("*/checkpoint.npz")] if out.exists() else []
+        pids = subprocess.run(
+            ["pgrep", "-f", "ray::run_one"], capture_output=True, text=True
+        ).stdout.split()
+        if started and pids:
+            time.sleep(0.5)
+            os.kill(int(pids[0]), signal.SIGKILL)
+            killed = True
+        time.sleep(0.1)
+    output, _ = proc.communicate(timeout=300)
+    assert killed, "no worker was running a task to kill"
+    assert proc.returncode == 0, output
+    assert "0 failed" in output
+    frame = pd.read_parquet(out / "results.parquet")
+    assert len(frame) == 2 and np.isfinite(frame["final_return"]).all()
+    # The retried run resumed from its checkpoint: same result as a run never interrupted.
+    reference = tmp_path / "reference"
+    assert main(["sweep", str(path), "--out", str(reference)]) == 0
+    pd.testing.assert_frame_equal(
+        numeric(frame), numeric(pd.read_parquet(reference / "results.parquet")), rtol=1e-9
+    )
