@@ -235,3 +235,22 @@ def test_killed_worker_does_not_lose_runs(ray_cluster: str, tmp_path: Path) -> N
     pd.testing.assert_frame_equal(
         numeric(frame), numeric(pd.read_parquet(reference / "results.parquet")), rtol=1e-9
     )
+
+
+def test_deep_trainer_sweep(tmp_path: Path) -> None:
+    text = """
+trainer = "deep"
+seeds = [0]
+[base]
+env = "CartPole-v1"
+total_steps = 256
+n_steps = 128
+n_minibatches = 4
+[grid]
+n_options = [1, 2]
+"""
+    out = tmp_path / "deep"
+    outcome = run_sweep(write(tmp_path, text), out, workers=2)
+    assert not outcome.failures and len(outcome.rows) == 2
+    frame = pd.read_parquet(out / "results.parquet")
+    assert set(frame["n_options"]) == {1, 2} and (frame["steps"] == 256).all()
