@@ -93,24 +93,7 @@ def test_gae_matches_a_naive_loop() -> None:
 def rollout_and_batch(cfg: PPOCConfig) -> tuple[SafePPOC, dict[str, torch.Tensor], object]:
     agent = SafePPOC(cfg)
     ro = agent.collect()
-    extra = agent.advantages(ro)
-    B = cfg.batch_size
-    mb = {
-        "obs": ro.obs.reshape(B, -1),
-        "next_obs": ro.next_obs.reshape(B, -1),
-        "actions": ro.actions.reshape(B, *ro.actions.shape[2:]),
-        "options": ro.options.reshape(-1),
-        "logp_a": ro.logp_a.reshape(-1),
-        "chosen": ro.chosen.reshape(-1),
-        "logp_w": ro.logp_w.reshape(-1),
-        "terminated": ro.terminated.reshape(-1),
-        "term_adv": ro.term_adv.reshape(-1),
-        **{k: v.reshape(-1) for k, v in extra.items() if k != "delta"},
-    }
-    batch = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in mb.items()}
-    batch["options"] = batch["options"].long()
-    if agent.discrete:
-        batch["actions"] = batch["actions"].long()
+    batch = agent.batch(ro, agent.advantages(ro))
     return agent, batch, ro
 
 

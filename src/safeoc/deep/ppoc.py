@@ -479,6 +479,25 @@ class SafePPOC:
             "option_entropy": option_entropy,
         }
 
+    def batch(self, ro: Rollout, extra: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+        """The rollout and its advantages as flat tensors, one row per (step, environment)."""
+        B = self.cfg.batch_size
+        flat = {
+            "obs": ro.obs.reshape(B, -1),
+            "next_obs": ro.next_obs.reshape(B, -1),
+            "actions": ro.actions.reshape(B, *ro.actions.shape[2:]),
+            **{
+                k: getattr(ro, k).reshape(-1)
+                for k in ("options", "logp_a", "chosen", "logp_w", "terminated", "term_adv")
+            },
+            **{k: v.reshape(-1) for k, v in extra.items() if k != "delta"},
+        }
+        data = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in flat.items()}
+        data["options"] = data["options"].long()
+        if self.discrete:
+            data["actions"] = data["actions"].long()
+        return data
+
     def learn(self, ro: Rollout) -> dict[str, float]:
         """``n_epochs`` epochs of minibatch updates on one rollout."""
         cfg = self.cfg
@@ -490,22 +509,7 @@ class SafePPOC:
                 else:
                     group["lr"] = lr
         extra = self.advantages(ro)
-        flat = {
-            "obs": ro.obs.reshape(cfg.batch_size, -1),
-            "next_obs": ro.next_obs.reshape(cfg.batch_size, -1),
-            "actions": ro.actions.reshape(cfg.batch_size, *ro.actions.shape[2:]),
-            "options": ro.options.reshape(-1),
-            "logp_a": ro.logp_a.reshape(-1),
-            "chosen": ro.chosen.reshape(-1),
-            "logp_w": ro.logp_w.reshape(-1),
-            "terminated": ro.terminated.reshape(-1),
-            "term_adv": ro.term_adv.reshape(-1),
-            **{k: v.reshape(-1) for k, v in extra.items() if k != "delta"},
-        }
-        data = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in flat.items()}
-        data["options"] = data["options"].long()
-        if self.discrete:
-            data["actions"] = data["actions"].long()
+        data = self.batch(ro, extra)
         size = cfg.batch_size // cfg.n_minibatches
         stats: dict[str, float] = {}
         for _ in range(cfg.n_epochs):
