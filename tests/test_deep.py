@@ -320,3 +320,25 @@ def test_compiled_loss_equals_eager_loss() -> None:
         stats = agent.learn(agent.collect())
     assert np.isfinite(list(stats.values())).all()
     assert float(agent.optimizer.param_groups[0]["lr"]) < cfg.learning_rate
+
+
+def test_truncation_bootstraps_and_termination_does_not() -> None:
+    # Pendulum-v1 never terminates and truncates every 200 steps.
+    cfg = PPOCConfig(env="Pendulum-v1", psi=0.1, n_steps=256, num_envs=1, n_minibatches=4)
+    agent = SafePPOC(cfg)
+    ro = agent.collect()
+    t = int(np.flatnonzero(ro.cut[:, 0])[0])
+    assert t == 199 and ro.terminated.sum() == 0
+    eq, es, _ = agent.at_arrival(ro.next_obs[t], ro.options[t])
+    assert ro.next_q[t, 0] == pytest.approx(eq[0]) and ro.next_q[t, 0] != 0.0
+    assert ro.next_sigma[t, 0] == pytest.approx(es[0])
+    assert not np.allclose(ro.next_obs[t], ro.obs[t + 1])  # the final observation, not a reset
+    # CartPole terminates: there the bootstrap is zero (the discount is cut).
+    cart = SafePPOC(PPOCConfig(env="CartPole-v1", n_steps=256, n_minibatches=4))
+    ro = cart.collect()
+    ends = np.flatnonzero(ro.terminated[:, 0])
+    assert len(ends) > 0
+    live = 1.0 - ro.terminated
+    delta = cart.advantages(ro)["delta"]
+    np.testing.assert_allclose(delta[ends], ro.rewards[ends] - ro.q[ends], rtol=1e-6)
+    assert (live[ends] == 0).all()
