@@ -27,6 +27,13 @@ from tqdm import tqdm
 import safeoc
 from safeoc.envs.fourrooms import FourRoomsEnv
 from safeoc.experiments.report import render_report
+from safeoc.experiments.stats import (
+    bootstrap_interval,
+    mean_ratio,
+    mean_stat,
+    std_ratio,
+    std_stat,
+)
 from safeoc.io import write_json, write_text
 from safeoc.plotting.curves import save_learning_curves
 from safeoc.plotting.grid import save_environment_figure, save_trajectories, save_value_maps
@@ -210,41 +217,6 @@ def temperature_sweep(
         for T in settings.sweep_temperatures
     }
     return float(max(score, key=score.get)), rows
-
-
-def bootstrap_interval(
-    samples: tuple[np.ndarray, ...], statistic: Callable[..., Any], resamples: int, seed: int
-) -> tuple[float, float]:
-    """95% percentile bootstrap interval of ``statistic`` (independent resampling per sample)."""
-    if min(len(s) for s in samples) < 2:
-        return (float("nan"), float("nan"))
-    result = stats.bootstrap(
-        samples,
-        statistic,
-        n_resamples=resamples,
-        method="percentile",
-        confidence_level=0.95,
-        vectorized=True,
-        paired=False,
-        random_state=np.random.default_rng(seed),
-    )
-    return (float(result.confidence_interval.low), float(result.confidence_interval.high))
-
-
-def mean_stat(x: np.ndarray, axis: int = -1) -> np.ndarray:
-    return np.mean(x, axis=axis)
-
-
-def std_stat(x: np.ndarray, axis: int = -1) -> np.ndarray:
-    return np.std(x, axis=axis)
-
-
-def mean_ratio(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
-    return np.mean(x, axis=axis) / np.mean(y, axis=axis)
-
-
-def std_ratio(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
-    return np.std(x, axis=axis) / np.std(y, axis=axis)
 
 
 def summarise(values: np.ndarray, resamples: int, seed: int) -> dict[str, Any]:

@@ -44,6 +44,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
+from safeoc.experiments.stats import bootstrap_interval, iqm, mean_stat
 from safeoc.io import atomic_write, read_json, write_json, write_text
 
 TRAINERS = ("tabular", "deep")
@@ -376,23 +377,6 @@ def run_sweep(
 # -- aggregation and plots ---------------------------------------------------------------------
 
 
-def iqm(x: np.ndarray) -> float:
-    """Interquartile mean: the mean of the middle 50% of the values."""
-    from scipy import stats
-
-    return float(stats.trim_mean(np.asarray(x, dtype=float), 0.25))
-
-
-def bootstrap_ci(x: np.ndarray, resamples: int = 2000, seed: int = 0) -> tuple[float, float]:
-    """95% percentile bootstrap interval of the mean (NaN for fewer than 2 values)."""
-    x = np.asarray(x, dtype=float)
-    if x.size < 2:
-        return (float("nan"), float("nan"))
-    rng = np.random.default_rng(seed)
-    means = rng.choice(x, size=(resamples, x.size), replace=True).mean(axis=1)
-    return (float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975)))
-
-
 def load_results(sweep_dir: str | os.PathLike[str]) -> tuple[pd.DataFrame, dict[str, Any]]:
     folder = Path(sweep_dir)
     if not (folder / "sweep.json").is_file() or not (folder / "results.parquet").is_file():
@@ -418,7 +402,7 @@ def aggregate(sweep_dir: str | os.PathLike[str]) -> pd.DataFrame:
         rec: dict[str, Any] = dict(zip(groups, key, strict=True))
         rec["seeds"] = len(sub)
         for m in metrics:
-            lo, hi = bootstrap_ci(sub[m].to_numpy())
+            lo, hi = bootstrap_interval((sub[m].to_numpy(),), mean_stat, 2000, 0)
             rec[f"{m}_mean"], rec[f"{m}_ci_low"], rec[f"{m}_ci_high"] = (
                 float(sub[m].mean()),
                 lo,

@@ -1,0 +1,50 @@
+"""Statistics shared by the experiments: bootstrap intervals and the interquartile mean."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from scipy import stats
+
+
+def bootstrap_interval(
+    samples: tuple[np.ndarray, ...], statistic: Callable[..., Any], resamples: int, seed: int
+) -> tuple[float, float]:
+    """95% percentile bootstrap interval of ``statistic`` (independent resampling per sample;
+    NaN for samples of fewer than 2 values)."""
+    if min(len(s) for s in samples) < 2:
+        return (float("nan"), float("nan"))
+    result = stats.bootstrap(
+        samples,
+        statistic,
+        n_resamples=resamples,
+        method="percentile",
+        confidence_level=0.95,
+        vectorized=True,
+        paired=False,
+        random_state=np.random.default_rng(seed),
+    )
+    return (float(result.confidence_interval.low), float(result.confidence_interval.high))
+
+
+def mean_stat(x: np.ndarray, axis: int = -1) -> np.ndarray:
+    return np.mean(x, axis=axis)
+
+
+def std_stat(x: np.ndarray, axis: int = -1) -> np.ndarray:
+    return np.std(x, axis=axis)
+
+
+def mean_ratio(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
+    return np.mean(x, axis=axis) / np.mean(y, axis=axis)
+
+
+def std_ratio(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
+    return np.std(x, axis=axis) / np.std(y, axis=axis)
+
+
+def iqm(x: np.ndarray) -> float:
+    """Interquartile mean: the mean of the middle 50% of the values."""
+    return float(stats.trim_mean(np.asarray(x, dtype=float), 0.25))
