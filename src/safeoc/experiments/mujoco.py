@@ -33,6 +33,7 @@ class MujocoSettings:
     steps: int = 1_000_000
     psi: float = 0.1
     workers: int = 1
+    compile: bool = False
 
     def __post_init__(self) -> None:
         for name in ("seeds", "steps", "workers"):
