@@ -421,13 +421,16 @@ def reproduce_mujoco_cmd(
     steps: Annotated[int, Opt(help="Environment steps per run.")] = 1_000_000,
     psi: Annotated[float, Opt(help="psi of Safe-PPOC (scaled-reward units).")] = 0.1,
     workers: Annotated[int, Opt(help="Runs in parallel (one process, one thread each).")] = 1,
+    compile: Annotated[bool, Opt(help="torch.compile the updates (faster long runs).")] = False,
 ) -> None:
     """The paper's Fig. 5: PPO, PPOC and Safe-PPOC, mean +- std over seeds."""
     try:
         from safeoc.experiments.mujoco import MujocoSettings, reproduce_mujoco
     except ImportError as err:
         raise UserError(f"needs the 'deep' extra: pip install -e '.[deep]' ({err})") from None
-    settings = MujocoSettings(env=env, seeds=seeds, steps=steps, psi=psi, workers=workers)
+    settings = MujocoSettings(
+        env=env, seeds=seeds, steps=steps, psi=psi, workers=workers, compile=compile
+    )
     summary = reproduce_mujoco(out, settings, echo=typer.echo)
     for info in summary["algorithms"].values():
         typer.echo(

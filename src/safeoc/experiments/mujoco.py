@@ -57,6 +57,7 @@ class MujocoSettings:
                             "seed": seed,
                             "n_options": options,
                             "psi": self.psi if psi is None else psi,
+                            "compile": self.compile,
                         },
                     )
                 )
