@@ -22,6 +22,18 @@ from safeoc.deep.ppoc import (
 )
 from safeoc.returns import gae, td_errors, variance_rewards
 
+TINY_DEEP_RUN = [
+    "train",
+    "deep",
+    "--env",
+    "CartPole-v1",
+    "--steps",
+    "256",
+    "--n-steps",
+    "128",
+    "--minibatches",
+    "4",
+]
 SMALL = dict(n_steps=64, num_envs=2, n_minibatches=4, n_epochs=2)
 
 
@@ -128,8 +140,14 @@ def test_psi_zero_is_ppoc() -> None:
     ent = torch.distributions.Categorical(logits=h["option_logits"]).entropy().mean()
     ppoc = pg + option_pg + 0.5 * value + term - 0.01 * ent
     torch.testing.assert_close(terms["total"], ppoc)
-    # psi = 0 means the termination advantage is the plain Q - V advantage.
-    assert np.isfinite(ro.term_adv).all()
+    # psi = 0: the termination advantage is the plain [Q - V](s', w), recomputed here in torch.
+    T, n = ro.options.shape
+    with torch.no_grad():
+        hn = net.heads(torch.as_tensor(ro.next_obs.reshape(T * n, -1), dtype=torch.float32))
+    w = torch.as_tensor(ro.options.reshape(-1))
+    q_w = hn["q"][torch.arange(T * n), w]
+    v = (torch.softmax(hn["option_logits"], -1) * hn["q"]).sum(-1)
+    np.testing.assert_allclose(ro.term_adv.reshape(-1), (q_w - v).numpy(), rtol=1e-4, atol=1e-5)
 
 
 def test_one_option_is_ppo() -> None:
@@ -217,22 +235,7 @@ def test_foreign_and_damaged_checkpoints_are_refused(tmp_path: Path) -> None:
 
 def test_cli_train_deep(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = str(tmp_path / "run")
-    args = [
-        "train",
-        "deep",
-        "--env",
-        "CartPole-v1",
-        "--steps",
-        "256",
-        "--n-steps",
-        "128",
-        "--minibatches",
-        "4",
-        "--out",
-        out,
-        "--no-progress",
-        "--no-tensorboard",
-    ]
+    args = [*TINY_DEEP_RUN, "--out", out, "--no-progress", "--no-tensorboard"]
     assert main(args) == 0
     assert "256 steps" in capsys.readouterr().out
     assert main(args) == 2
@@ -249,27 +252,7 @@ def test_cli_train_deep(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
 
 def test_evaluate_deep_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "run"
-    assert (
-        main(
-            [
-                "train",
-                "deep",
-                "--env",
-                "CartPole-v1",
-                "--steps",
-                "256",
-                "--n-steps",
-                "128",
-                "--minibatches",
-                "4",
-                "--out",
-                str(out),
-                "--no-progress",
-                "--no-tensorboard",
-            ]
-        )
-        == 0
-    )
+    assert main([*TINY_DEEP_RUN, "--out", str(out), "--no-progress", "--no-tensorboard"]) == 0
     assert main(["evaluate", str(out), "--episodes", "2"]) == 0
     printed = capsys.readouterr().out
     assert "deterministic" in printed and "stochastic" in printed
