@@ -16,7 +16,7 @@ from safeoc.deep.ppoc import (
     CHECKPOINT_FILE,
     PPOCConfig,
     SafePPOC,
-    clipped_surrogate,
+    Rollout,
     load_checkpoint,
     train_deep,
 )
@@ -102,68 +102,107 @@ def test_gae_matches_a_naive_loop() -> None:
         )
 
 
-def rollout_and_batch(cfg: PPOCConfig) -> tuple[SafePPOC, dict[str, torch.Tensor], object]:
+def rollout_and_batch(cfg: PPOCConfig) -> tuple[SafePPOC, dict[str, torch.Tensor], Rollout]:
     agent = SafePPOC(cfg)
     ro = agent.collect()
     batch = agent.batch(ro, agent.advantages(ro))
     return agent, batch, ro
 
 
+def ppo_loss(logp: torch.Tensor, old: torch.Tensor, adv: torch.Tensor) -> torch.Tensor:
+    """PPO's clipped surrogate, written out (clip 0.2)."""
+    ratio = (logp - old).exp()
+    return -torch.min(ratio * adv, ratio.clamp(0.8, 1.2) * adv)
+
+
 def test_psi_zero_is_ppoc() -> None:
-    cfg = PPOCConfig(env="Pendulum-v1", psi=0.0, n_options=2, **SMALL)
-    agent, mb, ro = rollout_and_batch(cfg)
+    cfg = PPOCConfig(env="Pendulum-v1", psi=0.0, n_options=2, deliberation_cost=0.02, **SMALL)
+    agent, data, ro = rollout_and_batch(cfg)
     # The advantages do not depend on sigma when psi = 0 ...
-    ro.sigma[:] = 123.0
-    ro.next_sigma[:] = -7.0
+    extra = agent.advantages(ro)
+    rng = np.random.default_rng(0)
+    for name in ("sigma", "sigma_v", "sigma_u_next"):
+        getattr(ro, name)[:] = rng.uniform(0, 50, getattr(ro, name).shape)
     again = agent.advantages(ro)
-    np.testing.assert_allclose(again["adv"].reshape(-1), mb["adv"].numpy(), rtol=1e-5, atol=1e-5)
-    # ... and the loss equals a PPOC loss written without any variance part.
-    terms = agent.losses(mb)
-    net, h = agent.net, agent.net.heads(mb["obs"])
-    dist = net.policy_from(h["pi_out"], mb["options"])
-    ratio = (net.log_prob(dist, mb["actions"]) - mb["logp_a"]).exp()
-    adv = (mb["adv"] - mb["adv"].mean()) / (mb["adv"].std() + 1e-8)
-    pg = -torch.min(ratio * adv, ratio.clamp(0.8, 1.2) * adv).mean()
-    chosen = mb["chosen"] > 0
-    logp_w = torch.log_softmax(h["option_logits"], -1)[chosen].gather(
-        1, mb["options"][chosen][:, None]
-    )[:, 0]
-    adv_w = mb["adv_option"][chosen]
-    adv_w = (adv_w - adv_w.mean()) / (adv_w.std() + 1e-8)
-    r_w = (logp_w - mb["logp_w"][chosen]).exp()
-    option_pg = -torch.min(r_w * adv_w, r_w.clamp(0.8, 1.2) * adv_w).mean()
-    rows = torch.arange(len(mb["options"]))
-    value = 0.5 * ((h["q"][rows, mb["options"]] - mb["ret_q"]) ** 2).mean()
-    live = mb["terminated"] == 0
-    beta = net.beta(mb["next_obs"][live])[torch.arange(int(live.sum())), mb["options"][live]]
-    term = (beta * mb["term_adv"][live]).mean()
-    ent = torch.distributions.Categorical(logits=h["option_logits"]).entropy().mean()
-    ppoc = pg + option_pg + 0.5 * value + term - 0.01 * ent
-    torch.testing.assert_close(terms["total"], ppoc)
-    # psi = 0: the termination advantage is the plain [Q - V](s', w), recomputed here in torch.
+    for key in ("adv", "adv_option", "ret_q"):
+        np.testing.assert_allclose(again[key], extra[key], rtol=0, atol=0)
+    # ... the termination advantage is PPOC's [Q - V](s', w) + xi, recomputed here in torch ...
     T, n = ro.options.shape
+    net = agent.net
     with torch.no_grad():
         hn = net.heads(torch.as_tensor(ro.next_obs.reshape(T * n, -1), dtype=torch.float32))
     w = torch.as_tensor(ro.options.reshape(-1))
     q_w = hn["q"][torch.arange(T * n), w]
     v = (torch.softmax(hn["option_logits"], -1) * hn["q"]).sum(-1)
-    np.testing.assert_allclose(ro.term_adv.reshape(-1), (q_w - v).numpy(), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(
+        ro.term_adv.reshape(-1), (q_w - v + 0.02).numpy(), rtol=1e-4, atol=1e-5
+    )
+    # ... and over one epoch's minibatches the loss is a PPOC loss without any variance part.
+    M = cfg.n_minibatches
+    parts = torch.randperm(cfg.batch_size, generator=torch.Generator().manual_seed(1)).chunk(M)
+    ours = sum(agent.losses({k: v[i] for k, v in data.items()})["total"] for i in parts)
+    h = net.heads(data["obs"])
+    dist = net.policy_from(h["pi_out"], data["options"])
+    logp = net.log_prob(dist, data["actions"])
+    rows = torch.arange(cfg.batch_size)
+    ppoc = torch.zeros(())
+    for i in parts:
+        adv = data["adv"][i]
+        pg = ppo_loss(logp[i], data["logp_a"][i], (adv - adv.mean()) / (adv.std() + 1e-8)).mean()
+        value = 0.5 * ((h["q"][rows[i], data["options"][i]] - data["ret_q"][i]) ** 2).mean()
+        mu = torch.distributions.Categorical(logits=h["option_logits"][i])
+        ppoc = ppoc + pg + 0.5 * value - 0.01 * mu.entropy().mean()
+    chosen = torch.as_tensor(ro.chosen.reshape(-1) > 0)
+    adv_w = torch.as_tensor(extra["adv_option"].reshape(-1), dtype=torch.float32)[chosen]
+    adv_w = (adv_w - adv_w.mean()) / (adv_w.std() + 1e-8)
+    logp_w = torch.log_softmax(h["option_logits"], -1)[chosen].gather(
+        1, data["options"][chosen][:, None]
+    )[:, 0]
+    ppoc = ppoc + M * ppo_loss(logp_w, data["logp_w"][chosen], adv_w).mean()
+    live = torch.as_tensor(ro.terminated.reshape(-1) == 0)
+    beta = net.beta(data["next_obs"])[rows, data["options"]]
+    ppoc = ppoc + M * (beta * data["term_adv"])[live].mean()
+    torch.testing.assert_close(ours, ppoc, rtol=1e-5, atol=1e-5)
+
+
+def test_psi_zero_updates_do_not_depend_on_the_variance_critic() -> None:
+    # Two agents that differ only in their variance critic: with psi = 0 every other parameter
+    # must move identically, gradient clipping included (a small norm makes it clip always).
+    cfg = PPOCConfig(env="Pendulum-v1", psi=0.0, max_grad_norm=0.05, **SMALL)
+    a, b = SafePPOC(cfg), SafePPOC(cfg)
+    variance = {id(p) for p in b.net.variance_parameters()}
+    with torch.no_grad():
+        for p in b.net.variance_parameters():
+            p.mul_(3.0).add_(0.1)
+    a.learn(a.collect())
+    b.learn(b.collect())
+    moved = 0
+    for (name, pa), pb in zip(a.net.named_parameters(), b.net.parameters(), strict=True):
+        if id(pb) not in variance:
+            torch.testing.assert_close(pa, pb, rtol=0, atol=0, msg=name)
+            moved += 1
+    assert moved > 10
 
 
 def test_one_option_is_ppo() -> None:
     cfg = PPOCConfig(env="Pendulum-v1", psi=0.0, n_options=1, ent_coef=0.01, **SMALL)
-    agent, mb, _ = rollout_and_batch(cfg)
-    assert mb["chosen"].sum() == cfg.num_envs  # the one option is chosen at episode starts only
+    agent, mb, ro = rollout_and_batch(cfg)
+    assert mb["option_weight"].sum() == cfg.n_minibatches  # the option is chosen at starts only
+    assert ro.chosen.sum() == cfg.num_envs
+    # Nothing terminates: the arrival moments are those of the one option.
+    np.testing.assert_allclose(ro.u_next[:-1], ro.q[1:], rtol=1e-9, atol=1e-9)
     net = agent.net
     net.zero_grad()
-    agent.losses(mb)["total"].backward()
+    terms = agent.losses(mb)
+    assert float(terms["option_policy"]) == 0.0 and float(terms["termination"]) == 0.0
+    terms["total"].backward()
     ours = [p.grad.clone() if p.grad is not None else torch.zeros_like(p) for p in net.parameters()]
     net.zero_grad()
     h = net.heads(mb["obs"])
     dist = net.policy_from(h["pi_out"], mb["options"])
-    ratio = (net.log_prob(dist, mb["actions"]) - mb["logp_a"]).exp()
+    adv = (mb["adv"] - mb["adv"].mean()) / (mb["adv"].std() + 1e-8)
     ppo = (
-        clipped_surrogate(ratio, mb["adv"], 0.2, True)
+        ppo_loss(net.log_prob(dist, mb["actions"]), mb["logp_a"], adv).mean()
         + 0.5 * 0.5 * ((h["q"][:, 0] - mb["ret_q"]) ** 2).mean()
         - 0.01 * net.entropy(dist).mean()
     )
@@ -171,6 +210,14 @@ def test_one_option_is_ppo() -> None:
     for a, p in zip(ours, net.parameters(), strict=True):
         b = p.grad if p.grad is not None else torch.zeros_like(p)
         torch.testing.assert_close(a, b)
+
+
+def test_option_policy_does_not_move_the_actor_trunk() -> None:
+    net = OptionCriticNet(obs_dim=4, n_options=2, action_dim=1, discrete=False)
+    h = net.heads(torch.randn(6, 4))
+    torch.distributions.Categorical(logits=h["option_logits"]).entropy().sum().backward()
+    assert all(p.grad is None for p in net.actor.parameters())
+    assert net.option_head.weight.grad is not None
 
 
 def test_cartpole_learns() -> None:
@@ -226,7 +273,7 @@ def test_foreign_and_damaged_checkpoints_are_refused(tmp_path: Path) -> None:
     with pytest.raises(CheckpointError, match="not a readable safeoc checkpoint"):
         load_checkpoint(path)
     torch.save({"weights": torch.zeros(3)}, path)
-    with pytest.raises(CheckpointError, match="is not a safeoc-ppoc-v1 checkpoint"):
+    with pytest.raises(CheckpointError, match="is not a safeoc-ppoc-v2 checkpoint"):
         load_checkpoint(path)
     path.write_text("not a checkpoint at all")
     with pytest.raises(CheckpointError):
@@ -312,9 +359,11 @@ def test_truncation_bootstraps_and_termination_does_not() -> None:
     ro = agent.collect()
     t = int(np.flatnonzero(ro.cut[:, 0])[0])
     assert t == 199 and ro.terminated.sum() == 0
-    eq, es, _ = agent.at_arrival(ro.next_obs[t], ro.options[t])
-    assert ro.next_q[t, 0] == pytest.approx(eq[0]) and ro.next_q[t, 0] != 0.0
-    assert ro.next_sigma[t, 0] == pytest.approx(es[0])
+    u, sigma_u, _ = agent.at_arrival(agent.acting_heads(), ro.next_obs[t], ro.options[t])
+    assert ro.u_next[t, 0] == pytest.approx(u[0]) and ro.u_next[t, 0] != 0.0
+    assert ro.sigma_u_next[t, 0] == pytest.approx(sigma_u[0])
+    delta = agent.advantages(ro)["delta"]
+    assert delta[t, 0] == pytest.approx(ro.rewards[t, 0] + 0.99 * u[0] - ro.q[t, 0])
     assert not np.allclose(ro.next_obs[t], ro.obs[t + 1])  # the final observation, not a reset
     # CartPole terminates: there the bootstrap is zero (the discount is cut).
     cart = SafePPOC(PPOCConfig(env="CartPole-v1", n_steps=256, n_minibatches=4))

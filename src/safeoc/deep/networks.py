@@ -5,8 +5,9 @@ Layout (the PPOC reference design, with a variance trunk added):
 - variance trunk 2x64 tanh -> sigma(s, w) >= 0 (softplus heads);
 - termination heads beta_w(s) = sigmoid(linear(critic trunk)), on a stopped gradient of the
   trunk, so terminations never move the critic;
-- actor trunk 2x64 tanh -> mu(w|s) = softmax(linear) and, per option, a Gaussian mean with a
-  state-independent log-std (``Box`` actions) or logits (``Discrete`` actions).
+- actor trunk 2x64 tanh -> per option a Gaussian mean with a state-independent log-std (``Box``
+  actions) or logits (``Discrete`` actions); mu(w|s) = softmax(linear) on a stopped gradient of
+  the same trunk, so the option policy's loss and entropy never move the intra-option features.
 """
 
 from __future__ import annotations
@@ -45,7 +46,8 @@ class OptionCriticNet(nn.Module):
         self.sigma_head = layer(hidden, n_options, std=1.0)
         self.beta_head = layer(hidden, n_options, std=0.01)
         self.actor = trunk(obs_dim, hidden)
-        self.actor_head = layer(hidden, n_options + n_options * action_dim, std=0.01)
+        self.pi_head = layer(hidden, n_options * action_dim, std=0.01)
+        self.option_head = layer(hidden, n_options, std=0.01)
         self.log_std = nn.Parameter(torch.zeros(n_options, action_dim))
 
     def variance_parameters(self) -> list[nn.Parameter]:
@@ -59,14 +61,12 @@ class OptionCriticNet(nn.Module):
 
     def heads(self, obs: torch.Tensor, with_beta: bool = True) -> dict[str, torch.Tensor]:
         """q (B,W), sigma (B,W), option_logits (B,W), pi_out (B,W,A) and beta (B,W)."""
-        W = self.n_options
-        c = self.critic(obs)
-        actor = self.actor_head(self.actor(obs))
+        c, a = self.critic(obs), self.actor(obs)
         out = {
             "q": self.q_head(c),
             "sigma": nn.functional.softplus(self.sigma_head(self.variance(obs))),
-            "option_logits": actor[:, :W],
-            "pi_out": actor[:, W:].reshape(-1, W, self.action_dim),
+            "option_logits": self.option_head(a.detach()),
+            "pi_out": self.pi_head(a).reshape(-1, self.n_options, self.action_dim),
         }
         if with_beta:
             out["beta"] = torch.sigmoid(self.beta_head(c.detach()))
@@ -115,7 +115,8 @@ class NumpyHeads:
             linears(net.actor),
         )
         (self.q_head,), (self.sigma_head,) = linears(net.q_head), linears(net.sigma_head)
-        (self.beta_head,), (self.actor_head,) = linears(net.beta_head), linears(net.actor_head)
+        (self.beta_head,), (self.pi_head,) = linears(net.beta_head), linears(net.pi_head)
+        (self.option_head,) = linears(net.option_head)
         self.std = np.exp(net.log_std.detach().double().numpy())
         self.W, self.A = net.n_options, net.action_dim
 
@@ -126,13 +127,12 @@ class NumpyHeads:
         return x
 
     def __call__(self, obs: np.ndarray) -> dict[str, np.ndarray]:
-        c = self._trunk(obs, self.critic)
-        actor = self._trunk(obs, self.actor) @ self.actor_head[0] + self.actor_head[1]
+        c, a = self._trunk(obs, self.critic), self._trunk(obs, self.actor)
         sigma = self._trunk(obs, self.variance) @ self.sigma_head[0] + self.sigma_head[1]
         return {
             "q": c @ self.q_head[0] + self.q_head[1],
             "sigma": np.logaddexp(0.0, sigma),
             "beta": 1.0 / (1.0 + np.exp(-(c @ self.beta_head[0] + self.beta_head[1]))),
-            "option_logits": actor[:, : self.W],
-            "pi_out": actor[:, self.W :].reshape(-1, self.W, self.A),
+            "option_logits": a @ self.option_head[0] + self.option_head[1],
+            "pi_out": (a @ self.pi_head[0] + self.pi_head[1]).reshape(-1, self.W, self.A),
         }

@@ -38,9 +38,9 @@ from safeoc.checkpoint import CheckpointError, generator_from_state, generator_s
 from safeoc.deep.envstate import restore, snapshot
 from safeoc.deep.networks import NumpyHeads, OptionCriticNet
 from safeoc.io import atomic_write, read_json, write_json
-from safeoc.returns import gae, td_errors, variance_rewards
+from safeoc.returns import arrival_moments, mixture_moments, option_critic_advantages
 
-CHECKPOINT_KIND = "safeoc-ppoc-v1"
+CHECKPOINT_KIND = "safeoc-ppoc-v2"
 
 
 @dataclass(frozen=True)
@@ -214,7 +214,9 @@ def make_envs(cfg: PPOCConfig) -> EnvBatch:
 
 @dataclass
 class Rollout:
-    """One rollout, arrays of shape (T, N, ...)."""
+    """One rollout, arrays of shape (T, N, ...). Row t: the agent at s_t acts with option w_t;
+    ``*_next`` are taken on arrival at s_{t+1} (the final observation where an episode ended)
+    with the option w_t still running."""
 
     obs: np.ndarray
     next_obs: np.ndarray
@@ -222,6 +224,7 @@ class Rollout:
     logp_a: np.ndarray
     options: np.ndarray
     chosen: np.ndarray
+    switch: np.ndarray
     logp_w: np.ndarray
     rewards: np.ndarray
     terminated: np.ndarray
@@ -229,9 +232,9 @@ class Rollout:
     q: np.ndarray
     sigma: np.ndarray
     v: np.ndarray
-    v_sigma: np.ndarray
-    next_q: np.ndarray
-    next_sigma: np.ndarray
+    sigma_v: np.ndarray
+    u_next: np.ndarray
+    sigma_u_next: np.ndarray
     term_adv: np.ndarray
 
 
@@ -298,6 +301,10 @@ class SafePPOC:
 
     # -- acting --------------------------------------------------------------------------
 
+    def acting_heads(self) -> NumpyHeads:
+        """The forward pass used to act during one rollout (the policy is fixed inside it)."""
+        return NumpyHeads(self.net)
+
     def act(self, heads: NumpyHeads, obs: np.ndarray) -> dict[str, np.ndarray]:
         """One step of the option policy in every environment: terminate the running options
         with beta, draw new ones from mu where needed, then an action from pi."""
@@ -320,44 +327,51 @@ class SafePPOC:
             noise = rng.standard_normal(out.shape)
             action = out + std * noise
             logp_a = (-0.5 * noise**2 - np.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
-        q, sig = h["q"], h["sigma"]
+        v, sigma_v = mixture_moments(mu, h["q"], h["sigma"])
         return {
             "option": option,
             "chosen": chosen,
+            "switch": chosen & ~self.episode_start,
             "logp_w": np.log(mu[rows, option]),
             "action": action,
             "logp_a": logp_a,
-            "q": q[rows, option],
-            "sigma": sig[rows, option],
-            "v": (mu * q).sum(-1),
-            "v_sigma": (mu * sig).sum(-1),
+            "q": h["q"][rows, option],
+            "sigma": h["sigma"][rows, option],
+            "v": v,
+            "sigma_v": sigma_v,
         }
 
-    def at_arrival(self, obs: np.ndarray, option: np.ndarray) -> tuple[np.ndarray, ...]:
-        """At s' with the running option w: the expected bootstraps
-        (1 - beta) X(s', w) + beta sum mu X(s', .) for X = Q and sigma, and the termination
-        advantage [Q - V](s', w) - psi [sigma - V_sigma](s', w)."""
-        h = NumpyHeads(self.net)(obs)
-        mu = softmax(h["option_logits"])
+    def at_arrival(
+        self, heads: NumpyHeads, obs: np.ndarray, option: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """At s' with the running option w: the arrival moments U(s', w), sigma_U(s', w) and
+        the termination advantage A_Q^beta - psi A_sigma^beta (``returns.arrival_moments``)."""
+        h = heads(obs)
         rows = np.arange(len(option))
-        b = h["beta"][rows, option]
-        q_w, s_w = h["q"][rows, option], h["sigma"][rows, option]
-        v, v_s = (mu * h["q"]).sum(-1), (mu * h["sigma"]).sum(-1)
-        advantage = (q_w - v) - self.cfg.psi * (s_w - v_s)
-        return (1 - b) * q_w + b * v, (1 - b) * s_w + b * v_s, advantage
+        beta = h["beta"][rows, option] if self.cfg.n_options > 1 else np.zeros(len(option))
+        v, sigma_v = mixture_moments(softmax(h["option_logits"]), h["q"], h["sigma"])
+        u, sigma_u, a_q, a_sigma = arrival_moments(
+            beta,
+            h["q"][rows, option],
+            h["sigma"][rows, option],
+            v,
+            sigma_v,
+            self.cfg.deliberation_cost,
+        )
+        return u, sigma_u, a_q - self.cfg.psi * a_sigma
 
     def collect(self) -> Rollout:
         """Run the policy for ``n_steps`` steps in every environment."""
         n, T = self.cfg.num_envs, self.cfg.n_steps
         obs_dim = self.obs.shape[1]
-        keys = ("logp_a", "chosen", "logp_w", "q", "sigma", "v", "v_sigma")
+        keys = ("logp_a", "chosen", "switch", "logp_w", "q", "sigma", "v", "sigma_v")
         buf = {k: np.zeros((T, n)) for k in (*keys, "rewards", "terminated", "cut")}
         obs_b, next_b = np.zeros((T, n, obs_dim)), np.zeros((T, n, obs_dim))
         act_shape = () if self.discrete else self.envs.single_action_space.shape
         actions = np.zeros((T, n, *act_shape))
         options = np.zeros((T, n), dtype=np.int64)
         space = self.envs.single_action_space
-        heads = NumpyHeads(self.net)
+        heads = self.acting_heads()
         for t in range(T):
             step = self.act(heads, self.obs)
             self.option = step["option"]
@@ -379,45 +393,49 @@ class SafePPOC:
             self.episode_start = done
             self.episode_return[done] = 0.0
             self.global_step += n
-        # Bootstraps: the sampled next option inside a segment, its expectation at the ends.
-        eq, es, adv_beta = (
+        u, sigma_u, term_adv = (
             x.reshape(T, n)
-            for x in self.at_arrival(next_b.reshape(T * n, obs_dim), options.reshape(-1))
+            for x in self.at_arrival(heads, next_b.reshape(T * n, obs_dim), options.reshape(-1))
         )
-        buf["term_adv"] = adv_beta
-        inside = np.zeros((T, n), dtype=bool)
-        inside[:-1] = buf["cut"][:-1] == 0
-        buf["next_q"] = np.where(inside, np.roll(buf["q"], -1, axis=0), eq)
-        buf["next_sigma"] = np.where(inside, np.roll(buf["sigma"], -1, axis=0), es)
-        return Rollout(obs=obs_b, next_obs=next_b, actions=actions, options=options, **buf)
+        return Rollout(
+            obs=obs_b,
+            next_obs=next_b,
+            actions=actions,
+            options=options,
+            u_next=u,
+            sigma_u_next=sigma_u,
+            term_adv=term_adv,
+            **buf,
+        )
 
     # -- learning ------------------------------------------------------------------------
 
     def advantages(self, ro: Rollout) -> dict[str, np.ndarray]:
-        """A_Q, A_sigma, their targets and the policy and option advantages (module doc)."""
+        """A_Q, A_sigma, the policy and option advantages and the critic targets
+        (``returns.option_critic_advantages``)."""
         cfg = self.cfg
-        live = 1.0 - ro.terminated
-        delta = td_errors(ro.rewards, cfg.gamma * live, ro.q, ro.next_q)
-        a_q = gae(delta, cfg.gamma * live, cfg.gae_lambda, ro.cut)
-        delta_bar = td_errors(variance_rewards(delta), cfg.gamma**2 * live, ro.sigma, ro.next_sigma)
-        a_sigma = gae(delta_bar, cfg.gamma**2 * live, cfg.gae_lambda, ro.cut)
-        return {
-            "adv": a_q - cfg.psi * a_sigma,
-            "adv_option": (a_q + ro.q - ro.v) - cfg.psi * (a_sigma + ro.sigma - ro.v_sigma),
-            "ret_q": a_q + ro.q,
-            "ret_sigma": a_sigma + ro.sigma,
-            "delta": delta,
-        }
+        return option_critic_advantages(
+            ro.rewards,
+            ro.terminated,
+            ro.cut,
+            ro.switch,
+            ro.q,
+            ro.sigma,
+            ro.v,
+            ro.sigma_v,
+            ro.u_next,
+            ro.sigma_u_next,
+            cfg.gamma,
+            cfg.gae_lambda,
+            cfg.psi,
+            cfg.deliberation_cost,
+        )
 
     def prepare(self, mb: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Per-minibatch constants: normalised advantages and the masks of choice steps and of
-        non-terminal next states (masks rather than indexing keep every shape fixed)."""
+        """Per-minibatch constants: the intra-option advantage normalised over the minibatch
+        (as PPO does) and the row index (masks rather than indexing keep every shape fixed)."""
         out = dict(mb)
-        out["adv_n"] = normalised(mb["adv"], torch.ones_like(mb["adv"]), self.cfg.norm_adv)
-        chosen = (mb["chosen"] > 0).float()
-        out["chosen_f"] = chosen
-        out["adv_option_n"] = normalised(mb["adv_option"], chosen, self.cfg.norm_adv)
-        out["live_f"] = (mb["terminated"] == 0).float()
+        out["adv_n"] = normalised(mb["adv"], self.cfg.norm_adv)
         out["rows"] = torch.arange(mb["obs"].shape[0])
         return out
 
@@ -437,15 +455,16 @@ class SafePPOC:
             z = (mb["actions"] - h["pi_out"][rows, options]) / log_std.exp()
             logp = (-0.5 * z * z - log_std).sum(-1) - 0.5 * net.action_dim * LOG_2PI
             entropy = log_std.sum(-1).mean() + 0.5 * net.action_dim * (1.0 + LOG_2PI)
-        pg = surrogate(logp - mb["logp_a"], mb["adv_n"], cfg.clip, None)
+        log_ratio = logp - mb["logp_a"]
+        pg = surrogate(log_ratio, mb["adv_n"], cfg.clip)
 
         log_mu = torch.log_softmax(h["option_logits"], -1)
         option_entropy = -(log_mu.exp() * log_mu).sum(-1).mean()
         option_pg = torch.zeros(())
         if cfg.n_options > 1:
             logp_w = log_mu.gather(1, options[:, None])[:, 0]
-            option_pg = surrogate(
-                logp_w - mb["logp_w"], mb["adv_option_n"], cfg.clip, mb["chosen_f"]
+            option_pg = weighted_surrogate(
+                logp_w - mb["logp_w"], mb["adv_option_n"], cfg.clip, mb["option_weight"]
             )
 
         value = 0.5 * ((h["q"][rows, options] - mb["ret_q"]) ** 2).mean()
@@ -454,10 +473,7 @@ class SafePPOC:
         term = torch.zeros(())
         if cfg.n_options > 1:
             beta = net.beta(mb["next_obs"])[rows, options]
-            live = mb["live_f"]
-            term = (
-                live * beta * (mb["term_adv"] + cfg.deliberation_cost)
-            ).sum() / live.sum().clamp(min=1.0)
+            term = (mb["term_weight"] * beta * mb["term_adv"]).sum()
 
         total = (
             pg
@@ -467,6 +483,10 @@ class SafePPOC:
             - cfg.ent_coef * entropy
             - cfg.option_ent_coef * option_entropy
         )
+        with torch.no_grad():
+            ratio = log_ratio.exp()
+            approx_kl = ((ratio - 1.0) - log_ratio).mean()
+            clip_fraction = ((ratio - 1.0).abs() > cfg.clip).float().mean()
         return {
             "total": total,
             "variance": cfg.sigma_coef * variance,
@@ -477,20 +497,31 @@ class SafePPOC:
             "termination": term,
             "entropy": entropy,
             "option_entropy": option_entropy,
+            "approx_kl": approx_kl,
+            "clip_fraction": clip_fraction,
         }
 
     def batch(self, ro: Rollout, extra: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-        """The rollout and its advantages as flat tensors, one row per (step, environment)."""
-        B = self.cfg.batch_size
+        """The rollout and its advantages as flat tensors, one row per (step, environment).
+
+        Rollout-level constants of the option and termination losses are added here: the option
+        advantage normalised over the rollout's choice rows, and per-row weights that make
+        each loss, summed over one epoch's minibatches, the mean over the rollout's choice rows
+        (option policy) and non-terminal next states (terminations)."""
+        cfg = self.cfg
+        B = cfg.batch_size
+        chosen, live = ro.chosen.reshape(-1), 1.0 - ro.terminated.reshape(-1)
         flat = {
             "obs": ro.obs.reshape(B, -1),
             "next_obs": ro.next_obs.reshape(B, -1),
             "actions": ro.actions.reshape(B, *ro.actions.shape[2:]),
-            **{
-                k: getattr(ro, k).reshape(-1)
-                for k in ("options", "logp_a", "chosen", "logp_w", "terminated", "term_adv")
-            },
-            **{k: v.reshape(-1) for k, v in extra.items() if k != "delta"},
+            **{k: getattr(ro, k).reshape(-1) for k in ("options", "logp_a", "logp_w", "term_adv")},
+            **{k: extra[k].reshape(-1) for k in ("adv", "ret_q", "ret_sigma")},
+            "adv_option_n": choice_normalised(
+                extra["adv_option"].reshape(-1), chosen, cfg.norm_adv
+            ),
+            "option_weight": chosen * cfg.n_minibatches / max(chosen.sum(), 1.0),
+            "term_weight": live * cfg.n_minibatches / max(live.sum(), 1.0),
         }
         data = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in flat.items()}
         data["options"] = data["options"].long()
@@ -499,7 +530,8 @@ class SafePPOC:
         return data
 
     def learn(self, ro: Rollout) -> dict[str, float]:
-        """``n_epochs`` epochs of minibatch updates on one rollout."""
+        """``n_epochs`` epochs of minibatch updates on one rollout; returns the loss terms
+        averaged over all minibatches and the rollout's diagnostics."""
         cfg = self.cfg
         if cfg.anneal_lr:
             for group in self.optimizer.param_groups:
@@ -511,7 +543,7 @@ class SafePPOC:
         extra = self.advantages(ro)
         data = self.batch(ro, extra)
         size = cfg.batch_size // cfg.n_minibatches
-        stats: dict[str, float] = {}
+        sums: dict[str, torch.Tensor] = {}
         for _ in range(cfg.n_epochs):
             order = torch.randperm(cfg.batch_size, generator=self.generator)
             for start in range(0, cfg.batch_size, size):
@@ -522,14 +554,14 @@ class SafePPOC:
                 for group in self.clip_groups:
                     nn.utils.clip_grad_norm_(group, cfg.max_grad_norm)
                 self.optimizer_step()
-                stats = {k: float(v.detach()) for k, v in terms.items()}
+                for k, v in terms.items():
+                    sums[k] = sums[k] + v.detach() if k in sums else v.detach()
         self.update += 1
-        stats["sigma_mean"] = float(ro.sigma.mean())
-        stats["termination_rate"] = float(ro.chosen.mean())
-        stats["mean_option_duration"] = float(1.0 / max(ro.chosen.mean(), 1e-9))
+        n_minibatches = cfg.n_epochs * cfg.n_minibatches
+        stats = {k: float(v) / n_minibatches for k, v in sums.items()}
+        stats |= rollout_diagnostics(ro, extra, cfg.psi)
         for w in range(cfg.n_options):
             stats[f"option_{w}_share"] = float((ro.options == w).mean())
-        stats["abs_td_mean"] = float(np.abs(extra["delta"]).mean())
         return stats
 
     # -- checkpoints ---------------------------------------------------------------------
@@ -578,34 +610,66 @@ class SafePPOC:
 LOG_2PI = math.log(2.0 * math.pi)
 
 
-def normalised(adv: torch.Tensor, mask: torch.Tensor, normalise: bool) -> torch.Tensor:
-    """(adv - mean) / (std + 1e-8) over the rows where ``mask`` is 1 (unbiased std; unchanged
-    when fewer than two rows or ``normalise`` is off); rows outside the mask become 0."""
-    n = mask.sum()
-    if not normalise or n < 2:
-        return adv * mask
-    mean = (mask * adv).sum() / n
-    std = ((mask * (adv - mean) ** 2).sum() / (n - 1)).sqrt()
-    return mask * (adv - mean) / (std + 1e-8)
+def normalised(adv: torch.Tensor, normalise: bool) -> torch.Tensor:
+    """(adv - mean) / (std + 1e-8) over the rows (unbiased std); unchanged when ``normalise``
+    is off or there is a single row."""
+    if not normalise or adv.shape[0] < 2:
+        return adv
+    return (adv - adv.mean()) / (adv.std() + 1e-8)
 
 
-def surrogate(
-    log_ratio: torch.Tensor, adv: torch.Tensor, clip: float, mask: torch.Tensor | None
-) -> torch.Tensor:
-    """PPO's loss -E[min(rho A, clip(rho, 1 - eps, 1 + eps) A)], rho = exp(log_ratio), the mean
-    taken over the rows of ``mask`` (all rows if None)."""
+def choice_normalised(adv: np.ndarray, chosen: np.ndarray, normalise: bool) -> np.ndarray:
+    """The option advantage normalised with the mean and unbiased std of the rollout's choice
+    rows (of all its rows when fewer than two are choices); zero outside the choice rows."""
+    if not normalise:
+        return adv * chosen
+    rows = adv[chosen > 0] if (chosen > 0).sum() >= 2 else adv
+    return chosen * (adv - rows.mean()) / (rows.std(ddof=1) + 1e-8)
+
+
+def clipped_loss(log_ratio: torch.Tensor, adv: torch.Tensor, clip: float) -> torch.Tensor:
+    """PPO's per-row loss -min(rho A, clip(rho, 1 - eps, 1 + eps) A), rho = exp(log_ratio)."""
     ratio = log_ratio.exp()
-    loss = -torch.min(ratio * adv, ratio.clamp(1 - clip, 1 + clip) * adv)
-    if mask is None:
-        return loss.mean()
-    return (mask * loss).sum() / mask.sum().clamp(min=1.0)
+    return -torch.min(ratio * adv, ratio.clamp(1 - clip, 1 + clip) * adv)
 
 
-def clipped_surrogate(
-    ratio: torch.Tensor, adv: torch.Tensor, clip: float, normalise: bool
+def surrogate(log_ratio: torch.Tensor, adv: torch.Tensor, clip: float) -> torch.Tensor:
+    """PPO's clipped surrogate loss, the mean over the rows."""
+    return clipped_loss(log_ratio, adv, clip).mean()
+
+
+def weighted_surrogate(
+    log_ratio: torch.Tensor, adv: torch.Tensor, clip: float, weight: torch.Tensor
 ) -> torch.Tensor:
-    """PPO's clipped surrogate with the advantage normalised over the minibatch."""
-    return surrogate(ratio.log(), normalised(adv, torch.ones_like(adv), normalise), clip, None)
+    """PPO's clipped surrogate loss, sum_rows weight * loss."""
+    return (weight * clipped_loss(log_ratio, adv, clip)).sum()
+
+
+def explained_variance(prediction: np.ndarray, target: np.ndarray) -> float:
+    """1 - Var[target - prediction] / Var[target] (nan when the target is constant)."""
+    var = float(np.var(target))
+    return float("nan") if var == 0 else 1.0 - float(np.var(target - prediction)) / var
+
+
+def rollout_diagnostics(ro: Rollout, extra: dict[str, np.ndarray], psi: float) -> dict[str, float]:
+    """What the variance penalty does to one rollout, and how well the critics fit it:
+    std(psi A_sigma) / std(A_Q), corr(A_Q - psi A_sigma, A_Q), the explained variance of the
+    Q and sigma targets, the mean sigma, the option switches and the mean |TD error|."""
+    a_q, a_sigma = extra["a_q"].reshape(-1), extra["a_sigma"].reshape(-1)
+    adv = extra["adv"].reshape(-1)
+    spread = float(a_q.std())
+    corr = float(np.corrcoef(adv, a_q)[0, 1]) if spread > 0 and adv.std() > 0 else float("nan")
+    choice_rate = float(ro.chosen.mean())
+    return {
+        "psi_adv_ratio": float(psi * a_sigma.std() / spread) if spread > 0 else float("nan"),
+        "adv_corr": corr,
+        "explained_variance_q": explained_variance(ro.q, extra["ret_q"]),
+        "explained_variance_sigma": explained_variance(ro.sigma, extra["ret_sigma"]),
+        "sigma_mean": float(ro.sigma.mean()),
+        "termination_rate": choice_rate,
+        "mean_option_duration": 1.0 / max(choice_rate, 1e-9),
+        "abs_td_mean": float(np.abs(extra["delta"]).mean()),
+    }
 
 
 def save_checkpoint(path: Path, agent: SafePPOC) -> None:
