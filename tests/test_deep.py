@@ -15,8 +15,8 @@ from safeoc.deep.networks import OptionCriticNet
 from safeoc.deep.ppoc import (
     CHECKPOINT_FILE,
     PPOCConfig,
-    SafePPOC,
     Rollout,
+    SafePPOC,
     load_checkpoint,
     train_deep,
 )

@@ -13,11 +13,11 @@ from __future__ import annotations
 import math
 from typing import Any
 
-import deep_envs  # noqa: F401  (registers the test environments)
 import numpy as np
 import pytest
 import torch
 
+import deep_envs  # noqa: F401  (registers the test environments)
 from safeoc.deep.ppoc import PPOCConfig, SafePPOC
 
 GAMMA, LAMBDA, PSI, XI = 0.9, 0.8, 0.3, 0.05
@@ -26,8 +26,9 @@ Q = np.array([[1.0, 2.0], [0.5, -1.0], [3.0, 1.5], [0.7, 0.2]])
 SIGMA = np.array([[4.0, 1.0], [2.5, 6.0], [0.5, 3.0], [1.2, 0.4]])
 BETA = np.array([[0.4, 0.6], [0.5, 0.3], [0.7, 0.45], [0.35, 0.55]])
 OPTION_LOGITS = np.array([[0.3, -0.2], [-0.5, 0.4], [0.1, 0.9], [0.0, -0.6]])
-PI_LOGITS = np.array([[[0.4, 0.0], [0.2, -0.3]], [[0.6, 0.0], [-0.1, 0.2]], [[0.0, 0.3], [0.5, 0.1]]])
-PI_LOGITS = np.concatenate([PI_LOGITS, np.zeros((1, W, 2))])
+PI_LOGITS = np.array(
+    [[[0.4, 0.0], [0.2, -0.3]], [[0.6, 0.0], [-0.1, 0.2]], [[0.0, 0.3], [0.5, 0.1]], [[0, 0]] * 2]
+)
 
 
 class TableHeads:
