@@ -74,10 +74,10 @@ def chain_model() -> TabularModel:
     return TabularModel(P, mean, np.zeros_like(P), terminal, start)
 
 
-def noisy_chain_model() -> TabularModel:
+def noisy_chain_model(noise: float = 1.0) -> TabularModel:
     """States 0..4, terminal 4, start uniform over 0..2. Action 0 moves right w.p. 0.8 (else
     stays) with reward N(1, 1); action 1 moves right or left w.p. 1/2 with reward N(0, 2^2)
-    to the right and N(-0.5, 0.5^2) to the left."""
+    to the right and N(-0.5, 0.5^2) to the left. ``noise`` multiplies the reward variances."""
     n_s, n_a = 5, 2
     P = np.zeros((n_s, n_a, n_s))
     mean, var = np.zeros_like(P), np.zeros_like(P)
@@ -93,7 +93,7 @@ def noisy_chain_model() -> TabularModel:
     P[4, :, 4] = 1.0
     start = np.array([1.0, 1.0, 1.0, 0.0, 0.0]) / 3
     terminal = np.array([False, False, False, False, True])
-    return TabularModel(P, mean, var, terminal, start)
+    return TabularModel(P, mean, noise * var, terminal, start)
 
 
 def safe_or_noisy_model(noisy_mean: float = 1.5, noisy_var: float = 9.0) -> TabularModel:
@@ -114,6 +114,7 @@ def safe_or_noisy_model(noisy_mean: float = 1.5, noisy_var: float = 9.0) -> Tabu
 ENVS = {
     "safeoc_test/Chain-v0": lambda: ModelEnv(chain_model(), max_steps=4),
     "safeoc_test/NoisyChain-v0": lambda: ModelEnv(noisy_chain_model()),
+    "safeoc_test/QuietChain-v0": lambda: ModelEnv(noisy_chain_model(noise=0.05)),
     "safeoc_test/SafeOrNoisy-v0": lambda: ModelEnv(safe_or_noisy_model()),
 }
 for env_id, creator in ENVS.items():
