@@ -374,3 +374,41 @@ def test_truncation_bootstraps_and_termination_does_not() -> None:
     delta = cart.advantages(ro)["delta"]
     np.testing.assert_allclose(delta[ends], ro.rewards[ends] - ro.q[ends], rtol=1e-6)
     assert (live[ends] == 0).all()
+
+
+def test_logged_losses_are_minibatch_means_and_diagnostics_are_logged(tmp_path: Path) -> None:
+    cfg = PPOCConfig(env="Pendulum-v1", psi=0.1, total_steps=256, **SMALL)
+    agent = SafePPOC(cfg)
+    seen: list[dict[str, float]] = []
+
+    def recording(mb: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        terms = agent.losses(mb)
+        seen.append({k: float(v.detach()) for k, v in terms.items()})
+        return terms
+
+    agent.loss_fn = recording  # type: ignore[method-assign]
+    ro = agent.collect()
+    extra = agent.advantages(ro)
+    stats = agent.learn(ro)
+    assert len(seen) == cfg.n_epochs * cfg.n_minibatches
+    for key in ("policy", "value", "variance_raw", "termination", "approx_kl", "clip_fraction"):
+        assert stats[key] == pytest.approx(np.mean([s[key] for s in seen]), rel=1e-6, abs=1e-9)
+    assert 0.0 <= stats["clip_fraction"] <= 1.0 and stats["approx_kl"] >= 0.0
+    a_q, a_sigma = extra["a_q"].ravel(), extra["a_sigma"].ravel()
+    assert stats["psi_adv_ratio"] == pytest.approx(0.1 * a_sigma.std() / a_q.std())
+    combined = a_q - 0.1 * a_sigma
+    r = ((combined - combined.mean()) * (a_q - a_q.mean())).mean() / (combined.std() * a_q.std())
+    assert stats["adv_corr"] == pytest.approx(r)
+    for target, pred, key in (
+        (extra["ret_q"], ro.q, "explained_variance_q"),
+        (extra["ret_sigma"], ro.sigma, "explained_variance_sigma"),
+    ):
+        residual = target - pred
+        assert stats[key] == pytest.approx(1 - residual.var() / target.var())
+    # The CSV log holds every one of them.
+    run = train_deep(tmp_path / "run", cfg, progress=False, tensorboard=False)
+    header = (tmp_path / "run" / "progress.csv").read_text().splitlines()[0].split(",")
+    for key in ("psi_adv_ratio", "adv_corr", "explained_variance_q", "explained_variance_sigma"):
+        assert key in header
+    assert {"approx_kl", "clip_fraction", "policy", "option_policy"} <= set(header)
+    assert run.update == cfg.n_updates

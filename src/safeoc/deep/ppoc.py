@@ -764,8 +764,7 @@ def train_deep(
             append_progress(folder / PROGRESS_FILE, row)
             if writer is not None:
                 for key, value in row.items():
-                    group = "charts" if key in ("episodic_return", "steps_per_second") else "losses"
-                    writer.add_scalar(f"{group}/{key}", value, agent.global_step)
+                    writer.add_scalar(f"{metric_group(key)}/{key}", value, agent.global_step)
             if agent.update % cfg.checkpoint_every == 0 or agent.update == stop:
                 save_checkpoint(folder / CHECKPOINT_FILE, agent)
             bar.set_postfix_str(f"return {recent:.1f}, {sps:.0f} steps/s")
@@ -774,6 +773,19 @@ def train_deep(
         writer.close()
     agent.envs.close()
     return agent
+
+
+LOSS_TERMS = frozenset(
+    {"total", "variance", "variance_raw", "policy", "option_policy", "value", "termination"}
+    | {"entropy", "option_entropy"}
+)
+
+
+def metric_group(key: str) -> str:
+    """TensorBoard group of a logged value: charts, losses or diagnostics."""
+    if key in ("episodic_return", "steps_per_second"):
+        return "charts"
+    return "losses" if key in LOSS_TERMS else "diagnostics"
 
 
 def append_progress(path: Path, row: dict[str, Any]) -> None:
