@@ -336,6 +336,20 @@ def test_reproduce_mujoco_small(tmp_path: Path, capsys: pytest.CaptureFixture[st
     capsys.readouterr()
     assert main(args) == 0  # finished runs are kept, not trained again
     assert capsys.readouterr().out.count("kept") == 6
+    # Other settings in the same folder are refused in one line, before anything is trained or
+    # written: a different psi, and more steps (a finished run is not silently "extended").
+    before = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
+    for extra, field in (
+        (
+            ["--psi", "0.5"],
+            "safe_ppoc__seed0 holds a run with other settings: psi 0.1 (requested 0.5)",
+        ),
+        (["--steps", "8192"], "total_steps 4096 (requested 8192)"),
+    ):
+        assert main([*args, *extra]) == 2
+        err = capsys.readouterr().err
+        assert field in err and "runs/" in err and err.count("\n") == 1
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()} == before
 
 
 def test_compiled_loss_equals_eager_loss() -> None:

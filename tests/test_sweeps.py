@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import signal
@@ -254,3 +255,24 @@ n_options = [1, 2]
     assert not outcome.failures and len(outcome.rows) == 2
     frame = pd.read_parquet(out / "results.parquet")
     assert set(frame["n_options"]) == {1, 2} and (frame["steps"] == 256).all()
+
+
+def test_a_finished_run_with_other_settings_is_refused(tmp_path: Path) -> None:
+    text = """
+trainer = "deep"
+seeds = [0]
+[base]
+env = "CartPole-v1"
+total_steps = 256
+n_steps = 128
+n_minibatches = 4
+"""
+    out = tmp_path / "deep"
+    sweep_file = write(tmp_path, text)
+    assert len(run_sweep(sweep_file, out).rows) == 1
+    (run,) = [p for p in out.iterdir() if (p / "result.json").is_file()]
+    config = json.loads((run / "config.json").read_text())
+    config["psi"] = 0.3
+    (run / "config.json").write_text(json.dumps(config))
+    with pytest.raises(SweepError, match=r"psi 0.3 \(requested 0.0\)"):
+        run_sweep(sweep_file, out)

@@ -42,3 +42,29 @@ def write_json(path: str | os.PathLike[str], data: Any) -> Path:
 def read_json(path: str | os.PathLike[str]) -> Any:
     """Read a JSON file."""
     return json.loads(Path(path).read_text())
+
+
+class RunMismatch(ValueError):
+    """A run folder holds a run whose settings differ from the requested ones."""
+
+
+def check_same_settings(
+    folder: str | os.PathLike[str],
+    saved: dict[str, Any],
+    requested: dict[str, Any],
+    ignore: frozenset[str] = frozenset(),
+) -> None:
+    """Raise ``RunMismatch`` naming every field (outside ``ignore``) whose saved value differs
+    from the requested one: a finished or partial run is never kept or resumed under settings
+    it was not trained with."""
+    names = sorted((set(saved) | set(requested)) - ignore)
+    diffs = [
+        f"{name} {saved.get(name)!r} (requested {requested.get(name)!r})"
+        for name in names
+        if saved.get(name) != requested.get(name)
+    ]
+    if diffs:
+        raise RunMismatch(
+            f"{folder} holds a run with other settings: {', '.join(diffs)}; "
+            "use another output folder, or delete that run to train it anew"
+        )

@@ -37,7 +37,7 @@ import safeoc
 from safeoc.checkpoint import CheckpointError, generator_from_state, generator_state
 from safeoc.deep.envstate import restore, snapshot
 from safeoc.deep.networks import NumpyHeads, OptionCriticNet
-from safeoc.io import atomic_write, read_json, write_json
+from safeoc.io import atomic_write, check_same_settings, read_json, write_json
 from safeoc.returns import arrival_moments, mixture_moments, option_critic_advantages
 
 CHECKPOINT_KIND = "safeoc-ppoc-v2"
@@ -814,6 +814,20 @@ def truncate_progress(path: Path, update: int) -> None:
                 writer.writerows(kept)
 
         atomic_write(path, write)
+
+
+# Settings that change how fast a run goes, not what it computes.
+OPERATIONAL_FIELDS = frozenset({"threads", "checkpoint_every", "compile"})
+
+
+def check_run_config(folder: Path, cfg: PPOCConfig) -> None:
+    """Refuse (``RunMismatch``, one line naming the fields) to keep or resume the run in
+    ``folder`` when it was started with settings other than ``cfg``; nothing to check when the
+    folder holds no run yet. A finished run is not extended by a larger ``total_steps``: the
+    learning-rate schedule depends on it, so that is another run."""
+    if (folder / CONFIG_FILE).is_file():
+        saved = asdict(config_from_run(folder))
+        check_same_settings(folder, saved, asdict(cfg), OPERATIONAL_FIELDS)
 
 
 def config_from_run(folder: Path) -> PPOCConfig:

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from safeoc.io import atomic_write, write_json, write_text
+from safeoc.io import RunMismatch, atomic_write, write_json, write_text
 
 ALGORITHMS = {"ppo": ("PPO", 1, 0.0), "ppoc": ("PPOC", 2, 0.0), "safe_ppoc": ("Safe-PPOC", 2, None)}
 COLOURS = {"ppo": "tab:blue", "ppoc": "black", "safe_ppoc": "tab:red"}
@@ -66,9 +66,16 @@ class MujocoSettings:
 
 def train_one(folder: str, overrides: dict[str, Any]) -> str:
     """Train, resume or skip one run (in a worker process); returns what was done."""
-    from safeoc.deep.ppoc import CHECKPOINT_FILE, PPOCConfig, load_checkpoint, train_deep
+    from safeoc.deep.ppoc import (
+        CHECKPOINT_FILE,
+        PPOCConfig,
+        check_run_config,
+        load_checkpoint,
+        train_deep,
+    )
 
     path, cfg = Path(folder), PPOCConfig(**overrides)
+    check_run_config(path, cfg)
     if (path / CHECKPOINT_FILE).is_file():
         if int(load_checkpoint(path / CHECKPOINT_FILE)["update"]) >= cfg.n_updates:
             return f"kept {path.name}"
@@ -206,12 +213,23 @@ def reproduce_mujoco(
     out: str | os.PathLike[str], settings: MujocoSettings, echo: Callable[[str], None] = print
 ) -> dict[str, Any]:
     """Train what is missing, then write the figure, the report and the summary."""
+    from safeoc.deep.ppoc import PPOCConfig, check_run_config
+
     folder = Path(out)
-    (folder / "runs").mkdir(parents=True, exist_ok=True)
     jobs = [
         (str(folder / "runs" / f"{key}__seed{seed}"), overrides)
         for key, seed, overrides in settings.runs()
     ]
+    mismatches = []
+    for path, overrides in jobs:  # every run is checked before any is trained
+        try:
+            check_run_config(Path(path), PPOCConfig(**overrides))
+        except RunMismatch as err:
+            mismatches.append(str(err))
+    if mismatches:
+        more = f" ({len(mismatches) - 1} more runs differ)" if len(mismatches) > 1 else ""
+        raise RunMismatch(mismatches[0] + more)
+    (folder / "runs").mkdir(parents=True, exist_ok=True)
     if settings.workers == 1:
         for job in jobs:
             echo(train_one(*job))

@@ -45,7 +45,14 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 from safeoc.experiments.stats import bootstrap_interval, iqm, mean_stat
-from safeoc.io import atomic_write, read_json, write_json, write_text
+from safeoc.io import (
+    RunMismatch,
+    atomic_write,
+    check_same_settings,
+    read_json,
+    write_json,
+    write_text,
+)
 
 TRAINERS = ("tabular", "deep")
 TOP_KEYS = {"trainer", "name", "seeds", "base", "grid", "runs"}
@@ -203,10 +210,11 @@ def load_sweep(path: str | os.PathLike[str], out: str | os.PathLike[str] | None 
 def run_one(spec: RunSpec) -> dict[str, Any]:
     """Train (or resume, or skip) one run and return its result row."""
     folder = Path(spec.folder)
+    cfg = build_config(spec.trainer, spec.config)
+    check_run_settings(folder, spec.trainer, cfg)
     if (folder / RESULT_FILE).is_file():
         return read_json(folder / RESULT_FILE)
     start = time.perf_counter()
-    cfg = build_config(spec.trainer, spec.config)
     metrics = (
         train_tabular_run(folder, cfg) if spec.trainer == "tabular" else train_deep_run(folder, cfg)
     )
@@ -218,6 +226,24 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     }
     write_json(folder / RESULT_FILE, row)
     return row
+
+
+def check_run_settings(folder: Path, trainer: str, cfg: Any) -> None:
+    """Refuse to skip or resume a run whose saved configuration is not the requested one."""
+    if trainer == "deep":
+        from safeoc.deep.ppoc import check_run_config
+
+        check_run_config(folder, cfg)
+        return
+    from safeoc.tabular.train import CONFIG_FILE, TabularRunConfig
+
+    def flat(config: TabularRunConfig) -> dict[str, Any]:
+        data = config.to_dict()
+        return {**data, **data.pop("soc")}
+
+    if (folder / CONFIG_FILE).is_file():
+        saved = TabularRunConfig.from_dict(read_json(folder / CONFIG_FILE))
+        check_same_settings(folder, flat(saved), flat(cfg), frozenset({"checkpoint_every"}))
 
 
 def train_tabular_run(folder: Path, cfg: Any) -> dict[str, float]:
@@ -343,6 +369,13 @@ def run_sweep(
     if workers < 1 or retries < 0:
         raise SweepError(f"workers must be >= 1 and retries >= 0, got {workers}, {retries}")
     sweep = load_sweep(sweep_file, out)
+    for spec in sweep.runs:  # a finished run is kept only under the settings it was run with
+        try:
+            check_run_settings(
+                Path(spec.folder), spec.trainer, build_config(spec.trainer, spec.config)
+            )
+        except RunMismatch as err:
+            raise SweepError(str(err)) from None
     folder = Path(sweep.runs[0].folder).parent
     folder.mkdir(parents=True, exist_ok=True)
     write_text(folder / "sweep.toml", Path(sweep_file).read_text())
