@@ -329,6 +329,9 @@ def test_reproduce_mujoco_small(tmp_path: Path, capsys: pytest.CaptureFixture[st
     assert main(args) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert set(summary["algorithms"]) == {"ppo", "ppoc", "safe_ppoc"}
+    for info in summary["algorithms"].values():  # the sample std across the two seeds
+        a, b = info["per_seed_final_return"]
+        assert info["final_return_std_across_seeds"] == pytest.approx(abs(a - b) / np.sqrt(2))
     assert all(a["seeds_done"] == 2 for a in summary["algorithms"].values())
     assert (out / "fig5_cartpole_v1.png").is_file() and "Safe-PPOC" in (
         out / "report.md"

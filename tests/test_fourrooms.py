@@ -215,3 +215,13 @@ def test_claim_tests_detect_no_effect() -> None:
     }
     claims = claim_tests({"option-critic": same, "Safe OC": same}, 500, 0)
     assert not any(c["reproduced"] for c in claims.values())
+
+
+def test_spreads_are_sample_standard_deviations() -> None:
+    from safeoc.experiments.stats import sample_std, std_ratio, std_stat
+
+    x, y = np.array([1.0, 2.0, 3.0]), np.array([2.0, 4.0, 6.0, 8.0])
+    assert sample_std(x) == pytest.approx(1.0)  # sqrt(((-1)^2 + 0 + 1^2) / 2)
+    assert std_stat(x) == pytest.approx(1.0)
+    assert std_ratio(x, y) == pytest.approx(1.0 / np.sqrt(20.0 / 3.0))
+    assert np.isnan(sample_std(np.array([5.0])))

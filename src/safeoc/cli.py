@@ -187,10 +187,13 @@ def train_tabular_cmd(
         cfg = TabularRunConfig(**run, soc=soc)
         state = train_tabular(out, cfg, overwrite=overwrite, workers=workers, progress=progress)
     last = state.metrics[:, -min(100, state.episode) :, 0]
+    from safeoc.experiments.stats import sample_std
+
     typer.echo(
         f"{state.cfg.env} psi={state.cfg.soc.psi}: {state.cfg.trials} trials x "
         f"{state.episode} episodes; mean return of the last {last.shape[1]} episodes "
-        f"{last.mean():.2f} (std across trials {last.mean(axis=1).std():.2f}); run in {out}"
+        f"{last.mean():.2f} (sample std across trials {sample_std(last.mean(axis=1)):.2f}); "
+        f"run in {out}"
     )
 
 

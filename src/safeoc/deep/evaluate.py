@@ -101,7 +101,7 @@ def evaluate_deep(
         traces = [t for _, t in results]
         out[mode] = {
             "mean_return": float(returns.mean()),
-            "std_return": float(returns.std()),
+            "std_return": float(returns.std(ddof=1)) if len(returns) > 1 else float("nan"),
             "returns": returns.tolist(),
             "option_share": np.bincount(
                 np.concatenate(traces), minlength=agent.cfg.n_options

@@ -31,6 +31,7 @@ from safeoc.experiments.stats import (
     bootstrap_interval,
     mean_ratio,
     mean_stat,
+    sample_std,
     std_ratio,
     std_stat,
 )
@@ -208,7 +209,7 @@ def temperature_sweep(
                     "psi": psi,
                     "discounted_return": float(final["discounted_return"].mean()),
                     "return": float(final["return"].mean()),
-                    "return_std_across_trials": float(final["return"].std()),
+                    "return_std_across_trials": float(sample_std(final["return"])),
                     "frozen_share": float(final["frozen_share"].mean()),
                 }
             )
@@ -247,10 +248,14 @@ def claim_tests(
     ratio_ci = bootstrap_interval((x, y), std_ratio, resamples, seed)
     claims["lower_std_across_trials"] = {
         "claim": "Safe OC has a smaller std of the final return across trials (Fig. 2)",
-        "ratio_safe_over_oc": float(x.std() / y.std()) if y.std() > 0 else float("nan"),
+        "ratio_safe_over_oc": float(sample_std(x) / sample_std(y))
+        if sample_std(y) > 0
+        else float("nan"),
         "ratio_ci95": list(ratio_ci),
         "levene_p_two_sided": float(lev.pvalue),
-        "reproduced": bool(lev.pvalue < 0.05 and x.std() < y.std() and ratio_ci[1] < 1.0),
+        "reproduced": bool(
+            lev.pvalue < 0.05 and sample_std(x) < sample_std(y) and ratio_ci[1] < 1.0
+        ),
     }
     x, y = safe["frozen_share"], oc["frozen_share"]
     u = stats.mannwhitneyu(x, y, alternative="less")
@@ -413,7 +418,7 @@ def run_stages(
     for name, arrays in per_alg.items():
         x = arrays["final_return"]
         table[name]["return_std_across_trials"] = {
-            "value": float(x.std()),
+            "value": float(sample_std(x)),
             "ci95": list(bootstrap_interval((x,), std_stat, resamples, seed)),
         }
     claims = claim_tests(per_alg, resamples, seed)

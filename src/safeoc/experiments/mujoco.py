@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from safeoc.experiments.stats import sample_std
 from safeoc.io import RunMismatch, atomic_write, write_json, write_text
 
 ALGORITHMS = {"ppo": ("PPO", 1, 0.0), "ppoc": ("PPOC", 2, 0.0), "safe_ppoc": ("Safe-PPOC", 2, None)}
@@ -123,15 +124,15 @@ def summarise(out: Path, settings: MujocoSettings) -> dict[str, Any]:
             "seeds_done": len(series),
             "updates": int(n),
             "final_return_mean": float(per_seed.mean()),
-            "final_return_std_across_seeds": float(per_seed.std()),
-            "within_run_std_last_updates": float(np.nanmean(np.nanstd(last, axis=1))),
+            "final_return_std_across_seeds": float(sample_std(per_seed)),
+            "within_run_std_last_updates": float(np.nanmean(np.nanstd(last, axis=1, ddof=1))),
             "per_seed_final_return": per_seed.tolist(),
         }
     result["curves"] = {
         k: {
             "steps": v[0].tolist(),
             "mean": np.nanmean(v[1], 0).tolist(),
-            "std": np.nanstd(v[1], 0).tolist(),
+            "std": np.nan_to_num(sample_std(v[1], 0)).tolist(),
         }
         for k, v in curves.items()
     }
@@ -189,7 +190,9 @@ def render_report(summary: dict[str, Any], figure: str) -> str:
         "",
         f"Return: the mean of the last 100 training episodes, logged at every update; final: "
         f"its mean over the last {LAST} updates of each seed. psi acts on the scaled reward "
-        "(reward divided by the running std of the discounted return; docs/deep.md).",
+        "(reward divided by the running std of the discounted return; docs/deep.md). Every "
+        "std is the sample std (ddof 1): across seeds, and within a run across its last "
+        f"{LAST} updates.",
         "",
         "| algorithm | options | psi | seeds | final return (mean over seeds) | std across seeds "
         f"| mean within-run std (last {LAST} updates) |",

@@ -11,7 +11,7 @@ SUMMARY_KEYS = """\
 | `algorithm_configs` | the full learner configuration of each algorithm |
 | `temperature` | `chosen`, whether it was `chosen_by_sweep`, the `rule`, and the `sweep` rows |
 | `algorithms.<name>.<metric>` | `mean`, `ci95` (95% percentile bootstrap over trials) and `n` of a per-trial metric |
-| `algorithms.<name>.return_std_across_trials` | std across trials of the final return, with `ci95` |
+| `algorithms.<name>.return_std_across_trials` | sample std (ddof 1) across trials of the final return, with `ci95` |
 | `final_episode_length` | mean episode length over the final window |
 | `claims.<claim>` | `ratio_safe_over_oc`, its `ratio_ci95`, a p-value and `reproduced` |
 | `wall_time_s` | seconds per stage |
@@ -122,8 +122,9 @@ def render_report(summary: dict[str, Any]) -> str:
         "",
         "![Fig. 2b](fig2_td_error.png)",
         "",
-        f"Fig. 2: return and sum of |TD error| per episode, mean +- std over {s['trials']} "
-        "trials (each trial smoothed by a moving average of 20 episodes).",
+        f"Fig. 2: return and sum of |TD error| per episode, mean +- sample std (ddof 1) over "
+        f"{s['trials']} trials (each trial smoothed by a moving average of 20 episodes). Every "
+        "std across trials in this report is the sample std (ddof 1).",
         "",
         "![Fig. 3](fig3_trajectories.png)",
         "",

@@ -33,8 +33,18 @@ def mean_stat(x: np.ndarray, axis: int = -1) -> np.ndarray:
     return np.mean(x, axis=axis)
 
 
+def sample_std(x: np.ndarray, axis: int | None = None) -> Any:
+    """The sample standard deviation (ddof 1) of every spread the project reports; NaN where
+    fewer than two values."""
+    x = np.asarray(x, dtype=float)
+    n = x.size if axis is None else x.shape[axis]
+    if n < 2:
+        return np.full(np.delete(x.shape, axis) if axis is not None else (), np.nan)[()]
+    return np.std(x, axis=axis, ddof=1)
+
+
 def std_stat(x: np.ndarray, axis: int = -1) -> np.ndarray:
-    return np.std(x, axis=axis)
+    return np.std(x, axis=axis, ddof=1)
 
 
 def mean_ratio(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
@@ -42,7 +52,7 @@ def mean_ratio(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
 
 
 def std_ratio(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
-    return np.std(x, axis=axis) / np.std(y, axis=axis)
+    return np.std(x, axis=axis, ddof=1) / np.std(y, axis=axis, ddof=1)
 
 
 def iqm(x: np.ndarray) -> float:

@@ -44,7 +44,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-from safeoc.experiments.stats import bootstrap_interval, iqm, mean_stat
+from safeoc.experiments.stats import bootstrap_interval, iqm, mean_stat, sample_std
 from safeoc.io import (
     RunMismatch,
     atomic_write,
@@ -264,7 +264,7 @@ def train_tabular_run(folder: Path, cfg: Any) -> dict[str, float]:
     return {
         "final_return": float(last[:, :, 0].mean()),
         "final_discounted_return": float(last[:, :, 1].mean()),
-        "return_std_across_trials": float(last[:, :, 0].mean(axis=1).std()),
+        "return_std_across_trials": float(sample_std(last[:, :, 0].mean(axis=1))),
         "frozen_share": float(last[:, :, 5].sum() / max(last[:, :, 2].sum(), 1)),
         "exact_mean_return": float(values.start_mean[:, starts].mean()),
         "exact_variance": float(values.start_var[:, starts].mean()),
@@ -526,7 +526,7 @@ def plot_risk_return(folder: Path, frame: pd.DataFrame, groups: list[str]) -> Pa
     for key, sub in grouped:
         key = key if isinstance(key, tuple) else (key,)
         x, y = sub["exact_variance"].to_numpy(), sub["exact_mean_return"].to_numpy()
-        ax.errorbar(x.mean(), y.mean(), xerr=x.std(), yerr=y.std(), fmt="o", capsize=3)
+        ax.errorbar(x.mean(), y.mean(), xerr=sample_std(x), yerr=sample_std(y), fmt="o", capsize=3)
         label = ", ".join(f"{g}={v}" for g, v in zip(groups, key, strict=True))
         ax.annotate(
             label, (x.mean(), y.mean()), textcoords="offset points", xytext=(5, 5), fontsize=7

@@ -38,7 +38,8 @@ def save_learning_curves(
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
     for name, values in curves.items():
         smooth = moving_average(values, window)
-        mean, std = smooth.mean(axis=0), smooth.std(axis=0)
+        mean = smooth.mean(axis=0)
+        std = smooth.std(axis=0, ddof=1) if len(smooth) > 1 else np.zeros_like(mean)
         episodes = np.arange(1, values.shape[1] + 1)
         colour = ALGORITHM_COLOURS.get(name)
         ax.plot(episodes, mean, color=colour, label=f"{name} ({values.shape[0]} trials)", lw=1.2)
