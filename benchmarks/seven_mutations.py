@@ -73,9 +73,9 @@ def run_tests(tree: Path) -> tuple[bool, float]:
     """Run the deep tests against the source in ``tree``; True if they all passed."""
     env = {**os.environ, "PYTHONPATH": str(tree / "src")}
     start = time.perf_counter()
+    command = [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider"]
     proc = subprocess.run(
-        [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", "-k", SELECT]
-        + TESTS,
+        [*command, "-k", SELECT, *TESTS],
         cwd=tree,
         env=env,
         capture_output=True,
