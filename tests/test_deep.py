@@ -17,8 +17,13 @@ from safeoc.deep.ppoc import (
     PPOCConfig,
     Rollout,
     SafePPOC,
+    choice_normalised,
+    clipped_loss,
     load_checkpoint,
+    normalised,
+    surrogate,
     train_deep,
+    weighted_surrogate,
 )
 from safeoc.returns import gae, td_errors, variance_rewards
 
@@ -163,6 +168,16 @@ def test_psi_zero_is_ppoc() -> None:
     beta = net.beta(data["next_obs"])[rows, data["options"]]
     ppoc = ppoc + M * (beta * data["term_adv"])[live].mean()
     torch.testing.assert_close(ours, ppoc, rtol=1e-5, atol=1e-5)
+    # The same gradients (the option loss is zero in value at the old policy: only its
+    # gradient tells a sign or a weight apart).
+    grads = []
+    for loss in (ours, ppoc):
+        net.zero_grad()
+        loss.backward(retain_graph=True)
+        grads.append([p.grad.clone() for p in net.parameters() if p.grad is not None])
+    assert len(grads[0]) == len(grads[1]) > 10
+    for a, b in zip(*grads, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
 
 
 def test_psi_zero_updates_do_not_depend_on_the_variance_critic() -> None:
@@ -184,13 +199,18 @@ def test_psi_zero_updates_do_not_depend_on_the_variance_critic() -> None:
     assert moved > 10
 
 
-def test_one_option_is_ppo() -> None:
-    cfg = PPOCConfig(env="Pendulum-v1", psi=0.0, n_options=1, ent_coef=0.01, **SMALL)
+@pytest.mark.parametrize("env", ["Pendulum-v1", "CartPole-v1"])
+def test_one_option_is_ppo(env: str) -> None:
+    cfg = PPOCConfig(env=env, psi=0.0, n_options=1, ent_coef=0.01, deliberation_cost=0.3, **SMALL)
     agent, mb, ro = rollout_and_batch(cfg)
     assert mb["option_weight"].sum() == cfg.n_minibatches  # the option is chosen at starts only
-    assert ro.chosen.sum() == cfg.num_envs
-    # Nothing terminates: the arrival moments are those of the one option.
-    np.testing.assert_allclose(ro.u_next[:-1], ro.q[1:], rtol=1e-9, atol=1e-9)
+    assert ro.chosen.sum() == cfg.num_envs + ro.cut[:-1].sum()
+    # Nothing terminates, so no deliberation cost: the arrival values are the option's own.
+    inside = ro.cut[:-1] == 0
+    np.testing.assert_allclose(ro.u_next[:-1][inside], ro.q[1:][inside], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(
+        ro.sigma_u_next[:-1][inside], ro.sigma[1:][inside], rtol=1e-9, atol=1e-9
+    )
     net = agent.net
     net.zero_grad()
     terms = agent.losses(mb)
@@ -201,15 +221,115 @@ def test_one_option_is_ppo() -> None:
     h = net.heads(mb["obs"])
     dist = net.policy_from(h["pi_out"], mb["options"])
     adv = (mb["adv"] - mb["adv"].mean()) / (mb["adv"].std() + 1e-8)
+    entropy = net.entropy(dist).mean()
     ppo = (
         ppo_loss(net.log_prob(dist, mb["actions"]), mb["logp_a"], adv).mean()
         + 0.5 * 0.5 * ((h["q"][:, 0] - mb["ret_q"]) ** 2).mean()
-        - 0.01 * net.entropy(dist).mean()
+        - 0.01 * entropy
     )
     ppo.backward()
     for a, p in zip(ours, net.parameters(), strict=True):
         b = p.grad if p.grad is not None else torch.zeros_like(p)
         torch.testing.assert_close(a, b)
+    torch.testing.assert_close(terms["entropy"], entropy)
+
+
+@pytest.mark.parametrize("env", ["Pendulum-v1", "CartPole-v1"])
+def test_loss_terms_by_hand(env: str) -> None:
+    # Every logged term against its formula, with the old log-probabilities moved by known
+    # amounts so that the ratios, the KL estimate and the clipping are not trivial.
+    cfg = PPOCConfig(env=env, psi=0.1, n_options=2, **SMALL)
+    agent = SafePPOC(cfg)
+    with torch.no_grad():
+        agent.net.log_std.fill_(0.3)
+    ro = agent.collect()
+    data = agent.batch(ro, agent.advantages(ro))
+    net = agent.net
+    h = net.heads(data["obs"])
+    dist = net.policy_from(h["pi_out"], data["options"])
+    logp = net.log_prob(dist, data["actions"]).detach()
+    # Before any update the loss's log-probabilities are the acting ones.
+    unchanged = agent.losses(data)
+    assert float(unchanged["approx_kl"]) == pytest.approx(0.0, abs=1e-6)
+    assert float(unchanged["clip_fraction"]) == 0.0
+    shift = torch.linspace(-0.5, 0.5, cfg.batch_size)
+    mb = {**data, "logp_a": logp - shift}
+    terms = agent.losses(mb)
+    ratio = shift.exp()
+    assert float(terms["approx_kl"]) == pytest.approx(float(((ratio - 1) - shift).mean()), 1e-5)
+    clipped = float(((ratio - 1).abs() > 0.2).float().mean())
+    assert float(terms["clip_fraction"]) == pytest.approx(clipped) and 0 < clipped < 1
+    rows = torch.arange(cfg.batch_size)
+    q = h["q"][rows, data["options"]]
+    sigma = h["sigma"][rows, data["options"]]
+    value = 0.5 * ((q - data["ret_q"]) ** 2).mean()
+    variance = 0.5 * ((sigma - data["ret_sigma"]) ** 2).mean()
+    torch.testing.assert_close(terms["value"], value)
+    torch.testing.assert_close(terms["variance_raw"], variance)
+    torch.testing.assert_close(terms["variance"], cfg.sigma_coef * variance)
+    torch.testing.assert_close(terms["entropy"], net.entropy(dist).mean())
+    mu = torch.distributions.Categorical(logits=h["option_logits"])
+    torch.testing.assert_close(terms["option_entropy"], mu.entropy().mean())
+    adv = (data["adv"] - data["adv"].mean()) / (data["adv"].std() + 1e-8)
+    surrogate = -torch.min(ratio * adv, ratio.clamp(0.8, 1.2) * adv).mean()
+    torch.testing.assert_close(terms["policy"], surrogate)
+    # The variance loss moves the variance critic only, scaled by sigma_coef.
+    net.zero_grad()
+    terms["variance"].backward()
+    variance_ids = {id(p) for p in net.variance_parameters()}
+    for p in net.parameters():
+        if id(p) not in variance_ids:
+            assert p.grad is None or (p.grad == 0).all()
+    grad = net.sigma_head.weight.grad.clone()
+    net.zero_grad()
+    (cfg.sigma_coef * variance).backward()
+    torch.testing.assert_close(grad, net.sigma_head.weight.grad)
+
+
+def test_clipped_loss_and_normalisation_by_hand() -> None:
+    log_ratio = torch.log(torch.tensor([0.5, 0.9, 1.0, 1.1, 1.5, 1.5]))
+    adv = torch.tensor([1.0, 1.0, -2.0, -1.0, 1.0, -1.0])
+    # -min(rho A, clip(rho) A): rho 0.5, A 1 -> -0.5; rho 1.5, A 1 -> -1.2; rho 1.5, A -1 -> 1.5
+    want = torch.tensor([-0.5, -0.9, 2.0, 1.1, -1.2, 1.5])
+    torch.testing.assert_close(clipped_loss(log_ratio, adv, 0.2), want)
+    torch.testing.assert_close(surrogate(log_ratio, adv, 0.2), want.mean())
+    weight = torch.tensor([0.0, 2.0, 0.0, 0.0, 1.0, 0.0])
+    torch.testing.assert_close(
+        weighted_surrogate(log_ratio, adv, 0.2, weight), torch.tensor(-0.9 * 2 - 1.2)
+    )
+    x = torch.tensor([1.0, 3.0])  # mean 2, sample std sqrt(2)
+    torch.testing.assert_close(normalised(x, True), torch.tensor([-1.0, 1.0]) / (2**0.5 + 1e-8))
+    torch.testing.assert_close(normalised(x, False), x)
+    torch.testing.assert_close(normalised(torch.tensor([4.0]), True), torch.tensor([4.0]))
+    # The option advantage over the rollout's choice rows, all rows when fewer than two.
+    a = np.array([1.0, 2.0, 4.0, 8.0])
+    two = np.array([0.0, 1.0, 1.0, 0.0])  # rows 2 and 4: mean 3, sample std sqrt(2)
+    np.testing.assert_allclose(
+        choice_normalised(a, two, True), [0.0, -1 / (2**0.5 + 1e-8), 1 / (2**0.5 + 1e-8), 0.0]
+    )
+    one = np.array([0.0, 0.0, 1.0, 0.0])  # all rows: mean 3.75, sample std
+    std = np.std(a, ddof=1)
+    np.testing.assert_allclose(choice_normalised(a, one, True), [0, 0, 0.25 / (std + 1e-8), 0])
+    np.testing.assert_allclose(choice_normalised(a, two, False), [0.0, 2.0, 4.0, 0.0])
+
+
+def test_rollout_weights_with_one_choice_row() -> None:
+    # A rollout with a single choice row and a single live row: each weight is n_minibatches.
+    cfg = PPOCConfig(env="Pendulum-v1", n_steps=4, num_envs=1, n_minibatches=2, n_options=2)
+    agent = SafePPOC(cfg)
+    ro = agent.collect()
+    ro.chosen[:] = [[1.0], [0.0], [0.0], [0.0]]
+    ro.terminated[:] = [[1.0], [1.0], [0.0], [1.0]]
+    data = agent.batch(ro, agent.advantages(ro))
+    np.testing.assert_allclose(data["option_weight"].numpy(), [2.0, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(data["term_weight"].numpy(), [0.0, 0.0, 2.0, 0.0])
+
+
+def test_gae_refuses_arrays_of_different_shapes() -> None:
+    ok = np.zeros((3, 2))
+    for bad in ((np.zeros((3, 1)), ok), (ok, np.zeros((3, 1)))):
+        with pytest.raises(ValueError, match=r"shapes differ: \(3, 2\)"):
+            gae(ok, bad[0], 0.9, bad[1])
 
 
 def test_option_policy_does_not_move_the_actor_trunk() -> None:

@@ -142,7 +142,7 @@ def expected_arrays(
     }
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture()
 def rollout() -> tuple[SafePPOC, Any, list[dict[str, np.ndarray]]]:
     cfg = PPOCConfig(
         env="safeoc_test/Chain-v0",

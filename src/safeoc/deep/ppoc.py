@@ -1,18 +1,20 @@
 """Safe-PPOC: proximal policy option-critic with a variance critic, in one readable file.
 
 psi = 0 is PPOC; ``n_options = 1`` is plain PPO. The equations and their map to this code are
-in docs/deep.md. Per rollout of T steps in N environments, with the sampled next option:
+in docs/deep.md. Q(s, w) and sigma(s, w) are the mean and variance of the return with option w
+in control at s; per rollout of T steps in N environments, with the sampled next option inside a
+segment and the arrival moments U, sigma_U where it ends (``returns.option_critic_advantages``):
 
-    delta_t     = r_t + gamma (1 - term_t) Q(s_{t+1}, w_{t+1}) - Q(s_t, w_t)
-    delta_bar_t = delta_t^2 + gamma^2 (1 - term_t) sigma(s_{t+1}, w_{t+1}) - sigma(s_t, w_t)
+    delta_t     = r_t + gamma (1 - term_t) Q_next - Q(s_t, w_t)
+    delta_bar_t = delta_t^2 + gamma^2 (1 - term_t) sigma_next - sigma(s_t, w_t)
     A_Q = GAE(delta; gamma, lambda),  A_sigma = GAE(delta_bar; gamma^2, lambda)
-    A_t = A_Q - psi A_sigma                                   (intra-option policy)
-    A^mu_t = [A_Q + Q(s,w) - V(s)] - psi [A_sigma + sigma(s,w) - V_sigma(s)]   (option choice)
-    L_beta = beta(s_{t+1}, w_t) ([Q - V](s_{t+1}, w_t) - psi [sigma - V_sigma](s_{t+1}, w_t) + xi)
+    A_t   = A_Q - psi A_sigma                                                (intra-option)
+    A^mu_t = [A_Q + Q - V](s_t) - psi [A_sigma + sigma + (Q - V)^2 - sigma_V](s_t)  (choice)
+    L_beta = beta(s_{t+1}, w_t) ([Q - V + xi] - psi [sigma - sigma_V + (2 beta - 1)(Q - V + xi)^2])
 
-with V(s) = sum_w mu(w|s) Q(s,w) and V_sigma likewise. At the end of a rollout and at a
-truncation the next option is not sampled: the bootstrap is its expectation,
-(1 - beta) X(s', w) + beta sum_w' mu X(s', w'). Truncation bootstraps; termination does not.
+with V(s) = sum_w mu Q(s, w) and sigma_V(s) = sum_w mu [sigma + (Q - V)^2] (the law of total
+variance, ``returns.mixture_moments``; U and sigma_U: ``returns.arrival_moments``).
+Truncation bootstraps; termination does not.
 """
 
 from __future__ import annotations
@@ -557,8 +559,8 @@ class SafePPOC:
                 for k, v in terms.items():
                     sums[k] = sums[k] + v.detach() if k in sums else v.detach()
         self.update += 1
-        n_minibatches = cfg.n_epochs * cfg.n_minibatches
-        stats = {k: float(v) / n_minibatches for k, v in sums.items()}
+        count = cfg.n_epochs * cfg.n_minibatches
+        stats = {k: float(v) / count for k, v in sums.items()}
         stats |= rollout_diagnostics(ro, extra, cfg.psi)
         for w in range(cfg.n_options):
             stats[f"option_{w}_share"] = float((ro.options == w).mean())
