@@ -234,7 +234,7 @@ def test_one_option_is_ppo(env: str) -> None:
     torch.testing.assert_close(terms["entropy"], entropy)
 
 
-@pytest.mark.parametrize("env", ["Pendulum-v1", "CartPole-v1"])
+@pytest.mark.parametrize("env", ["Hopper-v5", "CartPole-v1"])  # 3-D Box and Discrete actions
 def test_loss_terms_by_hand(env: str) -> None:
     # Every logged term against its formula, with the old log-probabilities moved by known
     # amounts so that the ratios, the KL estimate and the clipping are not trivial.
@@ -252,7 +252,7 @@ def test_loss_terms_by_hand(env: str) -> None:
     unchanged = agent.losses(data)
     assert float(unchanged["approx_kl"]) == pytest.approx(0.0, abs=1e-6)
     assert float(unchanged["clip_fraction"]) == 0.0
-    shift = torch.linspace(-0.5, 0.5, cfg.batch_size)
+    shift = torch.linspace(-0.3, 0.6, cfg.batch_size)
     mb = {**data, "logp_a": logp - shift}
     terms = agent.losses(mb)
     ratio = shift.exp()
