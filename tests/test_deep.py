@@ -287,13 +287,14 @@ def test_loss_terms_by_hand(env: str) -> None:
 
 
 def test_clipped_loss_and_normalisation_by_hand() -> None:
-    log_ratio = torch.log(torch.tensor([0.5, 0.9, 1.0, 1.1, 1.5, 1.5]))
-    adv = torch.tensor([1.0, 1.0, -2.0, -1.0, 1.0, -1.0])
-    # -min(rho A, clip(rho) A): rho 0.5, A 1 -> -0.5; rho 1.5, A 1 -> -1.2; rho 1.5, A -1 -> 1.5
-    want = torch.tensor([-0.5, -0.9, 2.0, 1.1, -1.2, 1.5])
+    log_ratio = torch.log(torch.tensor([0.5, 0.5, 0.9, 1.0, 1.1, 1.5, 1.5]))
+    adv = torch.tensor([1.0, -1.0, 1.0, -2.0, -1.0, 1.0, -1.0])
+    # -min(rho A, clip(rho) A): rho 0.5, A 1 -> -0.5; rho 0.5, A -1 -> 0.8 (clipped below);
+    # rho 1.5, A 1 -> -1.2 (clipped above); rho 1.5, A -1 -> 1.5
+    want = torch.tensor([-0.5, 0.8, -0.9, 2.0, 1.1, -1.2, 1.5])
     torch.testing.assert_close(clipped_loss(log_ratio, adv, 0.2), want)
     torch.testing.assert_close(surrogate(log_ratio, adv, 0.2), want.mean())
-    weight = torch.tensor([0.0, 2.0, 0.0, 0.0, 1.0, 0.0])
+    weight = torch.tensor([0.0, 0.0, 2.0, 0.0, 0.0, 1.0, 0.0])
     torch.testing.assert_close(
         weighted_surrogate(log_ratio, adv, 0.2, weight), torch.tensor(-0.9 * 2 - 1.2)
     )
