@@ -39,7 +39,7 @@ TINY_DEEP_RUN = [
     "--minibatches",
     "4",
 ]
-SMALL = dict(n_steps=64, num_envs=2, n_minibatches=4, n_epochs=2)
+SMALL = dict(n_steps=64, num_envs=2, n_minibatches=4, n_epochs=2, compile=False)
 
 
 def test_network_shapes_and_finite_gradients() -> None:
@@ -476,18 +476,28 @@ def test_reproduce_mujoco_small(tmp_path: Path, capsys: pytest.CaptureFixture[st
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()} == before
 
 
-def test_compiled_loss_equals_eager_loss() -> None:
-    cfg = PPOCConfig(env="Pendulum-v1", psi=0.1, compile=True, **SMALL)
+def test_compiled_update_equals_the_eager_one() -> None:
+    # The compiled path (the default for long runs) against the eager one: the same loss terms
+    # to 1e-5, and the same weights to 1e-4 after three updates (rollouts included) from the
+    # same seed; floating-point order differs (fused kernels, another Adam implementation).
+    # Measured: 1.8e-7 at most, against 1.0 between two seeds.
+    cfg = PPOCConfig(**{**SMALL, "env": "Pendulum-v1", "psi": 0.1, "compile": True})
     agent, mb, _ = rollout_and_batch(cfg)
     prepared = agent.prepare(mb)
     eager = agent.losses(prepared)
     compiled = agent.loss_fn(prepared)
-    for key in ("total", "variance", "termination", "option_policy"):
+    for key in ("total", "variance", "termination", "option_policy", "approx_kl"):
         torch.testing.assert_close(compiled[key], eager[key], rtol=1e-5, atol=1e-6)
-    for _ in range(2):  # the compiled step runs; the learning rate is annealed after update 0
-        stats = agent.learn(agent.collect())
+    a = SafePPOC(cfg)
+    b = SafePPOC(PPOCConfig(**{**SMALL, "env": "Pendulum-v1", "psi": 0.1, "compile": False}))
+    for _ in range(3):  # the learning rate is annealed after update 0
+        stats = a.learn(a.collect())
+        b.learn(b.collect())
     assert np.isfinite(list(stats.values())).all()
-    assert float(agent.optimizer.param_groups[0]["lr"]) < cfg.learning_rate
+    assert float(a.optimizer.param_groups[0]["lr"]) < cfg.learning_rate
+    for (name, pa), pb in zip(a.net.named_parameters(), b.net.parameters(), strict=True):
+        torch.testing.assert_close(pa, pb, rtol=1e-4, atol=1e-4, msg=name)
+    assert PPOCConfig(total_steps=100_000).compiled and not PPOCConfig(total_steps=99_999).compiled
 
 
 def test_truncation_bootstraps_and_termination_does_not() -> None:

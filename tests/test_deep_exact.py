@@ -26,6 +26,7 @@ def chain_config(**kw: Any) -> PPOCConfig:
         gae_lambda=0.95,
         normalize_obs=False,
         scale_rewards=False,
+        compile=False,
     )
     return PPOCConfig(**{**base, **kw})
 

@@ -215,7 +215,10 @@ def train_deep_cmd(
     normalize_obs: Annotated[bool | None, Opt(help="Normalise observations [yes].")] = None,
     scale_rewards: Annotated[bool | None, Opt(help="Scale rewards by return std [yes].")] = None,
     checkpoint_every: Annotated[int | None, Opt(help="Updates between checkpoints [10].")] = None,
-    compile: Annotated[bool | None, Opt(help="torch.compile the loss [no].")] = None,
+    compile: Annotated[
+        bool | None,
+        Opt(help="torch.compile the update [auto: on for runs of 100,000 steps or more]."),
+    ] = None,
     resume: Annotated[bool, Opt(help="Continue the run in OUT.")] = False,
     overwrite: Annotated[bool, Opt(help="Replace the run in OUT.")] = False,
     progress: Annotated[bool, Opt(help="Show a progress bar.")] = True,
@@ -424,7 +427,10 @@ def reproduce_mujoco_cmd(
     steps: Annotated[int, Opt(help="Environment steps per run.")] = 1_000_000,
     psi: Annotated[float, Opt(help="psi of Safe-PPOC (scaled-reward units).")] = 0.1,
     workers: Annotated[int, Opt(help="Runs in parallel (one process, one thread each).")] = 1,
-    compile: Annotated[bool, Opt(help="torch.compile the updates (faster long runs).")] = False,
+    compile: Annotated[
+        bool | None,
+        Opt(help="torch.compile the updates [auto: on for runs of 100,000 steps or more]."),
+    ] = None,
 ) -> None:
     """The paper's Fig. 5: PPO, PPOC and Safe-PPOC, mean +- std over seeds."""
     try:

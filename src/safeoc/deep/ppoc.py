@@ -43,6 +43,7 @@ from safeoc.io import atomic_write, check_same_settings, read_json, write_json
 from safeoc.returns import arrival_moments, mixture_moments, option_critic_advantages
 
 CHECKPOINT_KIND = "safeoc-ppoc-v2"
+COMPILE_FROM_STEPS = 100_000
 
 
 @dataclass(frozen=True)
@@ -76,7 +77,7 @@ class PPOCConfig:
     reward_clip: float = 10.0
     threads: int = 1
     checkpoint_every: int = 10
-    compile: bool = False
+    compile: bool | None = None
 
     def __post_init__(self) -> None:
         for name in (
@@ -102,6 +103,8 @@ class PPOCConfig:
             raise ValueError(f"psi must be a finite number >= 0, got {self.psi!r}")
         if not self.learning_rate > 0 or not self.clip > 0:
             raise ValueError("learning_rate and clip must be > 0")
+        if self.compile not in (None, True, False):
+            raise ValueError(f"compile must be true, false or null (auto), got {self.compile!r}")
         if (self.n_steps * self.num_envs) % self.n_minibatches:
             raise ValueError(
                 f"n_steps x num_envs ({self.n_steps * self.num_envs}) must be a "
@@ -111,6 +114,15 @@ class PPOCConfig:
     @property
     def batch_size(self) -> int:
         return self.n_steps * self.num_envs
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the update runs through ``torch.compile``: as set, or by default (None)
+        for runs of at least ``COMPILE_FROM_STEPS`` steps, where its one-off cost of some
+        seconds is small against the run."""
+        if self.compile is not None:
+            return self.compile
+        return self.total_steps >= COMPILE_FROM_STEPS
 
     @property
     def n_updates(self) -> int:
@@ -253,20 +265,20 @@ class SafePPOC:
         action_dim = int(act_space.n) if self.discrete else int(act_space.shape[0])
         torch.manual_seed(cfg.seed)
         self.net = OptionCriticNet(obs_dim, cfg.n_options, action_dim, self.discrete)
-        if cfg.compile:  # a tensor learning rate lets the compiled step survive annealing
+        if cfg.compiled:  # a tensor learning rate lets the compiled step survive annealing
             self.optimizer = torch.optim.Adam(
                 self.net.parameters(), lr=torch.tensor(cfg.learning_rate), eps=1e-5, foreach=False
             )
             self.optimizer_step = torch.compile(self.optimizer.step)
         else:
             self.optimizer = torch.optim.Adam(
-                self.net.parameters(), lr=cfg.learning_rate, eps=1e-5, foreach=True
+                self.net.parameters(), lr=cfg.learning_rate, eps=1e-5, fused=True
             )
             self.optimizer_step = self.optimizer.step
         self.clip_groups = (self.net.other_parameters(), self.net.variance_parameters())
         # torch.compile fuses the loss's forward and backward (same equations, about 1.6x
         # faster updates on CPU after a one-off compilation of some seconds).
-        self.loss_fn = torch.compile(self.losses, dynamic=False) if cfg.compile else self.losses
+        self.loss_fn = torch.compile(self.losses, dynamic=False) if cfg.compiled else self.losses
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
         self.obs_rms = RunningMeanStd((obs_dim,))
@@ -548,9 +560,10 @@ class SafePPOC:
         sums: dict[str, torch.Tensor] = {}
         for _ in range(cfg.n_epochs):
             order = torch.randperm(cfg.batch_size, generator=self.generator)
+            shuffled = {k: v[order] for k, v in data.items()}  # minibatches are then views
             for start in range(0, cfg.batch_size, size):
-                idx = order[start : start + size]
-                terms = self.loss_fn(self.prepare({k: v[idx] for k, v in data.items()}))
+                mb = {k: v[start : start + size] for k, v in shuffled.items()}
+                terms = self.loss_fn(self.prepare(mb))
                 self.optimizer.zero_grad()
                 (terms["total"] + terms["variance"]).backward()
                 for group in self.clip_groups:

@@ -34,7 +34,7 @@ class MujocoSettings:
     steps: int = 1_000_000
     psi: float = 0.1
     workers: int = 1
-    compile: bool = False
+    compile: bool | None = None  # None: PPOCConfig's default (on for long runs)
 
     def __post_init__(self) -> None:
         for name in ("seeds", "steps", "workers"):
