@@ -1,46 +1,50 @@
-"""Environment steps per second of Safe-PPOC training against Stable-Baselines3 PPO.
+"""Safe-PPOC's training speed against Stable-Baselines3 PPO and raw environment stepping.
 
-Run: ``python benchmarks/deep_speed.py [--env Hopper-v5] [--steps 20480]``. Both train with
-the same rollout and update settings (1 environment, 2048 steps per rollout, 10 epochs,
-minibatches of 64, 2x64 tanh networks, observation normalisation) on one thread, in this
-process, one after the other; the first rollout-and-update of each is a warm-up and is not
-timed. Prints both rates, the ratio and a last line of JSON.
+Run: ``python benchmarks/deep_speed.py [--env Hopper-v5] [--updates 20]``. Three whole
+processes, one after the other, each on one thread, each timed from its start (imports
+included) to its end:
+
+- safeoc: the default command ``safeoc train deep --env ENV --psi 0.1 --options 2`` (a 1M-step
+  run, so the default compiled update), stopped after ``--updates`` updates of 2048 steps;
+- Stable-Baselines3 PPO with the same rollout and update settings (1 environment, 2048 steps
+  per rollout, 10 epochs, minibatches of 64, 2x64 tanh networks, observation and reward
+  normalisation), for the same number of steps;
+- the raw environment, stepped with random actions for the same number of steps.
+
+Prints the wall time and steps/s of each, safeoc's steady rate (updates after the first, from
+its log) and its first update (which holds the compilation), the share of safeoc's time in
+rollouts and in updates, the ratios, and a last line of JSON.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
+import os
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
-import torch
-
-
-def safeoc_rate(env: str, steps: int, psi: float, options: int, compile: bool) -> float:
-    from safeoc.deep.ppoc import PPOCConfig, SafePPOC
-
-    cfg = PPOCConfig(env=env, psi=psi, n_options=options, total_steps=steps + 2048, compile=compile)
-    agent = SafePPOC(cfg)
-    agent.learn(agent.collect())  # warm-up
-    start, done = time.perf_counter(), 0
-    while done < steps:
-        agent.learn(agent.collect())
-        done += cfg.batch_size
-    return done / (time.perf_counter() - start)
+BATCH = 2048
 
 
-def sb3_rate(env: str, steps: int) -> float:
+def sb3_worker(env: str, steps: int) -> None:
     import gymnasium as gym
+    import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
+    torch.set_num_threads(1)
     venv = VecNormalize(
         DummyVecEnv([lambda: gym.make(env)]), norm_obs=True, norm_reward=True, clip_obs=5.0
     )
     model = PPO(
         "MlpPolicy",
         venv,
-        n_steps=2048,
+        n_steps=BATCH,
         batch_size=64,
         n_epochs=10,
         learning_rate=3e-4,
@@ -56,37 +60,83 @@ def sb3_rate(env: str, steps: int) -> float:
         seed=0,
         verbose=0,
     )
-    model.learn(2048)  # warm-up
+    model.learn(steps)
+
+
+def raw_worker(env: str, steps: int) -> None:
+    import gymnasium as gym
+
+    e = gym.make(env)
+    e.reset(seed=0)
+    e.action_space.seed(0)
+    for _ in range(steps):
+        _, _, terminated, truncated, _ = e.step(e.action_space.sample())
+        if terminated or truncated:
+            e.reset()
+
+
+def timed(command: list[str]) -> float:
+    """Wall seconds of a whole process, one thread."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     start = time.perf_counter()
-    model.learn(steps, reset_num_timesteps=False)
-    return steps / (time.perf_counter() - start)
+    subprocess.run(command, check=True, env=env, stdout=subprocess.DEVNULL)
+    return time.perf_counter() - start
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="Hopper-v5")
-    parser.add_argument("--steps", type=int, default=20480)
-    parser.add_argument("--psi", type=float, default=0.1)
-    parser.add_argument("--options", type=int, default=2)
+    parser.add_argument("--updates", type=int, default=20)
+    parser.add_argument("--worker", choices=["sb3", "raw"], help=argparse.SUPPRESS)
+    parser.add_argument("--steps", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
-    torch.set_num_threads(1)
-    label = f"safeoc Safe-PPOC ({args.options} options, psi {args.psi})"
-    eager = safeoc_rate(args.env, args.steps, args.psi, args.options, compile=False)
-    print(f"{label}: {eager:,.0f} steps/s")
-    compiled = safeoc_rate(args.env, args.steps, args.psi, args.options, compile=True)
-    print(f"{label}, compile=True: {compiled:,.0f} steps/s")
-    theirs = sb3_rate(args.env, args.steps)
-    print(f"Stable-Baselines3 PPO: {theirs:,.0f} steps/s")
-    print(f"ratio: {eager / theirs:.2f}x (eager), {compiled / theirs:.2f}x (compile=True)")
+    if args.worker:
+        (sb3_worker if args.worker == "sb3" else raw_worker)(args.env, args.steps)
+        return
+    steps = args.updates * BATCH
+    me = [sys.executable, __file__, "--env", args.env, "--steps", str(steps)]
+    with tempfile.TemporaryDirectory() as tmp:
+        run = Path(tmp) / "run"
+        command = [sys.executable, "-m", "safeoc.cli", "train", "deep", "--env", args.env]
+        options = ["--psi", "0.1", "--options", "2", "--max-updates", str(args.updates)]
+        ours = timed([*command, *options, "--out", str(run), "--no-progress", "--no-tensorboard"])
+        with (run / "progress.csv").open(newline="") as f:
+            rows = list(csv.DictReader(f))
+    first = float(rows[0]["rollout_seconds"]) + float(rows[0]["update_seconds"])
+    rollout = sum(float(r["rollout_seconds"]) for r in rows[1:])
+    update = sum(float(r["update_seconds"]) for r in rows[1:])
+    steady = BATCH * (len(rows) - 1) / (rollout + update)
+    theirs = timed([*me, "--worker", "sb3"])
+    raw = timed([*me, "--worker", "raw"])
     result = {
-        "safeoc_steps_per_s": round(eager, 1),
-        "safeoc_compiled_steps_per_s": round(compiled, 1),
-        "sb3_steps_per_s": round(theirs, 1),
-        "ratio": round(eager / theirs, 3),
-        "ratio_compiled": round(compiled / theirs, 3),
         "env": args.env,
+        "steps": steps,
+        "safeoc_process_s": round(ours, 2),
+        "safeoc_steps_per_s": round(steps / ours, 1),
+        "safeoc_steady_steps_per_s": round(steady, 1),
+        "safeoc_first_update_s": round(first, 2),
+        "safeoc_rollout_share": round(rollout / (rollout + update), 3),
+        "safeoc_update_share": round(update / (rollout + update), 3),
+        "sb3_process_s": round(theirs, 2),
+        "sb3_steps_per_s": round(steps / theirs, 1),
+        "raw_env_process_s": round(raw, 2),
+        "raw_env_steps_per_s": round(steps / raw, 1),
+        "ratio_safeoc_over_sb3": round(theirs / ours, 3),
+        "share_of_raw_env_rate": round(raw / ours, 3),
         "threads": 1,
     }
+    print(f"safeoc train deep (default, {steps} steps): {ours:.1f} s, {steps / ours:,.0f} steps/s")
+    shares = result["safeoc_rollout_share"], result["safeoc_update_share"]
+    print(
+        f"  steady {steady:,.0f} steps/s after a first update of {first:.1f} s; time in "
+        f"rollouts {shares[0]:.0%}, in updates {shares[1]:.0%}"
+    )
+    print(f"Stable-Baselines3 PPO: {theirs:.1f} s, {steps / theirs:,.0f} steps/s")
+    print(f"raw {args.env} stepping, random actions: {raw:.1f} s, {steps / raw:,.0f} steps/s")
+    print(
+        f"ratio: {result['ratio_safeoc_over_sb3']:.2f}x Stable-Baselines3, "
+        f"{result['share_of_raw_env_rate']:.0%} of the raw stepping rate"
+    )
     print(json.dumps(result))
 
 

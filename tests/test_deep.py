@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
 
@@ -11,7 +12,7 @@ import torch
 
 from safeoc.checkpoint import CheckpointError
 from safeoc.cli import main
-from safeoc.deep.networks import OptionCriticNet
+from safeoc.deep.networks import NumpyHeads, OptionCriticNet
 from safeoc.deep.ppoc import (
     CHECKPOINT_FILE,
     PPOCConfig,
@@ -560,3 +561,19 @@ def test_logged_losses_are_minibatch_means_and_diagnostics_are_logged(tmp_path: 
         assert key in header
     assert {"approx_kl", "clip_fraction", "policy", "option_policy"} <= set(header)
     assert run.update == cfg.n_updates
+
+
+@pytest.mark.parametrize(("options", "actions", "discrete"), [(2, 3, False), (1, 2, True)])
+def test_numpy_acting_copy_equals_the_network(options: int, actions: int, discrete: bool) -> None:
+    torch.manual_seed(0)
+    net = OptionCriticNet(obs_dim=5, n_options=options, action_dim=actions, discrete=discrete)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(0.3 * torch.randn_like(p))  # away from the near-zero initial heads
+    obs = np.random.default_rng(0).normal(size=(7, 5))
+    ours = NumpyHeads(net)(obs)
+    with torch.no_grad():
+        want = copy.deepcopy(net).double().heads(torch.as_tensor(obs))
+    assert set(ours) == set(want)
+    for key, value in want.items():
+        np.testing.assert_allclose(ours[key], value.numpy(), rtol=1e-12, atol=1e-12)

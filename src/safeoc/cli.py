@@ -221,10 +221,16 @@ def train_deep_cmd(
     ] = None,
     resume: Annotated[bool, Opt(help="Continue the run in OUT.")] = False,
     overwrite: Annotated[bool, Opt(help="Replace the run in OUT.")] = False,
+    max_updates: Annotated[
+        int | None,
+        Opt(help="Stop this call after that many updates, with a checkpoint (--resume goes on)."),
+    ] = None,
     progress: Annotated[bool, Opt(help="Show a progress bar.")] = True,
     tensorboard: Annotated[bool, Opt(help="Write TensorBoard logs to OUT/tb.")] = True,
 ) -> None:
     """Train Safe-PPOC (psi > 0), PPOC (psi = 0) or PPO (--options 1)."""
+    if max_updates is not None and max_updates < 1:
+        raise UserError(f"--max-updates must be >= 1, got {max_updates}")
     try:
         from safeoc.deep.ppoc import PPOCConfig, train_deep
     except ImportError as err:
@@ -255,7 +261,9 @@ def train_deep_cmd(
             raise UserError("--resume and --overwrite exclude each other")
         if given:
             raise UserError(f"a resumed run keeps its saved config; drop {sorted(given)}")
-        agent = train_deep(out, resume=True, progress=progress, tensorboard=tensorboard)
+        agent = train_deep(
+            out, resume=True, progress=progress, tensorboard=tensorboard, max_updates=max_updates
+        )
     else:
         agent = train_deep(
             out,
@@ -263,6 +271,7 @@ def train_deep_cmd(
             overwrite=overwrite,
             progress=progress,
             tensorboard=tensorboard,
+            max_updates=max_updates,
         )
     recent = agent.recent_returns
     mean = sum(recent) / len(recent) if recent else float("nan")

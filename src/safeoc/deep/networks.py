@@ -96,43 +96,48 @@ class OptionCriticNet(nn.Module):
 
 class NumpyHeads:
     """A float64 NumPy copy of the forward pass, for fast acting one step at a time (taken once
-    per rollout; the policy does not change inside a rollout)."""
+    per rollout; the policy does not change inside a rollout).
+
+    The three trunks run as one: their first layers side by side (one matrix product), their
+    second layers as one batched product, and every head as one product with a block matrix
+    (zeros where a head does not read a trunk): three products per step instead of eleven.
+    """
 
     def __init__(self, net: OptionCriticNet) -> None:
-        def linears(module: nn.Module) -> list[tuple[np.ndarray, np.ndarray]]:
-            return [
-                (
-                    m.weight.detach().double().numpy().T.copy(),
-                    m.bias.detach().double().numpy().copy(),
-                )
-                for m in module.modules()
-                if isinstance(m, nn.Linear)
-            ]
+        def arrays(lin: nn.Linear) -> tuple[np.ndarray, np.ndarray]:
+            return lin.weight.detach().double().numpy().T, lin.bias.detach().double().numpy()
 
-        self.critic, self.variance, self.actor = (
-            linears(net.critic),
-            linears(net.variance),
-            linears(net.actor),
-        )
-        (self.q_head,), (self.sigma_head,) = linears(net.q_head), linears(net.sigma_head)
-        (self.beta_head,), (self.pi_head,) = linears(net.beta_head), linears(net.pi_head)
-        (self.option_head,) = linears(net.option_head)
+        trunks = (net.critic, net.variance, net.actor)  # features [critic | variance | actor]
+        first = [arrays(t[0]) for t in trunks]
+        second = [arrays(t[2]) for t in trunks]
+        self.w1 = np.concatenate([w for w, _ in first], axis=1)
+        self.b1 = np.concatenate([b for _, b in first])
+        self.w2 = np.stack([w for w, _ in second])
+        self.b2 = np.stack([b for _, b in second])[:, None, :]
+        W, A, H = net.n_options, net.action_dim, self.w1.shape[1] // 3
+        # Output columns: q | sigma (pre-softplus) | beta (pre-sigmoid) | option logits | pi.
+        heads = [(net.q_head, 0), (net.sigma_head, 1), (net.beta_head, 0), (net.option_head, 2)]
+        heads.append((net.pi_head, 2))
+        self.w3 = np.zeros((3 * H, 4 * W + W * A))
+        self.b3 = np.zeros(4 * W + W * A)
+        col = 0
+        for lin, trunk_index in heads:
+            w, b = arrays(lin)
+            self.w3[trunk_index * H : (trunk_index + 1) * H, col : col + w.shape[1]] = w
+            self.b3[col : col + w.shape[1]] = b
+            col += w.shape[1]
         self.std = np.exp(net.log_std.detach().double().numpy())
-        self.W, self.A = net.n_options, net.action_dim
-
-    @staticmethod
-    def _trunk(x: np.ndarray, layers: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
-        for w, b in layers:
-            x = np.tanh(x @ w + b)
-        return x
+        self.W, self.A, self.H = W, A, H
 
     def __call__(self, obs: np.ndarray) -> dict[str, np.ndarray]:
-        c, a = self._trunk(obs, self.critic), self._trunk(obs, self.actor)
-        sigma = self._trunk(obs, self.variance) @ self.sigma_head[0] + self.sigma_head[1]
+        W, H = self.W, self.H
+        x = np.tanh(obs @ self.w1 + self.b1)  # (B, 3H)
+        x = np.tanh(x.reshape(-1, 3, 1, H).swapaxes(0, 1) @ self.w2[:, None] + self.b2[:, None])
+        out = x[:, :, 0, :].swapaxes(0, 1).reshape(-1, 3 * H) @ self.w3 + self.b3
         return {
-            "q": c @ self.q_head[0] + self.q_head[1],
-            "sigma": np.logaddexp(0.0, sigma),
-            "beta": 1.0 / (1.0 + np.exp(-(c @ self.beta_head[0] + self.beta_head[1]))),
-            "option_logits": a @ self.option_head[0] + self.option_head[1],
-            "pi_out": (a @ self.pi_head[0] + self.pi_head[1]).reshape(-1, self.W, self.A),
+            "q": out[:, :W],
+            "sigma": np.logaddexp(0.0, out[:, W : 2 * W]),
+            "beta": 1.0 / (1.0 + np.exp(-out[:, 2 * W : 3 * W])),
+            "option_logits": out[:, 3 * W : 4 * W],
+            "pi_out": out[:, 4 * W :].reshape(-1, W, self.A),
         }

@@ -269,16 +269,16 @@ class SafePPOC:
             self.optimizer = torch.optim.Adam(
                 self.net.parameters(), lr=torch.tensor(cfg.learning_rate), eps=1e-5, foreach=False
             )
-            self.optimizer_step = torch.compile(self.optimizer.step)
         else:
             self.optimizer = torch.optim.Adam(
                 self.net.parameters(), lr=cfg.learning_rate, eps=1e-5, fused=True
             )
-            self.optimizer_step = self.optimizer.step
         self.clip_groups = (self.net.other_parameters(), self.net.variance_parameters())
-        # torch.compile fuses the loss's forward and backward (same equations, about 1.6x
-        # faster updates on CPU after a one-off compilation of some seconds).
+        # torch.compile fuses the loss's forward and backward, and the clipping with the Adam
+        # step (same equations; faster updates on CPU after a one-off compilation of a few
+        # seconds, cached on disk).
         self.loss_fn = torch.compile(self.losses, dynamic=False) if cfg.compiled else self.losses
+        self.clip_and_step = torch.compile(self.clipped_step) if cfg.compiled else self.clipped_step
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
         self.obs_rms = RunningMeanStd((obs_dim,))
@@ -543,6 +543,12 @@ class SafePPOC:
             data["actions"] = data["actions"].long()
         return data
 
+    def clipped_step(self) -> None:
+        """Clip the gradient norm of the variance critic and of the rest apart, then step."""
+        for group in self.clip_groups:
+            nn.utils.clip_grad_norm_(group, self.cfg.max_grad_norm)
+        self.optimizer.step()
+
     def learn(self, ro: Rollout) -> dict[str, float]:
         """``n_epochs`` epochs of minibatch updates on one rollout; returns the loss terms
         averaged over all minibatches and the rollout's diagnostics."""
@@ -563,12 +569,10 @@ class SafePPOC:
             shuffled = {k: v[order] for k, v in data.items()}  # minibatches are then views
             for start in range(0, cfg.batch_size, size):
                 mb = {k: v[start : start + size] for k, v in shuffled.items()}
-                terms = self.loss_fn(self.prepare(mb))
+                terms = self.loss_fn(mb)
                 self.optimizer.zero_grad()
                 (terms["total"] + terms["variance"]).backward()
-                for group in self.clip_groups:
-                    nn.utils.clip_grad_norm_(group, cfg.max_grad_norm)
-                self.optimizer_step()
+                self.clip_and_step()
                 for k, v in terms.items():
                     sums[k] = sums[k] + v.detach() if k in sums else v.detach()
         self.update += 1
@@ -766,14 +770,17 @@ def train_deep(
         while agent.update < stop:
             start = time.perf_counter()
             rollout = agent.collect()
+            middle = time.perf_counter()
             stats = agent.learn(rollout)
-            sps = cfg.batch_size / (time.perf_counter() - start)
+            end = time.perf_counter()
             recent = float(np.mean(agent.recent_returns)) if agent.recent_returns else float("nan")
             row = {
                 "update": agent.update,
                 "global_step": agent.global_step,
                 "episodic_return": recent,
-                "steps_per_second": sps,
+                "steps_per_second": cfg.batch_size / (end - start),
+                "rollout_seconds": middle - start,
+                "update_seconds": end - middle,
                 **stats,
             }
             append_progress(folder / PROGRESS_FILE, row)
@@ -782,7 +789,7 @@ def train_deep(
                     writer.add_scalar(f"{metric_group(key)}/{key}", value, agent.global_step)
             if agent.update % cfg.checkpoint_every == 0 or agent.update == stop:
                 save_checkpoint(folder / CHECKPOINT_FILE, agent)
-            bar.set_postfix_str(f"return {recent:.1f}, {sps:.0f} steps/s")
+            bar.set_postfix_str(f"return {recent:.1f}, {row['steps_per_second']:.0f} steps/s")
             bar.update(cfg.batch_size)
     if writer is not None:
         writer.close()
@@ -798,7 +805,7 @@ LOSS_TERMS = frozenset(
 
 def metric_group(key: str) -> str:
     """TensorBoard group of a logged value: charts, losses or diagnostics."""
-    if key in ("episodic_return", "steps_per_second"):
+    if key in ("episodic_return", "steps_per_second", "rollout_seconds", "update_seconds"):
         return "charts"
     return "losses" if key in LOSS_TERMS else "diagnostics"
 
