@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 import math
 import os
 import sys
@@ -277,6 +278,8 @@ class SafePPOC:
         # torch.compile fuses the loss's forward and backward, and the clipping with the Adam
         # step (same equations; faster updates on CPU after a one-off compilation of a few
         # seconds, cached on disk).
+        if cfg.compiled:
+            silence_profiler_note()
         self.loss_fn = torch.compile(self.losses, dynamic=False) if cfg.compiled else self.losses
         self.clip_and_step = torch.compile(self.clipped_step) if cfg.compiled else self.clipped_step
         self.generator = torch.Generator().manual_seed(cfg.seed)
@@ -627,6 +630,19 @@ class SafePPOC:
 
 
 LOG_2PI = math.log(2.0 * math.pi)
+
+
+def silence_profiler_note() -> None:
+    """Drop torch.compile's warning that the profiler marks inside ``Optimizer.step`` are
+    ignored (they are only profiler labels; the warning would be every run's first line)."""
+    logger = logging.getLogger("torch._dynamo.variables.ctx_manager")
+    if not any(isinstance(f, ProfilerNoteFilter) for f in logger.filters):
+        logger.addFilter(ProfilerNoteFilter())
+
+
+class ProfilerNoteFilter(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not record.getMessage().startswith("Profiler record function")
 
 
 def normalised(adv: torch.Tensor, normalise: bool) -> torch.Tensor:
