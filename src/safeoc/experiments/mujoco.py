@@ -67,16 +67,9 @@ class MujocoSettings:
 
 def train_one(folder: str, overrides: dict[str, Any]) -> str:
     """Train, resume or skip one run (in a worker process); returns what was done."""
-    from safeoc.deep.ppoc import (
-        CHECKPOINT_FILE,
-        PPOCConfig,
-        check_run_config,
-        load_checkpoint,
-        train_deep,
-    )
+    from safeoc.deep.ppoc import CHECKPOINT_FILE, PPOCConfig, load_checkpoint, train_deep
 
-    path, cfg = Path(folder), PPOCConfig(**overrides)
-    check_run_config(path, cfg)
+    path, cfg = Path(folder), PPOCConfig(**overrides)  # settings checked by reproduce_mujoco
     if (path / CHECKPOINT_FILE).is_file():
         if int(load_checkpoint(path / CHECKPOINT_FILE)["update"]) >= cfg.n_updates:
             return f"kept {path.name}"
