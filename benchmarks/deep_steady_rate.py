@@ -8,7 +8,8 @@ another checkout of the code, so two versions can be compared in one command::
     done
 
 One thread; Hopper-v5, psi 0.1, 2 options, a 1M-step configuration (the compiled update by
-default); one update as warm-up (it holds any compilation), then 8 timed updates.
+default); one update as warm-up (it holds any compilation), then 8 timed updates; and the
+time of one call of the acting copy of the network (``NumpyHeads``) on one observation.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import torch
 
 def main() -> None:
     torch.set_num_threads(1)
+    from safeoc.deep.networks import NumpyHeads
     from safeoc.deep.ppoc import PPOCConfig, SafePPOC
 
     label = sys.argv[1] if len(sys.argv) > 1 else "safeoc"
@@ -35,9 +37,17 @@ def main() -> None:
         middle = time.perf_counter()
         agent.learn(ro)
         rollout, update = rollout + middle - start, update + time.perf_counter() - middle
+    heads, obs = NumpyHeads(agent.net), agent.obs
+    for _ in range(1000):
+        heads(obs)
+    start = time.perf_counter()
+    for _ in range(20_000):
+        heads(obs)
+    per_call = (time.perf_counter() - start) / 20_000 * 1e6
+    steady = 8 * 2048 / (rollout + update)
     print(
-        f"{label}: first update {first:.2f} s; steady {8 * 2048 / (rollout + update):,.0f} "
-        f"steps/s (rollout {rollout / 8:.3f} s, update {update / 8:.3f} s per 2048 steps)"
+        f"{label}: acting copy {per_call:.1f} us per call; first update {first:.2f} s; "
+        f"steady {steady:,.0f} steps/s (rollout {rollout / 8:.3f} s, update {update / 8:.3f} s per 2048 steps)"
     )
 
 

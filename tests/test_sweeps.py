@@ -238,8 +238,7 @@ def test_killed_worker_does_not_lose_runs(ray_cluster: str, tmp_path: Path) -> N
     )
 
 
-def test_deep_trainer_sweep(tmp_path: Path) -> None:
-    text = """
+TINY_DEEP_SWEEP = """
 trainer = "deep"
 seeds = [0]
 [base]
@@ -247,9 +246,11 @@ env = "CartPole-v1"
 total_steps = 256
 n_steps = 128
 n_minibatches = 4
-[grid]
-n_options = [1, 2]
 """
+
+
+def test_deep_trainer_sweep(tmp_path: Path) -> None:
+    text = TINY_DEEP_SWEEP + "[grid]\nn_options = [1, 2]\n"
     out = tmp_path / "deep"
     outcome = run_sweep(write(tmp_path, text), out, workers=2)
     assert not outcome.failures and len(outcome.rows) == 2
@@ -258,17 +259,8 @@ n_options = [1, 2]
 
 
 def test_a_finished_run_with_other_settings_is_refused(tmp_path: Path) -> None:
-    text = """
-trainer = "deep"
-seeds = [0]
-[base]
-env = "CartPole-v1"
-total_steps = 256
-n_steps = 128
-n_minibatches = 4
-"""
     out = tmp_path / "deep"
-    sweep_file = write(tmp_path, text)
+    sweep_file = write(tmp_path, TINY_DEEP_SWEEP)
     assert len(run_sweep(sweep_file, out).rows) == 1
     (run,) = [p for p in out.iterdir() if (p / "result.json").is_file()]
     config = json.loads((run / "config.json").read_text())
