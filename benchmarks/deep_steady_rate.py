@@ -47,7 +47,8 @@ def main() -> None:
     steady = 8 * 2048 / (rollout + update)
     print(
         f"{label}: acting copy {per_call:.1f} us per call; first update {first:.2f} s; "
-        f"steady {steady:,.0f} steps/s (rollout {rollout / 8:.3f} s, update {update / 8:.3f} s per 2048 steps)"
+        f"steady {steady:,.0f} steps/s (rollout {rollout / 8:.3f} s, "
+        f"update {update / 8:.3f} s per 2048 steps)"
     )
 
 
