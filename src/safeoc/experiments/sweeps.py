@@ -50,6 +50,7 @@ from safeoc.io import (
     atomic_write,
     check_same_settings,
     read_json,
+    read_parquet,
     write_json,
     write_text,
 )
@@ -414,7 +415,7 @@ def load_results(sweep_dir: str | os.PathLike[str]) -> tuple[pd.DataFrame, dict[
     folder = Path(sweep_dir)
     if not (folder / "sweep.json").is_file() or not (folder / "results.parquet").is_file():
         raise SweepError(f"{folder} is not a sweep folder with results (run `safeoc sweep` first)")
-    return pd.read_parquet(folder / "results.parquet"), read_json(folder / "sweep.json")
+    return read_parquet(folder / "results.parquet"), read_json(folder / "sweep.json")
 
 
 def aggregate(sweep_dir: str | os.PathLike[str]) -> pd.DataFrame:
@@ -511,7 +512,7 @@ def plot_curves(sweep_dir: str | os.PathLike[str], window: int = 20) -> list[Pat
 def run_curve(run: Path, trainer: str) -> tuple[np.ndarray, np.ndarray]:
     """One run's learning curve: tabular mean over trials per episode, deep recent return."""
     if trainer == "tabular":
-        metrics = pd.read_parquet(run / "metrics.parquet")
+        metrics = read_parquet(run / "metrics.parquet")
         curve = metrics.groupby("episode")["return"].mean()
         return curve.index.to_numpy() + 1, curve.to_numpy()
     progress = pd.read_csv(run / "progress.csv")

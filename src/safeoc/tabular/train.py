@@ -29,7 +29,7 @@ from safeoc.checkpoint import (
     save_arrays,
 )
 from safeoc.envs.model import TabularModel, tabular_model
-from safeoc.io import atomic_write, read_json, write_json
+from safeoc.io import atomic_write, read_json, read_parquet, write_json
 from safeoc.tabular.engine import CompiledModel, run_trials
 from safeoc.tabular.soc import METRIC_NAMES, SOCConfig, SOCTables, psi_table, trial_generators
 
@@ -186,7 +186,7 @@ def load_run(out: Path) -> RunState:
     if tables.theta.shape[0] != cfg.trials or arrays["rng_state"].shape != (cfg.trials, 6):
         raise CheckpointError(f"{out / CHECKPOINT_FILE} does not hold {cfg.trials} trials")
     episode = int(arrays["episode"])
-    frame = pd.read_parquet(out / METRICS_FILE) if episode else None
+    frame = read_parquet(out / METRICS_FILE) if episode else None
     metrics = (
         metrics_array(frame, cfg.trials, episode)
         if frame is not None

@@ -1,0 +1,54 @@
+"""Run-folder file handling: atomic writes and reads that never see half a file."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from safeoc.io import atomic_write, read_parquet
+
+
+def test_atomic_write_keeps_the_old_file_when_writing_fails(tmp_path: Path) -> None:
+    target = tmp_path / "result.txt"
+    target.write_text("old")
+
+    def fail(tmp: Path) -> None:
+        tmp.write_text("half")
+        raise RuntimeError("disk full")
+
+    with pytest.raises(RuntimeError):
+        atomic_write(target, fail)
+    assert target.read_text() == "old"
+    assert [p.name for p in tmp_path.iterdir()] == ["result.txt"]
+
+
+def test_read_parquet_sees_whole_versions_while_another_thread_rewrites(tmp_path: Path) -> None:
+    """Each version v has a different length and holds only v, so a mixed read shows itself."""
+    target = tmp_path / "metrics.parquet"
+
+    def version(v: int) -> pd.DataFrame:
+        return pd.DataFrame({"v": np.full(1 + 37 * (v % 50), v, dtype=np.int64)})
+
+    atomic_write(target, lambda tmp: version(0).to_parquet(tmp, index=False))
+    stop = threading.Event()
+
+    def rewrite() -> None:
+        v = 1
+        while not stop.is_set():
+            atomic_write(target, lambda tmp, v=v: version(v).to_parquet(tmp, index=False))
+            v += 1
+
+    writer = threading.Thread(target=rewrite)
+    writer.start()
+    try:
+        for _ in range(300):
+            frame = read_parquet(target)
+            v = int(frame["v"].iloc[0])
+            assert frame.equals(version(v))
+    finally:
+        stop.set()
+        writer.join()
