@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 from pathlib import Path
 
@@ -12,6 +13,7 @@ import torch
 
 from safeoc.checkpoint import CheckpointError
 from safeoc.cli import main
+from safeoc.deep.acting import act_compiled, act_reference
 from safeoc.deep.networks import NumpyHeads, OptionCriticNet
 from safeoc.deep.ppoc import (
     CHECKPOINT_FILE,
@@ -478,26 +480,27 @@ def test_reproduce_mujoco_small(tmp_path: Path, capsys: pytest.CaptureFixture[st
 
 
 def test_compiled_update_equals_the_eager_one() -> None:
-    # The compiled path (the default for long runs) against the eager one: the same loss terms
-    # to 1e-5, and the same weights to 1e-4 after three updates (rollouts included) from the
-    # same seed; floating-point order differs (fused kernels, another Adam implementation).
-    # Measured: 1.8e-7 at most, against 1.0 between two seeds.
-    cfg = PPOCConfig(**{**SMALL, "env": "Pendulum-v1", "psi": 0.1, "compile": True})
-    agent, mb, _ = rollout_and_batch(cfg)
-    prepared = agent.prepare(mb)
-    eager = agent.losses(prepared)
-    compiled = agent.loss_fn(prepared)
-    for key in ("total", "variance", "termination", "option_policy", "approx_kl"):
-        torch.testing.assert_close(compiled[key], eager[key], rtol=1e-5, atol=1e-6)
-    a = SafePPOC(cfg)
-    b = SafePPOC(PPOCConfig(**{**SMALL, "env": "Pendulum-v1", "psi": 0.1, "compile": False}))
+    # The fused compiled update (the default for long runs: torch.func gradient, clipping and
+    # Adam in one graph) against the eager one (autograd, clip_grad_norm_, torch.optim.Adam),
+    # from the same seed over three updates, rollouts included: the same logged loss terms, the
+    # same weights and the same Adam state (which checkpoints store); floating-point order
+    # differs. Measured: weights 1.8e-7 at most (1.0 between two seeds), Adam moments 2e-5 of
+    # their largest entry.
+    cfg = PPOCConfig(**{**SMALL, "env": "Pendulum-v1", "psi": 0.1, "max_grad_norm": 0.05})
+    a = SafePPOC(dataclasses.replace(cfg, compile=True))
+    b = SafePPOC(cfg)
+    assert a.fused is not None and b.fused is None
     for _ in range(3):  # the learning rate is annealed after update 0
-        stats = a.learn(a.collect())
-        b.learn(b.collect())
-    assert np.isfinite(list(stats.values())).all()
-    assert float(a.optimizer.param_groups[0]["lr"]) < cfg.learning_rate
+        stats_a, stats_b = a.learn(a.collect()), b.learn(b.collect())
+        for key in ("total", "variance", "policy", "value", "termination", "approx_kl"):
+            assert stats_a[key] == pytest.approx(stats_b[key], rel=1e-4, abs=1e-6), key
+    assert a.optimizer.param_groups[0]["lr"] < cfg.learning_rate
     for (name, pa), pb in zip(a.net.named_parameters(), b.net.parameters(), strict=True):
-        torch.testing.assert_close(pa, pb, rtol=1e-4, atol=1e-4, msg=name)
+        torch.testing.assert_close(pa, pb, rtol=1e-5, atol=1e-6, msg=name)
+        sa, sb = a.optimizer.state[pa], b.optimizer.state[pb]
+        assert float(sa["step"]) == float(sb["step"]) == 3 * cfg.n_epochs * cfg.n_minibatches
+        for key in ("exp_avg", "exp_avg_sq"):  # relative to the largest entry (measured 2e-5)
+            assert float((sa[key] - sb[key]).abs().max()) <= 1e-4 * float(sb[key].abs().max())
     assert PPOCConfig(total_steps=100_000).compiled and not PPOCConfig(total_steps=99_999).compiled
 
 
@@ -577,3 +580,44 @@ def test_numpy_acting_copy_equals_the_network(options: int, actions: int, discre
     assert set(ours) == set(want)
     for key, value in want.items():
         np.testing.assert_allclose(ours[key], value.numpy(), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("discrete", "n_actions", "n_options", "n_envs"),
+    [(False, 3, 2, 1), (False, 6, 3, 4), (True, 2, 2, 1), (True, 4, 3, 5), (False, 3, 1, 2)],
+)
+def test_compiled_acting_equals_the_reference(
+    discrete: bool, n_actions: int, n_options: int, n_envs: int
+) -> None:
+    # The rollout's compiled step against the NumPy reference from the same generator state,
+    # over 200 steps with weights large enough that options switch and actions spread: the
+    # same decisions, values to 1e-12 (the forward sums in another order), the same number of
+    # draws (the generators stay in step).
+    torch.manual_seed(0)
+    net = OptionCriticNet(11, n_options, n_actions, discrete)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(0.5 * torch.randn_like(p))
+    heads = NumpyHeads(net)
+    std = None if discrete else heads.std
+    rng_a, rng_b, moves = (
+        np.random.default_rng(5),
+        np.random.default_rng(5),
+        np.random.default_rng(1),
+    )
+    obs = moves.normal(size=(n_envs, 11))
+    option = np.zeros(n_envs, dtype=np.int64)
+    start = np.ones(n_envs, dtype=bool)
+    switches = 0
+    for _ in range(200):
+        ref = act_reference(heads(obs), std, option, start, rng_a, n_options > 1)
+        out = act_compiled(heads, option, start, obs, rng_b, n_options > 1, discrete)
+        assert ref.keys() == out.keys()
+        for key, value in ref.items():
+            assert out[key].shape == value.shape and out[key].dtype == value.dtype, key
+            np.testing.assert_allclose(out[key], value, rtol=1e-12, atol=1e-12, err_msg=key)
+        switches += int(ref["switch"].sum())
+        option, start = ref["option"], moves.random(n_envs) < 0.05
+        obs = obs + 0.3 * moves.normal(size=obs.shape)
+    assert rng_a.random() == rng_b.random()
+    assert (switches > 10) == (n_options > 1)

@@ -129,11 +129,16 @@ class NumpyHeads:
         self.std = np.exp(net.log_std.detach().double().numpy())
         self.W, self.A, self.H = W, A, H
 
-    def __call__(self, obs: np.ndarray) -> dict[str, np.ndarray]:
-        W, H = self.W, self.H
+    def raw(self, obs: np.ndarray) -> np.ndarray:
+        """(B, 4W + WA) head outputs before their activations, columns q | sigma (before the
+        softplus) | beta (before the sigmoid) | option logits | pi."""
+        H = self.H
         x = np.tanh(obs @ self.w1 + self.b1)  # (B, 3H)
         x = np.tanh(x.reshape(-1, 3, 1, H).swapaxes(0, 1) @ self.w2[:, None] + self.b2[:, None])
-        out = x[:, :, 0, :].swapaxes(0, 1).reshape(-1, 3 * H) @ self.w3 + self.b3
+        return x[:, :, 0, :].swapaxes(0, 1).reshape(-1, 3 * H) @ self.w3 + self.b3
+
+    def __call__(self, obs: np.ndarray) -> dict[str, np.ndarray]:
+        W, out = self.W, self.raw(obs)
         return {
             "q": out[:, :W],
             "sigma": np.logaddexp(0.0, out[:, W : 2 * W]),

@@ -27,6 +27,7 @@ import os
 import sys
 import time
 from dataclasses import asdict, dataclass, fields
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +39,9 @@ from tqdm import tqdm
 
 import safeoc
 from safeoc.checkpoint import CheckpointError, generator_from_state, generator_state
+from safeoc.deep.acting import act_compiled, act_reference, softmax
 from safeoc.deep.envstate import restore, snapshot
+from safeoc.deep.fused import FusedAdamUpdate
 from safeoc.deep.networks import NumpyHeads, OptionCriticNet
 from safeoc.io import atomic_write, check_same_settings, read_json, write_json
 from safeoc.returns import arrival_moments, mixture_moments, option_critic_advantages
@@ -136,12 +139,6 @@ class PPOCConfig:
         if unknown:
             raise ValueError(f"unknown deep config fields {unknown}")
         return cls(**data)
-
-
-def softmax(x: np.ndarray) -> np.ndarray:
-    """Row-wise softmax."""
-    z = np.exp(x - x.max(axis=-1, keepdims=True))
-    return z / z.sum(axis=-1, keepdims=True)
 
 
 class RunningMeanStd:
@@ -266,22 +263,25 @@ class SafePPOC:
         action_dim = int(act_space.n) if self.discrete else int(act_space.shape[0])
         torch.manual_seed(cfg.seed)
         self.net = OptionCriticNet(obs_dim, cfg.n_options, action_dim, self.discrete)
-        if cfg.compiled:  # a tensor learning rate lets the compiled step survive annealing
-            self.optimizer = torch.optim.Adam(
-                self.net.parameters(), lr=torch.tensor(cfg.learning_rate), eps=1e-5, foreach=False
-            )
-        else:
-            self.optimizer = torch.optim.Adam(
-                self.net.parameters(), lr=cfg.learning_rate, eps=1e-5, fused=True
-            )
+        self.optimizer = torch.optim.Adam(
+            self.net.parameters(), lr=cfg.learning_rate, eps=1e-5, fused=True
+        )
         self.clip_groups = (self.net.other_parameters(), self.net.variance_parameters())
-        # torch.compile fuses the loss's forward and backward, and the clipping with the Adam
-        # step (same equations; faster updates on CPU after a one-off compilation of a few
-        # seconds, cached on disk).
+        self.loss_fn = self.losses
+        # Long runs update through one compiled graph per minibatch (gradient, clipping and
+        # Adam: the same equations, ~3x faster on CPU after a one-off compilation of some
+        # seconds, cached on disk); the eager path below is its reference.
+        self.fused: FusedAdamUpdate | None = None
         if cfg.compiled:
             silence_profiler_note()
-        self.loss_fn = torch.compile(self.losses, dynamic=False) if cfg.compiled else self.losses
-        self.clip_and_step = torch.compile(self.clipped_step) if cfg.compiled else self.clipped_step
+            self.fused = FusedAdamUpdate(
+                self.net,
+                self.losses,
+                TERM_NAMES,
+                self.clip_groups,
+                self.optimizer,
+                cfg.max_grad_norm,
+            )
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
         self.obs_rms = RunningMeanStd((obs_dim,))
@@ -324,39 +324,15 @@ class SafePPOC:
 
     def act(self, heads: NumpyHeads, obs: np.ndarray) -> dict[str, np.ndarray]:
         """One step of the option policy in every environment: terminate the running options
-        with beta, draw new ones from mu where needed, then an action from pi."""
-        h, rng = heads(obs), self.rng
-        rows = np.arange(obs.shape[0])
-        beta = h["beta"][rows, self.option]
-        chosen = self.episode_start.copy()
-        if self.cfg.n_options > 1:  # with one option PPO acts: nothing terminates
-            chosen |= rng.random(beta.shape) < beta
-        mu = softmax(h["option_logits"])
-        draw = (rng.random((len(rows), 1)) > np.cumsum(mu, axis=1)[:, :-1]).sum(axis=1)
-        option = np.where(chosen, draw, self.option)
-        out = h["pi_out"][rows, option]
-        if self.discrete:
-            p = softmax(out)
-            action = (rng.random((len(rows), 1)) > np.cumsum(p, axis=1)[:, :-1]).sum(axis=1)
-            logp_a = np.log(p[rows, action])
-        else:
-            std = heads.std[option]
-            noise = rng.standard_normal(out.shape)
-            action = out + std * noise
-            logp_a = (-0.5 * noise**2 - np.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
-        v, sigma_v = mixture_moments(mu, h["q"], h["sigma"])
-        return {
-            "option": option,
-            "chosen": chosen,
-            "switch": chosen & ~self.episode_start,
-            "logp_w": np.log(mu[rows, option]),
-            "action": action,
-            "logp_a": logp_a,
-            "q": h["q"][rows, option],
-            "sigma": h["sigma"][rows, option],
-            "v": v,
-            "sigma_v": sigma_v,
-        }
+        with beta, draw new ones from mu where needed, then an action from pi
+        (``acting.act_reference``; compiled when the heads are the network's own)."""
+        terminate = self.cfg.n_options > 1
+        if isinstance(heads, NumpyHeads):
+            return act_compiled(
+                heads, self.option, self.episode_start, obs, self.rng, terminate, self.discrete
+            )
+        std = None if self.discrete else heads.std
+        return act_reference(heads(obs), std, self.option, self.episode_start, self.rng, terminate)
 
     def at_arrival(
         self, heads: NumpyHeads, obs: np.ndarray, option: np.ndarray
@@ -546,11 +522,17 @@ class SafePPOC:
             data["actions"] = data["actions"].long()
         return data
 
-    def clipped_step(self) -> None:
-        """Clip the gradient norm of the variance critic and of the rest apart, then step."""
+    def eager_step(self, mb: dict[str, torch.Tensor]) -> torch.Tensor:
+        """One minibatch update by autograd: the gradient of total + variance loss, its norm
+        clipped for the variance critic and for the rest apart, an Adam step; returns the
+        loss terms in the order of ``TERM_NAMES``."""
+        terms = self.loss_fn(mb)
+        self.optimizer.zero_grad()
+        (terms["total"] + terms["variance"]).backward()
         for group in self.clip_groups:
             nn.utils.clip_grad_norm_(group, self.cfg.max_grad_norm)
         self.optimizer.step()
+        return torch.stack([terms[k].detach() for k in TERM_NAMES])
 
     def learn(self, ro: Rollout) -> dict[str, float]:
         """``n_epochs`` epochs of minibatch updates on one rollout; returns the loss terms
@@ -558,29 +540,26 @@ class SafePPOC:
         cfg = self.cfg
         if cfg.anneal_lr:
             for group in self.optimizer.param_groups:
-                lr = cfg.learning_rate * (1.0 - self.update / cfg.n_updates)
-                if isinstance(group["lr"], torch.Tensor):
-                    group["lr"].fill_(lr)
-                else:
-                    group["lr"] = lr
+                group["lr"] = cfg.learning_rate * (1.0 - self.update / cfg.n_updates)
         extra = self.advantages(ro)
         data = self.batch(ro, extra)
         size = cfg.batch_size // cfg.n_minibatches
-        sums: dict[str, torch.Tensor] = {}
+        step = self.eager_step
+        if self.fused is not None:
+            self.fused.read()
+            data = self.fused.pack(data)
+            step = partial(self.fused, lr=torch.tensor(self.optimizer.param_groups[0]["lr"]))
+        sums = torch.zeros(len(TERM_NAMES))
         for _ in range(cfg.n_epochs):
             order = torch.randperm(cfg.batch_size, generator=self.generator)
             shuffled = {k: v[order] for k, v in data.items()}  # minibatches are then views
             for start in range(0, cfg.batch_size, size):
-                mb = {k: v[start : start + size] for k, v in shuffled.items()}
-                terms = self.loss_fn(mb)
-                self.optimizer.zero_grad()
-                (terms["total"] + terms["variance"]).backward()
-                self.clip_and_step()
-                for k, v in terms.items():
-                    sums[k] = sums[k] + v.detach() if k in sums else v.detach()
+                sums += step({k: v[start : start + size] for k, v in shuffled.items()})
+        if self.fused is not None:
+            self.fused.write()
         self.update += 1
         count = cfg.n_epochs * cfg.n_minibatches
-        stats = {k: float(v) / count for k, v in sums.items()}
+        stats = dict(zip(TERM_NAMES, (sums / count).tolist(), strict=True))
         stats |= rollout_diagnostics(ro, extra, cfg.psi)
         for w in range(cfg.n_options):
             stats[f"option_{w}_share"] = float((ro.options == w).mean())
@@ -630,6 +609,20 @@ class SafePPOC:
 
 
 LOG_2PI = math.log(2.0 * math.pi)
+# The loss terms ``SafePPOC.losses`` returns, in the order the update steps return them.
+TERM_NAMES = (
+    "total",
+    "variance",
+    "policy",
+    "option_policy",
+    "value",
+    "variance_raw",
+    "termination",
+    "entropy",
+    "option_entropy",
+    "approx_kl",
+    "clip_fraction",
+)
 
 
 def silence_profiler_note() -> None:
@@ -758,13 +751,16 @@ def train_deep(
     else:
         if cfg is None:
             raise ValueError("a new run needs a configuration")
-        make_envs(cfg).close()  # validate before anything is written
-        prepare_run_folder(folder, overwrite)
+        agent = SafePPOC(cfg)  # checks the environment before anything is written
+        try:
+            prepare_run_folder(folder, overwrite)
+        except ValueError:
+            agent.envs.close()
+            raise
         write_json(
             folder / CONFIG_FILE,
             {**asdict(cfg), "trainer": "deep", "safeoc_version": safeoc.__version__},
         )
-        agent = SafePPOC(cfg)
     writer = None
     if tensorboard:
         from torch.utils.tensorboard import SummaryWriter

@@ -1,0 +1,236 @@
+"""The minibatch update of Safe-PPOC as one compiled graph.
+
+One call computes the gradient of the loss (``torch.func.grad``), clips it per parameter group
+and takes the Adam step, on one flat vector that holds every parameter (and two more for Adam's
+moments). The equations are those of the eager update in ``ppoc.SafePPOC`` (autograd,
+``clip_grad_norm_`` per group, ``torch.optim.Adam``):
+
+    g_k   <- g_k * min(1, c / (||g_k|| + 1e-6))          for each group k (||.|| over the group)
+    m     <- beta1 m + (1 - beta1) g,     v <- beta2 v + (1 - beta2) g^2,     t <- t + 1
+    theta <- theta - lr / (1 - beta1^t) * m / (sqrt(v) / sqrt(1 - beta2^t) + eps)
+
+Running all of it as one graph removes the autograd engine, the optimizer's Python loop and
+most per-operation dispatch: the update is ~3x faster on one CPU thread than the eager one.
+The flat state is read from the network and the optimizer before each rollout's update and
+written back after it, so checkpoints, acting and the eager path see ordinary parameters and
+``torch.optim.Adam`` state (a run may switch between the paths on resume).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+from torch import nn
+from torch.func import functional_call, grad
+
+Losses = Callable[[dict[str, torch.Tensor]], dict[str, torch.Tensor]]
+
+
+class LossModule(nn.Module):
+    """``losses`` as a module whose parameters are the network's, so that ``functional_call``
+    can evaluate it at a flat parameter vector."""
+
+    def __init__(self, net: nn.Module, losses: Losses) -> None:
+        super().__init__()
+        self.net = net
+        self.losses = losses
+
+    def forward(self, mb: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        return self.losses(mb)
+
+
+class FusedAdamUpdate:
+    """Gradient, per-group clipping and the Adam step of one minibatch, compiled together.
+
+    ``groups`` are the clipping groups (lists of the network's parameters, together all of
+    them); ``optimizer`` is the ``torch.optim.Adam`` whose hyper-parameters and state are used
+    (its state is only read and written, never stepped here).
+    """
+
+    def __init__(
+        self,
+        net: nn.Module,
+        losses: Losses,
+        term_names: tuple[str, ...],
+        groups: tuple[list[nn.Parameter], ...],
+        optimizer: torch.optim.Adam,
+        max_grad_norm: float,
+    ) -> None:
+        self.module = LossModule(net, losses)
+        self.term_names = term_names
+        self.columns: dict[str, tuple[int, int, torch.dtype, tuple[int, ...]]] = {}
+        names = {id(p): f"net.{name}" for name, p in net.named_parameters()}
+        self.params = [p for group in groups for p in group]
+        if sorted(map(id, self.params)) != sorted(names):
+            raise ValueError("the clipping groups must hold every parameter exactly once")
+        self.names = [names[id(p)] for p in self.params]
+        self.shapes = [p.shape for p in self.params]
+        self.sizes = [p.numel() for p in self.params]
+        self.group_sizes = [sum(p.numel() for p in group) for group in groups]
+        self.optimizer = optimizer
+        hyper = optimizer.param_groups[0]
+        (self.beta1, self.beta2), self.eps = hyper["betas"], hyper["eps"]
+        self.max_grad_norm = max_grad_norm
+        n = sum(self.sizes)
+        self.theta, self.m, self.v = torch.zeros(n), torch.zeros(n), torch.zeros(n)
+        self.t = torch.zeros(())
+        # A C++ wrapper around the compiled kernels: ~20% off each update against Python's.
+        self.step = torch.compile(self.fused_step, dynamic=False, options={"cpp_wrapper": True})
+        self.isa_known = trust_probed_vector_isa()
+
+    def total_loss(
+        self, theta: torch.Tensor, mb: dict[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """total + variance loss at the flat parameters ``theta``, and every loss term."""
+        parts = torch.split(theta, self.sizes)
+        params = {
+            name: x.view(shape)
+            for name, x, shape in zip(self.names, parts, self.shapes, strict=True)
+        }
+        terms = functional_call(self.module, params, (mb,))
+        stacked = torch.stack([terms[k].detach() for k in self.term_names])
+        return terms["total"] + terms["variance"], stacked
+
+    def fused_step(
+        self,
+        theta: torch.Tensor,
+        m: torch.Tensor,
+        v: torch.Tensor,
+        t: torch.Tensor,
+        lr: torch.Tensor,
+        packed: dict[str, torch.Tensor],
+    ) -> torch.Tensor:
+        """One minibatch: the equations of the module docstring, in place on theta, m, v, t;
+        returns the loss terms (in ``term_names`` order) before the step."""
+        g, terms = grad(self.total_loss, has_aux=True)(theta, self.unpack(packed))
+        clipped = []
+        for part in torch.split(g, self.group_sizes):
+            norm = torch.linalg.vector_norm(part)
+            clipped.append(part * torch.clamp(self.max_grad_norm / (norm + 1e-6), max=1.0))
+        g = torch.cat(clipped)
+        t.add_(1.0)
+        m.mul_(self.beta1).add_(g, alpha=1.0 - self.beta1)
+        v.mul_(self.beta2).addcmul_(g, g, value=1.0 - self.beta2)
+        denom = v.sqrt() / torch.sqrt(1.0 - self.beta2**t) + self.eps
+        theta.sub_(lr / (1.0 - self.beta1**t) * m / denom)
+        return terms
+
+    def __call__(self, packed: dict[str, torch.Tensor], lr: torch.Tensor) -> torch.Tensor:
+        """Update on a minibatch of ``pack``'s rows."""
+        terms = self.step(self.theta, self.m, self.v, self.t, lr, packed)
+        if not self.isa_known:
+            self.isa_known = remember_vector_isa()
+        return terms
+
+    def pack(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """The rollout's tensors as one float table, one row per sample (fewer tensors make
+        shuffling, slicing and the compiled call's input checks cheaper); ``unpack`` undoes it."""
+        columns, start = {}, 0
+        for key, x in data.items():
+            width = x[0].numel()
+            columns[key] = (start, start + width, x.dtype, tuple(x.shape[1:]))
+            start += width
+        self.columns = columns
+        rows = next(iter(data.values())).shape[0]
+        return {"table": torch.cat([x.reshape(rows, -1).float() for x in data.values()], dim=1)}
+
+    def unpack(self, packed: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        table = packed["table"]
+        return {
+            key: table[:, a:b].reshape(-1, *shape).to(dtype)
+            for key, (a, b, dtype, shape) in self.columns.items()
+        }
+
+    def read(self) -> None:
+        """Load the flat state from the network's parameters and the optimizer's state."""
+        with torch.no_grad():
+            torch.cat([p.reshape(-1) for p in self.params], out=self.theta)
+            states = [self.optimizer.state.get(p, {}) for p in self.params]
+            if all(not s for s in states):
+                self.m.zero_()
+                self.v.zero_()
+                self.t.zero_()
+                return
+            torch.cat([s["exp_avg"].reshape(-1) for s in states], out=self.m)
+            torch.cat([s["exp_avg_sq"].reshape(-1) for s in states], out=self.v)
+            self.t.copy_(torch.as_tensor(states[0]["step"], dtype=torch.float32))
+
+    def write(self) -> None:
+        """Store the flat state back into the parameters and the optimizer's state."""
+        with torch.no_grad():
+            for p, x, m, v in zip(
+                self.params,
+                torch.split(self.theta, self.sizes),
+                torch.split(self.m, self.sizes),
+                torch.split(self.v, self.sizes),
+                strict=True,
+            ):
+                p.copy_(x.view(p.shape))
+                self.optimizer.state[p] = {
+                    "step": self.t.clone(),
+                    "exp_avg": m.view(p.shape).clone(),
+                    "exp_avg_sq": v.view(p.shape).clone(),
+                }
+
+
+ISA_MARKER = "safeoc_vector_isa.json"
+
+
+def vector_isa_facts() -> tuple[Path, dict[str, str]] | None:
+    """Where the marker of a probed vector ISA lives (beside the compiled-code cache, so it goes
+    with that cache) and what it must match: this torch and this CPU's instruction sets."""
+    try:
+        from torch._inductor.cpu_vec_isa import x86_isa_checker
+        from torch._inductor.runtime.cache_dir_utils import cache_dir
+
+        return Path(cache_dir()) / ISA_MARKER, {
+            "torch": torch.__version__,
+            "cpu": " ".join(sorted(x86_isa_checker())),
+        }
+    except Exception:  # private torch modules: without them, torch probes as usual
+        return None
+
+
+def trust_probed_vector_isa() -> bool:
+    """Skip the compiler's per-process probe of the CPU's vector instruction set (ten child
+    processes, ~1.2 s at every start) when an earlier process on this machine, with this torch,
+    probed it and compiled with it; True when it was skipped. The ISA picked without the probe
+    is checked against the remembered one, and the probe is kept on any mismatch."""
+    facts = vector_isa_facts()
+    if facts is None or not facts[0].is_file():
+        return False
+    path, expected = facts
+    try:
+        import torch._inductor.config as inductor_config
+        from torch._inductor.cpu_vec_isa import pick_vec_isa
+
+        saved = json.loads(path.read_text())
+        if {k: saved.get(k) for k in expected} != expected:
+            return False
+        inductor_config.cpp.vec_isa_ok = True
+        if str(pick_vec_isa()) == saved.get("isa"):
+            return True
+        inductor_config.cpp.vec_isa_ok = None
+    except Exception:
+        return False
+    return False
+
+
+def remember_vector_isa() -> bool:
+    """After a successful compiled step: record the ISA the probe picked (see above)."""
+    facts = vector_isa_facts()
+    if facts is None:
+        return True
+    path, expected = facts
+    try:
+        from torch._inductor.cpu_vec_isa import pick_vec_isa
+
+        isa = pick_vec_isa()  # probed already in this process: a cached answer
+        if isa:
+            path.write_text(json.dumps({**expected, "isa": str(isa)}))
+    except Exception:
+        pass
+    return True
