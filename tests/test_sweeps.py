@@ -51,6 +51,13 @@ def write(tmp_path: Path, text: str, name: str = "sweep.toml") -> Path:
         ('trainer = "tabular"\n[base]\ntrials = 0', "is invalid: trials must be an int >= 1"),
         ('trainer = "deep"\n[grid]\nn_options = [0]', "n_options must be an int >= 1"),
         ('trainer = "tabular"\n[grid\npsi = 1', "is not valid TOML"),
+        ('trainer = "tabular"\n[[runs]]\nseeds = [1, 1]', "[[runs]] #1: seeds must be"),
+        ('trainer = "tabular"\n[[runs]]\nseeds = -1', "seeds must be a non-empty list"),
+        ('trainer = "tabular"\n[base]\nseeds = [1]', "unknown field 'seeds'"),
+        (
+            'trainer = "tabular"\n[[runs]]\npsi = 0.1\n[[runs]]\npsi = 0.1',
+            "the run {'psi': 0.1, 'seed': 0} is listed more than once",
+        ),
     ],
 )
 def test_bad_sweep_files_are_rejected_before_any_run(
@@ -268,3 +275,21 @@ def test_a_finished_run_with_other_settings_is_refused(tmp_path: Path) -> None:
     (run / "config.json").write_text(json.dumps(config))
     with pytest.raises(SweepError, match=r"psi 0.3 \(requested 0.0\)"):
         run_sweep(sweep_file, out)
+
+
+def test_a_listed_run_may_have_its_own_seeds(tmp_path: Path) -> None:
+    path = write(
+        tmp_path,
+        'trainer = "tabular"\nseeds = [0, 1]\n[[runs]]\npsi = 0.0\n'
+        "[[runs]]\npsi = 0.1\nseeds = [3, 4, 5]\n",
+    )
+    sweep = load_sweep(path, tmp_path / "out")
+    assert [(r.settings["psi"], r.settings["seed"]) for r in sweep.runs] == [
+        (0.0, 0),
+        (0.0, 1),
+        (0.1, 3),
+        (0.1, 4),
+        (0.1, 5),
+    ]
+    assert sweep.setting_names == ("psi", "seed")
+    assert all("seeds" not in r.config for r in sweep.runs)

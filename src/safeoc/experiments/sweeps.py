@@ -148,17 +148,14 @@ def load_sweep(path: str | os.PathLike[str], out: str | os.PathLike[str] | None 
     trainer = data.get("trainer")
     if trainer not in TRAINERS:
         raise SweepError(f"{p}: trainer must be one of {list(TRAINERS)}, got {trainer!r}")
-    seeds = data.get("seeds", [0])
-    if (
-        not isinstance(seeds, list)
-        or not seeds
-        or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds)
-    ):
-        raise SweepError(f"{p}: seeds must be a non-empty list of ints >= 0, got {seeds!r}")
+    seeds = checked_seeds(data.get("seeds", [0]), str(p))
     types = field_types(trainer)
 
     def check(table: dict[str, Any], where: str, is_grid: bool = False) -> None:
         for name, value in table.items():
+            if name == "seeds" and where.startswith("[[runs]]"):
+                checked_seeds(value, where)
+                continue
             if name == "seed":
                 raise SweepError(f"{where}: set seeds with the top-level 'seeds' list")
             if name not in types:
@@ -183,11 +180,12 @@ def load_sweep(path: str | os.PathLike[str], out: str | os.PathLike[str] | None 
         check(entry, f"[[runs]] #{i + 1}")
     name = str(data.get("name", p.stem))
     folder = Path(out) if out is not None else Path("runs") / "sweeps" / name
-    names = sorted(set(grid) | {k for e in listed for k in e} | {"seed"})
+    names = sorted(set(grid) | {k for e in listed for k in e if k != "seeds"} | {"seed"})
     runs = []
-    for entry in listed:
+    for listed_entry in listed:
+        entry = {k: v for k, v in listed_entry.items() if k != "seeds"}
         for combo in itertools.product(*grid.values()):
-            for seed in seeds:
+            for seed in listed_entry.get("seeds", seeds):
                 settings = {**entry, **dict(zip(grid, combo, strict=True)), "seed": seed}
                 config = {**base, **settings}
                 try:
@@ -202,7 +200,25 @@ def load_sweep(path: str | os.PathLike[str], out: str | os.PathLike[str] | None 
                         str(folder.resolve() / run_name(settings, config)),
                     )
                 )
+    folders = [spec.folder for spec in runs]
+    for spec in runs:
+        if folders.count(spec.folder) > 1:
+            raise SweepError(f"{p}: the run {spec.settings} is listed more than once")
     return Sweep(name, trainer, tuple(names), tuple(runs))
+
+
+def checked_seeds(seeds: Any, where: str) -> list[int]:
+    """A non-empty list of distinct ints >= 0, or ``SweepError``."""
+    if (
+        not isinstance(seeds, list)
+        or not seeds
+        or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds)
+        or len(set(seeds)) != len(seeds)
+    ):
+        raise SweepError(
+            f"{where}: seeds must be a non-empty list of distinct ints >= 0, got {seeds!r}"
+        )
+    return seeds
 
 
 # -- one run -----------------------------------------------------------------------------------
