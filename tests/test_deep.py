@@ -14,6 +14,7 @@ import torch
 from safeoc.checkpoint import CheckpointError
 from safeoc.cli import main
 from safeoc.deep.acting import act_compiled, act_reference
+from safeoc.deep.envs import SubprocessEnvBatch
 from safeoc.deep.networks import NumpyHeads, OptionCriticNet
 from safeoc.deep.ppoc import (
     CHECKPOINT_FILE,
@@ -621,3 +622,37 @@ def test_compiled_acting_equals_the_reference(
         obs = obs + 0.3 * moves.normal(size=obs.shape)
     assert rng_a.random() == rng_b.random()
     assert (switches > 10) == (n_options > 1)
+
+
+def test_subprocess_environments_equal_in_process_ones(tmp_path: Path) -> None:
+    # The same run with its two environments stepped in child processes: the same weights bit
+    # for bit, and so across a checkpoint and resume that snapshot and restore the children's
+    # environments. Hopper-v5 (MuJoCo state) terminates, Pendulum-v1 truncates.
+    for env in ("Hopper-v5", "Pendulum-v1"):
+        cfg = PPOCConfig(env=env, psi=0.1, total_steps=3 * 128, seed=2, checkpoint_every=1, **SMALL)
+        inside = train_deep(tmp_path / f"{env}_in", cfg, progress=False, tensorboard=False)
+        sub = dataclasses.replace(cfg, subprocess_envs=True)
+        folder = tmp_path / f"{env}_sub"
+        train_deep(folder, sub, progress=False, tensorboard=False, max_updates=2)
+        resumed = train_deep(folder, resume=True, progress=False, tensorboard=False)
+        assert resumed.update == inside.update == 3
+        for (name, a), b in zip(
+            inside.net.state_dict().items(), resumed.net.state_dict().values(), strict=True
+        ):
+            torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
+        assert resumed.recent_returns == inside.recent_returns
+        assert (folder / "progress.csv").read_text().count("\n") == 4
+
+
+def test_subprocess_environments_close_and_report_a_dead_child() -> None:
+    envs = SubprocessEnvBatch("Pendulum-v1", 2)
+    try:
+        obs = envs.reset([0, 1])
+        assert obs.shape == (2, 3)
+        envs.processes[1].kill()
+        envs.processes[1].join()
+        with pytest.raises(RuntimeError, match="an environment process ended unexpectedly"):
+            envs.step(np.zeros((2, 1)))
+    finally:
+        envs.close()
+    assert not any(p.is_alive() for p in envs.processes)

@@ -206,6 +206,10 @@ def train_deep_cmd(
     steps: Annotated[int | None, Opt(help="Environment steps [1000000].")] = None,
     seed: Annotated[int | None, Opt(help="Seed [0].")] = None,
     num_envs: Annotated[int | None, Opt(help="Parallel environments [1].")] = None,
+    subprocess_envs: Annotated[
+        bool | None,
+        Opt(help="Step each environment in its own process, on its own core [no]."),
+    ] = None,
     n_steps: Annotated[int | None, Opt(help="Rollout length per environment [2048].")] = None,
     epochs: Annotated[int | None, Opt(help="Epochs per update [10].")] = None,
     minibatches: Annotated[int | None, Opt(help="Minibatches per epoch [32].")] = None,
@@ -244,6 +248,7 @@ def train_deep_cmd(
         "total_steps": steps,
         "seed": seed,
         "num_envs": num_envs,
+        "subprocess_envs": subprocess_envs,
         "n_steps": n_steps,
         "n_epochs": epochs,
         "n_minibatches": minibatches,

@@ -40,7 +40,7 @@ from tqdm import tqdm
 import safeoc
 from safeoc.checkpoint import CheckpointError, generator_from_state, generator_state
 from safeoc.deep.acting import act_compiled, act_reference, softmax
-from safeoc.deep.envstate import restore, snapshot
+from safeoc.deep.envs import make_envs
 from safeoc.deep.fused import FusedAdamUpdate
 from safeoc.deep.networks import NumpyHeads, OptionCriticNet
 from safeoc.io import atomic_write, check_same_settings, read_json, write_json
@@ -82,6 +82,7 @@ class PPOCConfig:
     threads: int = 1
     checkpoint_every: int = 10
     compile: bool | None = None
+    subprocess_envs: bool = False
 
     def __post_init__(self) -> None:
         for name in (
@@ -109,6 +110,8 @@ class PPOCConfig:
             raise ValueError("learning_rate and clip must be > 0")
         if self.compile not in (None, True, False):
             raise ValueError(f"compile must be true, false or null (auto), got {self.compile!r}")
+        if self.subprocess_envs not in (True, False):
+            raise ValueError(f"subprocess_envs must be true or false, got {self.subprocess_envs!r}")
         if (self.n_steps * self.num_envs) % self.n_minibatches:
             raise ValueError(
                 f"n_steps x num_envs ({self.n_steps * self.num_envs}) must be a "
@@ -170,60 +173,6 @@ class RunningMeanStd:
         self.count = float(state["count"])
 
 
-class EnvBatch:
-    """N environments stepped in turn. An episode that ends resets in the same step, and its
-    last observation is returned apart (Gymnasium's ``SyncVectorEnv`` in same-step autoreset
-    mode does the same; this loop saves its batching overhead, a tenth of a rollout's time
-    with one MuJoCo environment)."""
-
-    def __init__(self, env_id: str, n: int) -> None:
-        self.envs = [gym.make(env_id) for _ in range(n)]
-        self.single_observation_space = self.envs[0].observation_space
-        self.single_action_space = self.envs[0].action_space
-
-    def reset(self, seed: list[int]) -> np.ndarray:
-        return np.stack([env.reset(seed=s)[0] for env, s in zip(self.envs, seed, strict=True)])
-
-    def step(self, actions: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Observations (after any reset), rewards, terminated, truncated, final observations
-        (rows of ended episodes; the others are a copy of the observations)."""
-        n = len(self.envs)
-        obs = np.empty((n, *self.single_observation_space.shape))
-        reward, term, trunc = np.empty(n), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
-        final = None
-        for i, env in enumerate(self.envs):
-            o, reward[i], term[i], trunc[i], _ = env.step(actions[i])
-            if term[i] or trunc[i]:
-                final = obs.copy() if final is None else final
-                final[i] = o
-                o, _ = env.reset()
-            obs[i] = o
-        if final is None:
-            return obs, reward, term, trunc, obs
-        done = term | trunc
-        final[~done] = obs[~done]
-        return obs, reward, term, trunc, final
-
-    def close(self) -> None:
-        for env in self.envs:
-            env.close()
-
-
-def make_envs(cfg: PPOCConfig) -> EnvBatch:
-    """``num_envs`` copies of the environment, checked for the spaces Safe-PPOC handles."""
-    try:
-        gym.spec(cfg.env)
-    except gym.error.Error as err:
-        raise ValueError(f"unknown environment {cfg.env!r} ({err})") from None
-    envs = EnvBatch(cfg.env, cfg.num_envs)
-    obs_space, act_space = envs.single_observation_space, envs.single_action_space
-    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
-        raise ValueError(f"{cfg.env!r}: Safe-PPOC needs a flat Box observation space")
-    if not isinstance(act_space, (gym.spaces.Box, gym.spaces.Discrete)):
-        raise ValueError(f"{cfg.env!r}: actions must be Box or Discrete")
-    return envs
-
-
 @dataclass
 class Rollout:
     """One rollout, arrays of shape (T, N, ...). Row t: the agent at s_t acts with option w_t;
@@ -256,7 +205,7 @@ class SafePPOC:
     def __init__(self, cfg: PPOCConfig) -> None:
         self.cfg = cfg
         torch.set_num_threads(cfg.threads)
-        self.envs = make_envs(cfg)
+        self.envs = make_envs(cfg.env, cfg.num_envs, cfg.subprocess_envs)
         obs_dim = self.envs.single_observation_space.shape[0]
         act_space = self.envs.single_action_space
         self.discrete = isinstance(act_space, gym.spaces.Discrete)
@@ -579,7 +528,7 @@ class SafePPOC:
             "torch_rng": self.generator.get_state(),
             "rng": torch.as_tensor(generator_state(self.rng).astype(np.int64)),
             "envs": [
-                {k: torch.as_tensor(v) for k, v in snapshot(e).items()} for e in self.envs.envs
+                {k: torch.as_tensor(v) for k, v in snap.items()} for snap in self.envs.snapshots()
             ],
             "obs": torch.as_tensor(self.obs),
             "option": torch.as_tensor(self.option),
@@ -598,8 +547,9 @@ class SafePPOC:
         self.running_return = state["running_return"].numpy().copy()
         self.generator.set_state(state["torch_rng"])
         self.rng = generator_from_state(state["rng"].numpy().astype(np.uint64))
-        for env, snap in zip(self.envs.envs, state["envs"], strict=True):
-            restore(env, {k: v.numpy() for k, v in snap.items()})
+        if len(state["envs"]) != self.cfg.num_envs:
+            raise CheckpointError(f"the checkpoint holds {len(state['envs'])} environments")
+        self.envs.restore([{k: v.numpy() for k, v in snap.items()} for snap in state["envs"]])
         self.obs = state["obs"].numpy().copy()
         self.option = state["option"].numpy().copy()
         self.episode_start = state["episode_start"].numpy().copy()
@@ -851,7 +801,7 @@ def truncate_progress(path: Path, update: int) -> None:
 
 
 # Settings that change how fast a run goes, not what it computes.
-OPERATIONAL_FIELDS = frozenset({"threads", "checkpoint_every", "compile"})
+OPERATIONAL_FIELDS = frozenset({"threads", "checkpoint_every", "compile", "subprocess_envs"})
 
 
 def check_run_config(folder: Path, cfg: PPOCConfig) -> None:

@@ -1,0 +1,194 @@
+"""Batches of environments for Safe-PPOC's rollouts: stepped in this process, or one child
+process per environment so that a run with ``num_envs`` > 1 uses several cores.
+
+Both step the same environments the same way (an episode that ends resets in the same step and
+its last observation is returned apart, as Gymnasium's vector environments do in same-step
+autoreset mode), so the choice changes the speed of a run, never its numbers; both snapshot and
+restore every environment's state, so a resumed run continues exactly
+(``tests/test_deep.py::test_subprocess_environments_equal_in_process_ones``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+from multiprocessing.connection import Connection
+from typing import Any, Protocol
+
+import gymnasium as gym
+import numpy as np
+
+from safeoc.deep.envstate import restore, snapshot
+
+Step = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+class Environments(Protocol):
+    single_observation_space: gym.spaces.Space[Any]
+    single_action_space: gym.spaces.Space[Any]
+
+    def reset(self, seed: list[int]) -> np.ndarray: ...
+    def step(self, actions: np.ndarray) -> Step: ...
+    def snapshots(self) -> list[dict[str, np.ndarray]]: ...
+    def restore(self, snapshots: list[dict[str, np.ndarray]]) -> None: ...
+    def close(self) -> None: ...
+
+
+def step_and_reset(env: gym.Env, action: Any) -> tuple[Any, float, bool, bool, Any]:
+    """One step; an episode that ends is reset at once. Returns the next observation (after
+    any reset), reward, terminated, truncated and the final observation (None if it went on)."""
+    obs, reward, term, trunc, _ = env.step(action)
+    if term or trunc:
+        final = obs
+        obs, _ = env.reset()
+        return obs, float(reward), bool(term), bool(trunc), final
+    return obs, float(reward), False, False, None
+
+
+def gather(n: int, obs_shape: tuple[int, ...], results: list[tuple[Any, ...]]) -> Step:
+    """Per-environment step results as arrays; the final observations of the rows whose
+    episode did not end are a copy of their observations."""
+    obs = np.empty((n, *obs_shape))
+    reward, term, trunc = np.empty(n), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+    final = None
+    for i, (o, r, te, tr, last) in enumerate(results):
+        obs[i], reward[i], term[i], trunc[i] = o, r, te, tr
+        if last is not None:
+            final = np.empty_like(obs) if final is None else final
+            final[i] = last
+    if final is None:
+        return obs, reward, term, trunc, obs
+    done = term | trunc
+    final[~done] = obs[~done]
+    return obs, reward, term, trunc, final
+
+
+class EnvBatch:
+    """N environments stepped in turn in this process."""
+
+    def __init__(self, env_id: str, n: int) -> None:
+        self.envs = [gym.make(env_id) for _ in range(n)]
+        self.single_observation_space = self.envs[0].observation_space
+        self.single_action_space = self.envs[0].action_space
+
+    def reset(self, seed: list[int]) -> np.ndarray:
+        return np.stack([env.reset(seed=s)[0] for env, s in zip(self.envs, seed, strict=True)])
+
+    def step(self, actions: np.ndarray) -> Step:
+        """Observations (after any reset), rewards, terminated, truncated, final observations
+        (rows of ended episodes; the others are a copy of the observations)."""
+        shape = self.single_observation_space.shape or ()
+        if len(self.envs) == 1:  # the common case, without the loop's overhead
+            o, r, te, tr, last = step_and_reset(self.envs[0], actions[0])
+            obs = np.array(o, dtype=np.float64)[None]
+            final = obs if last is None else np.array(last, dtype=np.float64)[None]
+            return obs, np.array([r]), np.array([te]), np.array([tr]), final
+        return gather(
+            len(self.envs),
+            shape,
+            [step_and_reset(env, a) for env, a in zip(self.envs, actions, strict=True)],
+        )
+
+    def snapshots(self) -> list[dict[str, np.ndarray]]:
+        return [snapshot(env) for env in self.envs]
+
+    def restore(self, snapshots: list[dict[str, np.ndarray]]) -> None:
+        for env, snap in zip(self.envs, snapshots, strict=True):
+            restore(env, snap)
+
+    def close(self) -> None:
+        for env in self.envs:
+            env.close()
+
+
+def env_worker(env_id: str, pipe: Connection) -> None:
+    """A child process's loop: one environment, commands from the parent over ``pipe``."""
+    env = gym.make(env_id)
+    try:
+        while True:
+            command, arg = pipe.recv()
+            if command == "step":
+                pipe.send(step_and_reset(env, arg))
+            elif command == "reset":
+                pipe.send(env.reset(seed=arg)[0])
+            elif command == "snapshot":
+                pipe.send(snapshot(env))
+            elif command == "restore":
+                restore(env, arg)
+                pipe.send(None)
+            elif command == "spaces":
+                pipe.send((env.observation_space, env.action_space))
+            else:
+                break
+    except (EOFError, KeyboardInterrupt):
+        pass
+    finally:
+        env.close()
+
+
+class SubprocessEnvBatch:
+    """N environments, each in its own child process (started with ``spawn``: the children
+    import only Gymnasium and the environment), stepped in parallel."""
+
+    def __init__(self, env_id: str, n: int) -> None:
+        context = mp.get_context("spawn")
+        self.pipes: list[Connection] = []
+        self.processes = []
+        for _ in range(n):
+            parent, child = context.Pipe()
+            process = context.Process(target=env_worker, args=(env_id, child), daemon=True)
+            process.start()
+            child.close()
+            self.pipes.append(parent)
+            self.processes.append(process)
+        self.single_observation_space, self.single_action_space = self.ask("spaces")[0]
+
+    def ask(self, command: str, args: list[Any] | None = None) -> list[Any]:
+        """Send one command to every child (with its own argument), then collect the answers."""
+        try:
+            for i, pipe in enumerate(self.pipes):
+                pipe.send((command, None if args is None else args[i]))
+            return [pipe.recv() for pipe in self.pipes]
+        except (EOFError, OSError):  # a pipe to a child that died: closed or broken
+            raise RuntimeError("an environment process ended unexpectedly") from None
+
+    def reset(self, seed: list[int]) -> np.ndarray:
+        return np.stack(self.ask("reset", list(seed)))
+
+    def step(self, actions: np.ndarray) -> Step:
+        shape = self.single_observation_space.shape or ()
+        return gather(len(self.pipes), shape, self.ask("step", list(actions)))
+
+    def snapshots(self) -> list[dict[str, np.ndarray]]:
+        return self.ask("snapshot")
+
+    def restore(self, snapshots: list[dict[str, np.ndarray]]) -> None:
+        self.ask("restore", snapshots)
+
+    def close(self) -> None:
+        for pipe in self.pipes:
+            with contextlib.suppress(BrokenPipeError, OSError):
+                pipe.send(("close", None))
+        for process in self.processes:
+            process.join(timeout=5)
+            if process.is_alive():
+                process.terminate()
+        for pipe in self.pipes:
+            pipe.close()
+
+
+def make_envs(env_id: str, n: int, subprocesses: bool) -> Environments:
+    """``n`` copies of the environment, checked for the spaces Safe-PPOC handles."""
+    try:
+        gym.spec(env_id)
+    except gym.error.Error as err:
+        raise ValueError(f"unknown environment {env_id!r} ({err})") from None
+    envs: Environments = SubprocessEnvBatch(env_id, n) if subprocesses else EnvBatch(env_id, n)
+    obs_space, act_space = envs.single_observation_space, envs.single_action_space
+    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+        envs.close()
+        raise ValueError(f"{env_id!r}: Safe-PPOC needs a flat Box observation space")
+    if not isinstance(act_space, (gym.spaces.Box, gym.spaces.Discrete)):
+        envs.close()
+        raise ValueError(f"{env_id!r}: actions must be Box or Discrete")
+    return envs
