@@ -7,6 +7,7 @@ import dataclasses
 import json
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -502,6 +503,12 @@ def test_compiled_update_equals_the_eager_one() -> None:
         assert float(sa["step"]) == float(sb["step"]) == 3 * cfg.n_epochs * cfg.n_minibatches
         for key in ("exp_avg", "exp_avg_sq"):  # relative to the largest entry (measured 2e-5)
             assert float((sa[key] - sb[key]).abs().max()) <= 1e-4 * float(sb[key].abs().max())
+    # A checkpoint of the compiled path loads into the eager one and both go on alike.
+    b.load_state_dict(copy.deepcopy(a.state_dict()))
+    a.learn(a.collect())
+    b.learn(b.collect())
+    for (name, pa), pb in zip(a.net.named_parameters(), b.net.parameters(), strict=True):
+        torch.testing.assert_close(pa, pb, rtol=1e-5, atol=1e-6, msg=name)
     assert PPOCConfig(total_steps=100_000).compiled and not PPOCConfig(total_steps=99_999).compiled
 
 
@@ -645,14 +652,16 @@ def test_subprocess_environments_equal_in_process_ones(tmp_path: Path) -> None:
 
 
 def test_subprocess_environments_close_and_report_a_dead_child() -> None:
-    envs = SubprocessEnvBatch("Pendulum-v1", 2)
+    envs = SubprocessEnvBatch("Pendulum-v1", 3)  # one environment here, two in children
     try:
-        obs = envs.reset([0, 1])
-        assert obs.shape == (2, 3)
+        obs = envs.reset([0, 1, 2])
+        assert obs.shape == (3, 3) and len(envs.processes) == 2
+        np.testing.assert_array_equal(obs[1], gym.make("Pendulum-v1").reset(seed=1)[0])
         envs.processes[1].kill()
-        envs.processes[1].join()
+        envs.processes[1].wait()
         with pytest.raises(RuntimeError, match="an environment process ended unexpectedly"):
-            envs.step(np.zeros((2, 1)))
+            for _ in range(3):  # the first send into a dead socket may still succeed
+                envs.step(np.zeros((3, 1)))
     finally:
         envs.close()
-    assert not any(p.is_alive() for p in envs.processes)
+    assert all(p.poll() is not None for p in envs.processes)

@@ -1,5 +1,5 @@
-"""Batches of environments for Safe-PPOC's rollouts: stepped in this process, or one child
-process per environment so that a run with ``num_envs`` > 1 uses several cores.
+"""Batches of environments for Safe-PPOC's rollouts: stepped in turn in this process, or the
+first here and each other one in a child process, stepped at the same time.
 
 Both step the same environments the same way (an episode that ends resets in the same step and
 its last observation is returned apart, as Gymnasium's vector environments do in same-step
@@ -11,7 +11,9 @@ restore every environment's state, so a resumed run continues exactly
 from __future__ import annotations
 
 import contextlib
-import multiprocessing as mp
+import socket
+import subprocess
+import sys
 from multiprocessing.connection import Connection
 from typing import Any, Protocol
 
@@ -101,8 +103,10 @@ class EnvBatch:
             env.close()
 
 
-def env_worker(env_id: str, pipe: Connection) -> None:
-    """A child process's loop: one environment, commands from the parent over ``pipe``."""
+def serve(env_id: str, fd: int) -> None:
+    """A child process's loop: one environment, commands from the parent over the socket
+    ``fd`` (``python -c "from safeoc.deep.envs import serve; serve(ENV_ID, FD)"``)."""
+    pipe = Connection(fd)
     env = gym.make(env_id)
     try:
         while True:
@@ -116,65 +120,85 @@ def env_worker(env_id: str, pipe: Connection) -> None:
             elif command == "restore":
                 restore(env, arg)
                 pipe.send(None)
-            elif command == "spaces":
-                pipe.send((env.observation_space, env.action_space))
             else:
                 break
-    except (EOFError, KeyboardInterrupt):
+    except (EOFError, OSError, KeyboardInterrupt):
         pass
     finally:
         env.close()
 
 
 class SubprocessEnvBatch:
-    """N environments, each in its own child process (started with ``spawn``: the children
-    import only Gymnasium and the environment), stepped in parallel."""
+    """N environments: the first in this process, each other one in a child process of its
+    own, all stepped at the same time (the children are started as plain interpreters that
+    import only Gymnasium and the environment; the calling script needs no main guard)."""
 
     def __init__(self, env_id: str, n: int) -> None:
-        context = mp.get_context("spawn")
+        self.local = EnvBatch(env_id, 1)
+        self.single_observation_space = self.local.single_observation_space
+        self.single_action_space = self.local.single_action_space
         self.pipes: list[Connection] = []
-        self.processes = []
-        for _ in range(n):
-            parent, child = context.Pipe()
-            process = context.Process(target=env_worker, args=(env_id, child), daemon=True)
-            process.start()
-            child.close()
-            self.pipes.append(parent)
+        self.processes: list[subprocess.Popen[bytes]] = []
+        code = (
+            "import sys; from safeoc.deep.envs import serve; serve(sys.argv[1], int(sys.argv[2]))"
+        )
+        for _ in range(n - 1):
+            ours, theirs = socket.socketpair()
+            process = subprocess.Popen(
+                [sys.executable, "-c", code, env_id, str(theirs.fileno())],
+                pass_fds=[theirs.fileno()],
+            )
+            theirs.close()
+            self.pipes.append(Connection(ours.detach()))
             self.processes.append(process)
-        self.single_observation_space, self.single_action_space = self.ask("spaces")[0]
 
-    def ask(self, command: str, args: list[Any] | None = None) -> list[Any]:
-        """Send one command to every child (with its own argument), then collect the answers."""
+    def send(self, command: str, args: list[Any] | None = None) -> None:
+        """One command to every child, with its own argument (``args[i]`` for child i)."""
         try:
             for i, pipe in enumerate(self.pipes):
                 pipe.send((command, None if args is None else args[i]))
+        except OSError:  # a broken pipe: the child died
+            raise RuntimeError("an environment process ended unexpectedly") from None
+
+    def answers(self) -> list[Any]:
+        try:
             return [pipe.recv() for pipe in self.pipes]
-        except (EOFError, OSError):  # a pipe to a child that died: closed or broken
+        except (EOFError, OSError):
             raise RuntimeError("an environment process ended unexpectedly") from None
 
     def reset(self, seed: list[int]) -> np.ndarray:
-        return np.stack(self.ask("reset", list(seed)))
+        self.send("reset", list(seed[1:]))
+        first = self.local.reset(seed[:1])
+        return np.concatenate([first, np.stack(self.answers())]) if self.pipes else first
 
     def step(self, actions: np.ndarray) -> Step:
+        self.send("step", list(actions[1:]))
+        o, r, te, tr, last = step_and_reset(self.local.envs[0], actions[0])
         shape = self.single_observation_space.shape or ()
-        return gather(len(self.pipes), shape, self.ask("step", list(actions)))
+        return gather(len(self.pipes) + 1, shape, [(o, r, te, tr, last), *self.answers()])
 
     def snapshots(self) -> list[dict[str, np.ndarray]]:
-        return self.ask("snapshot")
+        self.send("snapshot")
+        return [*self.local.snapshots(), *self.answers()]
 
     def restore(self, snapshots: list[dict[str, np.ndarray]]) -> None:
-        self.ask("restore", snapshots)
+        self.send("restore", snapshots[1:])
+        self.local.restore(snapshots[:1])
+        self.answers()
 
     def close(self) -> None:
         for pipe in self.pipes:
-            with contextlib.suppress(BrokenPipeError, OSError):
+            with contextlib.suppress(OSError):
                 pipe.send(("close", None))
         for process in self.processes:
-            process.join(timeout=5)
-            if process.is_alive():
-                process.terminate()
+            try:
+                process.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
         for pipe in self.pipes:
             pipe.close()
+        self.local.close()
 
 
 def make_envs(env_id: str, n: int, subprocesses: bool) -> Environments:
