@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import matplotlib.image as mpimg
@@ -38,3 +40,17 @@ def test_env_show_not_a_grid(capsys: pytest.CaptureFixture[str]) -> None:
 
 def test_bad_choice_exits_nonzero() -> None:
     assert main(["env", "show", "--render", "jpeg"]) == 2
+
+
+def test_console_entry_point_flushes_output_and_exit_codes() -> None:
+    # ``safeoc.cli.run`` ends the process with os._exit after flushing and the exit handlers.
+    ok = subprocess.run(
+        [sys.executable, "-m", "safeoc.cli", "env", "show"], capture_output=True, text=True
+    )
+    assert ok.returncode == 0 and "104 free states" in ok.stdout
+    bad = subprocess.run(
+        [sys.executable, "-m", "safeoc.cli", "env", "show", "--env", "Nope-v0"],
+        capture_output=True,
+        text=True,
+    )
+    assert bad.returncode == 2 and bad.stderr.startswith("error: ") and bad.stderr.count("\n") == 1

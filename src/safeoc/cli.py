@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import atexit
+import os
 import sys
 import time
 from enum import Enum
@@ -537,8 +539,14 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run() -> None:
-    """Console-script entry point."""
-    sys.exit(main())
+    """Console-script entry point. After the command, its output is flushed and the exit
+    handlers run, then the process ends without the interpreter's module-by-module teardown
+    (about 1.2 s once PyTorch's compiled code is loaded; every file is closed by then)."""
+    code = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    atexit._run_exitfuncs()
+    os._exit(code)
 
 
 if __name__ == "__main__":
