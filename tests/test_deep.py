@@ -30,6 +30,7 @@ from safeoc.deep.ppoc import (
     train_deep,
     weighted_surrogate,
 )
+from safeoc.deep.running import RunningMeanStd, scale_rewards, standardise
 from safeoc.returns import gae, td_errors, variance_rewards
 
 TINY_DEEP_RUN = [
@@ -665,3 +666,42 @@ def test_subprocess_environments_close_and_report_a_dead_child() -> None:
     finally:
         envs.close()
     assert all(p.poll() is not None for p in envs.processes)
+
+
+def test_running_statistics_equal_the_weighted_moments_of_all_rows() -> None:
+    # Batches of 1 and 3 rows against the closed form: mean and variance of every row seen
+    # plus a pseudo-row of weight 1e-4 at mean 0, variance 1.
+    rng = np.random.default_rng(0)
+    rms = RunningMeanStd((4,))
+    rows = []
+    for n in [1, 3, 1, 1, 3, 2]:
+        x = rng.normal(2.0, 3.0, size=(n, 4))
+        rms.update(x)
+        rows.append(x)
+    data = np.concatenate(rows)
+    w = 1e-4
+    mean = data.sum(axis=0) / (len(data) + w)
+    second = (w * 1.0 + (data**2).sum(axis=0)) / (len(data) + w)
+    np.testing.assert_allclose(rms.mean, mean, rtol=1e-12)
+    np.testing.assert_allclose(rms.var, second - mean**2, rtol=1e-10)
+    assert rms.count == pytest.approx(len(data) + w)
+    z = standardise(data[:2], rms, 0.5)
+    expected = np.clip((data[:2] - rms.mean) / np.sqrt(rms.var + 1e-8), -0.5, 0.5)
+    np.testing.assert_allclose(z, expected, rtol=1e-15)
+    assert (np.abs(z) == 0.5).any() and (np.abs(z) < 0.5).any()
+    # Reward scaling: the running discounted return, its statistics, the reset at an end.
+    ret, running = RunningMeanStd(()), np.zeros(2)
+    seen, g = [], np.zeros(2)
+    for t in range(6):
+        reward, done = np.array([1.0 + t, -2.0 * t]), np.array([t == 2, False])
+        out = scale_rewards(reward, done, running, ret, 0.9, 10.0)
+        g = 0.9 * g + reward
+        seen.extend(g)
+        std = np.sqrt(
+            (w + (np.square(seen)).sum()) / (len(seen) + w)
+            - (np.sum(seen) / (len(seen) + w)) ** 2
+            + 1e-8
+        )
+        np.testing.assert_allclose(out, np.clip(reward / std, -10, 10), rtol=1e-9)
+        g[done] = 0.0
+        np.testing.assert_array_equal(running, g)

@@ -43,6 +43,7 @@ from safeoc.deep.acting import act_compiled, act_reference, softmax
 from safeoc.deep.envs import make_envs
 from safeoc.deep.fused import FusedAdamUpdate
 from safeoc.deep.networks import NumpyHeads, OptionCriticNet
+from safeoc.deep.running import RunningMeanStd, scale_rewards, standardise
 from safeoc.io import atomic_write, check_same_settings, read_json, write_json
 from safeoc.returns import arrival_moments, mixture_moments, option_critic_advantages
 
@@ -144,35 +145,6 @@ class PPOCConfig:
         return cls(**data)
 
 
-class RunningMeanStd:
-    """Running mean and variance of batches (Chan et al.'s parallel update)."""
-
-    def __init__(self, shape: tuple[int, ...]) -> None:
-        self.mean, self.var, self.count = np.zeros(shape), np.ones(shape), 1e-4
-
-    def update(self, x: np.ndarray) -> None:
-        n = x.shape[0]
-        if n == 1:  # one environment: the batch is a single row (the common, hot case)
-            batch_mean, batch_var = x[0], 0.0
-        else:
-            batch_mean, batch_var = x.mean(axis=0), x.var(axis=0)
-        delta, total = batch_mean - self.mean, self.count + n
-        self.mean = self.mean + delta * n / total
-        m2 = self.var * self.count + batch_var * n + delta**2 * self.count * n / total
-        self.var, self.count = m2 / total, total
-
-    def state(self) -> dict[str, torch.Tensor]:
-        return {
-            "mean": torch.as_tensor(self.mean),
-            "var": torch.as_tensor(self.var),
-            "count": torch.tensor(self.count, dtype=torch.float64),
-        }
-
-    def load(self, state: dict[str, torch.Tensor]) -> None:
-        self.mean, self.var = state["mean"].numpy().copy(), state["var"].numpy().copy()
-        self.count = float(state["count"])
-
-
 @dataclass
 class Rollout:
     """One rollout, arrays of shape (T, N, ...). Row t: the agent at s_t acts with option w_t;
@@ -248,22 +220,21 @@ class SafePPOC:
     # -- normalisation -------------------------------------------------------------------
 
     def normalise(self, raw: np.ndarray, update: bool) -> np.ndarray:
+        """Observations standardised by their running statistics (updated first if
+        ``update``) and clipped to [-obs_clip, obs_clip]."""
         if not self.cfg.normalize_obs:
             return raw.astype(np.float64)
         if update:
             self.obs_rms.update(raw)
-        z = (raw - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + 1e-8)
-        return np.clip(z, -self.cfg.obs_clip, self.cfg.obs_clip)
+        return standardise(raw, self.obs_rms, self.cfg.obs_clip)
 
     def scale(self, reward: np.ndarray, done: np.ndarray) -> np.ndarray:
         """Reward divided by the std of the discounted return (psi acts in this scale)."""
         if not self.cfg.scale_rewards:
             return reward
-        self.running_return = self.running_return * self.cfg.gamma + reward
-        self.ret_rms.update(self.running_return)
-        self.running_return[done] = 0.0
-        scaled = reward / np.sqrt(self.ret_rms.var + 1e-8)
-        return np.clip(scaled, -self.cfg.reward_clip, self.cfg.reward_clip)
+        return scale_rewards(
+            reward, done, self.running_return, self.ret_rms, self.cfg.gamma, self.cfg.reward_clip
+        )
 
     # -- acting --------------------------------------------------------------------------
 
@@ -313,27 +284,30 @@ class SafePPOC:
         actions = np.zeros((T, n, *act_shape))
         options = np.zeros((T, n), dtype=np.int64)
         space = self.envs.single_action_space
+        low, high = space.low, space.high
         heads = self.acting_heads()
         for t in range(T):
             step = self.act(heads, self.obs)
             self.option = step["option"]
-            env_action = (
-                step["action"] if self.discrete else np.clip(step["action"], space.low, space.high)
-            )
+            env_action = step["action"] if self.discrete else np.clip(step["action"], low, high)
             raw_next, reward, term, trunc, next_raw = self.envs.step(env_action)
             done = term | trunc
+            ended = bool(done.any())
             self.episode_return += reward
-            for i in np.flatnonzero(done):
-                self.recent_returns = [*self.recent_returns[-99:], float(self.episode_return[i])]
+            if ended:
+                for i in np.flatnonzero(done):
+                    returns = self.recent_returns[-99:]
+                    self.recent_returns = [*returns, float(self.episode_return[i])]
             obs_b[t], actions[t], options[t] = self.obs, step["action"], step["option"]
             for k in keys:
                 buf[k][t] = step[k]
             buf["rewards"][t] = self.scale(reward, done)
             buf["terminated"][t], buf["cut"][t] = term, done
             self.obs = self.normalise(raw_next, update=True)
-            next_b[t] = self.normalise(next_raw, update=False) if done.any() else self.obs
+            next_b[t] = self.normalise(next_raw, update=False) if ended else self.obs
             self.episode_start = done
-            self.episode_return[done] = 0.0
+            if ended:
+                self.episode_return[done] = 0.0
             self.global_step += n
         u, sigma_u, term_adv = (
             x.reshape(T, n)
@@ -524,7 +498,7 @@ class SafePPOC:
             "optimizer": self.optimizer.state_dict(),
             "obs_rms": self.obs_rms.state(),
             "ret_rms": self.ret_rms.state(),
-            "running_return": torch.as_tensor(self.running_return),
+            "running_return": torch.tensor(self.running_return),
             "torch_rng": self.generator.get_state(),
             "rng": torch.as_tensor(generator_state(self.rng).astype(np.int64)),
             "envs": [
@@ -533,7 +507,7 @@ class SafePPOC:
             "obs": torch.as_tensor(self.obs),
             "option": torch.as_tensor(self.option),
             "episode_start": torch.as_tensor(self.episode_start),
-            "episode_return": torch.as_tensor(self.episode_return),
+            "episode_return": torch.tensor(self.episode_return),
             "recent_returns": torch.tensor(self.recent_returns, dtype=torch.float64),
             "global_step": torch.tensor(self.global_step),
             "update": torch.tensor(self.update),
