@@ -284,12 +284,13 @@ class SafePPOC:
         actions = np.zeros((T, n, *act_shape))
         options = np.zeros((T, n), dtype=np.int64)
         space = self.envs.single_action_space
-        low, high = space.low, space.high
         heads = self.acting_heads()
         for t in range(T):
             step = self.act(heads, self.obs)
             self.option = step["option"]
-            env_action = step["action"] if self.discrete else np.clip(step["action"], low, high)
+            env_action = (
+                step["action"] if self.discrete else np.clip(step["action"], space.low, space.high)
+            )
             raw_next, reward, term, trunc, next_raw = self.envs.step(env_action)
             done = term | trunc
             ended = bool(done.any())
