@@ -13,8 +13,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from safeoc.deep.acting import softmax
 from safeoc.deep.networks import NumpyHeads
-from safeoc.deep.ppoc import CHECKPOINT_FILE, SafePPOC, config_from_run, load_checkpoint, softmax
+from safeoc.deep.ppoc import CHECKPOINT_FILE, SafePPOC, config_from_run, load_checkpoint
 from safeoc.io import write_json
 
 
