@@ -439,49 +439,6 @@ def test_evaluate_deep_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     assert "for tabular runs" in capsys.readouterr().err
 
 
-def test_reproduce_mujoco_small(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    out = tmp_path / "fig5"
-    args = [
-        "reproduce",
-        "mujoco",
-        "--env",
-        "CartPole-v1",
-        "--seeds",
-        "2",
-        "--steps",
-        "4096",
-        "--out",
-        str(out),
-    ]
-    assert main(args) == 0
-    summary = json.loads((out / "summary.json").read_text())
-    assert set(summary["algorithms"]) == {"ppo", "ppoc", "safe_ppoc"}
-    for info in summary["algorithms"].values():  # the sample std across the two seeds
-        a, b = info["per_seed_final_return"]
-        assert info["final_return_std_across_seeds"] == pytest.approx(abs(a - b) / np.sqrt(2))
-    assert all(a["seeds_done"] == 2 for a in summary["algorithms"].values())
-    assert (out / "fig5_cartpole_v1.png").is_file() and "Safe-PPOC" in (
-        out / "report.md"
-    ).read_text()
-    capsys.readouterr()
-    assert main(args) == 0  # finished runs are kept, not trained again
-    assert capsys.readouterr().out.count("kept") == 6
-    # Other settings in the same folder are refused in one line, before anything is trained or
-    # written: a different psi, and more steps (a finished run is not silently "extended").
-    before = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
-    for extra, field in (
-        (
-            ["--psi", "0.5"],
-            "safe_ppoc__seed0 holds a run with other settings: psi 0.1 (requested 0.5)",
-        ),
-        (["--steps", "8192"], "total_steps 4096 (requested 8192)"),
-    ):
-        assert main([*args, *extra]) == 2
-        err = capsys.readouterr().err
-        assert field in err and "runs/" in err and err.count("\n") == 1
-    assert {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()} == before
-
-
 def test_compiled_update_equals_the_eager_one() -> None:
     # The fused compiled update (the default for long runs: torch.func gradient, clipping and
     # Adam in one graph) against the eager one (autograd, clip_grad_norm_, torch.optim.Adam),

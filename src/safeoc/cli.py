@@ -15,6 +15,9 @@ import typer
 
 import safeoc  # noqa: F401  (registers the environments)
 
+MUJOCO_ENVS = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")  # experiments.mujoco.ENVS
+MUJOCO_PSI_GRID = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)  # experiments.mujoco.PSI_GRID
+
 app = typer.Typer(
     help="safeoc: Safe Option-Critic with a Bellman-style variance of return.",
     no_args_is_help=True,
@@ -435,40 +438,75 @@ def reproduce_fourrooms_cmd(
     )
 
 
-@reproduce_app.command("mujoco")
-def reproduce_mujoco_cmd(
-    out: Annotated[Path, Opt(help="Output folder (runs/, figure, report.md, summary.json).")],
-    env: Annotated[str, Opt(help="MuJoCo task.")] = "Hopper-v5",
-    seeds: Annotated[int, Opt(help="Seeds per algorithm.")] = 10,
-    steps: Annotated[int, Opt(help="Environment steps per run.")] = 1_000_000,
-    psi: Annotated[float, Opt(help="psi of Safe-PPOC (scaled-reward units).")] = 0.1,
-    workers: Annotated[int, Opt(help="Runs in parallel (one process, one thread each).")] = 1,
-    compile: Annotated[
-        bool | None,
-        Opt(help="torch.compile the updates [auto: on for runs of 100,000 steps or more]."),
-    ] = None,
-) -> None:
-    """The paper's Fig. 5: PPO, PPOC and Safe-PPOC, mean +- std over seeds."""
-    try:
-        from safeoc.experiments.mujoco import MujocoSettings, reproduce_mujoco
-    except ImportError as err:
-        raise UserError(f"needs the 'deep' extra: pip install -e '.[deep]' ({err})") from None
-    settings = MujocoSettings(
-        env=env, seeds=seeds, steps=steps, psi=psi, workers=workers, compile=compile
-    )
-    summary = reproduce_mujoco(out, settings, echo=typer.echo)
-    for info in summary["algorithms"].values():
-        typer.echo(
-            f"{info['name']:10s} final return {info['final_return_mean']:.1f} "
-            f"(std across {info['seeds_done']} seeds "
-            f"{info['final_return_std_across_seeds']:.1f})"
-        )
-    typer.echo(f"wrote {out}/report.md and the figure")
-
-
 class BackendKind(str, Enum):
     local = "local"
     ray = "ray"
+
+
+@reproduce_app.command("mujoco")
+def reproduce_mujoco_cmd(
+    out: Annotated[Path, Opt(help="Output folder (runs/, sweep files, figures, report.md).")],
+    envs: Annotated[str, Opt(help="MuJoCo tasks, comma-separated.")] = ",".join(MUJOCO_ENVS),
+    sweep_env: Annotated[str, Opt(help="Task of the psi sweep.")] = "Hopper-v5",
+    psi_grid: Annotated[str, Opt(help="psi values of the sweep, comma-separated (0 = PPOC).")] = (
+        ",".join(str(p) for p in MUJOCO_PSI_GRID)
+    ),
+    seeds: Annotated[int, Opt(help="Seeds of PPOC and Safe-PPOC per task.")] = 10,
+    sweep_seeds: Annotated[int, Opt(help="Seeds per psi of the sweep.")] = 5,
+    ppo_seeds: Annotated[int, Opt(help="Seeds of PPO per task.")] = 5,
+    steps: Annotated[int, Opt(help="Environment steps per run.")] = 1_000_000,
+    psi: Annotated[
+        float | None, Opt(help="Safe-PPOC's psi [the rule: largest psi within 10% of PPOC].")
+    ] = None,
+    eval_episodes: Annotated[int, Opt(help="Evaluation episodes per run and mode.")] = 20,
+    backend: Annotated[BackendKind, Opt(help="Where runs train.")] = BackendKind.local,
+    workers: Annotated[int, Opt(help="Local backend: runs in parallel, one thread each.")] = 1,
+    address: Annotated[str | None, Opt(help="Ray backend: HOST:PORT of the cluster.")] = None,
+    report_only: Annotated[
+        bool, Opt(help="Only rebuild the report and figures from the finished runs in OUT/runs.")
+    ] = False,
+) -> None:
+    """The paper's Fig. 5: a psi sweep, PPO, PPOC and Safe-PPOC over seeds, a report."""
+    try:
+        from safeoc.experiments.mujoco import Fig5Settings, reproduce_mujoco
+    except ImportError as err:
+        raise UserError(f"needs the 'deep' extra: pip install -e '.[deep]' ({err})") from None
+    try:
+        grid = tuple(float(p) for p in psi_grid.split(","))
+    except ValueError:
+        raise UserError(f"--psi-grid must be comma-separated numbers, got {psi_grid!r}") from None
+    settings = Fig5Settings(
+        envs=tuple(e.strip() for e in envs.split(",") if e.strip()),
+        sweep_env=sweep_env,
+        psi_grid=grid,
+        seeds=seeds,
+        sweep_seeds=sweep_seeds,
+        ppo_seeds=ppo_seeds,
+        steps=steps,
+        psi=psi,
+        eval_episodes=eval_episodes,
+    )
+    summary = reproduce_mujoco(
+        out,
+        settings,
+        backend=backend.value,
+        workers=workers,
+        address=address,
+        report_only=report_only,
+        echo=typer.echo,
+    )
+    typer.echo(f"psi* = {summary['psi_rule']['psi_star']}")
+    for env, task in summary["tasks"].items():
+        for name in ("PPO", "PPOC", "Safe-PPOC"):
+            if name in task:
+                g = task[name]
+                typer.echo(
+                    f"{env} {name:10s} final return {g['final_return_mean']:.1f} "
+                    f"(std across {len(g['seeds'])} seeds {g['std_across_seeds']:.1f})"
+                )
+        for claim, verdict in task.get("claims", {}).items():
+            typer.echo(f"{env} {claim}: {verdict}")
+    typer.echo(f"wrote {out}/report.md, summary.json and the figures")
 
 
 @app.command("sweep")

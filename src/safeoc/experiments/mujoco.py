@@ -1,167 +1,387 @@
-"""The paper's Fig. 5: PPO, PPOC and Safe-PPOC on a MuJoCo task over several seeds.
+"""The paper's Fig. 5 at its scale: PPO, PPOC and Safe-PPOC on MuJoCo tasks over many seeds.
 
-``safeoc reproduce mujoco --env Hopper-v5 --seeds 10 --steps 1000000 --out DIR`` trains every
-(algorithm, seed) run into ``DIR/runs/<algorithm>__seed<k>`` (a finished run is kept, a partial
-one is resumed), then reads their ``progress.csv`` logs and writes ``fig5_<env>.png`` (mean +- std
-over seeds of the recent episodic return against steps, and bars of the std across seeds of the
-return over the last 50 updates), ``report.md`` and ``summary.json``.
+``safeoc reproduce mujoco --out DIR`` is two sweeps of the project's sweep runner
+(``experiments/sweeps.py``, so finished runs are skipped and unfinished ones resumed, locally or
+on Ray) into ``DIR/runs``, then an evaluation and a report:
+
+1. stage 1, every run that does not depend on Safe-PPOC's psi: the psi sweep on one task
+   (``psi_grid`` x ``sweep_seeds``, 2 options; psi = 0 is PPOC), PPOC on ``seeds`` seeds and
+   PPO (1 option) on ``ppo_seeds`` seeds of every task;
+2. psi* by the rule stated before any result (``choose_psi``): the largest psi of the sweep whose
+   mean final return over its seeds is at least ``tolerance`` x PPOC's;
+3. stage 2: the same runs plus Safe-PPOC with psi* on ``seeds`` seeds of every task;
+4. every finished run's final policy evaluated over ``eval_episodes`` episodes
+   (``RUN/eval/evaluation.json``);
+5. ``DIR/report.md``, ``DIR/summary.json``, one learning-curve figure per task and the psi
+   sweep's risk-return figure (``report_mujoco``), which need only each run's ``config.json``,
+   ``result.json``, ``progress.csv`` and ``eval/evaluation.json``: ``--report-only`` rebuilds
+   them from the committed run files.
 """
 
 from __future__ import annotations
 
 import csv
+import json
 import os
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy import stats
 
-from safeoc.experiments.stats import sample_std
-from safeoc.io import RunMismatch, atomic_write, write_json, write_text
+from safeoc.experiments.stats import bootstrap_interval, iqm, mean_stat, sample_std
+from safeoc.io import atomic_write, read_json, write_json, write_text
 
-ALGORITHMS = {"ppo": ("PPO", 1, 0.0), "ppoc": ("PPOC", 2, 0.0), "safe_ppoc": ("Safe-PPOC", 2, None)}
-COLOURS = {"ppo": "tab:blue", "ppoc": "black", "safe_ppoc": "tab:red"}
+ENVS = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")
+PSI_GRID = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
 LAST = 50
+RESAMPLES = 10_000
+COLOURS = {"PPO": "tab:blue", "PPOC": "black", "Safe-PPOC": "tab:red"}
 
 
 @dataclass(frozen=True)
-class MujocoSettings:
-    env: str = "Hopper-v5"
+class Fig5Settings:
+    """What Fig. 5 trains (the defaults are the paper-scale experiment)."""
+
+    envs: tuple[str, ...] = ENVS
+    sweep_env: str = "Hopper-v5"
+    psi_grid: tuple[float, ...] = PSI_GRID
     seeds: int = 10
+    sweep_seeds: int = 5
+    ppo_seeds: int = 5
     steps: int = 1_000_000
-    psi: float = 0.1
-    workers: int = 1
-    compile: bool | None = None  # None: PPOCConfig's default (on for long runs)
+    psi: float | None = None  # None: psi* by the rule of ``choose_psi``
+    tolerance: float = 0.9
+    eval_episodes: int = 20
+    extra: dict[str, Any] = field(default_factory=dict)  # other PPOCConfig fields, all runs
 
     def __post_init__(self) -> None:
-        for name in ("seeds", "steps", "workers"):
+        for name in ("seeds", "sweep_seeds", "ppo_seeds", "steps", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
-        if not self.psi > 0:
+        if not self.envs or self.sweep_env not in self.envs:
+            raise ValueError(f"the sweep task {self.sweep_env!r} must be one of {self.envs}")
+        if 0.0 not in self.psi_grid or any(p < 0 for p in self.psi_grid):
+            raise ValueError(f"psi_grid must hold 0 (PPOC) and no negative psi: {self.psi_grid}")
+        if self.psi is not None and not self.psi > 0:
             raise ValueError(f"psi of Safe-PPOC must be > 0, got {self.psi!r}")
-
-    def runs(self) -> list[tuple[str, int, dict[str, Any]]]:
-        """(algorithm key, seed, config overrides) of every run, seeds interleaved."""
-        out = []
-        for seed in range(self.seeds):
-            for key, (_, options, psi) in ALGORITHMS.items():
-                out.append(
-                    (
-                        key,
-                        seed,
-                        {
-                            "env": self.env,
-                            "total_steps": self.steps,
-                            "seed": seed,
-                            "n_options": options,
-                            "psi": self.psi if psi is None else psi,
-                            "compile": self.compile,
-                        },
-                    )
-                )
-        return out
+        if not 0 < self.tolerance <= 1:
+            raise ValueError(f"tolerance must be in (0, 1], got {self.tolerance!r}")
 
 
-def train_one(folder: str, overrides: dict[str, Any]) -> str:
-    """Train, resume or skip one run (in a worker process); returns what was done."""
-    from safeoc.deep.ppoc import CHECKPOINT_FILE, PPOCConfig, load_checkpoint, train_deep
-
-    path, cfg = Path(folder), PPOCConfig(**overrides)  # settings checked by reproduce_mujoco
-    if (path / CHECKPOINT_FILE).is_file():
-        if int(load_checkpoint(path / CHECKPOINT_FILE)["update"]) >= cfg.n_updates:
-            return f"kept {path.name}"
-        train_deep(path, resume=True, progress=False)
-        return f"resumed {path.name}"
-    train_deep(path, cfg, overwrite=True, progress=False)
-    return f"trained {path.name}"
+def entry(env: str, options: int, psi: float, seeds: range) -> dict[str, Any]:
+    return {"env": env, "n_options": options, "psi": float(psi), "seeds": list(seeds)}
 
 
-def read_progress(folder: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Steps and recent episodic return of every update of one run."""
+def stage_runs(settings: Fig5Settings, psi_star: float | None) -> list[dict[str, Any]]:
+    """The ``[[runs]]`` entries of stage 1 (``psi_star`` None) or of stage 2, in start order."""
+    s = settings
+    runs = [entry(s.sweep_env, 2, psi, range(s.sweep_seeds)) for psi in s.psi_grid]
+    if s.seeds > s.sweep_seeds:
+        runs.append(entry(s.sweep_env, 2, 0.0, range(s.sweep_seeds, s.seeds)))
+    runs.append(entry(s.sweep_env, 1, 0.0, range(s.ppo_seeds)))
+    for env in s.envs:
+        if env != s.sweep_env:
+            runs.append(entry(env, 2, 0.0, range(s.seeds)))
+            runs.append(entry(env, 1, 0.0, range(s.ppo_seeds)))
+    if psi_star is None:
+        return runs
+    swept = psi_star in s.psi_grid
+    for env in s.envs:
+        first = s.sweep_seeds if env == s.sweep_env and swept else 0
+        if first < s.seeds:
+            runs.append(entry(env, 2, psi_star, range(first, s.seeds)))
+    return runs
+
+
+def sweep_text(settings: Fig5Settings, psi_star: float | None) -> str:
+    """The sweep file of a stage (TOML)."""
+    stage = 1 if psi_star is None else 2
+    lines = [
+        f"# Fig. 5, stage {stage} (written by safeoc reproduce mujoco)",
+        'trainer = "deep"',
+        'name = "fig5"',
+        "",
+        "[base]",
+        f"total_steps = {settings.steps}",
+    ]
+    lines += [f"{k} = {json.dumps(v)}" for k, v in sorted(settings.extra.items())]
+    for run in stage_runs(settings, psi_star):
+        lines += ["", "[[runs]]"] + [f"{k} = {json.dumps(v)}" for k, v in run.items()]
+    return "\n".join(lines) + "\n"
+
+
+# -- the psi rule ------------------------------------------------------------------------------
+
+
+def choose_psi(rows: list[dict[str, Any]], settings: Fig5Settings) -> dict[str, Any]:
+    """psi*: the largest psi > 0 of the sweep whose mean final return over its seeds is at
+    least ``tolerance`` x the mean final return of PPOC (psi = 0) on the same seeds, on the sweep
+    task (``result.json``'s ``final_return``: the mean of the last 10 logged returns). With no
+    such psi, the smallest psi > 0 of the grid (and the report says so)."""
+    seeds = set(range(settings.sweep_seeds))
+    means = {}
+    for psi in settings.psi_grid:
+        values = [
+            r["final_return"]
+            for r in rows
+            if r["env"] == settings.sweep_env
+            and r["n_options"] == 2
+            and float(r["psi"]) == psi
+            and r["seed"] in seeds
+        ]
+        if len(values) != len(seeds):
+            raise ValueError(
+                f"the psi sweep is not finished: psi {psi} has {len(values)} of {len(seeds)} runs"
+            )
+        means[psi] = float(np.mean(values))
+    bar = settings.tolerance * means[0.0]
+    within = [psi for psi in settings.psi_grid if psi > 0 and means[psi] >= bar]
+    fallback = not within
+    psi_star = max(within) if within else min(p for p in settings.psi_grid if p > 0)
+    return {
+        "psi_star": psi_star,
+        "mean_final_return_by_psi": {str(k): v for k, v in means.items()},
+        "bar": bar,
+        "no_psi_within_bar": fallback,
+    }
+
+
+# -- reading runs ------------------------------------------------------------------------------
+
+
+@dataclass
+class Run:
+    """One finished run's files."""
+
+    name: str
+    env: str
+    options: int
+    psi: float
+    seed: int
+    steps: np.ndarray
+    returns: np.ndarray
+    psi_adv_ratio: np.ndarray
+    final_return: float
+    eval_std: float
+    eval_mean: float
+
+    @property
+    def algorithm(self) -> str:
+        return "PPO" if self.options == 1 else ("PPOC" if self.psi == 0 else "Safe-PPOC")
+
+
+def read_run(folder: Path) -> Run | None:
+    """A finished run (``result.json`` present), or None."""
+    if not (folder / "result.json").is_file():
+        return None
+    cfg = read_json(folder / "config.json")
     with (folder / "progress.csv").open(newline="") as f:
         rows = list(csv.DictReader(f))
-    return (
-        np.array([float(r["global_step"]) for r in rows]),
-        np.array([float(r["episodic_return"]) for r in rows]),
+    column = lambda key: np.array([float(r.get(key) or "nan") for r in rows])  # noqa: E731
+    evaluation = folder / "eval" / "evaluation.json"
+    stochastic = read_json(evaluation)["stochastic"] if evaluation.is_file() else {}
+    return Run(
+        name=folder.name,
+        env=cfg["env"],
+        options=int(cfg["n_options"]),
+        psi=float(cfg["psi"]),
+        seed=int(cfg["seed"]),
+        steps=column("global_step"),
+        returns=column("episodic_return"),
+        psi_adv_ratio=column("psi_adv_ratio"),
+        final_return=float(read_json(folder / "result.json")["final_return"]),
+        eval_std=float(stochastic.get("std_return", float("nan"))),
+        eval_mean=float(stochastic.get("mean_return", float("nan"))),
     )
 
 
-def summarise(out: Path, settings: MujocoSettings) -> dict[str, Any]:
-    """Per algorithm: curves over seeds and the statistics of the last ``LAST`` updates."""
-    result: dict[str, Any] = {
-        "env": settings.env,
-        "steps": settings.steps,
-        "seeds": settings.seeds,
-        "psi": settings.psi,
-        "algorithms": {},
-    }
-    curves = {}
-    for key, (name, options, psi) in ALGORITHMS.items():
-        runs = [out / "runs" / f"{key}__seed{s}" for s in range(settings.seeds)]
-        series = [read_progress(r) for r in runs if (r / "progress.csv").is_file()]
-        if not series:
-            continue
-        n = min(len(s[1]) for s in series)
-        steps = series[0][0][:n]
-        returns = np.stack([s[1][:n] for s in series])
-        last = returns[:, -LAST:]
-        per_seed = np.nanmean(last, axis=1)
-        curves[key] = (steps, returns)
-        result["algorithms"][key] = {
-            "name": name,
-            "options": options,
-            "psi": settings.psi if psi is None else psi,
-            "seeds_done": len(series),
-            "updates": int(n),
-            "final_return_mean": float(per_seed.mean()),
-            "final_return_std_across_seeds": float(sample_std(per_seed)),
-            "within_run_std_last_updates": float(np.nanmean(np.nanstd(last, axis=1, ddof=1))),
-            "per_seed_final_return": per_seed.tolist(),
-        }
-    result["curves"] = {
-        k: {
-            "steps": v[0].tolist(),
-            "mean": np.nanmean(v[1], 0).tolist(),
-            "std": np.nan_to_num(sample_std(v[1], 0)).tolist(),
-        }
-        for k, v in curves.items()
-    }
-    return result
+def read_runs(runs_dir: Path) -> list[Run]:
+    found = [read_run(p) for p in sorted(runs_dir.iterdir()) if p.is_dir()]
+    return [r for r in found if r is not None]
 
 
-def plot_fig5(path: Path, summary: dict[str, Any]) -> None:
+# -- statistics --------------------------------------------------------------------------------
+
+
+def iqm_stat(x: np.ndarray, axis: int = -1) -> np.ndarray:
+    return stats.trim_mean(x, 0.25, axis=axis)
+
+
+def std_ratio_stat(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
+    with np.errstate(divide="ignore", invalid="ignore"):  # a resample of equal values
+        return np.std(x, axis=axis, ddof=1) / np.std(y, axis=axis, ddof=1)
+
+
+def mean_ratio_stat(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.mean(x, axis=axis) / np.mean(y, axis=axis)
+
+
+def group_stats(runs: list[Run], seed: int) -> dict[str, Any]:
+    """One algorithm on one task: final returns (mean of the last ``LAST`` logged returns of
+    each seed), their mean and IQM with 95% bootstrap CIs, the across-seed std, the mean
+    within-run std over the last ``LAST`` updates, the evaluation's per-episode std, psi's
+    logged effect."""
+    final = np.array([np.nanmean(r.returns[-LAST:]) for r in runs])
+    within = np.array([np.nanstd(r.returns[-LAST:], ddof=1) for r in runs])
+    return {
+        "seeds": sorted(r.seed for r in runs),
+        "psi": runs[0].psi,
+        "per_seed_final_return": final.tolist(),
+        "final_return_mean": float(final.mean()),
+        "final_return_mean_ci95": bootstrap_interval((final,), mean_stat, RESAMPLES, seed),
+        "final_return_iqm": iqm(final),
+        "final_return_iqm_ci95": bootstrap_interval((final,), iqm_stat, RESAMPLES, seed),
+        "std_across_seeds": float(sample_std(final)),
+        "within_run_std_last_updates": float(within.mean()),
+        "eval_episode_std_mean": float(np.mean([r.eval_std for r in runs])),
+        "eval_mean_return": float(np.mean([r.eval_mean for r in runs])),
+        "psi_adv_ratio_last_updates": float(
+            np.mean([np.nanmean(r.psi_adv_ratio[-LAST:]) for r in runs])
+        ),
+        "psi_adv_ratio_all_updates": float(np.mean([np.nanmean(r.psi_adv_ratio) for r in runs])),
+    }
+
+
+def compare(safe: list[Run], ppoc: list[Run], seed: int) -> dict[str, Any]:
+    """Safe-PPOC against PPOC on one task: the ratios of across-seed std, of mean final return
+    and of mean per-episode evaluation std (95% bootstrap CIs, seeds resampled within each
+    algorithm), and the Brown-Forsythe (Levene, median-centred) test of equal spread."""
+    x = np.array([np.nanmean(r.returns[-LAST:]) for r in safe])
+    y = np.array([np.nanmean(r.returns[-LAST:]) for r in ppoc])
+    ex, ey = np.array([r.eval_std for r in safe]), np.array([r.eval_std for r in ppoc])
+    return {
+        "std_ratio": float(std_ratio_stat(x, y)),
+        "std_ratio_ci95": bootstrap_interval((x, y), std_ratio_stat, RESAMPLES, seed),
+        "levene_p": float(stats.levene(x, y, center="median").pvalue),
+        "return_ratio": float(mean_ratio_stat(x, y)),
+        "return_ratio_ci95": bootstrap_interval((x, y), mean_ratio_stat, RESAMPLES, seed),
+        "eval_std_ratio": float(mean_ratio_stat(ex, ey)),
+        "eval_std_ratio_ci95": bootstrap_interval((ex, ey), mean_ratio_stat, RESAMPLES, seed),
+    }
+
+
+CLAIM_RULES = (
+    "Claims, Safe-PPOC against PPOC on each task, decided by these rules fixed before the "
+    "results (95% bootstrap CIs, seeds resampled within each algorithm):\n\n"
+    "- **lower variation across seeds** (the paper's Fig. 5 claim): *reproduced* if the CI of "
+    "std(Safe-PPOC) / std(PPOC) of the final returns lies below 1 and the Brown-Forsythe test "
+    "gives p < 0.05; *not reproduced* if the ratio is >= 1; *inconclusive* otherwise;\n"
+    "- **comparable return**: *reproduced* if the ratio of mean final returns is >= 0.9 and its "
+    "CI reaches 1; *not reproduced* if the CI lies below 0.9; *inconclusive* otherwise;\n"
+    "- **lower per-episode spread of the final policy** (what the variance critic penalises; "
+    "20 stochastic evaluation episodes per seed): *reproduced* if the CI of the ratio of mean "
+    "per-episode std lies below 1; *not reproduced* if the ratio is >= 1; *inconclusive* "
+    "otherwise."
+)
+
+
+def verdicts(c: dict[str, Any]) -> dict[str, str]:
+    """The claim table's entries by ``CLAIM_RULES``."""
+
+    def spread(ratio: float, ci: tuple[float, float], extra: bool = True) -> str:
+        if ratio >= 1:
+            return "not reproduced"
+        return "reproduced" if ci[1] < 1 and extra else "inconclusive"
+
+    ret, ret_ci = c["return_ratio"], c["return_ratio_ci95"]
+    if ret >= 0.9 and ret_ci[1] >= 1:
+        comparable = "reproduced"
+    elif ret_ci[1] < 0.9:
+        comparable = "not reproduced"
+    else:
+        comparable = "inconclusive"
+    return {
+        "lower variation across seeds": spread(
+            c["std_ratio"], c["std_ratio_ci95"], c["levene_p"] < 0.05
+        ),
+        "comparable return": comparable,
+        "lower per-episode spread": spread(c["eval_std_ratio"], c["eval_std_ratio_ci95"]),
+    }
+
+
+def summarise(runs: list[Run], settings: Fig5Settings, psi_rule: dict[str, Any]) -> dict[str, Any]:
+    """Everything the report shows, from the finished runs."""
+    psi_star = psi_rule["psi_star"]
+    out: dict[str, Any] = {"settings": asdict(settings), "psi_rule": psi_rule, "tasks": {}}
+    for k, env in enumerate(settings.envs):
+        groups = {
+            "PPO": [r for r in runs if r.env == env and r.options == 1],
+            "PPOC": [r for r in runs if r.env == env and r.options == 2 and r.psi == 0],
+            "Safe-PPOC": [r for r in runs if r.env == env and r.options == 2 and r.psi == psi_star],
+        }
+        groups["PPOC"] = [r for r in groups["PPOC"] if r.seed < settings.seeds]
+        groups["Safe-PPOC"] = [r for r in groups["Safe-PPOC"] if r.seed < settings.seeds]
+        task: dict[str, Any] = {
+            name: group_stats(g, seed=k) for name, g in groups.items() if len(g) >= 2
+        }
+        if "PPOC" in task and "Safe-PPOC" in task:
+            task["comparison"] = compare(groups["Safe-PPOC"], groups["PPOC"], seed=k)
+            task["claims"] = verdicts(task["comparison"])
+        task["curves"] = {name: curve(g) for name, g in groups.items() if g}
+        out["tasks"][env] = task
+    sweep = {}
+    for psi in settings.psi_grid:
+        g = [
+            r
+            for r in runs
+            if r.env == settings.sweep_env
+            and r.options == 2
+            and r.psi == psi
+            and r.seed < settings.sweep_seeds
+        ]
+        if len(g) >= 2:
+            sweep[str(psi)] = group_stats(g, seed=100)
+    out["psi_sweep"] = sweep
+    return out
+
+
+def curve(runs: list[Run]) -> dict[str, list[float]]:
+    n = min(len(r.returns) for r in runs)
+    returns = np.stack([r.returns[:n] for r in runs])
+    return {
+        "steps": runs[0].steps[:n].tolist(),
+        "mean": np.nanmean(returns, 0).tolist(),
+        "std": np.nan_to_num(sample_std(returns, 0)).tolist(),
+        "seeds": [r.seed for r in runs],
+    }
+
+
+# -- figures and report ------------------------------------------------------------------------
+
+
+def figure_name(env: str) -> str:
+    return f"fig5_{env.lower().replace('-', '_')}.png"
+
+
+def plot_task(path: Path, env: str, task: dict[str, Any]) -> None:
+    """Mean +- std over seeds of the logged return against steps, and bars of the std across
+    seeds of the final return (mean of the last ``LAST`` updates)."""
     import matplotlib.pyplot as plt
 
     fig, (ax, bars) = plt.subplots(
         1, 2, figsize=(8.4, 4.0), dpi=100, gridspec_kw={"width_ratios": [4, 1]}
     )
-    for key, c in summary["curves"].items():
+    names = [n for n in COLOURS if n in task["curves"]]
+    for name in names:
+        c = task["curves"][name]
         steps, mean, std = (np.array(c[k]) for k in ("steps", "mean", "std"))
-        info = summary["algorithms"][key]
-        ax.plot(
-            steps,
-            mean,
-            color=COLOURS[key],
-            lw=1.2,
-            label=f"{info['name']} ({info['seeds_done']} seeds)",
-        )
-        ax.fill_between(steps, mean - std, mean + std, color=COLOURS[key], alpha=0.2, lw=0)
+        ax.plot(steps, mean, color=COLOURS[name], lw=1.2, label=f"{name} ({len(c['seeds'])})")
+        ax.fill_between(steps, mean - std, mean + std, color=COLOURS[name], alpha=0.2, lw=0)
     ax.set_xlabel("environment steps")
     ax.set_ylabel("episodic return (mean of the last 100 episodes)")
-    ax.set_title(f"{summary['env']}: mean +- std over seeds", fontsize=9)
+    ax.set_title(f"{env}: mean +- std over seeds", fontsize=9)
     ax.legend(frameon=False, fontsize=8)
-    keys = list(summary["algorithms"])
+    shown = [n for n in names if n in task and n != "curves"]
     bars.bar(
-        range(len(keys)),
-        [summary["algorithms"][k]["final_return_std_across_seeds"] for k in keys],
-        color=[COLOURS[k] for k in keys],
+        range(len(shown)),
+        [task[n]["std_across_seeds"] for n in shown],
+        color=[COLOURS[n] for n in shown],
     )
-    bars.set_xticks(
-        range(len(keys)), [summary["algorithms"][k]["name"] for k in keys], rotation=45, fontsize=8
-    )
+    bars.set_xticks(range(len(shown)), shown, rotation=45, fontsize=8)
     bars.set_title(f"std across seeds,\nlast {LAST} updates", fontsize=9)
     fig.tight_layout()
     try:
@@ -170,72 +390,209 @@ def plot_fig5(path: Path, summary: dict[str, Any]) -> None:
         plt.close(fig)
 
 
-def render_report(summary: dict[str, Any], figure: str) -> str:
+def plot_risk_return(path: Path, sweep: dict[str, Any], env: str) -> None:
+    """Per psi of the sweep: mean final return against the across-seed std and against the
+    final policies' per-episode std at evaluation."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(8.4, 3.6), dpi=100, sharey=True)
+    psis = sorted(sweep, key=float)
+    y = [sweep[p]["final_return_mean"] for p in psis]
+    for ax, key, label in (
+        (axes[0], "std_across_seeds", "std of the final return across seeds"),
+        (axes[1], "eval_episode_std_mean", "per-episode return std at evaluation"),
+    ):
+        x = [sweep[p][key] for p in psis]
+        ax.plot(x, y, "o-", color="tab:red", lw=0.8)
+        for xi, yi, p in zip(x, y, psis, strict=True):
+            ax.annotate(f"psi {p}", (xi, yi), fontsize=7, xytext=(3, 3), textcoords="offset points")
+        ax.set_xlabel(label)
+    axes[0].set_ylabel("mean final return")
+    fig.suptitle(f"{env}: the psi sweep", fontsize=9)
+    fig.tight_layout()
+    try:
+        atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
+    finally:
+        plt.close(fig)
+
+
+def ci(values: tuple[float, float] | list[float]) -> str:
+    return f"[{values[0]:.3g}, {values[1]:.3g}]"
+
+
+def render_report(summary: dict[str, Any]) -> str:
+    s, rule = summary["settings"], summary["psi_rule"]
     lines = [
-        f"# {summary['env']}: PPO, PPOC and Safe-PPOC",
+        "# Fig. 5 at the paper's scale: PPO, PPOC and Safe-PPOC",
         "",
         "```",
-        f"safeoc reproduce mujoco --env {summary['env']} --seeds {summary['seeds']} "
-        f"--steps {summary['steps']} --psi {summary['psi']}",
+        "safeoc reproduce mujoco --out DIR   # the two sweeps, the evaluation, this report",
         "```",
         "",
-        f"![Fig. 5]({figure})",
+        f"Tasks {', '.join(s['envs'])}; {s['steps']:,} environment steps per run; PPOC and "
+        f"Safe-PPOC {s['seeds']} seeds each (the same seeds), PPO {s['ppo_seeds']} seeds; the psi "
+        f"sweep on {s['sweep_env']} over psi in {{{', '.join(str(p) for p in s['psi_grid'])}}}, "
+        f"{s['sweep_seeds']} seeds. Return: the mean of the last 100 training episodes, logged at "
+        f"every update; final return: its mean over the last {LAST} updates of a run. psi acts "
+        "on the scaled reward (reward / running std of the discounted return; docs/deep.md). "
+        "Every std is the sample std (ddof 1).",
         "",
-        f"Return: the mean of the last 100 training episodes, logged at every update; final: "
-        f"its mean over the last {LAST} updates of each seed. psi acts on the scaled reward "
-        "(reward divided by the running std of the discounted return; docs/deep.md). Every "
-        "std is the sample std (ddof 1): across seeds, and within a run across its last "
-        f"{LAST} updates.",
+        "## psi* (rule fixed before the main runs)",
         "",
-        "| algorithm | options | psi | seeds | final return (mean over seeds) | std across seeds "
-        f"| mean within-run std (last {LAST} updates) |",
-        "|---|---|---|---|---|---|---|",
+        f"The largest psi of the sweep whose mean final return (result.json, last 10 logged "
+        f"returns) over seeds 0-{s['sweep_seeds'] - 1} is at least {s['tolerance']:.0%} of "
+        f"PPOC's (psi = 0) on {s['sweep_env']}: bar {rule['bar']:.1f}.",
+        "",
+        "| psi | " + " | ".join(rule["mean_final_return_by_psi"]) + " |",
+        "|---|" + "---|" * len(rule["mean_final_return_by_psi"]),
+        "| mean final return | "
+        + " | ".join(f"{v:.1f}" for v in rule["mean_final_return_by_psi"].values())
+        + " |",
+        "",
+        f"**psi* = {rule['psi_star']}**"
+        + (
+            " (no psi reached the bar: the smallest psi of the grid)"
+            if rule["no_psi_within_bar"]
+            else ""
+        ),
+        "",
+        CLAIM_RULES,
+        "",
     ]
-    for info in summary["algorithms"].values():
-        lines.append(
-            f"| {info['name']} | {info['options']} | {info['psi']} | "
-            f"{info['seeds_done']} | {info['final_return_mean']:.1f} | "
-            f"{info['final_return_std_across_seeds']:.1f} | "
-            f"{info['within_run_std_last_updates']:.1f} |"
-        )
-    lines += ["", "Per-seed final returns:", ""]
-    for info in summary["algorithms"].values():
-        values = ", ".join(f"{v:.0f}" for v in info["per_seed_final_return"])
-        lines.append(f"- {info['name']}: {values}")
-    return "\n".join(lines) + "\n"
+    for env, task in summary["tasks"].items():
+        lines += [f"## {env}", "", f"![{env}]({figure_name(env)})", ""]
+        lines += [
+            "| algorithm | seeds | final return: mean [95% CI] | IQM [95% CI] | std across seeds "
+            f"| within-run std (last {LAST}) | per-episode std at evaluation | std(psi A_sigma) / "
+            "std(A_Q), last 50 updates |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for name in COLOURS:
+            if name not in task:
+                continue
+            g = task[name]
+            lines.append(
+                f"| {name} (psi {g['psi']}) | {len(g['seeds'])} | {g['final_return_mean']:.1f} "
+                f"{ci(g['final_return_mean_ci95'])} | {g['final_return_iqm']:.1f} "
+                f"{ci(g['final_return_iqm_ci95'])} | {g['std_across_seeds']:.1f} | "
+                f"{g['within_run_std_last_updates']:.1f} | {g['eval_episode_std_mean']:.1f} | "
+                f"{g['psi_adv_ratio_last_updates']:.3g} |"
+            )
+        if "comparison" in task:
+            c = task["comparison"]
+            lines += [
+                "",
+                f"Safe-PPOC / PPOC: std across seeds {c['std_ratio']:.3g} "
+                f"{ci(c['std_ratio_ci95'])} (Brown-Forsythe p = {c['levene_p']:.3g}); mean final "
+                f"return {c['return_ratio']:.3g} {ci(c['return_ratio_ci95'])}; per-episode std "
+                f"at evaluation {c['eval_std_ratio']:.3g} {ci(c['eval_std_ratio_ci95'])}.",
+                "",
+                "| claim | verdict |",
+                "|---|---|",
+                *(f"| {k} | {v} |" for k, v in task["claims"].items()),
+            ]
+        lines.append("")
+    if summary["psi_sweep"]:
+        lines += [
+            f"## The psi sweep on {s['sweep_env']}",
+            "",
+            "![risk and return](risk_return.png)",
+            "",
+            "| psi | seeds | final return: mean [95% CI] | std across seeds | per-episode std at "
+            "evaluation | std(psi A_sigma) / std(A_Q), last 50 updates |",
+            "|---|---|---|---|---|---|",
+        ]
+        for psi, g in summary["psi_sweep"].items():
+            lines.append(
+                f"| {psi} | {len(g['seeds'])} | {g['final_return_mean']:.1f} "
+                f"{ci(g['final_return_mean_ci95'])} | {g['std_across_seeds']:.1f} | "
+                f"{g['eval_episode_std_mean']:.1f} | {g['psi_adv_ratio_last_updates']:.3g} |"
+            )
+        lines.append("")
+    return "\n".join(lines)
+
+
+def report_mujoco(out: Path, settings: Fig5Settings) -> dict[str, Any]:
+    """Summary, figures and report from the finished runs in ``out/runs``."""
+    runs = read_runs(out / "runs")
+    rows = [
+        {
+            "env": r.env,
+            "n_options": r.options,
+            "psi": r.psi,
+            "seed": r.seed,
+            "final_return": r.final_return,
+        }
+        for r in runs
+    ]
+    psi_rule = (
+        {
+            "psi_star": settings.psi,
+            "mean_final_return_by_psi": {},
+            "bar": float("nan"),
+            "no_psi_within_bar": False,
+        }
+        if settings.psi is not None
+        else choose_psi(rows, settings)
+    )
+    summary = summarise(runs, settings, psi_rule)
+    for env, task in summary["tasks"].items():
+        if task["curves"]:
+            plot_task(out / figure_name(env), env, task)
+    if summary["psi_sweep"]:
+        plot_risk_return(out / "risk_return.png", summary["psi_sweep"], settings.sweep_env)
+    write_json(out / "summary.json", summary)
+    write_text(out / "report.md", render_report(summary))
+    return summary
+
+
+# -- the whole experiment ----------------------------------------------------------------------
+
+
+def evaluate_missing(runs_dir: Path, episodes: int, echo: Callable[[str], None]) -> None:
+    """Evaluate every finished run that has a checkpoint and no evaluation yet."""
+    from safeoc.deep.evaluate import evaluate_deep
+    from safeoc.deep.ppoc import CHECKPOINT_FILE
+
+    for folder in sorted(p for p in runs_dir.iterdir() if p.is_dir()):
+        done = (folder / "result.json").is_file() and (folder / CHECKPOINT_FILE).is_file()
+        if done and not (folder / "eval" / "evaluation.json").is_file():
+            evaluate_deep(folder, episodes=episodes)
+            echo(f"evaluated {folder.name}")
 
 
 def reproduce_mujoco(
-    out: str | os.PathLike[str], settings: MujocoSettings, echo: Callable[[str], None] = print
+    out: str | os.PathLike[str],
+    settings: Fig5Settings,
+    backend: str = "local",
+    workers: int = 1,
+    address: str | None = None,
+    report_only: bool = False,
+    echo: Callable[[str], None] = print,
 ) -> dict[str, Any]:
-    """Train what is missing, then write the figure, the report and the summary."""
-    from safeoc.deep.ppoc import PPOCConfig, check_run_config
+    """The two sweeps, the evaluation and the report (see the module docstring)."""
+    from safeoc.experiments.sweeps import SweepError, load_results, run_sweep
 
     folder = Path(out)
-    jobs = [
-        (str(folder / "runs" / f"{key}__seed{seed}"), overrides)
-        for key, seed, overrides in settings.runs()
-    ]
-    mismatches = []
-    for path, overrides in jobs:  # every run is checked before any is trained
-        try:
-            check_run_config(Path(path), PPOCConfig(**overrides))
-        except RunMismatch as err:
-            mismatches.append(str(err))
-    if mismatches:
-        more = f" ({len(mismatches) - 1} more runs differ)" if len(mismatches) > 1 else ""
-        raise RunMismatch(mismatches[0] + more)
-    (folder / "runs").mkdir(parents=True, exist_ok=True)
-    if settings.workers == 1:
-        for job in jobs:
-            echo(train_one(*job))
-    else:
-        with ProcessPoolExecutor(max_workers=settings.workers) as pool:
-            for message in pool.map(train_one, *zip(*jobs, strict=True)):
-                echo(message)
-    summary = summarise(folder, settings)
-    figure = f"fig5_{settings.env.lower().replace('-', '_')}.png"
-    plot_fig5(folder / figure, summary)
-    write_text(folder / "report.md", render_report(summary, figure))
-    write_json(folder / "summary.json", summary)
-    return summary
+    runs_dir = folder / "runs"
+    if report_only:
+        if not runs_dir.is_dir():
+            raise ValueError(f"{runs_dir} holds no runs to report on")
+        return report_mujoco(folder, settings)
+
+    def stage(psi_star: float | None) -> None:
+        name = "fig5_stage1.toml" if psi_star is None else "fig5_stage2.toml"
+        write_text(folder / name, sweep_text(settings, psi_star))
+        outcome = run_sweep(folder / name, runs_dir, backend, workers, address, echo=echo)
+        if outcome.failures:
+            raise SweepError(f"{len(outcome.failures)} runs failed; launch the command again")
+
+    stage(None)
+    psi_star = settings.psi
+    if psi_star is None:
+        frame, _ = load_results(runs_dir)
+        psi_star = choose_psi(frame.to_dict("records"), settings)["psi_star"]
+    echo(f"psi* = {psi_star}")
+    stage(psi_star)
+    evaluate_missing(runs_dir, settings.eval_episodes, echo)
+    return report_mujoco(folder, settings)

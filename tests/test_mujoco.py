@@ -1,0 +1,202 @@
+"""Fig. 5 (``safeoc reproduce mujoco``): the sweeps it runs, the psi rule, the report."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from safeoc import cli
+from safeoc.cli import main
+from safeoc.experiments import mujoco
+from safeoc.experiments.mujoco import (
+    LAST,
+    Fig5Settings,
+    choose_psi,
+    reproduce_mujoco,
+    sweep_text,
+    verdicts,
+)
+from safeoc.experiments.sweeps import load_sweep
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def names(path: Path, out: Path) -> list[str]:
+    return [Path(r.folder).name for r in load_sweep(path, out).runs]
+
+
+def test_the_committed_stage1_file_is_the_commands_stage1(tmp_path: Path) -> None:
+    generated = tmp_path / "stage1.toml"
+    generated.write_text(sweep_text(Fig5Settings(), None))
+    committed = names(ROOT / "examples" / "sweeps" / "fig5_stage1.toml", tmp_path)
+    assert committed == names(generated, tmp_path)
+    assert len(committed) == 8 * 5 + 5 + 5 + 2 * (10 + 5)
+    assert cli.MUJOCO_ENVS == mujoco.ENVS and cli.MUJOCO_PSI_GRID == mujoco.PSI_GRID
+    # Stage 2 adds Safe-PPOC with psi* on seeds 0-9 of every task; on the sweep task seeds 0-4
+    # of a psi of the grid are the sweep's own runs.
+    stage2 = tmp_path / "stage2.toml"
+    stage2.write_text(sweep_text(Fig5Settings(), 0.5))
+    added = sorted(set(names(stage2, tmp_path)) - set(committed))
+    assert len(added) == 5 + 10 + 10
+    assert sum("Hopper" in n for n in added) == 5
+
+
+def rows_with(means: dict[float, list[float]]) -> list[dict[str, object]]:
+    return [
+        {"env": "Hopper-v5", "n_options": 2, "psi": psi, "seed": seed, "final_return": value}
+        for psi, values in means.items()
+        for seed, value in enumerate(values)
+    ]
+
+
+def test_psi_rule_takes_the_largest_psi_within_the_bar() -> None:
+    settings = Fig5Settings(psi_grid=(0.0, 0.1, 0.2, 0.5), sweep_seeds=2)
+    # PPOC 100 on average: the bar is 90; psi 0.2 falls below it, psi 0.5 is back above.
+    rule = choose_psi(
+        rows_with({0.0: [90, 110], 0.1: [95, 95], 0.2: [80, 90], 0.5: [91, 91]}), settings
+    )
+    assert rule["psi_star"] == 0.5 and rule["bar"] == pytest.approx(90.0)
+    assert not rule["no_psi_within_bar"]
+    rule = choose_psi(
+        rows_with({0.0: [100, 100], 0.1: [50, 50], 0.2: [1, 1], 0.5: [0, 0]}), settings
+    )
+    assert rule["psi_star"] == 0.1 and rule["no_psi_within_bar"]
+    with pytest.raises(ValueError, match=r"psi 0\.5 has 1 of 2 runs"):
+        choose_psi(rows_with({0.0: [1, 1], 0.1: [1, 1], 0.2: [1, 1], 0.5: [1]}), settings)
+
+
+def test_claim_verdicts_follow_the_stated_rules() -> None:
+    base = {
+        "std_ratio": 0.5,
+        "std_ratio_ci95": (0.3, 0.8),
+        "levene_p": 0.01,
+        "return_ratio": 0.95,
+        "return_ratio_ci95": (0.85, 1.05),
+        "eval_std_ratio": 0.7,
+        "eval_std_ratio_ci95": (0.5, 0.9),
+    }
+    assert set(verdicts(base).values()) == {"reproduced"}
+    worse = {**base, "std_ratio": 1.2, "return_ratio_ci95": (0.6, 0.85), "eval_std_ratio": 1.0}
+    assert set(verdicts(worse).values()) == {"not reproduced"}
+    unclear = {
+        **base,
+        "levene_p": 0.2,
+        "return_ratio": 0.88,
+        "eval_std_ratio_ci95": (0.5, 1.1),
+    }
+    assert set(verdicts(unclear).values()) == {"inconclusive"}
+
+
+def write_run(
+    folder: Path,
+    env: str,
+    options: int,
+    psi: float,
+    seed: int,
+    level: float,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """A finished run as the sweep and the evaluation leave it (no checkpoint)."""
+    folder.mkdir(parents=True)
+    config = {"env": env, "n_options": options, "psi": psi, "seed": seed, "total_steps": 122_880}
+    (folder / "config.json").write_text(json.dumps(config))
+    returns = level + rng.normal(0, 20, size=60)
+    with (folder / "progress.csv").open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["update", "global_step", "episodic_return", "psi_adv_ratio"])
+        for k, r in enumerate(returns):
+            writer.writerow([k + 1, 2048 * (k + 1), r, 0.01 * psi])
+    final = float(returns[-10:].mean())
+    (folder / "result.json").write_text(json.dumps({**config, "final_return": final}))
+    (folder / "eval").mkdir()
+    episodes = level + rng.normal(0, 50 if psi == 0 else 10, size=20)
+    evaluation = {
+        "stochastic": {
+            "mean_return": float(episodes.mean()),
+            "std_return": float(episodes.std(ddof=1)),
+        }
+    }
+    (folder / "eval" / "evaluation.json").write_text(json.dumps(evaluation))
+    return returns
+
+
+def test_report_is_rebuilt_from_run_folders(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # A small fixture of committed-style run folders: one task, the psi sweep on it. Levels
+    # per seed are fixed so that psi 0.5 clears the rule's bar (mean 1005 >= 0.9 x 1025).
+    rng = np.random.default_rng(0)
+    runs = tmp_path / "fig5" / "runs"
+    levels = {
+        (2, 0.0): [700, 1300, 1000, 1100],
+        (2, 0.5): [990, 1010, 1020, 1000],
+        (1, 0.0): [850, 900, 950],
+    }
+    series: dict[tuple[int, float], list[np.ndarray]] = {}
+    for (options, psi), values in levels.items():
+        for seed, level in enumerate(values):
+            folder = runs / f"o{options}_psi{psi}_s{seed}"
+            returns = write_run(folder, "Walker2d-v5", options, psi, seed, level, rng)
+            series.setdefault((options, psi), []).append(returns)
+    args = ["reproduce", "mujoco", "--out", str(tmp_path / "fig5"), "--envs", "Walker2d-v5"]
+    args += ["--sweep-env", "Walker2d-v5", "--psi-grid", "0,0.5", "--seeds", "4"]
+    args += ["--sweep-seeds", "4", "--ppo-seeds", "3", "--report-only"]
+    assert main(args) == 0
+    assert "psi* = 0.5" in capsys.readouterr().out
+    summary = json.loads((tmp_path / "fig5" / "summary.json").read_text())
+    assert summary["psi_rule"]["psi_star"] == 0.5
+    task = summary["tasks"]["Walker2d-v5"]
+    final = {k: np.array([r[-LAST:].mean() for r in v]) for k, v in series.items()}
+    safe, ppoc, ppo = final[(2, 0.5)], final[(2, 0.0)], final[(1, 0.0)]
+    assert task["Safe-PPOC"]["final_return_mean"] == pytest.approx(safe.mean())
+    assert task["PPOC"]["std_across_seeds"] == pytest.approx(ppoc.std(ddof=1))
+    assert task["PPO"]["final_return_iqm"] == pytest.approx(stats.trim_mean(ppo, 0.25))
+    within = np.mean([r[-LAST:].std(ddof=1) for r in series[(2, 0.0)]])
+    assert task["PPOC"]["within_run_std_last_updates"] == pytest.approx(within)
+    assert task["Safe-PPOC"]["psi_adv_ratio_last_updates"] == pytest.approx(0.005)
+    lo, hi = task["PPOC"]["final_return_mean_ci95"]
+    assert lo < ppoc.mean() < hi
+    c = task["comparison"]
+    assert c["std_ratio"] == pytest.approx(safe.std(ddof=1) / ppoc.std(ddof=1))
+    assert c["levene_p"] == pytest.approx(stats.levene(safe, ppoc, center="median").pvalue)
+    assert task["claims"] == verdicts(c)
+    assert c["eval_std_ratio"] < 0.5  # the fixture's evaluation spreads: 10 against 50
+    for name in ("fig5_walker2d_v5.png", "risk_return.png", "report.md"):
+        assert (tmp_path / "fig5" / name).is_file()
+    report = (tmp_path / "fig5" / "report.md").read_text()
+    assert "**psi* = 0.5**" in report and "Brown-Forsythe" in report
+    # Nothing to report on is one line.
+    assert main(["reproduce", "mujoco", "--out", str(tmp_path / "none"), "--report-only"]) == 2
+    assert "holds no runs" in capsys.readouterr().err
+
+
+def test_reproduce_mujoco_small_runs_both_stages_and_skips_finished_runs(tmp_path: Path) -> None:
+    settings = Fig5Settings(
+        envs=("CartPole-v1",),
+        sweep_env="CartPole-v1",
+        psi_grid=(0.0, 0.5),
+        seeds=3,
+        sweep_seeds=2,
+        ppo_seeds=2,
+        steps=512,
+        eval_episodes=2,
+        extra={"n_steps": 128, "n_minibatches": 4, "n_epochs": 1},
+    )
+    lines: list[str] = []
+    summary = reproduce_mujoco(tmp_path / "fig5", settings, echo=lines.append)
+    task = summary["tasks"]["CartPole-v1"]
+    assert summary["psi_rule"]["psi_star"] == 0.5  # the only psi > 0 of the grid
+    assert len(task["PPOC"]["seeds"]) == 3 and len(task["Safe-PPOC"]["seeds"]) == 3
+    assert len(task["PPO"]["seeds"]) == 2 and "claims" in task
+    assert (
+        len(list((tmp_path / "fig5" / "runs").glob("*/eval/evaluation.json"))) == 2 + 2 + 1 + 2 + 1
+    )
+    again: list[str] = []
+    reproduce_mujoco(tmp_path / "fig5", settings, echo=again.append)
+    assert not any(line.startswith("[") for line in again)  # nothing trained again
+    assert any("already finished, 0 to run" in line for line in again)
