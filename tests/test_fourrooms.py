@@ -22,6 +22,7 @@ FIGURES = (
     "fig2_td_error.png",
     "fig3_trajectories.png",
     "fig4_variance.png",
+    "fig4_variance_shared_scale.png",
 )
 
 
@@ -38,7 +39,7 @@ def test_quick_reproduction_writes_everything(quick_run: Path) -> None:
     sizes = {name: mpimg.imread(quick_run / name).shape for name in FIGURES}
     assert sizes["fig1_environment.png"][:2] == (400, 400)
     assert sizes["fig2_return.png"][:2] == (400, 640)
-    assert sizes["fig4_variance.png"][:2] == (720, 800)
+    assert sizes["fig4_variance.png"][:2] == (750, 660)
     summary = json.loads((quick_run / "summary.json").read_text())
     assert summary["settings"]["trials"] == 6 and summary["temperature"]["chosen"] in (1.0, 0.5)
     for alg in ("option-critic", "Safe OC"):
@@ -107,15 +108,22 @@ def test_grid_figures_on_synthetic_data(tmp_path: Path) -> None:
     env = FourRoomsEnv()
     values = np.linspace(0, 1, 104)
     values[env.goal_state] = np.nan
-    path = save_value_maps(
-        tmp_path / "v.png",
-        env.grid,
-        {"a": values, "b": 2 * values, "c": values},
-        "v",
-        env.goal_state,
-        ncols=2,
+    maps = {"a": values, "b": 10 * values, "c": values, "d": 10 * values}
+    per_column = mpimg.imread(
+        save_value_maps(
+            tmp_path / "v.png", env.grid, maps, "v", env.goal_state, ncols=2, shared_scale=False
+        )
     )
-    assert mpimg.imread(path).shape[:2] == (720, 800)
+    shared = mpimg.imread(
+        save_value_maps(tmp_path / "s.png", env.grid, maps, "v", env.goal_state, ncols=2)
+    )
+    assert per_column.shape[:2] == (750, 660) and shared.shape[:2] == (750, 660)
+    # On one scale per column, column b (values x 10) looks like column a: the two halves of
+    # the image are alike; on the shared scale column a is nearly white.
+    half = per_column.shape[1] // 2
+    left, right = per_column[60:650, :half, :3], per_column[60:650, half : 2 * half, :3]
+    s_left, s_right = shared[60:650, :half, :3], shared[60:650, half : 2 * half, :3]
+    assert np.abs(left - right).mean() < 0.5 * np.abs(s_left - s_right).mean()
     states = np.array(
         [env.grid.state_of((1, 1)), env.grid.state_of((1, 2)), env.grid.state_of((2, 2))]
     )

@@ -196,8 +196,9 @@ def train_tabular_cmd(
 
     typer.echo(
         f"{state.cfg.env} psi={state.cfg.soc.psi}: {state.cfg.trials} trials x "
-        f"{state.episode} episodes; mean return of the last {last.shape[1]} episodes "
-        f"{last.mean():.2f} (sample std across trials {sample_std(last.mean(axis=1)):.2f}); "
+        f"{state.episode} episodes; mean undiscounted return of the last {last.shape[1]} "
+        f"episodes {last.mean():.2f} (sample std across trials "
+        f"{sample_std(last.mean(axis=1)):.2f}); "
         f"run in {out}"
     )
 
@@ -287,8 +288,8 @@ def train_deep_cmd(
     mean = sum(recent) / len(recent) if recent else float("nan")
     typer.echo(
         f"{agent.cfg.env} psi={agent.cfg.psi} options={agent.cfg.n_options}: "
-        f"{agent.global_step} steps; mean return of the last {len(recent)} episodes "
-        f"{mean:.1f}; run in {out}"
+        f"{agent.global_step} steps; mean undiscounted return of the last {len(recent)} "
+        f"episodes {mean:.1f}; run in {out}"
     )
 
 
@@ -341,9 +342,10 @@ def evaluate_cmd(
         for mode in ("deterministic", "stochastic"):
             r = result[mode]
             typer.echo(
-                f"{mode:13s}: return {r['mean_return']:.1f} +- {r['std_return']:.1f} "
-                f"over {episodes} episodes; option share {r['option_share']}; first "
-                f"episode options {r['first_episode_option_segments'][:8]}"
+                f"{mode:13s}: undiscounted return {r['mean_return']:.1f} +- "
+                f"{r['std_return']:.1f} (sample std) over {episodes} episodes; steps per "
+                f"option {r['option_share']}; first episode's option segments (option, steps) "
+                f"{r['first_episode_option_segments'][:8]}"
             )
         if gif:
             typer.echo(f"gif: {result['gif']}")
@@ -434,7 +436,7 @@ def reproduce_fourrooms_cmd(
             f"{c['ratio_ci95'][1]:.3g}])"
         )
     typer.echo(
-        f"wrote {out}/report.md, summary.json and 5 figures in {time.perf_counter() - start:.1f} s"
+        f"wrote {out}/report.md, summary.json and 6 figures in {time.perf_counter() - start:.1f} s"
     )
 
 

@@ -112,7 +112,10 @@ def evaluate_run(
 
 def summary_table(summary: dict[str, Any]) -> str:
     """Plain-text table: one row per trial, then the mean over trials."""
-    lines = [f"{'trial':>5}  {'mean return':>12}  {'variance':>12}"]
+    lines = [
+        "start-state mean and variance of the discounted return, averaged over start states",
+        f"{'trial':>5}  {'mean':>12}  {'variance':>12}",
+    ]
     for i, (m, v) in enumerate(zip(summary["mean_return"], summary["mean_variance"], strict=True)):
         lines.append(f"{i:>5}  {m:>12.3f}  {v:>12.3f}")
     over = summary["mean_over_trials"]

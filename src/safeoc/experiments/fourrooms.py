@@ -399,14 +399,11 @@ def run_stages(
         for kind in ("Monte Carlo", "exact")
         for name in ALGORITHMS
     }
-    save_value_maps(
-        folder / "fig4_variance.png",
-        env.grid,
-        ordered,
-        f"variance of the discounted return (mean of {settings.eval_policies} policies)",
-        env.goal_state,
-        ncols=2,
-    )
+    label = f"variance of the discounted return (mean of {settings.eval_policies} policies)"
+    for name, shared in (("fig4_variance.png", False), ("fig4_variance_shared_scale.png", True)):
+        save_value_maps(
+            folder / name, env.grid, ordered, label, env.goal_state, ncols=2, shared_scale=shared
+        )
     wall["trajectories and figures"] = time.perf_counter() - clock
 
     clock = time.perf_counter()
@@ -452,5 +449,6 @@ def run_stages(
             "fig2_td_error.png",
             "fig3_trajectories.png",
             "fig4_variance.png",
+            "fig4_variance_shared_scale.png",
         ],
     }

@@ -129,13 +129,18 @@ def render_report(summary: dict[str, Any]) -> str:
         "![Fig. 3](fig3_trajectories.png)",
         "",
         f"Fig. 3: {s['trajectories']} test-time trajectories of trial 0's final policies from "
-        f"cell {tuple(s['trajectory_start'])}; the colour is the option in control.",
+        f"cell {tuple(s['trajectory_start'])}, one panel each (rows: algorithms); the colour is "
+        "the option in control, the black dot the start; each panel's title says whether and "
+        "after how many steps the trajectory reached G.",
         "",
         "![Fig. 4](fig4_variance.png)",
         "",
         f"Fig. 4: variance of return per start state, averaged over {s['eval_policies']} "
         f"policies; top: Monte Carlo ({s['rollouts']} roll-outs per start state), bottom: "
-        "exact; one colour scale for all panels.",
+        "exact; one colour scale per algorithm (its colour bar below its column), so that each "
+        "algorithm's structure shows. On one scale for all four panels "
+        "([fig4_variance_shared_scale.png](fig4_variance_shared_scale.png)) Safe OC's panels are "
+        "almost white: its variance is about a tenth of option-critic's.",
         "",
         "## Results",
         "",

@@ -36,14 +36,27 @@ def save_learning_curves(
     Each trial's curve is first smoothed by a trailing moving average over ``window`` episodes.
     """
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
-    for name, values in curves.items():
+    # Bands light and outlined, each algorithm's drawn above the previous one's, so that a
+    # wide band does not hide a narrow one; the means on top of every band.
+    for k, (name, values) in enumerate(curves.items()):
         smooth = moving_average(values, window)
         mean = smooth.mean(axis=0)
         std = smooth.std(axis=0, ddof=1) if len(smooth) > 1 else np.zeros_like(mean)
         episodes = np.arange(1, values.shape[1] + 1)
-        colour = ALGORITHM_COLOURS.get(name)
-        ax.plot(episodes, mean, color=colour, label=f"{name} ({values.shape[0]} trials)", lw=1.2)
-        ax.fill_between(episodes, mean - std, mean + std, color=colour, alpha=0.2, lw=0)
+        colour = ALGORITHM_COLOURS.get(name, f"C{k}")
+        ax.fill_between(
+            episodes, mean - std, mean + std, color=colour, alpha=0.15, lw=0, zorder=1 + k
+        )
+        for edge in (mean - std, mean + std):
+            ax.plot(episodes, edge, color=colour, lw=0.5, alpha=0.6, zorder=1 + k)
+        ax.plot(
+            episodes,
+            mean,
+            color=colour,
+            label=f"{name} ({values.shape[0]} trials; band: +- std)",
+            lw=1.3,
+            zorder=10 + k,
+        )
     ax.set_xlabel("episode")
     ax.set_ylabel(ylabel)
     ax.set_title(

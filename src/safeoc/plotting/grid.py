@@ -87,24 +87,51 @@ def save_value_maps(
     label: str,
     goal_state: int | None = None,
     ncols: int | None = None,
+    shared_scale: bool = True,
 ) -> Path:
-    """Heat maps on one shared colour scale, one panel per entry of ``maps``, ``ncols`` a row."""
-    finite = np.concatenate([m[np.isfinite(m)] for m in maps.values()])
-    vmin, vmax = 0.0, float(finite.max()) if finite.size else 1.0
+    """Heat maps, one panel per entry of ``maps``, ``ncols`` a row: on one colour scale, or
+    (``shared_scale=False``) on one scale per column with a colour bar under each column, so
+    that a column of small values shows its own structure."""
     cols = ncols or len(maps)
     rows = -(-len(maps) // cols)
     fig, axes = plt.subplots(
-        rows, cols, figsize=(3.6 * cols + 0.8, 3.6 * rows), dpi=100, squeeze=False
+        rows,
+        cols,
+        figsize=(3.3 * cols, 3.3 * rows + 0.9),
+        dpi=100,
+        squeeze=False,
+        layout="constrained",
     )
     for ax in axes.ravel()[len(maps) :]:
         ax.set_visible(False)
-    shown = None
-    for ax, (title, values) in zip(axes.ravel(), maps.items(), strict=False):
-        shown = draw_value_map(ax, grid, values, vmin, vmax, title=title)
+    entries = list(maps.items())
+
+    def top(values: list[np.ndarray]) -> float:
+        finite = np.concatenate([v[np.isfinite(v)] for v in values])
+        return float(finite.max()) if finite.size and finite.max() > 0 else 1.0
+
+    column_of = [i % cols for i in range(len(entries))]
+    if shared_scale:
+        scale = [top([v for _, v in entries])] * cols
+    else:
+        scale = [
+            top([v for (_, v), c in zip(entries, column_of, strict=True) if c == k])
+            for k in range(cols)
+        ]
+    shown: dict[int, matplotlib.image.AxesImage] = {}
+    for i, (ax, (title, values)) in enumerate(zip(axes.ravel(), entries, strict=False)):
+        shown[column_of[i]] = draw_value_map(
+            ax, grid, values, 0.0, scale[column_of[i]], title=title
+        )
         if goal_state is not None:
             r, c = grid.cells[goal_state]
             ax.text(c, r, "G", ha="center", va="center", fontsize=8, weight="bold")
-    fig.colorbar(shown, ax=axes.ravel().tolist(), label=label, shrink=0.85)
+    if shared_scale:
+        fig.colorbar(shown[0], ax=axes.ravel().tolist(), label=label, shrink=0.85)
+    else:
+        for k, image in shown.items():
+            fig.colorbar(image, ax=axes[:, k].tolist(), location="bottom", shrink=0.9)
+        fig.suptitle(f"{label}; one colour scale per column", fontsize=9)
     try:
         return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
     finally:
@@ -118,35 +145,58 @@ def save_trajectories(
     panels: dict[str, list[tuple[np.ndarray, np.ndarray]]],
     n_options: int,
 ) -> Path:
-    """One panel per algorithm: sampled trajectories on the grid, each move coloured by the
-    option in control (``panels[name]`` lists (states, options) pairs)."""
+    """One row per algorithm, one panel per sampled trajectory (``panels[name]`` lists
+    (states, options) pairs): each move coloured by the option in control, the start marked,
+    and the panel's title saying whether and when the goal was reached."""
     colours = plt.get_cmap("tab10")
+    cols = max(len(t) for t in panels.values())
     fig, axes = plt.subplots(
-        1,
         len(panels),
-        figsize=(4.2 * len(panels), 4.6),
+        cols,
+        figsize=(3.0 * cols, 3.2 * len(panels) + 0.4),
         dpi=100,
         squeeze=False,
         layout="constrained",
     )
-    fig.get_layout_engine().set(h_pad=0.12)
-    rng = np.random.default_rng(0)
-    for ax, (title, trajectories) in zip(axes[0], panels.items(), strict=True):
-        draw_grid(ax, grid, goal_state, letters=True)
-        for k, (states, options) in enumerate(trajectories):
+    for row, (name, trajectories) in zip(axes, panels.items(), strict=True):
+        for ax in row[len(trajectories) :]:
+            ax.set_visible(False)
+        for k, (ax, (states, options)) in enumerate(zip(row, trajectories, strict=False)):
+            draw_grid(ax, grid, goal_state, letters=False)
             cells = np.array([grid.cells[s] for s in states], dtype=float)
-            cells += rng.uniform(-0.12, 0.12, size=(1, 2)) * (k > 0)  # separate overlapping runs
             for t, w in enumerate(options):
                 (r0, c0), (r1, c1) = cells[t], cells[t + 1]
-                ax.plot([c0, c1], [r0, r1], color=colours(int(w) % 10), lw=1.6, alpha=0.85)
-            ax.plot(cells[0, 1], cells[0, 0], "o", color="black", ms=5)
-        ax.set_title(title, fontsize=9)
+                ax.plot([c0, c1], [r0, r1], color=colours(int(w) % 10), lw=1.4, alpha=0.75)
+            ax.plot(cells[0, 1], cells[0, 0], "o", color="black", ms=6, zorder=4)
+            frozen_rows, frozen_cols = np.nonzero(grid.frozen)
+            for r, c in zip(frozen_rows, frozen_cols, strict=True):  # above the lines
+                ax.text(c, r, "F", ha="center", va="center", fontsize=6, color="#1f3b73", zorder=5)
+            goal = grid.cells[goal_state]
+            ax.text(
+                goal[1],
+                goal[0],
+                "G",
+                ha="center",
+                va="center",
+                fontsize=9,
+                color="white",
+                weight="bold",
+                zorder=5,
+            )
+            moves = len(options)
+            outcome = (
+                f"reached G in {moves} steps"
+                if states[-1] == goal_state
+                else f"G not reached in {moves} steps"
+            )
+            ax.set_title(f"{name}, run {k + 1}:\n{outcome}", fontsize=8)
     handles = [
         plt.Line2D([], [], color=colours(w % 10), lw=2, label=f"option {w}")
         for w in range(n_options)
     ]
+    handles.append(plt.Line2D([], [], color="black", marker="o", ls="", ms=6, label="start"))
     fig.legend(
-        handles=handles, loc="outside lower center", ncol=n_options, frameon=False, fontsize=8
+        handles=handles, loc="outside lower center", ncol=n_options + 1, frameon=False, fontsize=8
     )
     try:
         return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
