@@ -139,8 +139,10 @@ def render_report(summary: dict[str, Any]) -> str:
         f"policies; top: Monte Carlo ({s['rollouts']} roll-outs per start state), bottom: "
         "exact; one colour scale per algorithm (its colour bar below its column), so that each "
         "algorithm's structure shows. On one scale for all four panels "
-        "([fig4_variance_shared_scale.png](fig4_variance_shared_scale.png)) Safe OC's panels are "
-        "almost white: its variance is about a tenth of option-critic's.",
+        "([fig4_variance_shared_scale.png](fig4_variance_shared_scale.png)) the panels of the "
+        "algorithm with the smaller variance look nearly white (the exact mean variance of Safe "
+        f"OC is {summary['claims']['lower_variance_exact']['ratio_safe_over_oc']:.2g} of "
+        "option-critic's).",
         "",
         "## Results",
         "",
