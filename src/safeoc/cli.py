@@ -470,7 +470,7 @@ def reproduce_mujoco_cmd(
 ) -> None:
     """The paper's Fig. 5: a psi sweep, PPO, PPOC and Safe-PPOC over seeds, a report."""
     try:
-        from safeoc.experiments.mujoco import Fig5Settings, reproduce_mujoco
+        from safeoc.experiments.mujoco import LAST, Fig5Settings, reproduce_mujoco
     except ImportError as err:
         raise UserError(f"needs the 'deep' extra: pip install -e '.[deep]' ({err})") from None
     try:
@@ -503,7 +503,8 @@ def reproduce_mujoco_cmd(
             if name in task:
                 g = task[name]
                 typer.echo(
-                    f"{env} {name:10s} final return {g['final_return_mean']:.1f} "
+                    f"{env} {name:10s} final undiscounted return (last {LAST} updates) "
+                    f"{g['final_return_mean']:.1f} "
                     f"(std across {len(g['seeds'])} seeds {g['std_across_seeds']:.1f})"
                 )
         for claim, verdict in task.get("claims", {}).items():
