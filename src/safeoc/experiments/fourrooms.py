@@ -387,7 +387,9 @@ def run_stages(
     n_options = results["Safe OC"][0].n_options
     save_trajectories(folder / "fig3_trajectories.png", env.grid, env.goal_state, panels, n_options)
     save_learning_curves(
-        folder / "fig2_return.png", {n: m[:, :, 0] for n, (_, _, m) in results.items()}, "return"
+        folder / "fig2_return.png",
+        {n: m[:, :, 0] for n, (_, _, m) in results.items()},
+        "undiscounted return per episode",
     )
     save_learning_curves(
         folder / "fig2_td_error.png",
