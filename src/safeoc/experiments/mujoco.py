@@ -417,7 +417,7 @@ def plot_risk_return(path: Path, sweep: dict[str, Any], env: str) -> None:
 
 
 def ci(values: tuple[float, float] | list[float]) -> str:
-    return f"[{values[0]:.3g}, {values[1]:.3g}]"
+    return f"[{values[0]:.4g}, {values[1]:.4g}]"
 
 
 def render_report(summary: dict[str, Any]) -> str:
@@ -439,27 +439,15 @@ def render_report(summary: dict[str, Any]) -> str:
         "",
         "## psi* (rule fixed before the main runs)",
         "",
-        f"The largest psi of the sweep whose mean final return (result.json, last 10 logged "
-        f"returns) over seeds 0-{s['sweep_seeds'] - 1} is at least {s['tolerance']:.0%} of "
-        f"PPOC's (psi = 0) on {s['sweep_env']}: bar {rule['bar']:.1f}.",
-        "",
-        "| psi | " + " | ".join(rule["mean_final_return_by_psi"]) + " |",
-        "|---|" + "---|" * len(rule["mean_final_return_by_psi"]),
-        "| mean final return | "
-        + " | ".join(f"{v:.1f}" for v in rule["mean_final_return_by_psi"].values())
-        + " |",
-        "",
-        f"**psi* = {rule['psi_star']}**"
-        + (
-            " (no psi reached the bar: the smallest psi of the grid)"
-            if rule["no_psi_within_bar"]
-            else ""
-        ),
+        *psi_rule_lines(s, rule),
         "",
         CLAIM_RULES,
         "",
     ]
     for env, task in summary["tasks"].items():
+        if not task["curves"]:
+            lines += [f"## {env}", "", "No finished runs yet.", ""]
+            continue
         lines += [f"## {env}", "", f"![{env}]({figure_name(env)})", ""]
         lines += [
             "| algorithm | seeds | final return: mean [95% CI] | IQM [95% CI] | std across seeds "
@@ -510,6 +498,25 @@ def render_report(summary: dict[str, Any]) -> str:
             )
         lines.append("")
     return "\n".join(lines)
+
+
+def psi_rule_lines(s: dict[str, Any], rule: dict[str, Any]) -> list[str]:
+    """The psi* section: the rule, the sweep's means and the choice (or a fixed psi)."""
+    if not rule["mean_final_return_by_psi"]:
+        return [f"**psi* = {rule['psi_star']}**, fixed by `--psi` (the rule was not applied)."]
+    means = rule["mean_final_return_by_psi"]
+    fallback = " (no psi reached the bar: the smallest psi of the grid)"
+    return [
+        f"The largest psi of the sweep whose mean final return (result.json, last 10 logged "
+        f"returns) over seeds 0-{s['sweep_seeds'] - 1} is at least {s['tolerance']:.0%} of "
+        f"PPOC's (psi = 0) on {s['sweep_env']}: bar {rule['bar']:.1f}.",
+        "",
+        "| psi | " + " | ".join(means) + " |",
+        "|---|" + "---|" * len(means),
+        "| mean final return | " + " | ".join(f"{v:.1f}" for v in means.values()) + " |",
+        "",
+        f"**psi* = {rule['psi_star']}**" + (fallback if rule["no_psi_within_bar"] else ""),
+    ]
 
 
 def report_mujoco(out: Path, settings: Fig5Settings) -> dict[str, Any]:
