@@ -210,7 +210,7 @@ def test_cli_overwrite_refuses_a_foreign_folder(
 ) -> None:
     (tmp_path / "notes.txt").write_text("mine")
     code, _, err = run_cli(["train", "tabular", "--out", str(tmp_path), "--overwrite"], capsys)
-    assert code == 2 and "not a safeoc run folder" in err
+    assert code == 2 and "safeoc did not make it" in err
     assert (tmp_path / "notes.txt").read_text() == "mine"
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import shutil
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -46,6 +47,44 @@ def write_json(path: str | os.PathLike[str], data: Any) -> Path:
 def read_json(path: str | os.PathLike[str]) -> Any:
     """Read a JSON file."""
     return json.loads(Path(path).read_text())
+
+
+MARKER_FILE = ".safeoc"  # in every folder safeoc makes; only such a folder is ever removed
+
+
+def check_removable(folder: Path) -> None:
+    """Refuse (``ValueError``, one line) to remove ``folder`` unless safeoc made it (its
+    marker file is there), and never the current directory or one of its parents."""
+    resolved, here = folder.resolve(), Path.cwd().resolve()
+    if resolved == here or resolved in here.parents:
+        raise ValueError(
+            f"refusing to remove {folder}: it is the current directory or one of its parents"
+        )
+    if not (folder / MARKER_FILE).is_file():
+        raise ValueError(
+            f"refusing to remove {folder}: safeoc did not make it (no {MARKER_FILE} marker); "
+            "remove it yourself or choose another --out"
+        )
+
+
+def mark_folder(folder: Path, kind: str) -> None:
+    """Create ``folder`` (and parents) and write the marker that says safeoc made it."""
+    folder.mkdir(parents=True, exist_ok=True)
+    write_text(folder / MARKER_FILE, f"{kind}\n")
+
+
+def prepare_output_folder(folder: Path, kind: str, overwrite: bool, exists_hint: str) -> None:
+    """Make ``folder`` an empty output folder of safeoc's: a non-empty one is refused with
+    ``exists_hint`` unless ``overwrite``, and then removed only if ``check_removable`` allows;
+    a path that is a file is refused."""
+    if folder.exists() and not folder.is_dir():
+        raise ValueError(f"{folder} is a file, not a folder")
+    if folder.exists() and any(folder.iterdir()):
+        if not overwrite:
+            raise ValueError(f"{folder} exists; {exists_hint}")
+        check_removable(folder)
+        shutil.rmtree(folder)
+    mark_folder(folder, kind)
 
 
 def read_parquet(path: str | os.PathLike[str]) -> pd.DataFrame:

@@ -35,7 +35,7 @@ from safeoc.experiments.stats import (
     std_ratio,
     std_stat,
 )
-from safeoc.io import write_json, write_text
+from safeoc.io import check_removable, mark_folder, write_json, write_text
 from safeoc.plotting.curves import save_learning_curves
 from safeoc.plotting.grid import save_environment_figure, save_trajectories, save_value_maps
 from safeoc.tabular.engine import CompiledModel, run_trials
@@ -277,16 +277,23 @@ def reproduce_fourrooms(
 ) -> dict[str, Any]:
     """Run every stage and write the figures, ``report.md`` and ``summary.json`` to ``out``."""
     target = Path(out)
-    if target.exists() and any(target.iterdir()) and not overwrite:
+    if target.exists() and not target.is_dir():
+        raise ValueError(f"{target} is a file, not a folder")
+    replace = target.exists() and any(target.iterdir())
+    if replace and not overwrite:
         raise ValueError(f"{target} exists; pass --overwrite to replace it")
+    if replace:
+        check_removable(target)  # before any work, and never the current directory
+    target = target.resolve()
     staging = target.parent / f".{target.name}.partial-{os.getpid()}"
     shutil.rmtree(staging, ignore_errors=True)
-    staging.mkdir(parents=True)
+    mark_folder(staging, "reproduction")
     try:
         summary = run_stages(staging, settings, echo)
         write_text(staging / "report.md", render_report(summary))
         write_json(staging / "summary.json", summary)
         if target.exists():
+            check_removable(target)
             shutil.rmtree(target)
         staging.rename(target)
     finally:

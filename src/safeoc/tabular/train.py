@@ -8,7 +8,6 @@ a leading trial axis, every trial's generator state and the episode counter) and
 from __future__ import annotations
 
 import os
-import shutil
 import sys
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -29,7 +28,7 @@ from safeoc.checkpoint import (
     save_arrays,
 )
 from safeoc.envs.model import TabularModel, tabular_model
-from safeoc.io import atomic_write, read_json, read_parquet, write_json
+from safeoc.io import atomic_write, prepare_output_folder, read_json, read_parquet, write_json
 from safeoc.tabular.engine import CompiledModel, run_trials
 from safeoc.tabular.soc import METRIC_NAMES, SOCConfig, SOCTables, psi_table, trial_generators
 
@@ -197,17 +196,11 @@ def load_run(out: Path) -> RunState:
 
 
 def prepare_run_folder(out: Path, overwrite: bool) -> None:
-    """Refuse to write into an existing folder unless ``overwrite`` (and then only into a run)."""
-    if out.exists() and any(out.iterdir()):
-        if not overwrite:
-            raise ValueError(
-                f"run folder {out} exists; pass --resume to continue it "
-                "or --overwrite to replace it"
-            )
-        if not (out / CONFIG_FILE).is_file():
-            raise ValueError(f"{out} is not a safeoc run folder; refusing to overwrite it")
-        shutil.rmtree(out)
-    out.mkdir(parents=True, exist_ok=True)
+    """Refuse to write into an existing folder unless ``overwrite``, and then only into a
+    folder safeoc made (``io.prepare_output_folder``)."""
+    prepare_output_folder(
+        out, "run", overwrite, "pass --resume to continue it or --overwrite to replace it"
+    )
 
 
 def advance(state: RunState, problem: Problem, episodes: int, workers: int | None) -> int:
