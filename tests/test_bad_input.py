@@ -5,13 +5,17 @@ left as it was."""
 from __future__ import annotations
 
 import hashlib
+import signal
 import subprocess
 import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
 from safeoc.cli import main
+from safeoc.tabular.train import load_run
 
 
 def safeoc(args: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
@@ -120,3 +124,96 @@ def test_overwrite_replaces_a_run_safeoc_made(workspace: Path) -> None:
     )
     assert result.returncode == 0, result.stderr
     assert (workspace / "run" / ".safeoc").is_file() and "x 4 episodes" in result.stdout
+
+
+def interrupted(
+    args: list[str], ready: Callable[[], bool], cwd: Path
+) -> subprocess.CompletedProcess[str]:
+    """Run the command, press Ctrl-C (SIGINT) once ``ready()`` holds, return its outcome."""
+    process = subprocess.Popen(
+        [sys.executable, "-m", "safeoc.cli", *args],
+        cwd=cwd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        # A shell without job control starts background jobs with SIGINT ignored, and the
+        # children would inherit that: restore Ctrl-C's default as a terminal has it.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+    deadline = time.monotonic() + 120
+    while not ready() and time.monotonic() < deadline and process.poll() is None:
+        time.sleep(0.2)
+    process.send_signal(signal.SIGINT)
+    out, err = process.communicate(timeout=120)
+    return subprocess.CompletedProcess(process.args, process.returncode, out, err)
+
+
+def test_ctrl_c_keeps_the_checkpoint_says_how_to_resume_and_exits_130(tmp_path: Path) -> None:
+    run = tmp_path / "tab"
+    args = ["train", "tabular", "--trials", "4", "--episodes", "100000", "--checkpoint-every", "20"]
+    args += ["--out", str(run), "--no-progress"]
+    result = interrupted(
+        args, lambda: (run / "metrics.parquet").is_file() and load_run(run).episode >= 40, tmp_path
+    )
+    assert result.returncode == 130 and "Traceback" not in result.stderr
+    assert result.stderr.startswith("interrupted: ") and result.stderr.count("\n") == 1
+    assert "--resume" in result.stderr
+    state = load_run(run)  # the checkpoint and its metrics agree
+    assert 40 <= state.episode < 100000 and state.metrics.shape[1] == state.episode
+    again = safeoc(
+        [
+            "train",
+            "tabular",
+            "--out",
+            str(run),
+            "--resume",
+            "--episodes",
+            str(state.episode + 20),
+            "--no-progress",
+        ],
+        tmp_path,
+    )
+    assert again.returncode == 0, again.stderr
+
+    deep = tmp_path / "deep"
+    args = ["train", "deep", "--env", "CartPole-v1", "--steps", "10000000", "--n-steps", "256"]
+    args += [
+        "--minibatches",
+        "4",
+        "--checkpoint-every",
+        "1",
+        "--out",
+        str(deep),
+        "--no-progress",
+        "--no-tensorboard",
+    ]
+    progress = deep / "progress.csv"
+    result = interrupted(
+        args, lambda: progress.is_file() and progress.read_text().count("\n") >= 3, tmp_path
+    )
+    assert result.returncode == 130 and "Traceback" not in result.stderr
+    assert result.stderr.startswith("interrupted: ") and "--resume" in result.stderr
+    again = safeoc(
+        [
+            "train",
+            "deep",
+            "--out",
+            str(deep),
+            "--resume",
+            "--max-updates",
+            "1",
+            "--no-progress",
+            "--no-tensorboard",
+        ],
+        tmp_path,
+    )
+    assert again.returncode == 0, again.stderr
+
+
+def test_a_sweep_with_a_failed_run_exits_1(tmp_path: Path) -> None:
+    sweep = tmp_path / "bad.toml"
+    sweep.write_text('trainer = "tabular"\n[base]\ntrials = 1\nepisodes = 2\nenv = "Nope-v0"\n')
+    result = safeoc(["sweep", str(sweep), "--out", str(tmp_path / "out")], tmp_path)
+    assert (
+        result.returncode == 1 and "1 failed" in result.stdout and "Traceback" not in result.stderr
+    )

@@ -6,6 +6,8 @@ import atexit
 import os
 import sys
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from enum import Enum
 from pathlib import Path
 from typing import Annotated
@@ -14,6 +16,7 @@ import gymnasium as gym
 import typer
 
 import safeoc  # noqa: F401  (registers the environments)
+from safeoc.io import Interrupted
 
 MUJOCO_ENVS = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")  # experiments.mujoco.ENVS
 MUJOCO_PSI_GRID = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)  # experiments.mujoco.PSI_GRID
@@ -40,6 +43,50 @@ app.add_typer(plot_app, name="plot")
 
 class UserError(Exception):
     """A bad value from the user: reported as one line, exit status 2."""
+
+
+@contextmanager
+def stopped_by_ctrl_c(message: Callable[[], str]) -> Iterator[None]:
+    """Turn Ctrl-C inside the block into ``Interrupted(message())``: one line, exit 130. (Typer
+    would otherwise turn it into a silent exit 130.) Every file is written atomically, so the
+    run keeps its last checkpoint; nothing is saved from the interrupted step."""
+    try:
+        yield
+    except KeyboardInterrupt:
+        raise Interrupted(message()) from None
+
+
+SWEEP_STOP = (
+    "stopped: finished runs are kept and unfinished ones resume from their checkpoints when "
+    "the same command is launched again"
+)
+
+
+def tabular_stop(out: Path) -> str:
+    from safeoc.checkpoint import load_arrays
+    from safeoc.tabular.train import CHECKPOINT_FILE, CHECKPOINT_KIND
+
+    try:
+        episode = int(load_arrays(out / CHECKPOINT_FILE, CHECKPOINT_KIND, ("episode",))["episode"])
+    except Exception:  # no checkpoint yet
+        return f"{out} holds no checkpoint yet; start it again"
+    return (
+        f"{out} keeps its checkpoint at episode {episode}; "
+        f"continue with: safeoc train tabular --out {out} --resume"
+    )
+
+
+def deep_stop(out: Path) -> str:
+    from safeoc.deep.ppoc import CHECKPOINT_FILE, load_checkpoint
+
+    try:
+        update = int(load_checkpoint(out / CHECKPOINT_FILE)["update"])
+    except Exception:  # no checkpoint yet
+        return f"{out} holds no checkpoint yet; start it again"
+    return (
+        f"{out} keeps its checkpoint at update {update}; "
+        f"continue with: safeoc train deep --out {out} --resume"
+    )
 
 
 class RenderKind(str, Enum):
@@ -181,16 +228,18 @@ def train_tabular_cmd(
                 f"a resumed run keeps its saved config; drop {sorted(given)} "
                 "(only --episodes may change)"
             )
-        state = train_tabular(
-            out, resume=True, episodes=episodes, workers=workers, progress=progress
-        )
+        with stopped_by_ctrl_c(lambda: tabular_stop(out)):
+            state = train_tabular(
+                out, resume=True, episodes=episodes, workers=workers, progress=progress
+            )
     else:
         soc = SOCConfig(**{k: v for k, v in soc_values.items() if v is not None})
         run = {k: v for k, v in run_values.items() if v is not None}
         if episodes is not None:
             run["episodes"] = episodes
         cfg = TabularRunConfig(**run, soc=soc)
-        state = train_tabular(out, cfg, overwrite=overwrite, workers=workers, progress=progress)
+        with stopped_by_ctrl_c(lambda: tabular_stop(out)):
+            state = train_tabular(out, cfg, overwrite=overwrite, workers=workers, progress=progress)
     last = state.metrics[:, -min(100, state.episode) :, 0]
     from safeoc.experiments.stats import sample_std
 
@@ -272,18 +321,25 @@ def train_deep_cmd(
             raise UserError("--resume and --overwrite exclude each other")
         if given:
             raise UserError(f"a resumed run keeps its saved config; drop {sorted(given)}")
-        agent = train_deep(
-            out, resume=True, progress=progress, tensorboard=tensorboard, max_updates=max_updates
-        )
+        with stopped_by_ctrl_c(lambda: deep_stop(out)):
+            agent = train_deep(
+                out,
+                resume=True,
+                progress=progress,
+                tensorboard=tensorboard,
+                max_updates=max_updates,
+            )
     else:
-        agent = train_deep(
-            out,
-            PPOCConfig(**given),
-            overwrite=overwrite,
-            progress=progress,
-            tensorboard=tensorboard,
-            max_updates=max_updates,
-        )
+        cfg = PPOCConfig(**given)
+        with stopped_by_ctrl_c(lambda: deep_stop(out)):
+            agent = train_deep(
+                out,
+                cfg,
+                overwrite=overwrite,
+                progress=progress,
+                tensorboard=tensorboard,
+                max_updates=max_updates,
+            )
     recent = agent.recent_returns
     mean = sum(recent) / len(recent) if recent else float("nan")
     typer.echo(
@@ -488,15 +544,16 @@ def reproduce_mujoco_cmd(
         psi=psi,
         eval_episodes=eval_episodes,
     )
-    summary = reproduce_mujoco(
-        out,
-        settings,
-        backend=backend.value,
-        workers=workers,
-        address=address,
-        report_only=report_only,
-        echo=typer.echo,
-    )
+    with stopped_by_ctrl_c(lambda: SWEEP_STOP):
+        summary = reproduce_mujoco(
+            out,
+            settings,
+            backend=backend.value,
+            workers=workers,
+            address=address,
+            report_only=report_only,
+            echo=typer.echo,
+        )
     typer.echo(f"psi* = {summary['psi_rule']['psi_star']}")
     for env, task in summary["tasks"].items():
         for name in ("PPO", "PPOC", "Safe-PPOC"):
@@ -524,7 +581,10 @@ def sweep_cmd(
     """Run a grid of settings x seeds; finished runs are skipped, so it can be relaunched."""
     from safeoc.experiments.sweeps import run_sweep
 
-    outcome = run_sweep(sweep_file, out, backend.value, workers, address, retries, echo=typer.echo)
+    with stopped_by_ctrl_c(lambda: SWEEP_STOP):
+        outcome = run_sweep(
+            sweep_file, out, backend.value, workers, address, retries, echo=typer.echo
+        )
     typer.echo(
         f"{len(outcome.rows)} runs finished ({outcome.skipped} were already), "
         f"{len(outcome.failures)} failed"
@@ -562,7 +622,8 @@ def plot_curves_cmd(
 def main(argv: list[str] | None = None) -> int:
     """Run the app; a bad value prints one line ``error: ...`` and returns 2."""
     try:
-        app(args=argv, prog_name="safeoc", standalone_mode=False)
+        # Outside standalone mode Click returns a command's ``typer.Exit`` code, not raises it.
+        code = app(args=argv, prog_name="safeoc", standalone_mode=False)
     except typer.TyperException as err:  # usage errors from the command-line parser
         if type(err).__name__ == "NoArgsIsHelpError":  # the help is already printed
             return 0
@@ -573,10 +634,15 @@ def main(argv: list[str] | None = None) -> int:
     except typer.Abort:
         typer.echo("error: aborted", err=True)
         return 130
+    except Interrupted as stop:
+        typer.echo(f"interrupted: {stop}", err=True)
+        return 130
     except (UserError, ValueError) as err:
         typer.echo(f"error: {err}", err=True)
         return 2
-    return 0
+    if code == 130:  # Typer's silent exit for a Ctrl-C outside a training loop
+        typer.echo("interrupted", err=True)
+    return code if isinstance(code, int) else 0
 
 
 def run() -> None:

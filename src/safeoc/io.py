@@ -98,6 +98,11 @@ def read_parquet(path: str | os.PathLike[str]) -> pd.DataFrame:
     return pd.read_parquet(io.BytesIO(Path(path).read_bytes()))
 
 
+class Interrupted(Exception):
+    """Ctrl-C during training: the run keeps its last checkpoint; the message says where it
+    stands and how to go on (the command line prints it in one line and exits 130)."""
+
+
 class RunMismatch(ValueError):
     """A run folder holds a run whose settings differ from the requested ones."""
 

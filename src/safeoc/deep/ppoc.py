@@ -686,6 +686,7 @@ def train_deep(
             folder / CONFIG_FILE,
             {**asdict(cfg), "trainer": "deep", "safeoc_version": safeoc.__version__},
         )
+        save_checkpoint(folder / CHECKPOINT_FILE, agent)  # a run can resume from its start
     writer = None
     if tensorboard:
         from torch.utils.tensorboard import SummaryWriter

@@ -46,6 +46,7 @@ else:  # pragma: no cover
 
 from safeoc.experiments.stats import bootstrap_interval, iqm, mean_stat, sample_std
 from safeoc.io import (
+    Interrupted,
     RunMismatch,
     atomic_write,
     check_same_settings,
@@ -408,11 +409,17 @@ def run_sweep(
     failures: list[tuple[str, str]] = []
     if todo:
         runner = run_local if backend == "local" else None
-        _, failures = (
-            runner(todo, workers, echo)
-            if runner is not None
-            else run_ray(todo, address or "", retries, echo)
-        )
+        try:
+            _, failures = (
+                runner(todo, workers, echo)
+                if runner is not None
+                else run_ray(todo, address or "", retries, echo)
+            )
+        except KeyboardInterrupt:
+            raise Interrupted(
+                f"sweep {sweep.name} stopped: finished runs are kept and unfinished ones resume "
+                "from their checkpoints when the same command is launched again"
+            ) from None
     all_rows = [
         read_json(Path(s.folder) / RESULT_FILE)
         for s in sweep.runs
