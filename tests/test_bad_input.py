@@ -217,3 +217,35 @@ def test_a_sweep_with_a_failed_run_exits_1(tmp_path: Path) -> None:
     assert (
         result.returncode == 1 and "1 failed" in result.stdout and "Traceback" not in result.stderr
     )
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (
+            ["train", "tabular", "--psi", "1e300"],
+            "psi must be a finite number in [-1e+06, 1e+06], got 1e+300",
+        ),
+        (["train", "tabular", "--temperature", "inf"], "temperature must be a finite number"),
+        (
+            ["train", "tabular", "--temperature", "1e-300"],
+            "temperature must be a finite number in [1e-06",
+        ),
+        (["train", "tabular", "--q-init", "nan"], "q_init must be a finite number"),
+        (["train", "tabular", "--alpha-q", "1e308"], "alpha_q must be a finite number in [0, 1]"),
+        (["train", "deep", "--ent-coef", "nan"], "ent_coef must be a finite number"),
+        (
+            ["train", "deep", "--deliberation-cost", "inf"],
+            "deliberation_cost must be a finite number",
+        ),
+        (["train", "deep", "--psi", "1e300"], "psi must be a finite number in [0, 1e+06]"),
+        (["train", "deep", "--steps", "10"], "total_steps 10 is below one rollout of 2048 steps"),
+        (["train", "deep", "--lr", "0"], "learning_rate must be a finite number in (0, 1]"),
+    ],
+)
+def test_values_that_would_train_garbage_are_refused(
+    tmp_path: Path, args: list[str], message: str
+) -> None:
+    result = safeoc([*args, "--out", "run"], tmp_path)
+    assert_refused(result, message)
+    assert not (tmp_path / "run").exists()  # nothing written

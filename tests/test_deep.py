@@ -415,7 +415,7 @@ def test_cli_train_deep(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
     assert main(args) == 2
     assert "exists; pass --resume" in capsys.readouterr().err
     for extra, message in [
-        (["--psi", "-1"], "psi must be a finite number >= 0, got -1.0"),
+        (["--psi", "-1"], "psi must be a finite number in [0, 1e+06], got -1.0"),
         (["--env", "FrozenLake-v1"], "needs a flat Box observation space"),
         (["--options", "0"], "n_options must be an int >= 1, got 0"),
     ]:

@@ -39,6 +39,7 @@ from tqdm import tqdm
 
 import safeoc
 from safeoc.checkpoint import CheckpointError, generator_from_state, generator_state
+from safeoc.checks import check_bool, check_int, check_number
 from safeoc.deep.acting import act_compiled, act_reference, softmax
 from safeoc.deep.envs import make_envs
 from safeoc.deep.fused import FusedAdamUpdate
@@ -86,6 +87,8 @@ class PPOCConfig:
     subprocess_envs: bool = False
 
     def __post_init__(self) -> None:
+        if not isinstance(self.env, str):
+            raise ValueError(f"env must be an environment id, got {self.env!r}")
         for name in (
             "num_envs",
             "total_steps",
@@ -96,23 +99,26 @@ class PPOCConfig:
             "threads",
             "checkpoint_every",
         ):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
-        if self.seed < 0:
-            raise ValueError(f"seed must be >= 0, got {self.seed!r}")
-        if not 0.0 <= self.gamma <= 1.0 or not 0.0 <= self.gae_lambda <= 1.0:
-            raise ValueError(
-                f"gamma and gae_lambda must be in [0, 1], got {self.gamma!r}, {self.gae_lambda!r}"
-            )
-        if not math.isfinite(self.psi) or self.psi < 0:
-            raise ValueError(f"psi must be a finite number >= 0, got {self.psi!r}")
-        if not self.learning_rate > 0 or not self.clip > 0:
-            raise ValueError("learning_rate and clip must be > 0")
+            check_int(name, getattr(self, name), 1)
+        check_int("seed", self.seed, 0)
+        for name in ("gamma", "gae_lambda"):
+            check_number(name, getattr(self, name), 0.0, 1.0)
+        check_number("psi", self.psi, 0.0, 1e6)
+        check_number("learning_rate", self.learning_rate, 0.0, 1.0, open_low=True)
+        check_number("clip", self.clip, 0.0, 10.0, open_low=True)
+        for name in ("vf_coef", "sigma_coef", "ent_coef", "option_ent_coef", "deliberation_cost"):
+            check_number(name, getattr(self, name), 0.0, 1e6)
+        for name in ("max_grad_norm", "obs_clip", "reward_clip"):
+            check_number(name, getattr(self, name), 0.0, 1e9, open_low=True)
+        for name in ("anneal_lr", "norm_adv", "normalize_obs", "scale_rewards", "subprocess_envs"):
+            check_bool(name, getattr(self, name))
         if self.compile not in (None, True, False):
             raise ValueError(f"compile must be true, false or null (auto), got {self.compile!r}")
-        if self.subprocess_envs not in (True, False):
-            raise ValueError(f"subprocess_envs must be true or false, got {self.subprocess_envs!r}")
+        if self.total_steps < self.n_steps * self.num_envs:
+            raise ValueError(
+                f"total_steps {self.total_steps} is below one rollout of "
+                f"{self.n_steps * self.num_envs} steps (n_steps x num_envs)"
+            )
         if (self.n_steps * self.num_envs) % self.n_minibatches:
             raise ValueError(
                 f"n_steps x num_envs ({self.n_steps * self.num_envs}) must be a "

@@ -42,6 +42,7 @@ from typing import Any, Literal, Protocol
 import gymnasium as gym
 import numpy as np
 
+from safeoc.checks import check_bool, check_choice, check_int, check_number
 from safeoc.envs.model import TabularModel
 
 Bootstrap = Literal["greedy", "expected"]
@@ -98,26 +99,18 @@ class SOCConfig:
     gradient: Gradient = "paper"
 
     def __post_init__(self) -> None:
-        if not isinstance(self.n_options, int) or self.n_options < 1:
-            raise ValueError(f"n_options must be an int >= 1, got {self.n_options!r}")
-        if not 0.0 <= self.gamma <= 1.0:
-            raise ValueError(f"gamma must be in [0, 1], got {self.gamma!r}")
-        if not self.temperature > 0.0:
-            raise ValueError(f"temperature must be > 0, got {self.temperature!r}")
+        check_int("n_options", self.n_options, 1)
+        check_number("gamma", self.gamma, 0.0, 1.0)
+        check_number("temperature", self.temperature, 1e-6, 1e6)
         for name in ("alpha_q", "alpha_sigma", "alpha_theta", "alpha_nu", "alpha_kappa"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
-        if not math.isfinite(self.psi):
-            raise ValueError(f"psi must be finite, got {self.psi!r}")
-        if self.bootstrap not in ("greedy", "expected"):
-            raise ValueError(f"bootstrap must be 'greedy' or 'expected', got {self.bootstrap!r}")
-        if self.sigma_init < 0.0:
-            raise ValueError(f"sigma_init must be >= 0, got {self.sigma_init!r}")
-        if self.sigma_target not in ("paper", "total"):
-            raise ValueError(f"sigma_target must be 'paper' or 'total', got {self.sigma_target!r}")
-        if self.gradient not in ("paper", "true"):
-            raise ValueError(f"gradient must be 'paper' or 'true', got {self.gradient!r}")
+            check_number(name, getattr(self, name), 0.0, 1.0)
+        check_number("psi", self.psi, -1e6, 1e6)
+        check_number("q_init", self.q_init, -1e9, 1e9)
+        check_number("sigma_init", self.sigma_init, 0.0, 1e12)
+        check_bool("kappa_at_start", self.kappa_at_start)
+        check_choice("bootstrap", self.bootstrap, ("greedy", "expected"))
+        check_choice("sigma_target", self.sigma_target, ("paper", "total"))
+        check_choice("gradient", self.gradient, ("paper", "true"))
         if self.sigma_target == "total" and self.bootstrap != "expected":
             raise ValueError("sigma_target='total' needs bootstrap='expected'")
         if self.gradient == "true" and self.sigma_target != "total":

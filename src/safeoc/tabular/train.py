@@ -27,6 +27,7 @@ from safeoc.checkpoint import (
     load_arrays,
     save_arrays,
 )
+from safeoc.checks import check_int
 from safeoc.envs.model import TabularModel, tabular_model
 from safeoc.io import atomic_write, prepare_output_folder, read_json, read_parquet, write_json
 from safeoc.tabular.engine import CompiledModel, run_trials
@@ -51,14 +52,17 @@ class TabularRunConfig:
     soc: SOCConfig = field(default_factory=SOCConfig)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.env, str):
+            raise ValueError(f"env must be an environment id, got {self.env!r}")
+        if not isinstance(self.env_kwargs, dict):
+            raise ValueError(f"env_kwargs must be a table of arguments, got {self.env_kwargs!r}")
         for name in ("trials", "episodes", "checkpoint_every"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
-        if not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
-        if self.max_episode_steps is not None and self.max_episode_steps < 1:
-            raise ValueError(f"max_episode_steps must be >= 1, got {self.max_episode_steps!r}")
+            check_int(name, getattr(self, name), 1)
+        check_int("seed", self.seed, 0)
+        if self.max_episode_steps is not None:
+            check_int("max_episode_steps", self.max_episode_steps, 1)
+        if not isinstance(self.soc, SOCConfig):
+            raise ValueError(f"soc must be the algorithm's settings, got {self.soc!r}")
 
     def to_dict(self) -> dict[str, Any]:
         data = asdict(self)

@@ -1,0 +1,36 @@
+"""Checks of configuration values, shared by every config: one line naming the field and the
+value, raised as ``ValueError`` (the command line prints it and exits 2)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+
+def is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def check_number(name: str, value: Any, low: float, high: float, open_low: bool = False) -> None:
+    """``value`` is a finite number in [low, high] (or (low, high] with ``open_low``)."""
+    below = value <= low if open_low and is_number(value) else is_number(value) and value < low
+    if not is_number(value) or not math.isfinite(value) or below or value > high:
+        bracket = "(" if open_low else "["
+        raise ValueError(
+            f"{name} must be a finite number in {bracket}{low:g}, {high:g}], got {value!r}"
+        )
+
+
+def check_int(name: str, value: Any, low: int) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value < low:
+        raise ValueError(f"{name} must be an int >= {low}, got {value!r}")
+
+
+def check_bool(name: str, value: Any) -> None:
+    if not isinstance(value, bool):
+        raise ValueError(f"{name} must be true or false, got {value!r}")
+
+
+def check_choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {list(choices)}, got {value!r}")
