@@ -5,6 +5,7 @@ left as it was."""
 from __future__ import annotations
 
 import hashlib
+import json
 import signal
 import subprocess
 import sys
@@ -249,3 +250,72 @@ def test_values_that_would_train_garbage_are_refused(
     result = safeoc([*args, "--out", "run"], tmp_path)
     assert_refused(result, message)
     assert not (tmp_path / "run").exists()  # nothing written
+
+
+def edited(config: dict[str, object], change: str) -> str:
+    """config.json text after one of the edits a user might make by hand."""
+    soc = dict(config["soc"])  # type: ignore[arg-type]
+    if change == "no soc":
+        return json.dumps({k: v for k, v in config.items() if k != "soc"})
+    if change == "soc without psi":
+        return json.dumps({**config, "soc": {k: v for k, v in soc.items() if k != "psi"}})
+    if change == "kappa_at_start 'no'":
+        return json.dumps({**config, "soc": {**soc, "kappa_at_start": "no"}})
+    if change == "soc null":
+        return json.dumps({**config, "soc": None})
+    if change == "gamma as a string":
+        return json.dumps({**config, "soc": {**soc, "gamma": "0.99"}})
+    if change == "a list":
+        return "[]"
+    if change == "newer version":
+        return json.dumps({**config, "config_version": 99})
+    return json.dumps(config)[:-7]  # cut off: not JSON
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ("no soc", "lacks the fields ['soc']"),
+        ("soc without psi", "(soc) lacks the fields ['psi']"),
+        ("kappa_at_start 'no'", "kappa_at_start must be true or false, got 'no'"),
+        ("soc null", "soc must be a table of settings, got None"),
+        ("gamma as a string", "gamma must be a finite number in [0, 1], got '0.99'"),
+        ("a list", "must hold a JSON object, got list"),
+        ("newer version", "has config_version 99"),
+        ("cut off", "config.json is not valid JSON"),
+    ],
+)
+def test_a_damaged_config_is_refused_on_resume_and_evaluate(
+    workspace: Path, change: str, message: str
+) -> None:
+    path = workspace / "run" / "config.json"
+    path.write_text(edited(json.loads(path.read_text()), change))
+    before = hashes(workspace)
+    for args in (["train", "tabular", "--out", "run", "--resume"], ["evaluate", "run", "--exact"]):
+        assert_refused(safeoc(args, workspace), message)
+    assert hashes(workspace) == before
+
+
+def test_a_damaged_deep_config_or_sweep_result_is_refused(tmp_path: Path) -> None:
+    run = tmp_path / "deep"
+    args = ["train", "deep", "--env", "CartPole-v1", "--steps", "256", "--n-steps", "128"]
+    assert (
+        main([*args, "--minibatches", "4", "--out", str(run), "--no-progress", "--no-tensorboard"])
+        == 0
+    )
+    config = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({k: v for k, v in config.items() if k != "psi"}))
+    before = hashes(tmp_path)
+    assert_refused(
+        safeoc(["train", "deep", "--out", "deep", "--resume"], tmp_path), "lacks the fields ['psi']"
+    )
+    assert_refused(safeoc(["evaluate", "deep"], tmp_path), "lacks the fields ['psi']")
+    assert hashes(tmp_path) == before
+    sweep = tmp_path / "tiny.toml"
+    sweep.write_text('trainer = "tabular"\n[base]\ntrials = 1\nepisodes = 2\n')
+    assert main(["sweep", str(sweep), "--out", str(tmp_path / "sw")]) == 0
+    (result,) = (tmp_path / "sw").glob("*/result.json")
+    result.write_text("{not json")
+    assert_refused(
+        safeoc(["sweep", str(sweep), "--out", "sw"], tmp_path), "result.json is not valid JSON"
+    )

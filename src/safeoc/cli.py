@@ -16,7 +16,7 @@ import gymnasium as gym
 import typer
 
 import safeoc  # noqa: F401  (registers the environments)
-from safeoc.io import Interrupted
+from safeoc.io import Interrupted, read_table
 
 MUJOCO_ENVS = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")  # experiments.mujoco.ENVS
 MUJOCO_PSI_GRID = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)  # experiments.mujoco.PSI_GRID
@@ -382,11 +382,12 @@ def evaluate_cmd(
     out: Annotated[Path | None, Opt(help="Tabular output folder [RUN/eval_*].")] = None,
 ) -> None:
     """Evaluate a run: tabular runs exactly or by Monte Carlo, deep runs by roll-outs."""
-    import json
 
     if not (run / "config.json").is_file():
         raise UserError(f"{run} is not a safeoc run folder (no config.json)")
-    trainer = json.loads((run / "config.json").read_text()).get("trainer")
+    trainer = read_table(run / "config.json").get("trainer")
+    if not isinstance(trainer, str):
+        raise UserError(f"{run}/config.json does not say which trainer made the run")
     if trainer == "deep":
         if exact or monte_carlo is not None:
             raise UserError("--exact and --monte-carlo are for tabular runs")

@@ -45,8 +45,48 @@ def write_json(path: str | os.PathLike[str], data: Any) -> Path:
 
 
 def read_json(path: str | os.PathLike[str]) -> Any:
-    """Read a JSON file."""
-    return json.loads(Path(path).read_text())
+    """Read a JSON file; a damaged one is a ``ValueError`` naming it."""
+    p = Path(path)
+    try:
+        return json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ValueError(f"{p} is not valid JSON ({err})") from None
+
+
+def read_table(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """A JSON file that must hold an object (``ValueError`` naming the file otherwise)."""
+    data = read_json(path)
+    if not isinstance(data, dict):
+        raise ValueError(f"{path} must hold a JSON object, got {type(data).__name__}")
+    return data
+
+
+CONFIG_VERSION = 1  # of the config.json files safeoc writes
+
+
+def read_config(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """A run's ``config.json`` as a dict without its bookkeeping keys; refused (``ValueError``
+    naming the file) if it is not a JSON object or comes from a newer safeoc."""
+    data = read_table(path)
+    version = data.get("config_version", CONFIG_VERSION)
+    if not isinstance(version, int) or version > CONFIG_VERSION:
+        raise ValueError(f"{path} has config_version {version!r}; this safeoc reads up to 1")
+    return {
+        k: v for k, v in data.items() if k not in ("trainer", "safeoc_version", "config_version")
+    }
+
+
+def require_fields(
+    data: dict[str, Any], names: set[str], optional: frozenset[str], where: str
+) -> None:
+    """Refuse a saved config that lacks fields (other than ``optional`` ones) or has unknown
+    ones: a saved config is never filled with defaults."""
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ValueError(f"{where} has unknown fields {unknown}")
+    missing = sorted(names - set(data) - optional)
+    if missing:
+        raise ValueError(f"{where} lacks the fields {missing} (a saved config is never defaulted)")
 
 
 MARKER_FILE = ".safeoc"  # in every folder safeoc makes; only such a folder is ever removed

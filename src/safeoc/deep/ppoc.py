@@ -20,7 +20,6 @@ Truncation bootstraps; termination does not.
 from __future__ import annotations
 
 import csv
-import json
 import logging
 import math
 import os
@@ -45,7 +44,14 @@ from safeoc.deep.envs import make_envs
 from safeoc.deep.fused import FusedAdamUpdate
 from safeoc.deep.networks import NumpyHeads, OptionCriticNet
 from safeoc.deep.running import RunningMeanStd, scale_rewards, standardise
-from safeoc.io import atomic_write, check_same_settings, read_json, write_json
+from safeoc.io import (
+    CONFIG_VERSION,
+    atomic_write,
+    check_same_settings,
+    read_config,
+    require_fields,
+    write_json,
+)
 from safeoc.returns import arrival_moments, mixture_moments, option_critic_advantages
 
 CHECKPOINT_KIND = "safeoc-ppoc-v2"
@@ -143,12 +149,15 @@ class PPOCConfig:
         return max(1, self.total_steps // self.batch_size)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> PPOCConfig:
+    def from_dict(cls, data: dict[str, Any], where: str = "the config") -> PPOCConfig:
+        """The config of a saved run (every field but the operational ones present)."""
         data = {k: v for k, v in data.items() if k not in ("trainer", "safeoc_version")}
-        unknown = sorted(set(data) - {f.name for f in fields(cls)})
-        if unknown:
-            raise ValueError(f"unknown deep config fields {unknown}")
-        return cls(**data)
+        data.pop("config_version", None)
+        require_fields(data, {f.name for f in fields(cls)}, OPERATIONAL_FIELDS, where)
+        try:
+            return cls(**data)
+        except ValueError as err:
+            raise ValueError(f"{where}: {err}") from None
 
 
 @dataclass
@@ -674,7 +683,7 @@ def train_deep(
     if resume:
         if not (folder / CONFIG_FILE).is_file():
             raise CheckpointError(f"{folder} is not a safeoc run folder (no {CONFIG_FILE})")
-        cfg = PPOCConfig.from_dict(read_json(folder / CONFIG_FILE))
+        cfg = PPOCConfig.from_dict(read_config(folder / CONFIG_FILE), str(folder / CONFIG_FILE))
         state = load_checkpoint(folder / CHECKPOINT_FILE)
         agent = SafePPOC(cfg)
         agent.load_state_dict(state)
@@ -690,7 +699,12 @@ def train_deep(
             raise
         write_json(
             folder / CONFIG_FILE,
-            {**asdict(cfg), "trainer": "deep", "safeoc_version": safeoc.__version__},
+            {
+                **asdict(cfg),
+                "trainer": "deep",
+                "safeoc_version": safeoc.__version__,
+                "config_version": CONFIG_VERSION,
+            },
         )
         save_checkpoint(folder / CHECKPOINT_FILE, agent)  # a run can resume from its start
     writer = None
@@ -797,4 +811,4 @@ def check_run_config(folder: Path, cfg: PPOCConfig) -> None:
 
 
 def config_from_run(folder: Path) -> PPOCConfig:
-    return PPOCConfig.from_dict(json.loads((folder / CONFIG_FILE).read_text()))
+    return PPOCConfig.from_dict(read_config(folder / CONFIG_FILE), str(folder / CONFIG_FILE))

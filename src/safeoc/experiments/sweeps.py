@@ -50,6 +50,7 @@ from safeoc.io import (
     RunMismatch,
     atomic_write,
     check_same_settings,
+    read_config,
     read_json,
     read_parquet,
     write_json,
@@ -260,7 +261,9 @@ def check_run_settings(folder: Path, trainer: str, cfg: Any) -> None:
         return {**data, **data.pop("soc")}
 
     if (folder / CONFIG_FILE).is_file():
-        saved = TabularRunConfig.from_dict(read_json(folder / CONFIG_FILE))
+        saved = TabularRunConfig.from_dict(
+            read_config(folder / CONFIG_FILE), str(folder / CONFIG_FILE)
+        )
         check_same_settings(folder, flat(saved), flat(cfg), frozenset({"checkpoint_every"}))
 
 

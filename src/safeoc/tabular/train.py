@@ -29,7 +29,15 @@ from safeoc.checkpoint import (
 )
 from safeoc.checks import check_int
 from safeoc.envs.model import TabularModel, tabular_model
-from safeoc.io import atomic_write, prepare_output_folder, read_json, read_parquet, write_json
+from safeoc.io import (
+    CONFIG_VERSION,
+    atomic_write,
+    prepare_output_folder,
+    read_config,
+    read_parquet,
+    require_fields,
+    write_json,
+)
 from safeoc.tabular.engine import CompiledModel, run_trials
 from safeoc.tabular.soc import METRIC_NAMES, SOCConfig, SOCTables, psi_table, trial_generators
 
@@ -70,18 +78,23 @@ class TabularRunConfig:
         return data
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> TabularRunConfig:
+    def from_dict(cls, data: dict[str, Any], where: str = "the config") -> TabularRunConfig:
+        """The config of a saved ``to_dict`` (every field present: none is defaulted)."""
         data = {k: v for k, v in data.items() if k not in ("trainer", "safeoc_version")}
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"unknown tabular config fields {unknown}")
-        soc_data = data.pop("soc", {})
-        soc_known = {f.name for f in fields(SOCConfig)}
-        soc_unknown = sorted(set(soc_data) - soc_known)
-        if soc_unknown:
-            raise ValueError(f"unknown algorithm config fields {soc_unknown}")
-        return cls(**data, soc=SOCConfig(**soc_data))
+        data.pop("config_version", None)
+        require_fields(data, {f.name for f in fields(cls)}, OPERATIONAL, where)
+        soc = data.pop("soc")
+        if not isinstance(soc, dict):
+            raise ValueError(f"{where}: soc must be a table of settings, got {soc!r}")
+        require_fields(soc, {f.name for f in fields(SOCConfig)}, frozenset(), f"{where} (soc)")
+        try:
+            return cls(**data, soc=SOCConfig(**soc))
+        except ValueError as err:
+            raise ValueError(f"{where}: {err}") from None
+
+
+# Fields that change how a run goes, not what it computes: a saved config may lack them.
+OPERATIONAL = frozenset({"checkpoint_every"})
 
 
 @dataclass(frozen=True)
@@ -181,7 +194,7 @@ def load_run(out: Path) -> RunState:
     """Read a run folder written by ``save_run``."""
     if not (out / CONFIG_FILE).is_file():
         raise CheckpointError(f"{out} is not a safeoc run folder (no {CONFIG_FILE})")
-    cfg = TabularRunConfig.from_dict(read_json(out / CONFIG_FILE))
+    cfg = TabularRunConfig.from_dict(read_config(out / CONFIG_FILE), str(out / CONFIG_FILE))
     arrays = load_arrays(
         out / CHECKPOINT_FILE, CHECKPOINT_KIND, (*SOCTables.NAMES, "rng_state", "episode")
     )
@@ -280,4 +293,5 @@ def train_tabular(
 def config_json(cfg: TabularRunConfig) -> dict[str, Any]:
     data = cfg.to_dict()
     data["safeoc_version"] = safeoc.__version__
+    data["config_version"] = CONFIG_VERSION
     return data
