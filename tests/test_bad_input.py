@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -16,6 +17,7 @@ from pathlib import Path
 import pytest
 
 from safeoc.cli import main
+from safeoc.io import write_text
 from safeoc.tabular.train import load_run
 
 
@@ -319,3 +321,37 @@ def test_a_damaged_deep_config_or_sweep_result_is_refused(tmp_path: Path) -> Non
     assert_refused(
         safeoc(["sweep", str(sweep), "--out", "sw"], tmp_path), "result.json is not valid JSON"
     )
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ('trainer = "tabular"\nname = "../.."', "name must be a plain folder name"),
+        ('trainer = "tabular"\nname = "/etc"', "name must be a plain folder name"),
+        ('trainer = "tabular"\nruns = [1, 2]', "[[runs]] must be a non-empty list of tables"),
+        (
+            'trainer = "tabular"\nseeds = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]\n[grid]\n'
+            "psi = [" + ", ".join(str(k / 1000) for k in range(100)) + "]\n"
+            "alpha_q = [" + ", ".join(str(k / 1000) for k in range(101)) + "]\n",
+            "101,000 runs is more than 100,000",
+        ),
+    ],
+)
+def test_sweep_files_that_would_write_elsewhere_or_explode_are_refused(
+    tmp_path: Path, text: str, message: str
+) -> None:
+    (tmp_path / "s.toml").write_text(text)
+    before = hashes(tmp_path)
+    assert_refused(safeoc(["sweep", "s.toml", "--out", "out"], tmp_path), message)
+    assert hashes(tmp_path) == before and not (tmp_path / "out").exists()
+
+
+def test_a_folder_as_sweep_file_is_one_line(tmp_path: Path) -> None:
+    assert_refused(safeoc(["sweep", "."], tmp_path), "cannot read the sweep file .")
+
+
+def test_written_files_follow_the_umask(tmp_path: Path) -> None:
+    write_text(tmp_path / "a.txt", "x")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o666 & ~mask

@@ -27,7 +27,9 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
+import math
 import os
+import re
 import sys
 import time
 from collections.abc import Callable
@@ -58,6 +60,7 @@ from safeoc.io import (
 )
 
 TRAINERS = ("tabular", "deep")
+MAX_RUNS = 100_000
 TOP_KEYS = {"trainer", "name", "seeds", "base", "grid", "runs"}
 RESULT_FILE = "result.json"
 
@@ -142,6 +145,8 @@ def load_sweep(path: str | os.PathLike[str], out: str | os.PathLike[str] | None 
         data = tomllib.loads(p.read_text())
     except FileNotFoundError:
         raise SweepError(f"no sweep file at {p}") from None
+    except (OSError, UnicodeDecodeError) as err:  # a folder, no permission, not text
+        raise SweepError(f"cannot read the sweep file {p} ({err})") from None
     except tomllib.TOMLDecodeError as err:
         raise SweepError(f"{p} is not valid TOML ({err})") from None
     unknown = sorted(set(data) - TOP_KEYS)
@@ -174,13 +179,21 @@ def load_sweep(path: str | os.PathLike[str], out: str | os.PathLike[str] | None 
     for table, where in ((base, "[base]"), (grid, "[grid]")):
         if not isinstance(table, dict):
             raise SweepError(f"{p}: {where} must be a table")
-    if not isinstance(listed, list) or not listed:
-        raise SweepError(f"{p}: [[runs]] must be a non-empty list of tables")
+    if not isinstance(listed, list) or not listed or not all(isinstance(e, dict) for e in listed):
+        raise SweepError(f"{p}: [[runs]] must be a non-empty list of tables, got {listed!r}")
     check(base, "[base]")
     check(grid, "[grid]", is_grid=True)
     for i, entry in enumerate(listed):
         check(entry, f"[[runs]] #{i + 1}")
     name = str(data.get("name", p.stem))
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", name):
+        raise SweepError(
+            f"{p}: name must be a plain folder name (letters, digits, . _ -), got {name!r}"
+        )
+    per_entry = sum(len(e.get("seeds", seeds)) for e in listed)
+    count = per_entry * math.prod(len(v) for v in grid.values())
+    if count > MAX_RUNS:
+        raise SweepError(f"{p}: {count:,} runs is more than {MAX_RUNS:,}; split the sweep")
     folder = Path(out) if out is not None else Path("runs") / "sweeps" / name
     names = sorted(set(grid) | {k for e in listed for k in e if k != "seeds"} | {"seed"})
     runs = []
