@@ -15,6 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+import torch
 
 from safeoc.cli import main
 from safeoc.io import write_text
@@ -355,3 +356,47 @@ def test_written_files_follow_the_umask(tmp_path: Path) -> None:
     mask = os.umask(0)
     os.umask(mask)
     assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o666 & ~mask
+
+
+def test_a_checkpoint_from_another_run_is_refused(tmp_path: Path) -> None:
+    tiny = ["--trials", "2", "--episodes", "3", "--no-progress"]
+    assert main(["train", "tabular", *tiny, "--out", str(tmp_path / "four")]) == 0
+    assert main(["train", "tabular", *tiny, "--options", "2", "--out", str(tmp_path / "two")]) == 0
+    (tmp_path / "four" / "checkpoint.npz").write_bytes(
+        (tmp_path / "two" / "checkpoint.npz").read_bytes()
+    )
+    before = hashes(tmp_path)
+    for args in (
+        ["train", "tabular", "--out", "four", "--resume"],
+        ["evaluate", "four", "--exact"],
+    ):
+        assert_refused(safeoc(args, tmp_path), "holds theta of shape (2, 104, 2, 4)")
+    assert hashes(tmp_path) == before
+
+    deep = [
+        "--steps",
+        "256",
+        "--n-steps",
+        "128",
+        "--minibatches",
+        "4",
+        "--no-progress",
+        "--no-tensorboard",
+    ]
+    assert (
+        main(["train", "deep", "--env", "CartPole-v1", *deep, "--out", str(tmp_path / "cart")]) == 0
+    )
+    assert (
+        main(["train", "deep", "--env", "Pendulum-v1", *deep, "--out", str(tmp_path / "pend")]) == 0
+    )
+    (tmp_path / "pend" / "checkpoint.pt").write_bytes(
+        (tmp_path / "cart" / "checkpoint.pt").read_bytes()
+    )
+    state = torch.load(tmp_path / "cart" / "checkpoint.pt", weights_only=True)
+    del state["optimizer"]
+    torch.save(state, tmp_path / "cart" / "checkpoint.pt")  # the right tag, an entry missing
+    before = hashes(tmp_path)
+    for run in ("pend", "cart"):
+        for args in (["train", "deep", "--out", run, "--resume"], ["evaluate", run]):
+            assert_refused(safeoc(args, tmp_path), "the checkpoint does not fit this run's config")
+    assert hashes(tmp_path) == before

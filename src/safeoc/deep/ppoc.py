@@ -530,6 +530,20 @@ class SafePPOC:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore a ``state_dict``; one that does not fit this run's config (other options,
+        another environment, missing entries) is a ``CheckpointError`` in one line."""
+        try:
+            self.restore(state)
+        except (KeyError, RuntimeError, ValueError, TypeError, AttributeError) as err:
+            if isinstance(err, CheckpointError):
+                raise
+            first = str(err).strip().splitlines()[0] if str(err).strip() else ""
+            raise CheckpointError(
+                f"the checkpoint does not fit this run's config ({self.cfg.env}, "
+                f"{self.cfg.n_options} options): {type(err).__name__} {first[:160]}"
+            ) from None
+
+    def restore(self, state: dict[str, Any]) -> None:
         self.net.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.obs_rms.load(state["obs_rms"])

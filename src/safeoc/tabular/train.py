@@ -157,6 +157,20 @@ class RunState:
         )
 
 
+def check_tables_fit(path: Path, tables: SOCTables, cfg: TabularRunConfig) -> None:
+    """Refuse (one line) tables whose shapes are not those of ``cfg``'s run: a checkpoint
+    copied from a run with other options, another environment or another trial count."""
+    model = make_problem(cfg).model
+    expected = SOCTables.initial(model.n_states, model.n_actions, cfg.soc, trials=cfg.trials)
+    for name in SOCTables.NAMES:
+        found, wanted = getattr(tables, name).shape, getattr(expected, name).shape
+        if found != wanted:
+            raise CheckpointError(
+                f"{path} holds {name} of shape {found}, but the run's config ({cfg.env}, "
+                f"{cfg.trials} trials, {cfg.soc.n_options} options) needs {wanted}"
+            )
+
+
 def metrics_frame(metrics: np.ndarray) -> pd.DataFrame:
     """(trials, episodes, 6) metrics as a long table: trial, episode and one column per metric."""
     trials, episodes, _ = metrics.shape
@@ -199,7 +213,8 @@ def load_run(out: Path) -> RunState:
         out / CHECKPOINT_FILE, CHECKPOINT_KIND, (*SOCTables.NAMES, "rng_state", "episode")
     )
     tables = SOCTables(*(np.array(arrays[name], dtype=float) for name in SOCTables.NAMES))
-    if tables.theta.shape[0] != cfg.trials or arrays["rng_state"].shape != (cfg.trials, 6):
+    check_tables_fit(out / CHECKPOINT_FILE, tables, cfg)
+    if arrays["rng_state"].shape != (cfg.trials, 6):
         raise CheckpointError(f"{out / CHECKPOINT_FILE} does not hold {cfg.trials} trials")
     episode = int(arrays["episode"])
     frame = read_parquet(out / METRICS_FILE) if episode else None
