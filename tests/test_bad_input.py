@@ -400,3 +400,34 @@ def test_a_checkpoint_from_another_run_is_refused(tmp_path: Path) -> None:
         for args in (["train", "deep", "--out", run, "--resume"], ["evaluate", run]):
             assert_refused(safeoc(args, tmp_path), "the checkpoint does not fit this run's config")
     assert hashes(tmp_path) == before
+
+
+@pytest.mark.parametrize(
+    ("args", "message", "status"),
+    [
+        (["train", "tabular", "--out", "/proc/safeoc_run"], "(/proc/safeoc_run", 2),
+        (["train", "tabular", "--out", "x" * 300], "File name too long", 2),
+        (["train", "tabular", "--trials", "1000000000", "--out", "big"], "GiB of free memory", 2),
+        (["train", "tabular", "--options", "10000000", "--out", "big"], "GiB of free memory", 2),
+        (
+            ["train", "deep", "--options", "10000000", "--out", "big"],
+            "n_options must be at most 1024",
+            2,
+        ),
+    ],
+)
+def test_paths_and_sizes_that_cannot_work_are_one_line(
+    tmp_path: Path, args: list[str], message: str, status: int
+) -> None:
+    before = hashes(tmp_path)
+    result = safeoc(args, tmp_path)
+    assert result.returncode == status and "Traceback" not in result.stderr, result.stderr
+    assert result.stderr.count("\n") == 1 and message in result.stderr, result.stderr
+    assert hashes(tmp_path) == before and not (tmp_path / "big").exists()
+
+
+def test_a_monte_carlo_too_large_for_memory_is_one_line(workspace: Path) -> None:
+    before = hashes(workspace)
+    result = safeoc(["evaluate", "run", "--monte-carlo", "1000000000"], workspace)
+    assert_refused(result, "roll-outs per start state needs about")
+    assert hashes(workspace) == before

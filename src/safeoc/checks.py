@@ -4,6 +4,7 @@ value, raised as ``ValueError`` (the command line prints it and exits 2)."""
 from __future__ import annotations
 
 import math
+import os
 from typing import Any
 
 
@@ -34,3 +35,21 @@ def check_bool(name: str, value: Any) -> None:
 def check_choice(name: str, value: Any, choices: tuple[str, ...]) -> None:
     if value not in choices:
         raise ValueError(f"{name} must be one of {list(choices)}, got {value!r}")
+
+
+def free_memory_bytes() -> int | None:
+    """Memory available to this process now (Linux), or None where it cannot be told."""
+    try:
+        return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_memory(what: str, needed_bytes: float) -> None:
+    """Refuse (one line, with the estimate) to allocate more than the free memory."""
+    free = free_memory_bytes()
+    if free is not None and needed_bytes > free:
+        raise ValueError(
+            f"{what} needs about {needed_bytes / 2**30:,.1f} GiB, more than the "
+            f"{free / 2**30:,.1f} GiB of free memory"
+        )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import atexit
+import errno
 import os
 import sys
 import time
@@ -56,6 +57,10 @@ def stopped_by_ctrl_c(message: Callable[[], str]) -> Iterator[None]:
         raise Interrupted(message()) from None
 
 
+BAD_PATH_ERRNOS = frozenset(
+    {errno.ENOENT, errno.EACCES, errno.EPERM, errno.EROFS, errno.ENAMETOOLONG}
+    | {errno.ENOTDIR, errno.EISDIR, errno.EEXIST, errno.EINVAL}
+)
 SWEEP_STOP = (
     "stopped: finished runs are kept and unfinished ones resume from their checkpoints when "
     "the same command is launched again"
@@ -641,6 +646,13 @@ def main(argv: list[str] | None = None) -> int:
     except (UserError, ValueError) as err:
         typer.echo(f"error: {err}", err=True)
         return 2
+    except MemoryError:
+        typer.echo("error: out of memory; ask for fewer trials, options or roll-outs", err=True)
+        return 2
+    except OSError as err:  # a path that cannot be written, a full disk
+        where = f" ({err.filename})" if err.filename else ""
+        typer.echo(f"error: {err.strerror or err}{where}", err=True)
+        return 2 if err.errno in BAD_PATH_ERRNOS else 1
     if code == 130:  # Typer's silent exit for a Ctrl-C outside a training loop
         typer.echo("interrupted", err=True)
     return code if isinstance(code, int) else 0

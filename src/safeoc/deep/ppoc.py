@@ -56,6 +56,7 @@ from safeoc.returns import arrival_moments, mixture_moments, option_critic_advan
 
 CHECKPOINT_KIND = "safeoc-ppoc-v2"
 COMPILE_FROM_STEPS = 100_000
+MAX_OPTIONS = 1024
 
 
 @dataclass(frozen=True)
@@ -107,6 +108,8 @@ class PPOCConfig:
         ):
             check_int(name, getattr(self, name), 1)
         check_int("seed", self.seed, 0)
+        if self.n_options > MAX_OPTIONS:
+            raise ValueError(f"n_options must be at most {MAX_OPTIONS}, got {self.n_options}")
         for name in ("gamma", "gae_lambda"):
             check_number(name, getattr(self, name), 0.0, 1.0)
         check_number("psi", self.psi, 0.0, 1e6)

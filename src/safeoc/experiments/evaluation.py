@@ -24,6 +24,7 @@ import gymnasium as gym
 import numpy as np
 
 from safeoc.checkpoint import save_arrays
+from safeoc.checks import check_memory
 from safeoc.io import write_json
 from safeoc.tabular.exact import OptionPolicy, evaluate
 from safeoc.tabular.montecarlo import monte_carlo
@@ -60,6 +61,10 @@ def evaluate_run(
         mean, var = values.start_mean, values.start_var
     else:
         steps = horizon or problem.max_steps
+        check_memory(
+            f"{n_rollouts:,} roll-outs per start state",
+            8.0 * state.cfg.trials * len(starts) * n_rollouts,
+        )
         est = monte_carlo(
             policy,
             problem.model,

@@ -27,7 +27,7 @@ from safeoc.checkpoint import (
     load_arrays,
     save_arrays,
 )
-from safeoc.checks import check_int
+from safeoc.checks import check_int, check_memory
 from safeoc.envs.model import TabularModel, tabular_model
 from safeoc.io import (
     CONFIG_VERSION,
@@ -157,6 +157,12 @@ class RunState:
         )
 
 
+def run_bytes(cfg: TabularRunConfig, problem: Problem) -> float:
+    """Memory of a run's tables (five, with a trial axis) and metrics (float64)."""
+    n = problem.model.n_states * cfg.soc.n_options * problem.model.n_actions
+    return 8.0 * cfg.trials * (5 * n + len(METRIC_NAMES) * cfg.episodes)
+
+
 def check_tables_fit(path: Path, tables: SOCTables, cfg: TabularRunConfig) -> None:
     """Refuse (one line) tables whose shapes are not those of ``cfg``'s run: a checkpoint
     copied from a run with other options, another environment or another trial count."""
@@ -279,6 +285,9 @@ def train_tabular(
         if cfg is None:
             raise ValueError("a new run needs a configuration")
         problem = make_problem(cfg)  # validates before anything is written
+        check_memory(
+            f"a run of {cfg.trials} trials x {cfg.episodes} episodes", run_bytes(cfg, problem)
+        )
         prepare_run_folder(folder, overwrite)
         write_json(folder / CONFIG_FILE, config_json(cfg))
         state = RunState.fresh(cfg, problem)
