@@ -180,7 +180,8 @@ def test_ctrl_c_keeps_the_checkpoint_says_how_to_resume_and_exits_130(tmp_path: 
     assert again.returncode == 0, again.stderr
 
     deep = tmp_path / "deep"
-    args = ["train", "deep", "--env", "CartPole-v1", "--steps", "10000000", "--n-steps", "256"]
+    args = ["train", "deep", "--env", "CartPole-v1", "--steps", "10000000", "--no-compile"]
+    args += ["--n-steps", "256"]
     args += [
         "--minibatches",
         "4",
@@ -431,3 +432,30 @@ def test_a_monte_carlo_too_large_for_memory_is_one_line(workspace: Path) -> None
     result = safeoc(["evaluate", "run", "--monte-carlo", "1000000000"], workspace)
     assert_refused(result, "roll-outs per start state needs about")
     assert hashes(workspace) == before
+
+
+def test_one_writer_per_run_folder(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    args = ["train", "tabular", "--trials", "4", "--episodes", "1000000"]
+    args += ["--checkpoint-every", "20", "--out", str(run), "--no-progress"]
+    first = subprocess.Popen(
+        [sys.executable, "-m", "safeoc.cli", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while not (run / "metrics.parquet").is_file() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        for args in (
+            ["train", "tabular", "--out", "run", "--overwrite", "--trials", "2"],
+            ["train", "tabular", "--out", "run", "--resume"],
+            ["evaluate", "run", "--exact"],
+        ):
+            result = safeoc(args, tmp_path)
+            assert_refused(result, "run is in use by another safeoc process")
+        assert first.poll() is None  # the first run goes on, its files intact
+        assert (run / "checkpoint.npz").is_file() and (run / "config.json").is_file()
+    finally:
+        first.kill()
+        first.wait()

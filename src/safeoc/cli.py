@@ -17,7 +17,7 @@ import gymnasium as gym
 import typer
 
 import safeoc  # noqa: F401  (registers the environments)
-from safeoc.io import Interrupted, read_table
+from safeoc.io import Interrupted, read_table, run_lock
 
 MUJOCO_ENVS = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")  # experiments.mujoco.ENVS
 MUJOCO_PSI_GRID = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)  # experiments.mujoco.PSI_GRID
@@ -400,7 +400,8 @@ def evaluate_cmd(
             raise UserError(f"--episodes must be >= 1, got {episodes}")
         from safeoc.deep.evaluate import evaluate_deep
 
-        result = evaluate_deep(run, episodes=episodes, seed=10_000 + seed, gif=gif)
+        with run_lock(run):
+            result = evaluate_deep(run, episodes=episodes, seed=10_000 + seed, gif=gif)
         for mode in ("deterministic", "stochastic"):
             r = result[mode]
             typer.echo(
@@ -421,14 +422,15 @@ def evaluate_cmd(
         raise UserError(f"--monte-carlo must be >= 2, got {monte_carlo}")
     if horizon is not None and horizon < 1:
         raise UserError(f"--horizon must be >= 1, got {horizon}")
-    summary = evaluate_run(
-        run,
-        "exact" if exact else "monte-carlo",
-        n_rollouts=monte_carlo or 100,
-        seed=seed,
-        horizon=horizon,
-        out=out,
-    )
+    with run_lock(run):
+        summary = evaluate_run(
+            run,
+            "exact" if exact else "monte-carlo",
+            n_rollouts=monte_carlo or 100,
+            seed=seed,
+            horizon=horizon,
+            out=out,
+        )
     typer.echo(summary_table(summary))
     typer.echo(f"wrote {summary['folder']}/variance_map.npz, variance_map.json and heat maps")
 

@@ -7,7 +7,8 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -130,8 +131,43 @@ def prepare_output_folder(folder: Path, kind: str, overwrite: bool, exists_hint:
         if not overwrite:
             raise ValueError(f"{folder} exists; {exists_hint}")
         check_removable(folder)
+        check_not_in_use(folder)
         shutil.rmtree(folder)
     mark_folder(folder, kind)
+
+
+LOCK_FILE = ".lock"
+
+
+@contextmanager
+def run_lock(folder: Path) -> Iterator[None]:
+    """Hold ``folder``'s lock (an empty ``.lock`` file, locked with ``flock``; the system
+    releases it when the process dies) while the block runs: one writer per run folder. A
+    second process is refused in one line (``ValueError``)."""
+    try:
+        import fcntl
+    except ImportError:  # no POSIX locks on this system: no check
+        yield
+        return
+    folder.mkdir(parents=True, exist_ok=True)
+    with (folder / LOCK_FILE).open("a+") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise ValueError(
+                f"{folder} is in use by another safeoc process; wait for it or stop it first"
+            ) from None
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def check_not_in_use(folder: Path) -> None:
+    """``run_lock`` for an instant: refuse a folder another process holds."""
+    if (folder / LOCK_FILE).is_file():
+        with run_lock(folder):
+            pass
 
 
 def read_parquet(path: str | os.PathLike[str]) -> pd.DataFrame:

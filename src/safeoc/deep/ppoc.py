@@ -50,6 +50,7 @@ from safeoc.io import (
     check_same_settings,
     read_config,
     require_fields,
+    run_lock,
     write_json,
 )
 from safeoc.returns import arrival_moments, mixture_moments, option_critic_advantages
@@ -704,26 +705,31 @@ def train_deep(
         state = load_checkpoint(folder / CHECKPOINT_FILE)
         agent = SafePPOC(cfg)
         agent.load_state_dict(state)
-        truncate_progress(folder / PROGRESS_FILE, agent.update)
     else:
         if cfg is None:
             raise ValueError("a new run needs a configuration")
         agent = SafePPOC(cfg)  # checks the environment before anything is written
-        try:
+    try:
+        if not resume:
             prepare_run_folder(folder, overwrite)
-        except ValueError:
-            agent.envs.close()
-            raise
-        write_json(
-            folder / CONFIG_FILE,
-            {
-                **asdict(cfg),
-                "trainer": "deep",
-                "safeoc_version": safeoc.__version__,
-                "config_version": CONFIG_VERSION,
-            },
-        )
-        save_checkpoint(folder / CHECKPOINT_FILE, agent)  # a run can resume from its start
+        with run_lock(folder):
+            if resume:
+                truncate_progress(folder / PROGRESS_FILE, agent.update)
+            else:
+                config = {**asdict(cfg), "trainer": "deep", "safeoc_version": safeoc.__version__}
+                write_json(folder / CONFIG_FILE, {**config, "config_version": CONFIG_VERSION})
+                save_checkpoint(folder / CHECKPOINT_FILE, agent)  # resumable from its start
+            return run_updates(folder, agent, progress, tensorboard, max_updates)
+    finally:
+        agent.envs.close()
+
+
+def run_updates(
+    folder: Path, agent: SafePPOC, progress: bool, tensorboard: bool, max_updates: int | None
+) -> SafePPOC:
+    """Collect and learn until the run's last update (or ``max_updates`` more), logging every
+    update and checkpointing every ``checkpoint_every``."""
+    cfg = agent.cfg
     writer = None
     if tensorboard:
         from torch.utils.tensorboard import SummaryWriter
@@ -768,7 +774,6 @@ def train_deep(
             bar.update(cfg.batch_size)
     if writer is not None:
         writer.close()
-    agent.envs.close()
     return agent
 
 

@@ -36,6 +36,7 @@ from safeoc.io import (
     read_config,
     read_parquet,
     require_fields,
+    run_lock,
     write_json,
 )
 from safeoc.tabular.engine import CompiledModel, run_trials
@@ -274,24 +275,32 @@ def train_tabular(
     if resume:
         state = load_run(folder)
         problem = make_problem(state.cfg)
-        if episodes is not None:
-            if episodes < state.episode:
-                raise ValueError(
-                    f"--episodes {episodes} is below the {state.episode} episodes the run has done"
-                )
-            state.cfg = replace(state.cfg, episodes=episodes)
-            write_json(folder / CONFIG_FILE, config_json(state.cfg))
-    else:
-        if cfg is None:
-            raise ValueError("a new run needs a configuration")
-        problem = make_problem(cfg)  # validates before anything is written
-        check_memory(
-            f"a run of {cfg.trials} trials x {cfg.episodes} episodes", run_bytes(cfg, problem)
-        )
-        prepare_run_folder(folder, overwrite)
+        if episodes is not None and episodes < state.episode:
+            raise ValueError(
+                f"--episodes {episodes} is below the {state.episode} episodes the run has done"
+            )
+        with run_lock(folder):
+            if episodes is not None:
+                state.cfg = replace(state.cfg, episodes=episodes)
+                write_json(folder / CONFIG_FILE, config_json(state.cfg))
+            return run_chunks(folder, state, problem, workers, progress)
+    if cfg is None:
+        raise ValueError("a new run needs a configuration")
+    problem = make_problem(cfg)  # validates before anything is written
+    check_memory(f"a run of {cfg.trials} trials x {cfg.episodes} episodes", run_bytes(cfg, problem))
+    prepare_run_folder(folder, overwrite)
+    with run_lock(folder):
         write_json(folder / CONFIG_FILE, config_json(cfg))
         state = RunState.fresh(cfg, problem)
         save_run(folder, state)
+        return run_chunks(folder, state, problem, workers, progress)
+
+
+def run_chunks(
+    folder: Path, state: RunState, problem: Problem, workers: int | None, progress: bool
+) -> RunState:
+    """Train to ``state.cfg.episodes`` in chunks of ``checkpoint_every`` episodes, saving
+    metrics and checkpoint after each."""
     bar = tqdm(
         total=state.cfg.episodes,
         initial=state.episode,
