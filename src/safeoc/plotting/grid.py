@@ -26,21 +26,35 @@ def draw_grid(ax: Axes, grid: GridLayout, goal_state: int, letters: bool = True)
     codes[goal] = 3
     ax.imshow(codes, cmap=GRID_COLOURS, vmin=0, vmax=3, interpolation="nearest")
     if letters:
-        rows, cols = np.nonzero(grid.frozen)
-        for r, c in zip(rows, cols, strict=True):
-            ax.text(c, r, "F", ha="center", va="center", fontsize=8, color="#1f3b73")
-        ax.text(
-            goal[1],
-            goal[0],
-            "G",
-            ha="center",
-            va="center",
-            fontsize=10,
-            color="white",
-            weight="bold",
-        )
+        label_cells(ax, grid, goal_state)
     ax.set_xticks([])
     ax.set_yticks([])
+
+
+def label_cells(
+    ax: Axes,
+    grid: GridLayout,
+    goal_state: int,
+    size: float = 8,
+    goal_size: float = 10,
+    zorder: float = 3,
+) -> None:
+    """Write F on the frozen cells and G on the goal (``zorder`` above what is drawn below)."""
+    rows, cols = np.nonzero(grid.frozen)
+    for r, c in zip(rows, cols, strict=True):
+        ax.text(c, r, "F", ha="center", va="center", fontsize=size, color="#1f3b73", zorder=zorder)
+    goal = grid.cells[goal_state]
+    ax.text(
+        goal[1],
+        goal[0],
+        "G",
+        ha="center",
+        va="center",
+        fontsize=goal_size,
+        color="white",
+        weight="bold",
+        zorder=zorder,
+    )
 
 
 def save_environment_figure(
@@ -168,21 +182,7 @@ def save_trajectories(
                 (r0, c0), (r1, c1) = cells[t], cells[t + 1]
                 ax.plot([c0, c1], [r0, r1], color=colours(int(w) % 10), lw=1.4, alpha=0.75)
             ax.plot(cells[0, 1], cells[0, 0], "o", color="black", ms=6, zorder=4)
-            frozen_rows, frozen_cols = np.nonzero(grid.frozen)
-            for r, c in zip(frozen_rows, frozen_cols, strict=True):  # above the lines
-                ax.text(c, r, "F", ha="center", va="center", fontsize=6, color="#1f3b73", zorder=5)
-            goal = grid.cells[goal_state]
-            ax.text(
-                goal[1],
-                goal[0],
-                "G",
-                ha="center",
-                va="center",
-                fontsize=9,
-                color="white",
-                weight="bold",
-                zorder=5,
-            )
+            label_cells(ax, grid, goal_state, size=6, goal_size=9, zorder=5)  # above the lines
             moves = len(options)
             outcome = (
                 f"reached G in {moves} steps"
