@@ -11,13 +11,15 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 from safeoc.cli import main
+from safeoc.deep.ppoc import load_checkpoint
 from safeoc.io import write_text
 from safeoc.tabular.train import load_run
 
@@ -459,3 +461,172 @@ def test_one_writer_per_run_folder(tmp_path: Path) -> None:
     finally:
         first.kill()
         first.wait()
+
+
+# Environments that go wrong the way a user's can: a rare reward too large to square
+# (tabular), a NaN reward after 3,000 steps (deep). Registered by a launcher that then runs
+# the command line as `safeoc` does.
+ENVS = '''
+import sys
+import gymnasium as gym
+import numpy as np
+from gymnasium.envs.classic_control.pendulum import PendulumEnv
+
+
+class RareHugeReward(gym.Env):
+    """One step from state 0: reward 0 (p 0.99) or 1e160 (p 0.01), whose square is inf."""
+
+    observation_space = gym.spaces.Discrete(3)
+    action_space = gym.spaces.Discrete(2)
+
+    def __init__(self):
+        self.P = {
+            0: {a: [(0.99, 1, 0.0, True), (0.01, 2, 1e160, True)] for a in range(2)},
+            1: {a: [(1.0, 1, 0.0, True)] for a in range(2)},
+            2: {a: [(1.0, 2, 0.0, True)] for a in range(2)},
+        }
+
+
+class NaNRewardPendulum(PendulumEnv):
+    steps = 0
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        NaNRewardPendulum.steps += 1
+        reward = np.nan if NaNRewardPendulum.steps == 3000 else reward
+        return obs, reward, terminated, truncated, info
+
+
+gym.register("test/RareHugeReward-v0", entry_point=RareHugeReward, max_episode_steps=5)
+gym.register("test/NaNRewardPendulum-v0", entry_point=NaNRewardPendulum, max_episode_steps=200)
+'''
+LAUNCHER = ENVS + "from safeoc.cli import run\n\nrun()\n"
+
+
+def launch(args: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
+    (cwd / "launcher.py").write_text(LAUNCHER)
+    return subprocess.run(
+        [sys.executable, "launcher.py", *args], cwd=cwd, capture_output=True, text=True, timeout=300
+    )
+
+
+def assert_diverged(result: subprocess.CompletedProcess[str]) -> str:
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
+    assert result.stderr.count("\n") == 1 and "became NaN or infinite" in result.stderr
+    return result.stderr
+
+
+def test_a_diverging_tabular_run_stops_naming_the_episode_and_keeps_its_checkpoint(
+    tmp_path: Path,
+) -> None:
+    base = ["train", "tabular", "--env", "test/RareHugeReward-v0", "--trials", "2"]
+    base += ["--checkpoint-every", "10", "--no-progress"]
+    message = assert_diverged(launch([*base, "--episodes", "400", "--out", "run"], tmp_path))
+    episode = int(message.split("in episode ")[1].split(";")[0])
+    good = int(message.split("checkpoint at episode ")[1].split(" ")[0])
+    assert good == (episode - 1) // 10 * 10 and " of trial " in message
+    exec(ENVS, {})  # so that this process knows the environment too
+    saved = load_run(tmp_path / "run")
+    assert saved.episode == good and saved.metrics.shape[1] == good
+    assert all(np.isfinite(a).all() for a in saved.tables.arrays().values())
+    # Independently: the same run stopped one episode earlier is finite; at that episode not.
+    short = ["--checkpoint-every", "1000", "--out"]
+    assert launch([*base, "--episodes", str(episode - 1), *short, "a"], tmp_path).returncode == 0
+    assert f"in episode {episode};" in assert_diverged(
+        launch([*base, "--episodes", str(episode), *short, "b"], tmp_path)
+    )
+
+
+def test_a_diverging_deep_run_stops_naming_the_update_and_keeps_its_checkpoint(
+    tmp_path: Path,
+) -> None:
+    args = ["train", "deep", "--env", "test/NaNRewardPendulum-v0", "--steps", "5120"]
+    args += ["--n-steps", "256", "--epochs", "1", "--minibatches", "1", "--checkpoint-every", "5"]
+    args += ["--no-compile", "--no-progress", "--no-tensorboard", "--out", "run"]
+    message = assert_diverged(launch(args, tmp_path))
+    # Step 3,000 lies in the 12th rollout of 256 steps; the last checkpoint before is update 10.
+    assert "in update 12;" in message and "checkpoint at update 10 " in message, message
+    state = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert int(state["update"]) == 10
+    assert all(torch.isfinite(v).all() for v in state["model"].values())
+
+
+@pytest.fixture
+def small_disk(tmp_path: Path) -> Iterator[Path]:
+    """A 4 MiB tmpfs holding a finished tabular run (mounting needs root, as on CI)."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=4m", "tmpfs", str(disk)]).returncode:
+        pytest.skip("needs permission to mount a tmpfs")
+    try:
+        args = ["train", "tabular", "--trials", "2", "--episodes", "30", "--out", "run"]
+        assert safeoc([*args, "--no-progress"], disk).returncode == 0
+        yield disk
+    finally:
+        subprocess.run(["umount", "-l", str(disk)], check=True)
+
+
+def fill(disk: Path) -> None:
+    """Write to ``disk`` until it is full."""
+    with (disk / "filler").open("wb", buffering=0) as f:
+        for size in (1 << 16, 1 << 10, 1):
+            try:
+                while True:
+                    f.write(b"\0" * size)
+            except OSError:
+                pass
+
+
+def paths(root: Path) -> set[str]:
+    return {str(p.relative_to(root)) for p in root.rglob("*")}
+
+
+DEEP_TINY = ["--env", "CartPole-v1", "--steps", "256", "--n-steps", "128", "--no-compile"]
+COMMANDS_THAT_WRITE = [
+    ["train", "tabular", "--trials", "2", "--episodes", "30", "--out", "new", "--no-progress"],
+    ["train", "tabular", "--out", "run", "--resume", "--episodes", "300", "--no-progress"],
+    ["train", "deep", *DEEP_TINY, "--no-progress", "--no-tensorboard", "--out", "new"],
+    ["evaluate", "run", "--exact"],
+    ["evaluate", "run", "--monte-carlo", "20"],
+    ["sweep", str(Path(__file__).parents[1] / "examples/sweeps/tiny.toml"), "--out", "new"],
+    ["reproduce", "fourrooms", "--quick", "--out", "new"],
+    ["env", "show", "--render", "png", "--out", "new.png"],
+    ["env", "show", "--out", "new.txt"],
+]
+
+
+@pytest.mark.parametrize("args", COMMANDS_THAT_WRITE, ids=lambda a: " ".join(a[:2]))
+def test_a_full_disk_is_one_line_exit_1_and_leaves_nothing_behind(
+    small_disk: Path, args: list[str]
+) -> None:
+    fill(small_disk)
+    before, listing = hashes(small_disk), paths(small_disk)
+    result = safeoc(args, small_disk)
+    assert result.returncode == 1 and "Traceback" not in result.stderr, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.startswith("error:")]
+    assert lines and "No space left on device" in lines[-1], result.stderr
+    assert f"({small_disk}" in lines[-1] or "(new" in lines[-1] or "(run" in lines[-1], lines
+    assert hashes(small_disk) == before and paths(small_disk) == listing
+    (small_disk / "filler").unlink()  # with space again, the run goes on from its checkpoint
+    resume = ["train", "tabular", "--out", "run", "--resume", "--episodes", "40", "--no-progress"]
+    assert safeoc(resume, small_disk).returncode == 0
+    assert load_run(small_disk / "run").episode == 40
+
+
+@pytest.mark.parametrize("args", COMMANDS_THAT_WRITE, ids=lambda a: " ".join(a[:2]))
+def test_a_read_only_folder_is_one_line_exit_2(small_disk: Path, args: list[str]) -> None:
+    before = hashes(small_disk)
+    subprocess.run(["mount", "-o", "remount,ro", str(small_disk)], check=True)
+    result = safeoc(args, small_disk)
+    assert_refused(result, "Read-only file system")
+    assert hashes(small_disk) == before
+
+
+def test_plot_curves_with_a_runs_metrics_deleted_is_one_line(tmp_path: Path) -> None:
+    tiny = Path(__file__).parents[1] / "examples/sweeps/tiny.toml"
+    assert safeoc(["sweep", str(tiny), "--out", "sw"], tmp_path).returncode == 0
+    metrics = next((tmp_path / "sw").glob("psi=*/metrics.parquet"))
+    metrics.unlink()
+    before = hashes(tmp_path)
+    assert_refused(safeoc(["plot", "curves", "sw"], tmp_path), str(metrics.relative_to(tmp_path)))
+    assert hashes(tmp_path) == before

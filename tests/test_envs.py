@@ -151,6 +151,28 @@ def test_toy_text_models() -> None:
     assert cliff.P.shape == (48, 4, 48) and cliff.reward_mean.min() == -100
 
 
+class TwoRewards(gym.Env):
+    """From state 0, reward 0 (p 0.99) or 1e155 (p 0.01) on the way to terminal state 1."""
+
+    observation_space = gym.spaces.Discrete(2)
+    action_space = gym.spaces.Discrete(1)
+
+    def __init__(self) -> None:
+        self.P = {
+            0: {0: [(0.99, 1, 0.0, True), (0.01, 1, 1e155, True)]},
+            1: {0: [(1.0, 1, 0.0, True)]},
+        }
+
+
+def test_toy_text_reward_moments_of_large_rewards() -> None:
+    """Mean and variance of a two-outcome reward by hand; 1e155 squared overflows on its own."""
+    model = tabular_model(TwoRewards())
+    mean = 0.01 * 1e155
+    var = 0.99 * mean**2 + (0.1 * (1e155 - mean)) ** 2
+    assert model.reward_mean[0, 0, 1] == pytest.approx(mean, rel=1e-12)
+    assert model.reward_var[0, 0, 1] == pytest.approx(var, rel=1e-12)
+
+
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [

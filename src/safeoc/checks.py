@@ -7,6 +7,8 @@ import math
 import os
 from typing import Any
 
+import numpy as np
+
 
 def is_number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
@@ -53,3 +55,16 @@ def check_memory(what: str, needed_bytes: float) -> None:
             f"{what} needs about {needed_bytes / 2**30:,.1f} GiB, more than the "
             f"{free / 2**30:,.1f} GiB of free memory"
         )
+
+
+class Diverged(RuntimeError):
+    """Training produced a NaN or an infinite value; the run keeps its last good checkpoint
+    (the command line prints the message and exits 1)."""
+
+
+def first_non_finite(arrays: dict[str, Any]) -> str | None:
+    """The name of the first array (NumPy or PyTorch) holding a NaN or an infinity, or None."""
+    for name, value in arrays.items():
+        if not bool(np.isfinite(np.asarray(value)).all()):
+            return name
+    return None

@@ -17,6 +17,7 @@ import gymnasium as gym
 import typer
 
 import safeoc  # noqa: F401  (registers the environments)
+from safeoc.checks import Diverged
 from safeoc.io import Interrupted, read_table, run_lock
 
 MUJOCO_ENVS = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")  # experiments.mujoco.ENVS
@@ -645,6 +646,9 @@ def main(argv: list[str] | None = None) -> int:
     except Interrupted as stop:
         typer.echo(f"interrupted: {stop}", err=True)
         return 130
+    except Diverged as err:
+        typer.echo(f"error: diverged: {err}", err=True)
+        return 1
     except (UserError, ValueError) as err:
         typer.echo(f"error: {err}", err=True)
         return 2

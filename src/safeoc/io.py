@@ -8,7 +8,7 @@ import os
 import shutil
 import tempfile
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -19,21 +19,65 @@ if TYPE_CHECKING:
 def atomic_write(path: str | os.PathLike[str], write: Callable[[Path], None]) -> Path:
     """Call ``write(tmp)`` on a temporary file beside ``path``, then rename it onto ``path``.
 
-    A crash or an exception inside ``write`` leaves ``path`` as it was.
+    A crash or an exception inside ``write`` leaves ``path`` as it was, and no folder made for
+    it; an ``OSError`` names ``path``, not the temporary file.
     """
     target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        write(tmp)
-        os.chmod(tmp, 0o666 & ~current_umask())  # mkstemp's 0600 would hide results from others
-        os.replace(tmp, target)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    tmp_name = ""
+    with made_folder(target.parent):
+        try:
+            fd, tmp_name = tempfile.mkstemp(
+                dir=target.parent, prefix=f".{target.name}.", suffix=".tmp"
+            )
+            os.close(fd)
+            write(Path(tmp_name))
+            os.chmod(tmp_name, 0o666 & ~current_umask())  # not mkstemp's 0600: results are shared
+            os.replace(tmp_name, target)
+        except OSError as err:
+            if err.filename in (None, tmp_name):  # a full disk: name the file meant
+                raise OSError(err.errno, err.strerror or str(err), str(target)) from None
+            raise
+        finally:
+            if tmp_name and os.path.exists(tmp_name):
+                os.unlink(tmp_name)
     return target
+
+
+@contextmanager
+def made_folder(folder: Path) -> Iterator[Path]:
+    """Make ``folder`` and its missing parents for the block; if the block fails, remove those
+    of them that are still empty."""
+    missing = []
+    parent = folder
+    while not parent.exists() and parent != parent.parent:
+        missing.append(parent)
+        parent = parent.parent
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        yield folder
+    except BaseException:
+        for made in missing:  # deepest first
+            with suppress(OSError):
+                made.rmdir()
+        raise
+
+
+@contextmanager
+def written_together(folder: Path) -> Iterator[Path]:
+    """A staging folder beside ``folder`` for the block to write into; when the block succeeds
+    its files are moved into ``folder`` (each by an atomic rename), when it fails none is: a
+    set of result files is written whole or not at all."""
+    with made_folder(folder.parent):
+        staging = Path(
+            tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}.", suffix=".partial")
+        )
+        try:
+            yield staging
+            with made_folder(folder):
+                for item in sorted(staging.iterdir()):
+                    os.replace(item, folder / item.name)
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
 
 
 def current_umask() -> int:
@@ -117,8 +161,25 @@ def check_removable(folder: Path) -> None:
 
 def mark_folder(folder: Path, kind: str) -> None:
     """Create ``folder`` (and parents) and write the marker that says safeoc made it."""
+    existed = folder.exists()
     folder.mkdir(parents=True, exist_ok=True)
-    write_text(folder / MARKER_FILE, f"{kind}\n")
+    try:
+        write_text(folder / MARKER_FILE, f"{kind}\n")
+    except OSError:
+        if not existed:
+            shutil.rmtree(folder, ignore_errors=True)
+        raise
+
+
+@contextmanager
+def removed_on_failure(folder: Path) -> Iterator[None]:
+    """Remove ``folder``, a run folder just made, if the block fails: a run that could not
+    write its config and first checkpoint (a full disk, Ctrl-C) leaves nothing behind."""
+    try:
+        yield
+    except BaseException:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise
 
 
 def prepare_output_folder(folder: Path, kind: str, overwrite: bool, exists_hint: str) -> None:

@@ -16,7 +16,7 @@ import numpy as np
 from safeoc.deep.acting import softmax
 from safeoc.deep.networks import NumpyHeads
 from safeoc.deep.ppoc import CHECKPOINT_FILE, SafePPOC, config_from_run, load_checkpoint
-from safeoc.io import write_json
+from safeoc.io import write_json, written_together
 
 
 def load_agent(run: Path) -> SafePPOC:
@@ -110,16 +110,16 @@ def evaluate_deep(
             "first_episode_option_segments": option_segments(traces[0]),
         }
         env.close()
-    eval_dir = folder / "eval"
-    eval_dir.mkdir(exist_ok=True)
-    if gif:
-        out["gif"] = write_gif(agent, heads, eval_dir / "episode.gif", seed)
-    write_json(eval_dir / "evaluation.json", out)
+    with written_together(folder / "eval") as staging:
+        if gif:
+            failed = write_gif(agent, heads, staging / "episode.gif", seed)
+            out["gif"] = failed or str(folder / "eval" / "episode.gif")
+        write_json(staging / "evaluation.json", out)
     return out
 
 
-def write_gif(agent: SafePPOC, heads: NumpyHeads, path: Path, seed: int) -> str:
-    """A GIF of one deterministic episode, or the reason why rendering did not work."""
+def write_gif(agent: SafePPOC, heads: NumpyHeads, path: Path, seed: int) -> str | None:
+    """Write a GIF of one deterministic episode; None, or the reason why rendering failed."""
     try:
         env = gym.make(agent.cfg.env, render_mode="rgb_array")
         frames: list[np.ndarray] = []
@@ -129,6 +129,6 @@ def write_gif(agent: SafePPOC, heads: NumpyHeads, path: Path, seed: int) -> str:
 
         images = [Image.fromarray(f) for f in frames[::2]]
         images[0].save(path, save_all=True, append_images=images[1:], duration=40, loop=0)
-        return str(path)
+        return None
     except Exception as err:  # rendering needs an OpenGL context that headless machines lack
         return f"not written: rendering failed ({type(err).__name__}: {err})"

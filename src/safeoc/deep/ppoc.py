@@ -38,7 +38,7 @@ from tqdm import tqdm
 
 import safeoc
 from safeoc.checkpoint import CheckpointError, generator_from_state, generator_state
-from safeoc.checks import check_bool, check_int, check_number
+from safeoc.checks import Diverged, check_bool, check_int, check_number, first_non_finite
 from safeoc.deep.acting import act_compiled, act_reference, softmax
 from safeoc.deep.envs import make_envs
 from safeoc.deep.fused import FusedAdamUpdate
@@ -49,6 +49,7 @@ from safeoc.io import (
     atomic_write,
     check_same_settings,
     read_config,
+    removed_on_failure,
     require_fields,
     run_lock,
     write_json,
@@ -717,8 +718,9 @@ def train_deep(
                 truncate_progress(folder / PROGRESS_FILE, agent.update)
             else:
                 config = {**asdict(cfg), "trainer": "deep", "safeoc_version": safeoc.__version__}
-                write_json(folder / CONFIG_FILE, {**config, "config_version": CONFIG_VERSION})
-                save_checkpoint(folder / CHECKPOINT_FILE, agent)  # resumable from its start
+                with removed_on_failure(folder):
+                    write_json(folder / CONFIG_FILE, {**config, "config_version": CONFIG_VERSION})
+                    save_checkpoint(folder / CHECKPOINT_FILE, agent)  # resumable from its start
             return run_updates(folder, agent, progress, tensorboard, max_updates)
     finally:
         agent.envs.close()
@@ -748,12 +750,14 @@ def run_updates(
         stop = (
             cfg.n_updates if max_updates is None else min(cfg.n_updates, agent.update + max_updates)
         )
+        saved = agent.update
         while agent.update < stop:
             start = time.perf_counter()
             rollout = agent.collect()
             middle = time.perf_counter()
             stats = agent.learn(rollout)
             end = time.perf_counter()
+            check_finite(folder, agent, stats, saved)
             recent = float(np.mean(agent.recent_returns)) if agent.recent_returns else float("nan")
             row = {
                 "update": agent.update,
@@ -770,11 +774,29 @@ def run_updates(
                     writer.add_scalar(f"{metric_group(key)}/{key}", value, agent.global_step)
             if agent.update % cfg.checkpoint_every == 0 or agent.update == stop:
                 save_checkpoint(folder / CHECKPOINT_FILE, agent)
+                saved = agent.update
             bar.set_postfix_str(f"return {recent:.1f}, {row['steps_per_second']:.0f} steps/s")
             bar.update(cfg.batch_size)
     if writer is not None:
         writer.close()
     return agent
+
+
+def check_finite(folder: Path, agent: SafePPOC, stats: dict[str, float], saved: int) -> None:
+    """Stop (``Diverged``, naming the update) when a loss, a weight, an Adam moment or an
+    observation statistic became NaN or infinite; the checkpoint of update ``saved`` stays."""
+    values: dict[str, Any] = {f"loss {k}": v for k, v in stats.items() if k in LOSS_TERMS}
+    values |= {f"weight {k}": p.detach() for k, p in agent.net.named_parameters()}
+    for moments in agent.optimizer.state.values():
+        values |= {f"Adam {k}": v for k, v in moments.items() if torch.is_tensor(v)}
+    values |= {f"observation {k}": v for k, v in agent.obs_rms.state().items()}
+    found = first_non_finite(values)
+    if found is not None:
+        raise Diverged(
+            f"{folder}: {found} became NaN or infinite in update {agent.update}; the run keeps "
+            f"its checkpoint at update {saved} (a smaller learning rate, or observations and "
+            "rewards free of NaN, avoid this)"
+        )
 
 
 LOSS_TERMS = frozenset(

@@ -40,6 +40,9 @@ class TabularModel:
             raise ValueError("every row P[s, a, :] must sum to 1")
         if not np.isclose(self.start.sum(), 1.0):
             raise ValueError("start must sum to 1")
+        for name in ("P", "reward_mean", "reward_var", "start"):
+            if not np.isfinite(getattr(self, name)).all():
+                raise ValueError(f"the model's {name} holds NaN or infinite values")
 
     @property
     def n_states(self) -> int:
@@ -66,20 +69,23 @@ def model_from_toy_text(env: gym.Env) -> TabularModel:
     n_s, n_a = base.observation_space.n, base.action_space.n
     P = np.zeros((n_s, n_a, n_s))
     first = np.zeros((n_s, n_a, n_s))
-    second = np.zeros((n_s, n_a, n_s))
     terminal = np.zeros(n_s, dtype=bool)
     for s in range(n_s):
         for a in range(n_a):
             for p, s2, r, done in table[s][a]:
                 P[s, a, s2] += p
                 first[s, a, s2] += p * r
-                second[s, a, s2] += p * r * r
                 if done and p > 0:
                     terminal[s2] = True
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = np.where(P > 0, first / np.where(P > 0, P, 1.0), 0.0)
-        var = np.where(P > 0, second / np.where(P > 0, P, 1.0) - mean**2, 0.0)
-    var = np.maximum(var, 0.0)
+    reached = np.where(P > 0, P, 1.0)
+    mean = np.where(P > 0, first / reached, 0.0)
+    # sum of p (r - mean)^2, each term squared after sqrt(p) so that large rewards do not overflow
+    spread = np.zeros((n_s, n_a, n_s))
+    for s in range(n_s):
+        for a in range(n_a):
+            for p, s2, r, _ in table[s][a]:
+                spread[s, a, s2] += (np.sqrt(p) * (r - mean[s, a, s2])) ** 2
+    var = np.where(P > 0, spread / reached, 0.0)
     if hasattr(base, "initial_state_distrib"):
         start = np.asarray(base.initial_state_distrib, dtype=float)
     else:

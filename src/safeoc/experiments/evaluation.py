@@ -25,7 +25,7 @@ import numpy as np
 
 from safeoc.checkpoint import save_arrays
 from safeoc.checks import check_memory
-from safeoc.io import write_json
+from safeoc.io import write_json, written_together
 from safeoc.tabular.exact import OptionPolicy, evaluate
 from safeoc.tabular.montecarlo import monte_carlo
 from safeoc.tabular.train import load_run, make_problem
@@ -89,28 +89,28 @@ def evaluate_run(
         },
     }
     folder = Path(out) if out else run / ("eval_exact" if method == "exact" else "eval_mc")
-    folder.mkdir(parents=True, exist_ok=True)
-    save_arrays(folder / "variance_map.npz", arrays, "safeoc-variance-map-v1")
-    write_json(folder / "variance_map.json", summary)
-    base = gym.make(state.cfg.env, **state.cfg.env_kwargs).unwrapped
-    if hasattr(base, "grid"):
-        from safeoc.plotting.grid import save_value_maps
+    with written_together(folder) as staging:
+        save_arrays(staging / "variance_map.npz", arrays, "safeoc-variance-map-v1")
+        write_json(staging / "variance_map.json", summary)
+        base = gym.make(state.cfg.env, **state.cfg.env_kwargs).unwrapped
+        if hasattr(base, "grid"):
+            from safeoc.plotting.grid import save_value_maps
 
-        label = "exact" if method == "exact" else f"Monte Carlo, {n_rollouts} roll-outs"
-        save_value_maps(
-            folder / "variance_map.png",
-            base.grid,
-            {f"variance of return ({label})": var.mean(axis=0)},
-            "variance",
-            base.goal_state,
-        )
-        save_value_maps(
-            folder / "mean_map.png",
-            base.grid,
-            {f"mean return ({label})": mean.mean(axis=0)},
-            "mean",
-            base.goal_state,
-        )
+            label = "exact" if method == "exact" else f"Monte Carlo, {n_rollouts} roll-outs"
+            save_value_maps(
+                staging / "variance_map.png",
+                base.grid,
+                {f"variance of return ({label})": var.mean(axis=0)},
+                "variance",
+                base.goal_state,
+            )
+            save_value_maps(
+                staging / "mean_map.png",
+                base.grid,
+                {f"mean return ({label})": mean.mean(axis=0)},
+                "mean",
+                base.goal_state,
+            )
     summary["folder"] = str(folder)
     return summary
 

@@ -287,8 +287,8 @@ def reproduce_fourrooms(
     target = target.resolve()
     staging = target.parent / f".{target.name}.partial-{os.getpid()}"
     shutil.rmtree(staging, ignore_errors=True)
-    mark_folder(staging, "reproduction")
     try:
+        mark_folder(staging, "reproduction")
         summary = run_stages(staging, settings, echo)
         write_text(staging / "report.md", render_report(summary))
         write_json(staging / "summary.json", summary)

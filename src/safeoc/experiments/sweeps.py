@@ -52,6 +52,7 @@ from safeoc.io import (
     RunMismatch,
     atomic_write,
     check_same_settings,
+    made_folder,
     read_config,
     read_json,
     read_parquet,
@@ -411,12 +412,12 @@ def run_sweep(
         except RunMismatch as err:
             raise SweepError(str(err)) from None
     folder = Path(sweep.runs[0].folder).parent
-    folder.mkdir(parents=True, exist_ok=True)
-    write_text(folder / "sweep.toml", Path(sweep_file).read_text())
-    write_json(
-        folder / "sweep.json",
-        {"name": sweep.name, "trainer": sweep.trainer, "settings": list(sweep.setting_names)},
-    )
+    with made_folder(folder):
+        write_text(folder / "sweep.toml", Path(sweep_file).read_text())
+        write_json(
+            folder / "sweep.json",
+            {"name": sweep.name, "trainer": sweep.trainer, "settings": list(sweep.setting_names)},
+        )
     todo = [s for s in sweep.runs if not (Path(s.folder) / RESULT_FILE).is_file()]
     echo(
         f"sweep {sweep.name}: {len(sweep.runs)} runs, {len(sweep.runs) - len(todo)} already "

@@ -27,7 +27,7 @@ from safeoc.checkpoint import (
     load_arrays,
     save_arrays,
 )
-from safeoc.checks import check_int, check_memory
+from safeoc.checks import Diverged, check_int, check_memory, first_non_finite
 from safeoc.envs.model import TabularModel, tabular_model
 from safeoc.io import (
     CONFIG_VERSION,
@@ -35,6 +35,7 @@ from safeoc.io import (
     prepare_output_folder,
     read_config,
     read_parquet,
+    removed_on_failure,
     require_fields,
     run_lock,
     write_json,
@@ -290,9 +291,10 @@ def train_tabular(
     check_memory(f"a run of {cfg.trials} trials x {cfg.episodes} episodes", run_bytes(cfg, problem))
     prepare_run_folder(folder, overwrite)
     with run_lock(folder):
-        write_json(folder / CONFIG_FILE, config_json(cfg))
-        state = RunState.fresh(cfg, problem)
-        save_run(folder, state)
+        with removed_on_failure(folder):
+            write_json(folder / CONFIG_FILE, config_json(cfg))
+            state = RunState.fresh(cfg, problem)
+            save_run(folder, state)
         return run_chunks(folder, state, problem, workers, progress)
 
 
@@ -316,11 +318,36 @@ def run_chunks(
             start = time.perf_counter()
             steps = advance(state, problem, chunk, workers)
             rate = steps / max(time.perf_counter() - start, 1e-9)
+            if first_non_finite(state.tables.arrays()) is not None:
+                raise divergence(folder, problem, workers)
             save_run(folder, state)
             recent = state.metrics[:, -chunk:, 0].mean()
             bar.set_postfix_str(f"return {recent:.1f}, {rate / 1e6:.2f}M steps/s")
             bar.update(chunk)
     return state
+
+
+def divergence(folder: Path, problem: Problem, workers: int | None) -> Diverged:
+    """The error for tables that became NaN or infinite in the last chunk, naming the first
+    such episode and trial: the chunk is replayed one episode at a time from the checkpoint
+    (the same draws, so the same values), which is left as it is."""
+    state = load_run(folder)
+    good = state.episode
+    where = f"episodes {good + 1}-{min(good + state.cfg.checkpoint_every, state.cfg.episodes)}"
+    name, trial = "a table", 0
+    for _ in range(state.cfg.checkpoint_every):
+        advance(state, problem, 1, workers)
+        found = first_non_finite(state.tables.arrays())
+        if found is not None:
+            bad = ~np.isfinite(getattr(state.tables, found)).reshape(state.cfg.trials, -1)
+            name, trial = found, int(np.flatnonzero(bad.any(axis=1))[0])
+            where = f"episode {state.episode}"
+            break
+    return Diverged(
+        f"{folder}: {name} of trial {trial} became NaN or infinite in {where}; the run keeps "
+        f"its checkpoint at episode {good} (smaller step sizes, or rewards of a smaller scale, "
+        "avoid this)"
+    )
 
 
 def config_json(cfg: TabularRunConfig) -> dict[str, Any]:
