@@ -9,6 +9,7 @@ import tracemalloc
 from collections.abc import Callable
 
 import gymnasium as gym
+import numpy as np
 
 import safeoc  # noqa: F401  (registers the environments)
 from safeoc.tabular.engine import CompiledModel, compile_engine, run_trials
@@ -25,7 +26,8 @@ BENCH_ENV = "safeoc/FrozenFourRooms-v0"
 
 
 def plain_steps_per_second(cfg: SOCConfig, seconds: float, max_steps: int = 500) -> float:
-    """Agent steps per second of the readable per-step loop (one trial) over ``seconds``."""
+    """Agent steps per second of the readable learner (``soc.run_episode``, one trial) over
+    ``seconds``."""
     env = gym.make(BENCH_ENV).unwrapped
     model = env.model()
     tables = SOCTables.initial(model.n_states, model.n_actions, cfg)
@@ -34,6 +36,75 @@ def plain_steps_per_second(cfg: SOCConfig, seconds: float, max_steps: int = 500)
     steps, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
         steps += int(run_episode(tables, psi, cfg, sampler, rng, max_steps, env.frozen_states)[2])
+    return steps / (time.perf_counter() - start)
+
+
+def minimal_loop_steps_per_second(cfg: SOCConfig, seconds: float, max_steps: int = 500) -> float:
+    """Agent steps per second of a minimal per-step Python loop of Algorithm 1 (greedy
+    bootstrap, Theorems 2-4, one trial) over ``seconds``: the loop a user would write first,
+    recomputing every policy it reads, written apart from the library."""
+    m = gym.make(BENCH_ENV).unwrapped.model()
+    n_s, n_a, n_w, T, g, psi = (
+        m.n_states,
+        m.n_actions,
+        cfg.n_options,
+        cfg.temperature,
+        cfg.gamma,
+        cfg.psi,
+    )
+    theta, Q, var = np.zeros((n_s, n_w, n_a)), np.zeros((n_s, n_w, n_a)), np.zeros((n_s, n_w, n_a))
+    nu, kappa = np.zeros((n_s, n_w)), np.zeros((n_s, n_w))
+    reward_std, rng = np.sqrt(m.reward_var), np.random.default_rng(0)
+
+    def soft(x: np.ndarray) -> np.ndarray:
+        e = np.exp((x - x.max()) / T)
+        return e / e.sum()
+
+    def pick(p: np.ndarray) -> int:
+        return min(int(np.searchsorted(np.cumsum(p), rng.random() * p.sum())), len(p) - 1)
+
+    def option_values(s: int) -> tuple[np.ndarray, np.ndarray]:
+        pis = [soft(theta[s, v]) for v in range(n_w)]
+        return np.array([pis[v] @ Q[s, v] for v in range(n_w)]), np.array(
+            [pis[v] @ var[s, v] for v in range(n_w)]
+        )
+
+    steps, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        s = pick(m.start)
+        w, chosen = pick(soft(kappa[s])), False
+        for _ in range(max_steps):
+            p = soft(theta[s, w])
+            a = pick(p)
+            s2 = pick(m.P[s, a])
+            r = m.reward_mean[s, a, s2] + reward_std[s, a, s2] * rng.standard_normal()
+            u_q = u_var = 0.0
+            if not m.terminal[s2]:
+                b = 1.0 / (1.0 + np.exp(-nu[s2, w]))
+                q2, v2 = option_values(s2)
+                u_q, u_var = (1 - b) * q2[w] + b * q2.max(), (1 - b) * v2[w] + b * v2.min()
+            delta = r + g * u_q - Q[s, w, a]
+            Q[s, w, a] += cfg.alpha_q * delta
+            var[s, w, a] += cfg.alpha_sigma * (delta**2 + g * g * u_var - var[s, w, a])
+            theta[s, w] += (
+                cfg.alpha_theta * (np.eye(n_a)[a] - p) / T * (Q[s, w, a] - psi * var[s, w, a])
+            )
+            steps += 1
+            if m.terminal[s2]:
+                break
+            q2, v2 = option_values(s2)
+            mu2, b = soft(kappa[s2]), 1.0 / (1.0 + np.exp(-nu[s2, w]))
+            nu[s2, w] -= (
+                cfg.alpha_nu * b * (1 - b) * ((q2[w] - mu2 @ q2) - psi * (v2[w] - mu2 @ v2))
+            )
+            if chosen:
+                pw = soft(theta[s, w])
+                weight = pw @ Q[s, w] - psi * (pw @ var[s, w])
+                kappa[s] += cfg.alpha_kappa * (np.eye(n_w)[w] - soft(kappa[s])) / T * weight
+            chosen = rng.random() < 1.0 / (1.0 + np.exp(-nu[s2, w]))
+            if chosen:
+                w = pick(soft(kappa[s2]))
+            s = s2
     return steps / (time.perf_counter() - start)
 
 
@@ -66,31 +137,43 @@ def tabular_speed(
     episodes: int = 300,
     plain_seconds: float = 10.0,
     workers: int | None = None,
+    repeats: int = 3,
     echo: Callable[[str], None] = print,
 ) -> dict[str, float]:
-    """Compare the engine's agent steps per second with the plain loop's; print a JSON last line."""
+    """Agent steps per second of the engine (best of ``repeats`` runs from scratch), the
+    readable learner and a minimal Python loop of Algorithm 1, timed in this one call; print
+    both ratios and a JSON last line."""
     cfg = SOCConfig(psi=0.1)
     compile_s = compile_engine()
     echo(f"engine compile (or cache load): {compile_s:.2f} s")
-    steps, seconds = engine_run(cfg, trials, episodes, workers)
+    runs = [engine_run(cfg, trials, episodes, workers) for _ in range(repeats)]
+    steps, seconds = min(runs, key=lambda run: run[1])
     engine_rate = steps / seconds
     echo(
         f"engine: {trials} trials x {episodes} episodes on {BENCH_ENV}, {steps} steps in "
-        f"{seconds:.2f} s = {engine_rate:,.0f} steps/s ({workers or os.cpu_count()} threads)"
+        f"{seconds:.2f} s (best of {repeats}) = {engine_rate:,.0f} steps/s "
+        f"({workers or os.cpu_count()} threads)"
     )
-    plain_rate = plain_steps_per_second(cfg, plain_seconds)
-    echo(f"plain Python loop (safeoc.tabular.soc, 1 trial): {plain_rate:,.0f} steps/s")
+    readable_rate = plain_steps_per_second(cfg, plain_seconds)
+    echo(f"readable learner (safeoc.tabular.soc, 1 trial): {readable_rate:,.0f} steps/s")
+    minimal_rate = minimal_loop_steps_per_second(cfg, plain_seconds)
+    echo(f"minimal Python loop of Algorithm 1 (1 trial): {minimal_rate:,.0f} steps/s")
     memory = peak_memory_mib(cfg, 1000, 50)
     echo(f"peak memory of 1000 trials x 50 episodes: {memory:.1f} MiB")
     result = {
         "engine_steps_per_s": round(engine_rate, 1),
-        "plain_steps_per_s": round(plain_rate, 1),
-        "ratio": round(engine_rate / plain_rate, 1),
+        "readable_steps_per_s": round(readable_rate, 1),
+        "minimal_loop_steps_per_s": round(minimal_rate, 1),
+        "ratio_to_minimal_loop": round(engine_rate / minimal_rate, 1),
+        "ratio_to_readable": round(engine_rate / readable_rate, 1),
         "compile_s": round(compile_s, 3),
         "memory_1000_trials_mib": round(memory, 1),
-        "cpu_count": os.cpu_count() or 1,
+        "threads": workers or os.cpu_count() or 1,
     }
-    echo(f"ratio: {result['ratio']}x")
+    echo(
+        f"engine / minimal loop: {result['ratio_to_minimal_loop']}x; "
+        f"engine / readable learner: {result['ratio_to_readable']}x"
+    )
     echo(json.dumps(result))
     return result
 

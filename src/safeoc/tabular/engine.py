@@ -5,6 +5,13 @@ module's docstring for the equations and the order of random draws); the tests c
 give the same tables from the same seed. Each trial is one call of a ``nogil`` compiled function
 on its own ``numpy.random.Generator`` (Numba draws from the same bit generator as NumPy); trials
 are spread over threads, so they run on all cores.
+
+Speed comes from doing each computation once. One step of Algorithm 1 changes theta, Q and
+sigma only at the visited (S, W), nu only at (S', W) and kappa only at S, so the engine keeps
+the policies and option values of every (s, w) in a ``Cache`` and refreshes an entry right
+after its inputs change: about A + 1 exponentials a step instead of W A + 2 A + W + 2. The values
+are those the readable learner recomputes from the tables (same formulas on the same numbers,
+so the same bits). Next states are drawn from the nonzero entries of P's cumulative rows.
 """
 
 from __future__ import annotations
@@ -14,6 +21,7 @@ import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -26,10 +34,18 @@ N_METRICS = len(METRIC_NAMES)
 
 @dataclass(frozen=True)
 class CompiledModel:
-    """The model as the engine reads it: cumulative distributions and reward std."""
+    """The model as the engine reads it.
+
+    ``next_state[s, a, :next_count[s, a]]`` are the states s' with P(s'|s,a) > 0 in increasing
+    order and ``next_cdf[s, a, k]`` the cumulative probability sum_{j <= next_state[s, a, k]}
+    P(j|s,a) (the dense cumulative row at those states: the same draw as a search of the whole
+    row). Reward std is sqrt of the model's reward variance.
+    """
 
     start_cdf: np.ndarray
+    next_state: np.ndarray
     next_cdf: np.ndarray
+    next_count: np.ndarray
     reward_mean: np.ndarray
     reward_std: np.ndarray
     terminal: np.ndarray
@@ -37,11 +53,24 @@ class CompiledModel:
 
     @classmethod
     def from_model(cls, model: TabularModel, frozen: np.ndarray | None = None) -> CompiledModel:
-        n_s = model.n_states
+        n_s, n_a = model.n_states, model.n_actions
         frozen_mask = np.zeros(n_s, dtype=np.bool_) if frozen is None else np.asarray(frozen)
+        dense_cdf = np.cumsum(model.P, axis=2)
+        reached = model.P > 0
+        next_count = reached.sum(axis=2).astype(np.int64)
+        width = max(1, int(next_count.max()))
+        next_state = np.full((n_s, n_a, width), n_s - 1, dtype=np.int64)
+        next_cdf = np.zeros((n_s, n_a, width))
+        for s in range(n_s):
+            for a in range(n_a):
+                states = np.flatnonzero(reached[s, a])
+                next_state[s, a, : len(states)] = states
+                next_cdf[s, a, : len(states)] = dense_cdf[s, a, states]
         return cls(
             start_cdf=np.cumsum(model.start),
-            next_cdf=np.ascontiguousarray(np.cumsum(model.P, axis=2)),
+            next_state=next_state,
+            next_cdf=next_cdf,
+            next_count=next_count,
             reward_mean=np.ascontiguousarray(model.reward_mean, dtype=np.float64),
             reward_std=np.ascontiguousarray(np.sqrt(model.reward_var)),
             terminal=np.ascontiguousarray(model.terminal, dtype=np.bool_),
@@ -49,29 +78,121 @@ class CompiledModel:
         )
 
 
-@numba.njit(cache=True, nogil=True)
-def _softmax(x, temperature, out):
-    m = x[0]
-    for i in range(1, x.shape[0]):
-        m = max(m, x[i])
+class Settings(NamedTuple):
+    """The hyperparameters of ``SOCConfig`` as the compiled code reads them."""
+
+    gamma: float
+    T: float
+    alpha_q: float
+    alpha_sigma: float
+    alpha_theta: float
+    alpha_nu: float
+    alpha_kappa: float
+    expected: bool  # bootstrap == "expected"
+    total: bool  # sigma_target == "total"
+    true: bool  # gradient == "true"
+    kappa_at_start: bool
+
+    @classmethod
+    def of(cls, cfg: SOCConfig) -> Settings:
+        return cls(
+            float(cfg.gamma),
+            float(cfg.temperature),
+            float(cfg.alpha_q),
+            float(cfg.alpha_sigma),
+            float(cfg.alpha_theta),
+            float(cfg.alpha_nu),
+            float(cfg.alpha_kappa),
+            cfg.bootstrap == "expected",
+            cfg.sigma_target == "total",
+            cfg.gradient == "true",
+            bool(cfg.kappa_at_start),
+        )
+
+
+class Tables(NamedTuple):
+    """One trial's learned tables (``SOCTables`` without the trial axis)."""
+
+    theta: np.ndarray
+    nu: np.ndarray
+    kappa: np.ndarray
+    Q: np.ndarray
+    sigma: np.ndarray
+
+
+class Cache(NamedTuple):
+    """What the tables imply, per (s, w): pi(.|s,w), Q(s,w) = sum_a pi Q(s,w,a), sigma(s,w)
+    likewise, second(s,w) = sum_a pi [sigma + Q^2](s,w,a), mu(w|s) and beta(s,w)."""
+
+    pi: np.ndarray
+    Q_w: np.ndarray
+    sigma_w: np.ndarray
+    second_w: np.ndarray
+    mu: np.ndarray
+    beta: np.ndarray
+
+
+# The helpers below index the tables directly (no array views) and are inlined into
+# ``run_trial``: one compiled loop without calls or reference counting in its steps.
+fast = numba.njit(cache=True, nogil=True, inline="always", error_model="numpy")
+
+
+@fast
+def softmax_kappa(kappa, s, T, mu):
+    """mu[s, :] = softmax(kappa[s, :] / T), shifted by the maximum for stability."""
+    n = kappa.shape[1]
+    m = kappa[s, 0]
+    for i in range(1, n):
+        m = max(m, kappa[s, i])
     total = 0.0
-    for i in range(x.shape[0]):
-        out[i] = math.exp((x[i] - m) / temperature)
-        total += out[i]
-    for i in range(x.shape[0]):
-        out[i] = out[i] / total
+    for i in range(n):
+        e = math.exp((kappa[s, i] - m) / T)
+        mu[s, i] = e
+        total += e
+    for i in range(n):
+        mu[s, i] = mu[s, i] / total
 
 
-@numba.njit(cache=True, nogil=True)
-def _sigmoid(x):
+@fast
+def refresh_option(theta, Q, sigma, pi, Q_w, sigma_w, second_w, st, s, w):
+    """Cache entries of (s, w) after theta, Q or sigma changed there: pi(.|s,w) = softmax(
+    theta[s, w] / T), Q(s,w) = sum_a pi Q(s,w,a), sigma(s,w) likewise, second(s,w)."""
+    n = theta.shape[2]
+    m = theta[s, w, 0]
+    for i in range(1, n):
+        m = max(m, theta[s, w, i])
+    total = 0.0
+    for i in range(n):
+        e = math.exp((theta[s, w, i] - m) / st.T)
+        pi[s, w, i] = e
+        total += e
+    q = 0.0
+    v = 0.0
+    for i in range(n):
+        p = pi[s, w, i] / total
+        pi[s, w, i] = p
+        q += p * Q[s, w, i]
+        v += p * sigma[s, w, i]
+    Q_w[s, w] = q
+    sigma_w[s, w] = v
+    if st.total or st.true:
+        x2 = 0.0
+        for i in range(n):
+            x2 += pi[s, w, i] * (sigma[s, w, i] + Q[s, w, i] * Q[s, w, i])
+        second_w[s, w] = x2
+
+
+@fast
+def sigmoid(x):
     if x >= 0.0:
         return 1.0 / (1.0 + math.exp(-x))
     e = math.exp(x)
     return e / (1.0 + e)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def cdf_index(cdf, u):
+    """Index of the first cumulative probability above u * total (the last one at most)."""
     x = u * cdf[cdf.shape[0] - 1]
     i = 0
     while i < cdf.shape[0] - 1 and cdf[i] <= x:
@@ -79,271 +200,223 @@ def cdf_index(cdf, u):
     return i
 
 
-@numba.njit(cache=True, nogil=True)
-def _draw(probs, u, cdf):
+@fast
+def draw_action(pi, s, w, u):
+    """a ~ pi(.|s,w) by inverse CDF, ``cdf_index(cumsum(pi[s, w]), u)``: the number of
+    cumulative sums at or below u * total (they never decrease), counted without branches."""
+    n = pi.shape[2]
     total = 0.0
-    for i in range(probs.shape[0]):
-        total += probs[i]
-        cdf[i] = total
-    return cdf_index(cdf[: probs.shape[0]], u)
+    for i in range(n):
+        total += pi[s, w, i]
+    x = u * total
+    running = 0.0
+    index = 0
+    for i in range(n - 1):
+        running += pi[s, w, i]
+        index += running <= x
+    return index
 
 
-@numba.njit(cache=True, nogil=True)
-def _policies_at(theta, s, temperature, out):
-    for w in range(theta.shape[1]):
-        _softmax(theta[s, w], temperature, out[w])
+@fast
+def draw_option(mu, s, u):
+    """w ~ mu(.|s) by inverse CDF, as ``draw_action``."""
+    n = mu.shape[1]
+    total = 0.0
+    for i in range(n):
+        total += mu[s, i]
+    x = u * total
+    running = 0.0
+    index = 0
+    for i in range(n - 1):
+        running += mu[s, i]
+        index += running <= x
+    return index
 
 
-@numba.njit(cache=True, nogil=True)
-def _option_values(table, p_sa, s, out):
-    for w in range(p_sa.shape[0]):
-        out[w] = _dot(p_sa[w], table[s, w])
+@fast
+def draw_next_state(next_state, next_cdf, next_count, s, a, u):
+    """s' ~ P(.|s,a) by the row's nonzero cumulative entries (as ``cdf_index`` on the whole
+    row, whose last state it returns when no entry lies above u * total)."""
+    count = next_count[s, a]
+    x = u * next_cdf[s, a, count - 1]
+    k = 0
+    for j in range(count):
+        k += next_cdf[s, a, j] <= x
+    if k == count:
+        return next_state.shape[0] - 1
+    return next_state[s, a, k]
 
 
-@numba.njit(cache=True, nogil=True)
-def _dot(x, y):
+@fast
+def expect(mu, s, values):
+    """sum_w mu(w|s) values[s, w]."""
     acc = 0.0
-    for i in range(x.shape[0]):
-        acc += x[i] * y[i]
+    for v in range(mu.shape[1]):
+        acc += mu[s, v] * values[s, v]
     return acc
 
 
-@numba.njit(cache=True, nogil=True)
-def _second_moments(Q, sigma, p_sa, s, out):
-    for w in range(p_sa.shape[0]):
-        acc = 0.0
-        for a in range(p_sa.shape[1]):
-            acc += p_sa[w, a] * (sigma[s, w, a] + Q[s, w, a] * Q[s, w, a])
-        out[w] = acc
+@fast
+def row_max(values, s):
+    m = values[s, 0]
+    for v in range(1, values.shape[1]):
+        m = max(m, values[s, v])
+    return m
 
 
-@numba.njit(cache=True, nogil=True)
-def _true_weight(x, x2, discount, reward_sum, q0, psi0):
+@fast
+def row_min(values, s):
+    m = values[s, 0]
+    for v in range(1, values.shape[1]):
+        m = min(m, values[s, v])
+    return m
+
+
+@fast
+def true_weight(x, x2, discount, reward_sum, q0, psi0):
+    """gamma^t [x (1 + 2 psi (Q(z0) - C_t)) - psi gamma^t x2]: the true gradient's weight of a
+    node with mean x and second moment x2 (soc.true_gradient_weight)."""
     return discount * x * (1.0 + 2.0 * psi0 * (q0 - reward_sum)) - psi0 * discount**2 * x2
 
 
-@numba.njit(cache=True, nogil=True)
-def _step(
-    theta,
-    nu,
-    kappa,
-    Q,
-    sigma,
-    psi,
-    hyper,
-    modes,
-    s,
-    w,
-    a,
-    r,
-    s2,
-    terminal,
-    chosen,
-    ctx,
-    p_a,
-    p_next,
-    p_w,
-    q_n,
-    s_n,
-    m_n,
-    scratch,
-):
-    """One step of Algorithm 1 (see soc.algorithm1_step). ``p_a`` holds pi(.|s,w) on entry;
-    ``modes`` = (expected bootstrap, total sigma target, true gradient); ``ctx`` = (t, gamma^t,
-    C_t, Q(z0), psi(z0)).
-
-    Only the rows of state s change before the nu update, so the policies and option values at
-    s2 are recomputed for it only when s2 == s; the numbers are those of the readable learner.
-    """
-    gamma, T = hyper[0], hyper[1]
-    alpha_q, alpha_sigma, alpha_theta, alpha_nu, alpha_kappa = (
-        hyper[2],
-        hyper[3],
-        hyper[4],
-        hyper[5],
-        hyper[6],
-    )
-    expected, total, true = modes[0], modes[1], modes[2]
-    t, discount, reward_sum, q0, psi0 = int(ctx[0]), ctx[1], ctx[2], ctx[3], ctx[4]
+@fast
+def algorithm1_step(
+    theta, nu, kappa, Q, sigma, pi, Q_w, sigma_w, second_w, mu, beta, psi, st,
+    s, w, a, r, s2, terminal, chosen, t, discount, reward_sum, q0, psi0,
+):  # fmt: skip
+    """One step of Algorithm 1 from (s, w) with action a, reward r and next state s2 (see
+    ``soc.algorithm1_step``); returns delta. Every value is read from the tables (through the
+    cache) as they stand when its line runs: critics, then theta, nu, kappa. (t, discount,
+    reward_sum, q0, psi0) are the episode's t, gamma^t, C_t, Q(z0) and psi(z0). The tables
+    and the cache come as arrays, not as the named tuples: reading an array out of a tuple
+    inside the loop costs a reference count each time (measured: 2x slower steps)."""
     u_q = 0.0
     u_sigma = 0.0
     if not terminal:
-        b = _sigmoid(nu[s2, w])
-        _policies_at(theta, s2, T, p_next)
-        _option_values(Q, p_next, s2, q_n)
-        _option_values(sigma, p_next, s2, s_n)
-        _softmax(kappa[s2], T, p_w)
-        if expected:
-            q_switch = _dot(p_w, q_n)
-            sigma_switch = _dot(p_w, s_n)
+        b = beta[s2, w]
+        if st.expected:
+            q_switch = expect(mu, s2, Q_w)
+            sigma_switch = expect(mu, s2, sigma_w)
         else:
-            q_switch = q_n.max()
-            sigma_switch = s_n.min()
-        u_q = (1.0 - b) * q_n[w] + b * q_switch
-        if total:
-            _second_moments(Q, sigma, p_next, s2, m_n)
-            u_sigma = (1.0 - b) * m_n[w] + b * _dot(p_w, m_n) - u_q * u_q
+            q_switch = row_max(Q_w, s2)
+            sigma_switch = row_min(sigma_w, s2)
+        u_q = (1.0 - b) * Q_w[s2, w] + b * q_switch
+        if st.total:
+            u_sigma = (1.0 - b) * second_w[s2, w] + b * expect(mu, s2, second_w) - u_q * u_q
         else:
-            u_sigma = (1.0 - b) * s_n[w] + b * sigma_switch
-    delta = r + gamma * u_q - Q[s, w, a]
-    delta_bar = delta * delta + gamma * gamma * u_sigma - sigma[s, w, a]
-    Q[s, w, a] += alpha_q * delta
-    sigma[s, w, a] += alpha_sigma * delta_bar
+            u_sigma = (1.0 - b) * sigma_w[s2, w] + b * sigma_switch
+    delta = r + st.gamma * u_q - Q[s, w, a]
+    delta_bar = delta * delta + st.gamma * st.gamma * u_sigma - sigma[s, w, a]
+    Q[s, w, a] += st.alpha_q * delta
+    sigma[s, w, a] += st.alpha_sigma * delta_bar
 
-    if true:
-        weight = _true_weight(
-            Q[s, w, a], sigma[s, w, a] + Q[s, w, a] ** 2, discount, reward_sum, q0, psi0
-        )
+    if st.true:
+        q_a = Q[s, w, a]
+        weight = true_weight(q_a, sigma[s, w, a] + q_a**2, discount, reward_sum, q0, psi0)
     else:
         weight = Q[s, w, a] - psi[s, w] * sigma[s, w, a]
-    for b_ in range(p_a.shape[0]):
-        grad = (1.0 if b_ == a else 0.0) - p_a[b_]
-        theta[s, w, b_] += alpha_theta * (grad / T) * weight
+    for b_ in range(theta.shape[2]):  # pi[s, w] is still pi(.|s,w) before this update
+        grad = (1.0 if b_ == a else 0.0) - pi[s, w, b_]
+        theta[s, w, b_] += st.alpha_theta * (grad / st.T) * weight
+    refresh_option(theta, Q, sigma, pi, Q_w, sigma_w, second_w, st, s, w)
 
     if not terminal:
-        if s2 == s:
-            _policies_at(theta, s2, T, p_next)
-            _option_values(Q, p_next, s2, q_n)
-            _option_values(sigma, p_next, s2, s_n)
-        if true:
-            if s2 == s:
-                _second_moments(Q, sigma, p_next, s2, m_n)
-            d1 = discount * gamma
+        if st.true:
+            d1 = discount * st.gamma
             c1 = reward_sum + discount * r
-            advantage = _true_weight(q_n[w], m_n[w], d1, c1, q0, psi0) - _true_weight(
-                _dot(p_w, q_n), _dot(p_w, m_n), d1, c1, q0, psi0
+            advantage = true_weight(Q_w[s2, w], second_w[s2, w], d1, c1, q0, psi0) - (
+                true_weight(expect(mu, s2, Q_w), expect(mu, s2, second_w), d1, c1, q0, psi0)
             )
         else:
-            advantage = (q_n[w] - _dot(p_w, q_n)) - psi[s2, w] * (s_n[w] - _dot(p_w, s_n))
-        b = _sigmoid(nu[s2, w])
-        nu[s2, w] -= alpha_nu * b * (1.0 - b) * advantage
+            advantage = (Q_w[s2, w] - expect(mu, s2, Q_w)) - psi[s2, w] * (
+                sigma_w[s2, w] - expect(mu, s2, sigma_w)
+            )
+        b = beta[s2, w]
+        nu[s2, w] -= st.alpha_nu * b * (1.0 - b) * advantage
+        beta[s2, w] = sigmoid(nu[s2, w])
 
     if chosen:
-        _softmax(theta[s, w], T, p_a)
-        q_sw = _dot(p_a, Q[s, w])
-        if true:
+        q_sw = Q_w[s, w]
+        if st.true:
             second_sw = 0.0
-            for b_ in range(p_a.shape[0]):
-                second_sw += p_a[b_] * (sigma[s, w, b_] + Q[s, w, b_] ** 2)
+            for b_ in range(theta.shape[2]):
+                second_sw += pi[s, w, b_] * (sigma[s, w, b_] + Q[s, w, b_] ** 2)
             if t == 0:
                 weight = q_sw - psi0 * (second_sw - q_sw * q_sw)
             else:
-                weight = _true_weight(q_sw, second_sw, discount, reward_sum, q0, psi0)
+                weight = true_weight(q_sw, second_sw, discount, reward_sum, q0, psi0)
         else:
-            weight = q_sw - psi[s, w] * _dot(p_a, sigma[s, w])
-        _softmax(kappa[s], T, scratch)
-        for v in range(p_w.shape[0]):
-            grad = (1.0 if v == w else 0.0) - scratch[v]
-            kappa[s, v] += alpha_kappa * (grad / T) * weight
+            weight = q_sw - psi[s, w] * sigma_w[s, w]
+        for v in range(kappa.shape[1]):  # mu[s] is still mu(.|s) before this update
+            grad = (1.0 if v == w else 0.0) - mu[s, v]
+            kappa[s, v] += st.alpha_kappa * (grad / st.T) * weight
+        softmax_kappa(kappa, s, st.T, mu)
     return delta
 
 
-@numba.njit(cache=True, nogil=True)
-def run_trial(
-    rng,
-    theta,
-    nu,
-    kappa,
-    Q,
-    sigma,
-    psi,
-    start_cdf,
-    next_cdf,
-    reward_mean,
-    reward_std,
-    terminal,
-    frozen,
-    hyper,
-    modes,
-    episodes,
-    max_steps,
-    metrics,
-):
-    """Run ``episodes`` episodes of Algorithm 1 on one trial's tables; fill ``metrics``.
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def fill_cache(tb, c, st):
+    for s in range(tb.theta.shape[0]):
+        for w in range(tb.theta.shape[1]):
+            refresh_option(tb.theta, tb.Q, tb.sigma, c.pi, c.Q_w, c.sigma_w, c.second_w, st, s, w)
+            c.beta[s, w] = sigmoid(tb.nu[s, w])
+        softmax_kappa(tb.kappa, s, st.T, c.mu)
 
-    ``modes`` = (expected bootstrap, total sigma target, true gradient, kappa at start).
-    """
-    n_options, n_actions = theta.shape[1], theta.shape[2]
-    gamma, T = hyper[0], hyper[1]
-    p_a = np.empty(n_actions)
-    p_next = np.empty((n_options, n_actions))
-    p_w = np.empty(n_options)
-    q_n = np.empty(n_options)
-    s_n = np.empty(n_options)
-    m_n = np.empty(n_options)
-    scratch = np.empty(max(n_options, n_actions))
-    ctx = np.zeros(5)
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def run_trial(rng, tb, c, psi, model, st, episodes, max_steps, metrics):
+    """Run ``episodes`` episodes of Algorithm 1 on one trial's tables ``tb`` (``Tables``),
+    with the cache ``c`` (``Cache``) and the model (``ModelArrays``); fill ``metrics`` (one row
+    per episode, the columns of ``METRIC_NAMES``); return the number of agent steps."""
+    fill_cache(tb, c, st)
+    theta, nu, kappa, Q, sigma = tb
+    pi, Q_w, sigma_w, second_w, mu, beta = c
+    start_cdf, next_state, next_cdf, next_count = model[:4]
+    reward_mean, reward_std, terminal, frozen = model[4:]
     steps = 0
     for e in range(episodes):
         s = cdf_index(start_cdf, rng.random())
-        _softmax(kappa[s], T, p_w)
-        w = _draw(p_w, rng.random(), scratch)
-        chosen = modes[3]
-        _softmax(theta[s, w], T, p_a)
-        ctx[0] = 0.0
-        ctx[1] = 1.0
-        ctx[2] = 0.0
-        ctx[3] = _dot(p_a, Q[s, w])
-        ctx[4] = psi[s, w]
+        w = draw_option(mu, s, rng.random())
+        chosen = st.kappa_at_start
+        discount = 1.0
+        reward_sum = 0.0
+        q0 = Q_w[s, w]
+        psi0 = psi[s, w]
         total = 0.0
         abs_td = 0.0
         switches = 0
         frozen_steps = 0
         t = 0
         while t < max_steps:
-            _softmax(theta[s, w], T, p_a)
-            a = _draw(p_a, rng.random(), scratch)
-            s2 = cdf_index(next_cdf[s, a], rng.random())
+            a = draw_action(pi, s, w, rng.random())
+            s2 = draw_next_state(next_state, next_cdf, next_count, s, a, rng.random())
             r = reward_mean[s, a, s2]
             std = reward_std[s, a, s2]
             if std > 0.0:
                 r += std * rng.standard_normal()
             done = terminal[s2]
-            delta = _step(
-                theta,
-                nu,
-                kappa,
-                Q,
-                sigma,
-                psi,
-                hyper,
-                modes,
-                s,
-                w,
-                a,
-                r,
-                s2,
-                done,
-                chosen,
-                ctx,
-                p_a,
-                p_next,
-                p_w,
-                q_n,
-                s_n,
-                m_n,
-                scratch,
-            )
-            ctx[2] += ctx[1] * r
-            ctx[1] *= gamma
+            delta = algorithm1_step(
+                theta, nu, kappa, Q, sigma, pi, Q_w, sigma_w, second_w, mu, beta, psi, st,
+                s, w, a, r, s2, done, chosen, t, discount, reward_sum, q0, psi0,
+            )  # fmt: skip
+            reward_sum += discount * r
+            discount *= st.gamma
             total += r
             abs_td += abs(delta)
             if frozen[s2]:
                 frozen_steps += 1
             t += 1
-            ctx[0] = t
             if done or t == max_steps:
                 break
-            chosen = rng.random() < _sigmoid(nu[s2, w])
+            chosen = rng.random() < beta[s2, w]
             if chosen:
-                _softmax(kappa[s2], T, p_w)
-                w2 = _draw(p_w, rng.random(), scratch)
+                w2 = draw_option(mu, s2, rng.random())
                 if w2 != w:
                     switches += 1
                 w = w2
             s = s2
         metrics[e, 0] = total
-        metrics[e, 1] = ctx[2]
+        metrics[e, 1] = reward_sum
         metrics[e, 2] = t
         metrics[e, 3] = abs_td
         metrics[e, 4] = switches
@@ -352,19 +425,26 @@ def run_trial(
     return steps
 
 
-def hyper_array(cfg: SOCConfig) -> np.ndarray:
-    """The float hyperparameters in the order ``_step`` reads them."""
-    return np.array(
-        [
-            cfg.gamma,
-            cfg.temperature,
-            cfg.alpha_q,
-            cfg.alpha_sigma,
-            cfg.alpha_theta,
-            cfg.alpha_nu,
-            cfg.alpha_kappa,
-        ],
-        dtype=np.float64,
+class ModelArrays(NamedTuple):
+    start_cdf: np.ndarray
+    next_state: np.ndarray
+    next_cdf: np.ndarray
+    next_count: np.ndarray
+    reward_mean: np.ndarray
+    reward_std: np.ndarray
+    terminal: np.ndarray
+    frozen: np.ndarray
+
+
+def empty_cache(n_states: int, n_options: int, n_actions: int) -> Cache:
+    sw = (n_states, n_options)
+    return Cache(
+        pi=np.empty((*sw, n_actions)),
+        Q_w=np.empty(sw),
+        sigma_w=np.empty(sw),
+        second_w=np.zeros(sw),
+        mu=np.empty(sw),
+        beta=np.empty(sw),
     )
 
 
@@ -392,38 +472,17 @@ def run_trials(
         raise ValueError(f"tables hold {tables.theta.shape[0]} trials, got {trials} generators")
     psi_all = np.broadcast_to(psi, (trials, *tables.nu.shape[1:]))
     metrics = np.zeros((trials, episodes, N_METRICS))
-    hyper = hyper_array(cfg)
-    modes = np.array(
-        [
-            cfg.bootstrap == "expected",
-            cfg.sigma_target == "total",
-            cfg.gradient == "true",
-            cfg.kappa_at_start,
-        ],
-        dtype=np.bool_,
-    )
+    settings = Settings.of(cfg)
+    arrays = ModelArrays(*(getattr(model, name) for name in ModelArrays._fields))
+    _, n_states, n_options, n_actions = tables.theta.shape
 
     def one(i: int) -> int:
+        trial = Tables(*(getattr(tables, name)[i] for name in SOCTables.NAMES))
+        cache = empty_cache(n_states, n_options, n_actions)
+        psi_i = np.ascontiguousarray(psi_all[i])
         return int(
             run_trial(
-                rngs[i],
-                tables.theta[i],
-                tables.nu[i],
-                tables.kappa[i],
-                tables.Q[i],
-                tables.sigma[i],
-                np.ascontiguousarray(psi_all[i]),
-                model.start_cdf,
-                model.next_cdf,
-                model.reward_mean,
-                model.reward_std,
-                model.terminal,
-                model.frozen,
-                hyper,
-                modes,
-                episodes,
-                max_steps,
-                metrics[i],
+                rngs[i], trial, cache, psi_i, arrays, settings, episodes, max_steps, metrics[i]
             )
         )
 
