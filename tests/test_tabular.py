@@ -341,3 +341,26 @@ def test_config_validation() -> None:
         assert message in str(info.value)
     with pytest.raises(ValueError):
         psi_table(np.zeros((3, 3)), 104, 4)
+
+
+def test_the_benchmarks_minimal_loop_is_the_readable_learner() -> None:
+    """The benchmark's baseline, a plain loop written apart, learns the same tables as the
+    readable learner from the same seed (paper settings, frozen four rooms)."""
+    from safeoc.experiments.bench import minimal_loop
+
+    env = gym.make("safeoc/FrozenFourRooms-v0").unwrapped
+    model, cfg = env.model(), SOCConfig(psi=0.1)
+    tables, steps = minimal_loop(model, cfg, trial_generators(3, 1)[0], episodes=6)
+    readable = SOCTables.initial(model.n_states, model.n_actions, cfg)
+    metrics = train(
+        readable,
+        psi_table(cfg.psi, 104, 4),
+        cfg,
+        ModelSampler(model),
+        trial_generators(3, 1)[0],
+        6,
+        500,
+    )
+    assert steps == metrics[:, 2].sum() > 500
+    for name in SOCTables.NAMES:
+        np.testing.assert_allclose(tables[name], getattr(readable, name), rtol=1e-9, atol=1e-11)

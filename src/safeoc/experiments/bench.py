@@ -12,6 +12,7 @@ import gymnasium as gym
 import numpy as np
 
 import safeoc  # noqa: F401  (registers the environments)
+from safeoc.envs.model import TabularModel
 from safeoc.tabular.engine import CompiledModel, compile_engine, run_trials
 from safeoc.tabular.soc import (
     ModelSampler,
@@ -39,29 +40,32 @@ def plain_steps_per_second(cfg: SOCConfig, seconds: float, max_steps: int = 500)
     return steps / (time.perf_counter() - start)
 
 
-def minimal_loop_steps_per_second(cfg: SOCConfig, seconds: float, max_steps: int = 500) -> float:
-    """Agent steps per second of a minimal per-step Python loop of Algorithm 1 (greedy
-    bootstrap, Theorems 2-4, one trial) over ``seconds``: the loop a user would write first,
-    recomputing every policy it reads, written apart from the library."""
-    m = gym.make(BENCH_ENV).unwrapped.model()
-    n_s, n_a, n_w, T, g, psi = (
-        m.n_states,
-        m.n_actions,
-        cfg.n_options,
-        cfg.temperature,
-        cfg.gamma,
-        cfg.psi,
-    )
+def minimal_loop(
+    model: TabularModel,
+    cfg: SOCConfig,
+    rng: np.random.Generator,
+    episodes: int,
+    seconds: float = float("inf"),
+    max_steps: int = 500,
+) -> tuple[dict[str, np.ndarray], int]:
+    """A minimal per-step Python loop of Algorithm 1 (greedy bootstrap, Theorems 2-4, one
+    trial), written apart from the library as a user would write it first, recomputing every
+    policy it reads; it draws in the readable learner's order. Runs ``episodes`` episodes or
+    until ``seconds`` have passed; returns the tables and the number of agent steps."""
+    m = model
+    n_s, n_a, n_w = m.n_states, m.n_actions, cfg.n_options
+    T, g, psi = cfg.temperature, cfg.gamma, cfg.psi
     theta, Q, var = np.zeros((n_s, n_w, n_a)), np.zeros((n_s, n_w, n_a)), np.zeros((n_s, n_w, n_a))
     nu, kappa = np.zeros((n_s, n_w)), np.zeros((n_s, n_w))
-    reward_std, rng = np.sqrt(m.reward_var), np.random.default_rng(0)
+    reward_std = np.sqrt(m.reward_var)
 
     def soft(x: np.ndarray) -> np.ndarray:
         e = np.exp((x - x.max()) / T)
         return e / e.sum()
 
     def pick(p: np.ndarray) -> int:
-        return min(int(np.searchsorted(np.cumsum(p), rng.random() * p.sum())), len(p) - 1)
+        c = np.cumsum(p)
+        return min(int(np.searchsorted(c, rng.random() * c[-1], side="right")), len(p) - 1)
 
     def option_values(s: int) -> tuple[np.ndarray, np.ndarray]:
         pis = [soft(theta[s, v]) for v in range(n_w)]
@@ -70,14 +74,18 @@ def minimal_loop_steps_per_second(cfg: SOCConfig, seconds: float, max_steps: int
         )
 
     steps, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
+    for _ in range(episodes):
+        if time.perf_counter() - start > seconds:
+            break
         s = pick(m.start)
         w, chosen = pick(soft(kappa[s])), False
-        for _ in range(max_steps):
+        for t in range(1, max_steps + 1):
             p = soft(theta[s, w])
             a = pick(p)
             s2 = pick(m.P[s, a])
-            r = m.reward_mean[s, a, s2] + reward_std[s, a, s2] * rng.standard_normal()
+            r = m.reward_mean[s, a, s2]
+            if reward_std[s, a, s2] > 0:
+                r += reward_std[s, a, s2] * rng.standard_normal()
             u_q = u_var = 0.0
             if not m.terminal[s2]:
                 b = 1.0 / (1.0 + np.exp(-nu[s2, w]))
@@ -89,22 +97,30 @@ def minimal_loop_steps_per_second(cfg: SOCConfig, seconds: float, max_steps: int
             theta[s, w] += (
                 cfg.alpha_theta * (np.eye(n_a)[a] - p) / T * (Q[s, w, a] - psi * var[s, w, a])
             )
-            steps += 1
-            if m.terminal[s2]:
-                break
-            q2, v2 = option_values(s2)
-            mu2, b = soft(kappa[s2]), 1.0 / (1.0 + np.exp(-nu[s2, w]))
-            nu[s2, w] -= (
-                cfg.alpha_nu * b * (1 - b) * ((q2[w] - mu2 @ q2) - psi * (v2[w] - mu2 @ v2))
-            )
+            if not m.terminal[s2]:
+                q2, v2 = option_values(s2)
+                mu2, b = soft(kappa[s2]), 1.0 / (1.0 + np.exp(-nu[s2, w]))
+                advantage = (q2[w] - mu2 @ q2) - psi * (v2[w] - mu2 @ v2)
+                nu[s2, w] -= cfg.alpha_nu * b * (1 - b) * advantage
             if chosen:
                 pw = soft(theta[s, w])
                 weight = pw @ Q[s, w] - psi * (pw @ var[s, w])
                 kappa[s] += cfg.alpha_kappa * (np.eye(n_w)[w] - soft(kappa[s])) / T * weight
+            steps += 1
+            if m.terminal[s2] or t == max_steps:
+                break
             chosen = rng.random() < 1.0 / (1.0 + np.exp(-nu[s2, w]))
             if chosen:
                 w = pick(soft(kappa[s2]))
             s = s2
+    return {"theta": theta, "nu": nu, "kappa": kappa, "Q": Q, "sigma": var}, steps
+
+
+def minimal_loop_steps_per_second(cfg: SOCConfig, seconds: float) -> float:
+    """Agent steps per second of ``minimal_loop`` on the benchmark's environment."""
+    model = gym.make(BENCH_ENV).unwrapped.model()
+    start = time.perf_counter()
+    _, steps = minimal_loop(model, cfg, trial_generators(0, 1)[0], 10**9, seconds)
     return steps / (time.perf_counter() - start)
 
 
