@@ -9,9 +9,10 @@ are spread over threads, so they run on all cores.
 Speed comes from doing each computation once. One step of Algorithm 1 changes theta, Q and
 sigma only at the visited (S, W), nu only at (S', W) and kappa only at S, so the engine keeps
 the policies and option values of every (s, w) in a ``Cache`` and refreshes an entry right
-after its inputs change: about A + 1 exponentials a step instead of W A + 2 A + W + 2. The values
-are those the readable learner recomputes from the tables (same formulas on the same numbers,
-so the same bits). Next states are drawn from the nonzero entries of P's cumulative rows.
+after its inputs change: A + 1 exponentials a step (W more when an option is chosen) instead of
+W A + A + W + 3 (A + 2 W more). The values are those the readable learner recomputes from the
+tables (same formulas on the same numbers, so the same bits). Next states are drawn from the
+nonzero entries of P's cumulative rows. benchmarks/RESULTS.md records what each of these gained.
 """
 
 from __future__ import annotations
@@ -132,8 +133,8 @@ class Cache(NamedTuple):
     beta: np.ndarray
 
 
-# The helpers below index the tables directly (no array views) and are inlined into
-# ``run_trial``: one compiled loop without calls or reference counting in its steps.
+# The helpers below index the tables directly (array views cost a reference count each) and
+# are inlined into ``run_trial`` by Numba.
 fast = numba.njit(cache=True, nogil=True, inline="always", error_model="numpy")
 
 
@@ -279,81 +280,6 @@ def true_weight(x, x2, discount, reward_sum, q0, psi0):
     return discount * x * (1.0 + 2.0 * psi0 * (q0 - reward_sum)) - psi0 * discount**2 * x2
 
 
-@fast
-def algorithm1_step(
-    theta, nu, kappa, Q, sigma, pi, Q_w, sigma_w, second_w, mu, beta, psi, st,
-    s, w, a, r, s2, terminal, chosen, t, discount, reward_sum, q0, psi0,
-):  # fmt: skip
-    """One step of Algorithm 1 from (s, w) with action a, reward r and next state s2 (see
-    ``soc.algorithm1_step``); returns delta. Every value is read from the tables (through the
-    cache) as they stand when its line runs: critics, then theta, nu, kappa. (t, discount,
-    reward_sum, q0, psi0) are the episode's t, gamma^t, C_t, Q(z0) and psi(z0). The tables
-    and the cache come as arrays, not as the named tuples: reading an array out of a tuple
-    inside the loop costs a reference count each time (measured: 2x slower steps)."""
-    u_q = 0.0
-    u_sigma = 0.0
-    if not terminal:
-        b = beta[s2, w]
-        if st.expected:
-            q_switch = expect(mu, s2, Q_w)
-            sigma_switch = expect(mu, s2, sigma_w)
-        else:
-            q_switch = row_max(Q_w, s2)
-            sigma_switch = row_min(sigma_w, s2)
-        u_q = (1.0 - b) * Q_w[s2, w] + b * q_switch
-        if st.total:
-            u_sigma = (1.0 - b) * second_w[s2, w] + b * expect(mu, s2, second_w) - u_q * u_q
-        else:
-            u_sigma = (1.0 - b) * sigma_w[s2, w] + b * sigma_switch
-    delta = r + st.gamma * u_q - Q[s, w, a]
-    delta_bar = delta * delta + st.gamma * st.gamma * u_sigma - sigma[s, w, a]
-    Q[s, w, a] += st.alpha_q * delta
-    sigma[s, w, a] += st.alpha_sigma * delta_bar
-
-    if st.true:
-        q_a = Q[s, w, a]
-        weight = true_weight(q_a, sigma[s, w, a] + q_a**2, discount, reward_sum, q0, psi0)
-    else:
-        weight = Q[s, w, a] - psi[s, w] * sigma[s, w, a]
-    for b_ in range(theta.shape[2]):  # pi[s, w] is still pi(.|s,w) before this update
-        grad = (1.0 if b_ == a else 0.0) - pi[s, w, b_]
-        theta[s, w, b_] += st.alpha_theta * (grad / st.T) * weight
-    refresh_option(theta, Q, sigma, pi, Q_w, sigma_w, second_w, st, s, w)
-
-    if not terminal:
-        if st.true:
-            d1 = discount * st.gamma
-            c1 = reward_sum + discount * r
-            advantage = true_weight(Q_w[s2, w], second_w[s2, w], d1, c1, q0, psi0) - (
-                true_weight(expect(mu, s2, Q_w), expect(mu, s2, second_w), d1, c1, q0, psi0)
-            )
-        else:
-            advantage = (Q_w[s2, w] - expect(mu, s2, Q_w)) - psi[s2, w] * (
-                sigma_w[s2, w] - expect(mu, s2, sigma_w)
-            )
-        b = beta[s2, w]
-        nu[s2, w] -= st.alpha_nu * b * (1.0 - b) * advantage
-        beta[s2, w] = sigmoid(nu[s2, w])
-
-    if chosen:
-        q_sw = Q_w[s, w]
-        if st.true:
-            second_sw = 0.0
-            for b_ in range(theta.shape[2]):
-                second_sw += pi[s, w, b_] * (sigma[s, w, b_] + Q[s, w, b_] ** 2)
-            if t == 0:
-                weight = q_sw - psi0 * (second_sw - q_sw * q_sw)
-            else:
-                weight = true_weight(q_sw, second_sw, discount, reward_sum, q0, psi0)
-        else:
-            weight = q_sw - psi[s, w] * sigma_w[s, w]
-        for v in range(kappa.shape[1]):  # mu[s] is still mu(.|s) before this update
-            grad = (1.0 if v == w else 0.0) - mu[s, v]
-            kappa[s, v] += st.alpha_kappa * (grad / st.T) * weight
-        softmax_kappa(kappa, s, st.T, mu)
-    return delta
-
-
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def fill_cache(tb, c, st):
     for s in range(tb.theta.shape[0]):
@@ -367,19 +293,27 @@ def fill_cache(tb, c, st):
 def run_trial(rng, tb, c, psi, model, st, episodes, max_steps, metrics):
     """Run ``episodes`` episodes of Algorithm 1 on one trial's tables ``tb`` (``Tables``),
     with the cache ``c`` (``Cache``) and the model (``ModelArrays``); fill ``metrics`` (one row
-    per episode, the columns of ``METRIC_NAMES``); return the number of agent steps."""
+    per episode, the columns of ``METRIC_NAMES``); return the number of agent steps.
+
+    The step of Algorithm 1 is written out in the loop, in ``soc.algorithm1_step``'s order
+    (critics, theta, nu, kappa; every value read from the tables, through the cache, as they
+    stand when its line runs). It is not a function of its own: an inlined function taking the
+    tables costs Numba a reference count per array per step (measured: steps 1.7x slower), so
+    the arrays are unpacked once and only small helpers are called.
+    """
     fill_cache(tb, c, st)
     theta, nu, kappa, Q, sigma = tb
     pi, Q_w, sigma_w, second_w, mu, beta = c
     start_cdf, next_state, next_cdf, next_count = model[:4]
     reward_mean, reward_std, terminal, frozen = model[4:]
+    gamma, T = st.gamma, st.T
     steps = 0
     for e in range(episodes):
         s = cdf_index(start_cdf, rng.random())
         w = draw_option(mu, s, rng.random())
         chosen = st.kappa_at_start
-        discount = 1.0
-        reward_sum = 0.0
+        discount = 1.0  # gamma^t
+        reward_sum = 0.0  # C_t
         q0 = Q_w[s, w]
         psi0 = psi[s, w]
         total = 0.0
@@ -395,12 +329,78 @@ def run_trial(rng, tb, c, psi, model, st, episodes, max_steps, metrics):
             if std > 0.0:
                 r += std * rng.standard_normal()
             done = terminal[s2]
-            delta = algorithm1_step(
-                theta, nu, kappa, Q, sigma, pi, Q_w, sigma_w, second_w, mu, beta, psi, st,
-                s, w, a, r, s2, done, chosen, t, discount, reward_sum, q0, psi0,
-            )  # fmt: skip
+
+            # Critics: U_Q, U_sigma at (s2, w); delta, delta_bar; Q and sigma at (s, w, a).
+            u_q = 0.0
+            u_sigma = 0.0
+            if not done:
+                b = beta[s2, w]
+                if st.expected:
+                    q_switch = expect(mu, s2, Q_w)
+                    sigma_switch = expect(mu, s2, sigma_w)
+                else:
+                    q_switch = row_max(Q_w, s2)
+                    sigma_switch = row_min(sigma_w, s2)
+                u_q = (1.0 - b) * Q_w[s2, w] + b * q_switch
+                if st.total:
+                    u_sigma = (1.0 - b) * second_w[s2, w] + b * expect(mu, s2, second_w)
+                    u_sigma -= u_q * u_q
+                else:
+                    u_sigma = (1.0 - b) * sigma_w[s2, w] + b * sigma_switch
+            delta = r + gamma * u_q - Q[s, w, a]
+            delta_bar = delta * delta + gamma * gamma * u_sigma - sigma[s, w, a]
+            Q[s, w, a] += st.alpha_q * delta
+            sigma[s, w, a] += st.alpha_sigma * delta_bar
+
+            # theta[s, w] (Theorem 2, or the true gradient); pi[s, w] is still the old policy.
+            if st.true:
+                q_a = Q[s, w, a]
+                weight = true_weight(q_a, sigma[s, w, a] + q_a**2, discount, reward_sum, q0, psi0)
+            else:
+                weight = Q[s, w, a] - psi[s, w] * sigma[s, w, a]
+            for b_ in range(theta.shape[2]):
+                grad = (1.0 if b_ == a else 0.0) - pi[s, w, b_]
+                theta[s, w, b_] += st.alpha_theta * (grad / T) * weight
+            refresh_option(theta, Q, sigma, pi, Q_w, sigma_w, second_w, st, s, w)
+
+            # nu[s2, w] (Theorem 3), with the option values at s2 as they stand now.
+            if not done:
+                if st.true:
+                    d1 = discount * gamma
+                    c1 = reward_sum + discount * r
+                    stay = true_weight(Q_w[s2, w], second_w[s2, w], d1, c1, q0, psi0)
+                    switch = true_weight(
+                        expect(mu, s2, Q_w), expect(mu, s2, second_w), d1, c1, q0, psi0
+                    )
+                    advantage = stay - switch
+                else:
+                    advantage = (Q_w[s2, w] - expect(mu, s2, Q_w)) - psi[s2, w] * (
+                        sigma_w[s2, w] - expect(mu, s2, sigma_w)
+                    )
+                b = beta[s2, w]
+                nu[s2, w] -= st.alpha_nu * b * (1.0 - b) * advantage
+                beta[s2, w] = sigmoid(nu[s2, w])
+
+            # kappa[s] (Theorem 4) when w was chosen at s; mu[s] is still the old policy.
+            if chosen:
+                q_sw = Q_w[s, w]
+                if st.true:
+                    second_sw = 0.0
+                    for b_ in range(theta.shape[2]):
+                        second_sw += pi[s, w, b_] * (sigma[s, w, b_] + Q[s, w, b_] ** 2)
+                    if t == 0:
+                        weight = q_sw - psi0 * (second_sw - q_sw * q_sw)
+                    else:
+                        weight = true_weight(q_sw, second_sw, discount, reward_sum, q0, psi0)
+                else:
+                    weight = q_sw - psi[s, w] * sigma_w[s, w]
+                for v in range(kappa.shape[1]):
+                    grad = (1.0 if v == w else 0.0) - mu[s, v]
+                    kappa[s, v] += st.alpha_kappa * (grad / T) * weight
+                softmax_kappa(kappa, s, T, mu)
+
             reward_sum += discount * r
-            discount *= st.gamma
+            discount *= gamma
             total += r
             abs_td += abs(delta)
             if frozen[s2]:
