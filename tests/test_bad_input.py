@@ -485,6 +485,7 @@ class RareHugeReward(gym.Env):
             1: {a: [(1.0, 1, 0.0, True)] for a in range(2)},
             2: {a: [(1.0, 2, 0.0, True)] for a in range(2)},
         }
+        self.initial_state_distrib = np.array([1.0, 0.0, 0.0])
 
 
 class NaNRewardPendulum(PendulumEnv):

@@ -144,11 +144,14 @@ def test_model_rows_and_rewards() -> None:
 
 
 def test_toy_text_models() -> None:
+    """An episode ends on a transition: the model sends it to a terminal copy of the state."""
     lake = tabular_model(gym.make("FrozenLake-v1"))
-    assert lake.P.shape == (16, 4, 16) and lake.terminal.sum() == 5
-    assert lake.start[0] == 1.0
+    assert lake.P.shape == (21, 4, 21) and lake.terminal.tolist() == [False] * 16 + [True] * 5
+    assert sorted(lake.observation[16:].tolist()) == [5, 7, 11, 12, 15]  # holes and the goal
+    assert lake.start[0] == 1.0 and lake.notes == ()
     cliff = tabular_model(gym.make("CliffWalking-v1"))
-    assert cliff.P.shape == (48, 4, 48) and cliff.reward_mean.min() == -100
+    assert cliff.P.shape == (49, 4, 49) and cliff.reward_mean.min() == -100
+    assert cliff.observation[48] == 47 and cliff.terminal.sum() == 1
 
 
 class TwoRewards(gym.Env):
@@ -162,6 +165,7 @@ class TwoRewards(gym.Env):
             0: {0: [(0.99, 1, 0.0, True), (0.01, 1, 1e155, True)]},
             1: {0: [(1.0, 1, 0.0, True)]},
         }
+        self.initial_state_distrib = np.array([1.0, 0.0])
 
 
 def test_toy_text_reward_moments_of_large_rewards() -> None:
@@ -169,8 +173,8 @@ def test_toy_text_reward_moments_of_large_rewards() -> None:
     model = tabular_model(TwoRewards())
     mean = 0.01 * 1e155
     var = 0.99 * mean**2 + (0.1 * (1e155 - mean)) ** 2
-    assert model.reward_mean[0, 0, 1] == pytest.approx(mean, rel=1e-12)
-    assert model.reward_var[0, 0, 1] == pytest.approx(var, rel=1e-12)
+    assert model.reward_mean[0, 0, 2] == pytest.approx(mean, rel=1e-12)  # 2: terminal copy of 1
+    assert model.reward_var[0, 0, 2] == pytest.approx(var, rel=1e-12)
 
 
 @pytest.mark.parametrize(

@@ -260,4 +260,5 @@ def test_cli_train_other_discrete_env(tmp_path: Path, capsys: pytest.CaptureFixt
         capsys,
     )
     assert code == 0 and "FrozenLake-v1" in stdout
-    assert load_run(tmp_path / "lake").tables.theta.shape == (2, 16, 4, 4)
+    # 16 observations and 5 terminal copies (holes and goal) of the model's states
+    assert load_run(tmp_path / "lake").tables.theta.shape == (2, 21, 4, 4)

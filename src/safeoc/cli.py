@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import atexit
 import errno
+import json
 import os
 import sys
 import time
@@ -100,6 +101,22 @@ class RenderKind(str, Enum):
     png = "png"
 
 
+def json_table(option: str, text: str) -> dict[str, object]:
+    """A command-line value that must be a JSON object."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise UserError(f"{option} must be a JSON object, got {text!r} ({err})") from None
+    if not isinstance(value, dict):
+        raise UserError(f"{option} must be a JSON object, got {text!r}")
+    return value
+
+
+def note(message: str) -> None:
+    """A remark about the run (what was estimated or chosen for it), on stderr."""
+    typer.echo(message, err=True)
+
+
 def make_env(env_id: str, **kwargs: object) -> gym.Env:
     """``gymnasium.make`` with a one-line error for an unknown id."""
     try:
@@ -164,6 +181,9 @@ Opt = typer.Option
 def train_tabular_cmd(
     out: Annotated[Path, Opt(help="Run folder.")],
     env: Annotated[str | None, Opt(help="Environment id [safeoc/FrozenFourRooms-v0].")] = None,
+    env_kwargs: Annotated[
+        str | None, Opt(help="Environment arguments as JSON, e.g. '{\"is_slippery\": false}'.")
+    ] = None,
     psi: Annotated[float | None, Opt(help="Variance penalty psi [0.0].")] = None,
     trials: Annotated[int | None, Opt(help="Independent trials [50].")] = None,
     episodes: Annotated[int | None, Opt(help="Episodes per trial [2000].")] = None,
@@ -220,6 +240,7 @@ def train_tabular_cmd(
     }
     run_values = {
         "env": env,
+        "env_kwargs": json_table("--env-kwargs", env_kwargs) if env_kwargs is not None else None,
         "trials": trials,
         "seed": seed,
         "max_episode_steps": max_episode_steps,
@@ -236,7 +257,7 @@ def train_tabular_cmd(
             )
         with stopped_by_ctrl_c(lambda: tabular_stop(out)):
             state = train_tabular(
-                out, resume=True, episodes=episodes, workers=workers, progress=progress
+                out, resume=True, episodes=episodes, workers=workers, progress=progress, echo=note
             )
     else:
         soc = SOCConfig(**{k: v for k, v in soc_values.items() if v is not None})
@@ -245,7 +266,9 @@ def train_tabular_cmd(
             run["episodes"] = episodes
         cfg = TabularRunConfig(**run, soc=soc)
         with stopped_by_ctrl_c(lambda: tabular_stop(out)):
-            state = train_tabular(out, cfg, overwrite=overwrite, workers=workers, progress=progress)
+            state = train_tabular(
+                out, cfg, overwrite=overwrite, workers=workers, progress=progress, echo=note
+            )
     last = state.metrics[:, -min(100, state.episode) :, 0]
     from safeoc.experiments.stats import sample_std
 

@@ -19,6 +19,9 @@ class TabularModel:
             Normal(mean, sqrt(var)) by the fast engine (exact for the frozen four rooms).
         terminal: ``terminal[s]`` is True where an episode ends on arrival, shape (S,).
         start: start distribution over states, shape (S,).
+        observation: the environment's observation of each model state, shape (S,) (None:
+            the identity); a model may hold terminal copies of observations.
+        notes: what the model estimated rather than read (shown to the user).
     """
 
     P: np.ndarray
@@ -26,6 +29,8 @@ class TabularModel:
     reward_var: np.ndarray
     terminal: np.ndarray
     start: np.ndarray
+    observation: np.ndarray | None = None
+    notes: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         n_s, _, n_s2 = self.P.shape
@@ -57,47 +62,84 @@ class TabularModel:
         return np.einsum("ijk,ijk->ij", self.P, self.reward_mean)
 
 
+START_RESETS = 1000  # resets that estimate a start distribution the environment does not give
+
+
 def model_from_toy_text(env: gym.Env) -> TabularModel:
     """Build the model of a Gymnasium toy-text env from its ``P[s][a] = [(p, s', r, done)]`` dict.
 
-    Several entries with the same s' and different rewards become one entry whose reward mean and
-    variance are those of the mixture. The start distribution is the env's ``initial_state_distrib``
-    when it has one, else the states a few resets reach.
+    An episode ends on a transition, not in a state: an outcome with ``done`` leads to a terminal
+    copy of s' (states S, S+1, ... in the order of first appearance; ``observation`` maps every
+    model state to the env's observation), and one without leads to s' itself, so a state that
+    some transitions end in and others pass through keeps both meanings. Several entries with
+    the same destination and different rewards become one entry with the mixture's reward mean
+    and variance. The start distribution is the env's ``initial_state_distrib`` when it has one,
+    else the frequencies of ``START_RESETS`` seeded resets (said in ``notes``).
     """
     base = env.unwrapped
     table = base.P
-    n_s, n_a = base.observation_space.n, base.action_space.n
-    P = np.zeros((n_s, n_a, n_s))
-    first = np.zeros((n_s, n_a, n_s))
-    terminal = np.zeros(n_s, dtype=bool)
-    for s in range(n_s):
+    n_obs, n_a = base.observation_space.n, base.action_space.n
+    copies: dict[int, int] = {}  # observation -> index of its terminal copy
+    outcomes = []
+    for s in range(n_obs):
         for a in range(n_a):
             for p, s2, r, done in table[s][a]:
-                P[s, a, s2] += p
-                first[s, a, s2] += p * r
                 if done and p > 0:
-                    terminal[s2] = True
+                    copies.setdefault(int(s2), n_obs + len(copies))
+                    outcomes.append((s, a, copies[int(s2)], float(p), float(r)))
+                else:
+                    outcomes.append((s, a, int(s2), float(p), float(r)))
+    n_s = n_obs + len(copies)
+    P = np.zeros((n_s, n_a, n_s))
+    first = np.zeros((n_s, n_a, n_s))
+    for s, a, s2, p, r in outcomes:
+        P[s, a, s2] += p
+        first[s, a, s2] += p * r
     reached = np.where(P > 0, P, 1.0)
     mean = np.where(P > 0, first / reached, 0.0)
     # sum of p (r - mean)^2, each term squared after sqrt(p) so that large rewards do not overflow
     spread = np.zeros((n_s, n_a, n_s))
-    for s in range(n_s):
-        for a in range(n_a):
-            for p, s2, r, _ in table[s][a]:
-                spread[s, a, s2] += (np.sqrt(p) * (r - mean[s, a, s2])) ** 2
+    for s, a, s2, p, r in outcomes:
+        spread[s, a, s2] += (np.sqrt(p) * (r - mean[s, a, s2])) ** 2
     var = np.where(P > 0, spread / reached, 0.0)
+    terminal = np.zeros(n_s, dtype=bool)
+    terminal[n_obs:] = True
+    for copy in range(n_obs, n_s):  # absorbing, with no reward
+        P[copy] = 0.0
+        P[copy, :, copy] = 1.0
+    observation = np.concatenate([np.arange(n_obs), np.array(sorted(copies, key=copies.get))])
+    start, notes = toy_text_start(env, n_obs)
+    return TabularModel(
+        P=P,
+        reward_mean=mean,
+        reward_var=var,
+        terminal=terminal,
+        start=np.concatenate([start, np.zeros(len(copies))]),
+        observation=observation.astype(np.int64),
+        notes=notes,
+    )
+
+
+def toy_text_start(env: gym.Env, n_obs: int) -> tuple[np.ndarray, tuple[str, ...]]:
+    """The start distribution over observations: ``initial_state_distrib``, or estimated."""
+    base = env.unwrapped
     if hasattr(base, "initial_state_distrib"):
-        start = np.asarray(base.initial_state_distrib, dtype=float)
-    else:
-        start = np.zeros(n_s)
-        start[int(base.s) if hasattr(base, "s") else 0] = 1.0
-    # Terminal states are absorbing with zero reward in the model.
-    for s in np.flatnonzero(terminal):
-        P[s] = 0.0
-        P[s, :, s] = 1.0
-        mean[s] = 0.0
-        var[s] = 0.0
-    return TabularModel(P=P, reward_mean=mean, reward_var=var, terminal=terminal, start=start)
+        return np.asarray(base.initial_state_distrib, dtype=float), ()
+    name = env.spec.id if env.spec is not None else type(base).__name__
+    counts = np.zeros(n_obs)
+    for seed in range(START_RESETS):
+        reset = env.reset(seed=seed)
+        if not isinstance(reset, tuple) or not 0 <= int(reset[0]) < n_obs:
+            raise ValueError(
+                f"{name} gives no initial_state_distrib and its reset() returns no observation "
+                f"in [0, {n_obs}): the start distribution cannot be known"
+            )
+        counts[int(reset[0])] += 1
+    note = (
+        f"{name} gives no initial_state_distrib: start distribution estimated from "
+        f"{START_RESETS} resets ({np.count_nonzero(counts)} start states)"
+    )
+    return counts / counts.sum(), (note,)
 
 
 def tabular_model(env: gym.Env) -> TabularModel:

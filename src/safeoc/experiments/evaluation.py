@@ -27,7 +27,7 @@ from safeoc.checkpoint import save_arrays
 from safeoc.checks import check_memory
 from safeoc.io import write_json, written_together
 from safeoc.tabular.exact import OptionPolicy, evaluate
-from safeoc.tabular.montecarlo import monte_carlo
+from safeoc.tabular.montecarlo import default_horizon, monte_carlo
 from safeoc.tabular.train import load_run, make_problem
 
 Method = Literal["exact", "monte-carlo"]
@@ -60,7 +60,7 @@ def evaluate_run(
         values = evaluate(policy, problem.model, gamma)
         mean, var = values.start_mean, values.start_var
     else:
-        steps = horizon or problem.max_steps
+        steps = horizon or problem.max_steps or default_horizon(gamma)
         check_memory(
             f"{n_rollouts:,} roll-outs per start state",
             8.0 * state.cfg.trials * len(starts) * n_rollouts,

@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -45,7 +46,6 @@ from safeoc.tabular.soc import METRIC_NAMES, SOCConfig, SOCTables, psi_table, tr
 
 CHECKPOINT_KIND = "safeoc-tabular-v1"
 CONFIG_FILE, CHECKPOINT_FILE, METRICS_FILE = "config.json", "checkpoint.npz", "metrics.parquet"
-DEFAULT_MAX_EPISODE_STEPS = 500
 
 
 @dataclass(frozen=True)
@@ -101,11 +101,21 @@ OPERATIONAL = frozenset({"checkpoint_every"})
 
 @dataclass(frozen=True)
 class Problem:
-    """The environment as the learner sees it: its exact model, frozen mask and time limit."""
+    """The environment as the learner sees it: its exact model, frozen mask and time limit
+    (None: episodes run until they end), and notes on what was estimated or chosen."""
 
     model: TabularModel
     frozen: np.ndarray
-    max_steps: int
+    max_steps: int | None
+    notes: tuple[str, ...] = ()
+
+    @property
+    def step_limit(self) -> int:
+        """The time limit as the compiled loops take it."""
+        return NO_TIME_LIMIT if self.max_steps is None else self.max_steps
+
+
+NO_TIME_LIMIT = 2**62
 
 
 def make_problem(cfg: TabularRunConfig) -> Problem:
@@ -131,8 +141,31 @@ def make_problem(cfg: TabularRunConfig) -> Problem:
     base = env.unwrapped
     frozen = np.asarray(getattr(base, "frozen_states", np.zeros(model.n_states, dtype=bool)))
     spec_steps = env.spec.max_episode_steps if env.spec is not None else None
-    max_steps = cfg.max_episode_steps or spec_steps or DEFAULT_MAX_EPISODE_STEPS
-    return Problem(model=model, frozen=frozen, max_steps=int(max_steps))
+    max_steps = cfg.max_episode_steps or spec_steps
+    notes = model.notes
+    if max_steps is None:
+        if not terminal_reachable(model):
+            raise ValueError(
+                f"episodes of {cfg.env!r} never end (no terminal transition can be reached "
+                "from its start states): give --max-episode-steps"
+            )
+        notes += (
+            f"{cfg.env} has no time limit: episodes run until they end "
+            "(--max-episode-steps sets one)",
+        )
+    return Problem(model=model, frozen=frozen, max_steps=max_steps, notes=notes)
+
+
+def terminal_reachable(model: TabularModel) -> bool:
+    """Whether some terminal state can be reached from a start state (every policy of the
+    learner gives each action positive probability, so reachable means reached eventually)."""
+    seen = model.start > 0
+    frontier = seen.copy()
+    edges = model.P.sum(axis=1) > 0  # s -> s' under some action
+    while frontier.any():
+        frontier = edges[frontier].any(axis=0) & ~seen
+        seen |= frontier
+    return bool((seen & model.terminal).any())
 
 
 @dataclass
@@ -248,7 +281,14 @@ def advance(state: RunState, problem: Problem, episodes: int, workers: int | Non
     psi = psi_table(state.cfg.soc.psi, problem.model.n_states, state.cfg.soc.n_options)
     compiled = CompiledModel.from_model(problem.model, problem.frozen)
     metrics, steps = run_trials(
-        state.tables, psi, state.cfg.soc, compiled, state.rngs, episodes, problem.max_steps, workers
+        state.tables,
+        psi,
+        state.cfg.soc,
+        compiled,
+        state.rngs,
+        episodes,
+        problem.step_limit,
+        workers,
     )
     state.metrics = np.concatenate([state.metrics, metrics], axis=1)
     state.episode += episodes
@@ -264,6 +304,7 @@ def train_tabular(
     episodes: int | None = None,
     workers: int | None = None,
     progress: bool = True,
+    echo: Callable[[str], None] | None = None,
 ) -> RunState:
     """Train (or resume) a tabular run in the folder ``out``; checkpoint as it goes.
 
@@ -271,11 +312,13 @@ def train_tabular(
         cfg: the configuration of a new run (ignored on resume, where the folder's is used).
         resume: continue the run in ``out`` from its checkpoint.
         episodes: on resume, a new total number of episodes (default: the saved one).
+        echo: where the problem's notes go (what the model estimated, the time limit).
     """
     folder = Path(out)
     if resume:
         state = load_run(folder)
         problem = make_problem(state.cfg)
+        tell_notes(problem, echo)
         if episodes is not None and episodes < state.episode:
             raise ValueError(
                 f"--episodes {episodes} is below the {state.episode} episodes the run has done"
@@ -288,6 +331,7 @@ def train_tabular(
     if cfg is None:
         raise ValueError("a new run needs a configuration")
     problem = make_problem(cfg)  # validates before anything is written
+    tell_notes(problem, echo)
     check_memory(f"a run of {cfg.trials} trials x {cfg.episodes} episodes", run_bytes(cfg, problem))
     prepare_run_folder(folder, overwrite)
     with run_lock(folder):
@@ -296,6 +340,11 @@ def train_tabular(
             state = RunState.fresh(cfg, problem)
             save_run(folder, state)
         return run_chunks(folder, state, problem, workers, progress)
+
+
+def tell_notes(problem: Problem, echo: Callable[[str], None] | None) -> None:
+    for note in problem.notes if echo is not None else ():
+        echo(f"note: {note}")
 
 
 def run_chunks(

@@ -1,0 +1,184 @@
+"""Environments the project was not built around: the tabular model of toy-text environments
+(and of small custom ones) against Monte Carlo returns of the environment itself."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import safeoc  # noqa: F401
+from safeoc.cli import main
+from safeoc.envs import tabular_model
+from safeoc.envs.model import START_RESETS
+from safeoc.tabular.exact import OptionPolicy, evaluate
+from safeoc.tabular.train import TabularRunConfig, load_run, make_problem
+
+
+class CashOut(gym.Env):
+    """Positions 0..3; action 0 walks right (p 0.8, reward -0.1), action 1 cashes out: reward =
+    position and the episode ends there. No state ends an episode on arrival."""
+
+    observation_space = gym.spaces.Discrete(4)
+    action_space = gym.spaces.Discrete(2)
+
+    def __init__(self) -> None:
+        self.P = {
+            s: {
+                0: [(0.8, min(s + 1, 3), -0.1, False), (0.2, s, -0.1, False)],
+                1: [(1.0, s, float(s), True)],
+            }
+            for s in range(4)
+        }
+        self.initial_state_distrib = np.array([1.0, 0.0, 0.0, 0.0])
+        self.s = 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.s = 0
+        return self.s, {}
+
+    def step(self, action: int):
+        outcomes = self.P[self.s][int(action)]
+        k = self.np_random.choice(len(outcomes), p=[o[0] for o in outcomes])
+        _, self.s, reward, done = outcomes[k]
+        return self.s, reward, done, False, {}
+
+
+class RandomStart(gym.Env):
+    """Starts in state 0 or 1 with probability 1/2 each (no initial_state_distrib); the only
+    action ends the episode with reward 1 in state 1 and 0 in state 0."""
+
+    observation_space = gym.spaces.Discrete(2)
+    action_space = gym.spaces.Discrete(1)
+
+    def __init__(self) -> None:
+        self.P = {s: {0: [(1.0, s, float(s), True)]} for s in range(2)}
+        self.s = 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.s = int(self.np_random.integers(2))
+        return self.s, {}
+
+    def step(self, action: int):
+        return self.s, float(self.s), True, False, {}
+
+
+gym.register("test/CashOut-v0", entry_point=CashOut)
+gym.register("test/RandomStart-v0", entry_point=RandomStart)
+
+
+def environment_returns(env_id: str, gamma: float, episodes: int, seed: int) -> np.ndarray:
+    """Discounted returns of uniformly random actions, stepping the environment itself (no
+    time limit; cut where gamma^t < 1e-12)."""
+    env = gym.make(env_id).unwrapped
+    rng = np.random.default_rng(seed)
+    horizon = math.ceil(math.log(1e-12) / math.log(gamma))
+    returns = np.empty(episodes)
+    for i in range(episodes):
+        env.reset(seed=seed + i)
+        g, discount = 0.0, 1.0
+        for _ in range(horizon):
+            _, r, terminated, _, _ = env.step(int(rng.integers(env.action_space.n)))
+            g += discount * r
+            discount *= gamma
+            if terminated:
+                break
+        returns[i] = g
+    return returns
+
+
+def model_moments(env_id: str, gamma: float) -> tuple[float, float]:
+    """Exact mean and variance of the same returns from the model (one option, uniform pi)."""
+    model = tabular_model(gym.make(env_id))
+    n_s, n_a = model.n_states, model.n_actions
+    policy = OptionPolicy(
+        pi=np.full((n_s, 1, n_a), 1.0 / n_a), beta=np.zeros((n_s, 1)), mu=np.ones((n_s, 1))
+    )
+    exact = evaluate(policy, model, gamma)
+    mean = float(model.start @ exact.start_mean)
+    second = float(model.start @ (exact.start_var + exact.start_mean**2))
+    return mean, second - mean**2
+
+
+@pytest.mark.parametrize(
+    ("env_id", "gamma", "episodes"),
+    [
+        ("test/CashOut-v0", 0.9, 4000),
+        ("test/RandomStart-v0", 0.9, 4000),
+        ("FrozenLake-v1", 0.95, 4000),
+        ("CliffWalking-v1", 0.8, 1500),
+        ("CliffWalkingSlippery-v1", 0.8, 1500),
+        ("Taxi-v4", 0.8, 1500),
+    ],
+)
+def test_exact_moments_equal_the_environments_own_returns(
+    env_id: str, gamma: float, episodes: int
+) -> None:
+    """Mean and variance within 4 standard errors of Monte Carlo on the environment."""
+    mean, var = model_moments(env_id, gamma)
+    g = environment_returns(env_id, gamma, episodes, seed=0)
+    n, s2 = len(g), g.var(ddof=1)
+    m4 = np.mean((g - g.mean()) ** 4)
+    se_var = math.sqrt(max(m4 - s2**2 * (n - 3) / (n - 1), 0.0) / n)
+    assert abs(g.mean() - mean) < 4 * math.sqrt(s2 / n) + 1e-12, (g.mean(), mean)
+    assert abs(s2 - var) < 4 * se_var + 1e-12, (s2, var)
+
+
+def test_a_terminating_action_does_not_make_its_state_terminal() -> None:
+    model = tabular_model(gym.make("test/CashOut-v0"))
+    assert model.terminal.tolist() == [False] * 4 + [True] * 4
+    assert model.observation.tolist() == [0, 1, 2, 3, 0, 1, 2, 3]
+    mean, var = model_moments("test/CashOut-v0", 0.9)
+    assert mean > 0.1 and var > 0.1  # every state terminal would give 0 and 0
+
+
+def test_a_start_distribution_without_initial_state_distrib_comes_from_resets() -> None:
+    model = tabular_model(gym.make("test/RandomStart-v0"))
+    se = math.sqrt(0.25 / START_RESETS)
+    assert abs(model.start[0] - 0.5) < 4 * se and model.start[0] + model.start[1] == 1.0
+    assert (
+        model.notes and f"estimated from {START_RESETS} resets (2 start states)" in model.notes[0]
+    )
+
+
+class NeverEnds(gym.Env):
+    """Two states and no way to end an episode."""
+
+    observation_space = gym.spaces.Discrete(2)
+    action_space = gym.spaces.Discrete(1)
+
+    def __init__(self) -> None:
+        self.P = {0: {0: [(1.0, 1, 1.0, False)]}, 1: {0: [(1.0, 0, 0.0, False)]}}
+        self.initial_state_distrib = np.array([1.0, 0.0])
+
+
+gym.register("test/NeverEnds-v0", entry_point=NeverEnds)
+
+
+def test_time_limits_are_the_environments_own_or_given(tmp_path: Path) -> None:
+
+    assert make_problem(TabularRunConfig(env="FrozenLake-v1")).max_steps == 100  # its TimeLimit
+    cliff = make_problem(TabularRunConfig(env="CliffWalking-v1"))
+    assert cliff.max_steps is None and "has no time limit" in cliff.notes[-1]
+    given = make_problem(TabularRunConfig(env="CliffWalking-v1", max_episode_steps=7))
+    assert given.max_steps == 7 and given.notes == ()
+    with pytest.raises(ValueError, match=r"never end .* give --max-episode-steps"):
+        make_problem(TabularRunConfig(env="test/NeverEnds-v0"))
+    args = ["train", "tabular", "--env", "CliffWalking-v1", "--trials", "1", "--episodes", "3"]
+    assert main([*args, "--max-episode-steps", "5", "--out", str(tmp_path / "r")]) == 0
+    assert load_run(tmp_path / "r").metrics[0, :, 2].max() <= 5  # episode lengths
+
+
+def test_env_kwargs_reach_the_environment(tmp_path: Path) -> None:
+
+    args = ["train", "tabular", "--env", "FrozenLake-v1", "--trials", "1", "--episodes", "5"]
+    args += ["--env-kwargs", '{"is_slippery": false, "map_name": "8x8"}', "--no-progress"]
+    assert main([*args, "--out", str(tmp_path / "r")]) == 0
+    run = load_run(tmp_path / "r")
+    assert run.cfg.env_kwargs == {"is_slippery": False, "map_name": "8x8"}
+    assert run.tables.theta.shape[1] == 64 + 11  # 8x8 observations, 10 holes and the goal
