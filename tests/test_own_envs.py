@@ -4,6 +4,8 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 from pathlib import Path
 
 import gymnasium as gym
@@ -182,3 +184,43 @@ def test_env_kwargs_reach_the_environment(tmp_path: Path) -> None:
     run = load_run(tmp_path / "r")
     assert run.cfg.env_kwargs == {"is_slippery": False, "map_name": "8x8"}
     assert run.tables.theta.shape[1] == 64 + 11  # 8x8 observations, 10 holes and the goal
+
+
+def test_rewards_are_the_environments_own_outcomes(tmp_path: Path) -> None:
+    """CliffWalkingSlippery pays -1 or -100 where both lead to the same state: the learner
+    draws those values (its returns are integers), not a Normal with their mean and variance."""
+    model = tabular_model(gym.make("CliffWalkingSlippery-v1"))
+    values, _, count, std = model.reward_draws()
+    two = np.argwhere(count > 1)
+    assert len(two) > 0 and (std == 0).all()
+    s, a, s2 = two[0]
+    assert sorted(values[s, a, s2]) == [-100.0, -1.0]
+    args = ["train", "tabular", "--env", "CliffWalkingSlippery-v1", "--trials", "2"]
+    args += ["--episodes", "30", "--max-episode-steps", "200", "--no-progress"]
+    assert main([*args, "--out", str(tmp_path / "r")]) == 0
+    returns = load_run(tmp_path / "r").metrics[:, :, 0]
+    assert np.array_equal(returns, np.round(returns)) and returns.min() <= -100
+
+
+def test_the_documented_custom_environment_trains_by_module_id(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """docs/own-environment.md's example, run as a user would: its module beside them, the
+    ``safeoc`` console script, ``--env my_envs:my/Corridor-v0``."""
+    doc = (Path(__file__).parents[1] / "docs" / "own-environment.md").read_text()
+    (tmp_path / "my_envs.py").write_text(doc.split("```python\n")[1].split("```")[0])
+    script = Path(sys.executable).parent / "safeoc"
+    args = [str(script), "train", "tabular", "--env", "my_envs:my/Corridor-v0", "--options", "2"]
+    args += ["--trials", "2", "--episodes", "30", "--no-progress"]
+    done = subprocess.run([*args, "--out", "runs/c"], cwd=tmp_path, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    monkeypatch.syspath_prepend(str(tmp_path))  # so that this process finds my_envs too
+    assert load_run(tmp_path / "runs" / "c").tables.theta.shape == (2, 3 + 1, 2, 2)
+    missing = subprocess.run(
+        [str(script), "train", "tabular", "--env", "nomodule:X-v0", "--out", "r"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+    )
+    assert missing.returncode == 2 and "Traceback" not in missing.stderr
+    assert missing.stderr.count("\n") == 1 and "No module named 'nomodule'" in missing.stderr

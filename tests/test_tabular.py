@@ -239,7 +239,7 @@ def test_engine_matches_readable_learner_fourrooms(cfg: SOCConfig) -> None:
     assert me[:, :, 5].sum() > 0  # frozen cells were visited, so the reward noise was drawn
 
 
-@pytest.mark.parametrize("env_id", ["FrozenLake-v1", "CliffWalking-v1"])
+@pytest.mark.parametrize("env_id", ["FrozenLake-v1", "CliffWalking-v1", "CliffWalkingSlippery-v1"])
 def test_engine_matches_readable_learner_toy_text(env_id: str) -> None:
     env = gym.make(env_id)
     model = tabular_model(env)

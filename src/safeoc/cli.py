@@ -14,7 +14,6 @@ from enum import Enum
 from pathlib import Path
 from typing import Annotated
 
-import gymnasium as gym
 import typer
 
 import safeoc  # noqa: F401  (registers the environments)
@@ -117,14 +116,6 @@ def note(message: str) -> None:
     typer.echo(message, err=True)
 
 
-def make_env(env_id: str, **kwargs: object) -> gym.Env:
-    """``gymnasium.make`` with a one-line error for an unknown id."""
-    try:
-        return gym.make(env_id, **kwargs)
-    except gym.error.Error as err:
-        raise UserError(f"unknown environment {env_id!r} ({err})") from None
-
-
 @env_app.command("show")
 def env_show(
     env: Annotated[str, typer.Option(help="Environment id.")] = "safeoc/FrozenFourRooms-v0",
@@ -132,6 +123,7 @@ def env_show(
     out: Annotated[Path | None, typer.Option(help="Write to this file instead of stdout.")] = None,
 ) -> None:
     """Print the grid (or write a PNG of it with the frozen patch F and the goal G)."""
+    from safeoc.envs import make_env
     from safeoc.envs.fourrooms import FourRoomsEnv, render_ansi
 
     base = make_env(env).unwrapped
@@ -688,9 +680,13 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run() -> None:
-    """Console-script entry point. After the command, its output is flushed and the exit
-    handlers run, then the process ends without the interpreter's module-by-module teardown
-    (about 1.2 s once PyTorch's compiled code is loaded; every file is closed by then)."""
+    """Console-script entry point. The current directory goes on the import path, as with
+    ``python -m``, so that ``--env my_module:Id`` finds the user's module. After the command,
+    its output is flushed and the exit handlers run, then the process ends without the
+    interpreter's module-by-module teardown (about 1.2 s once PyTorch's compiled code is
+    loaded; every file is closed by then)."""
+    if "" not in sys.path and os.getcwd() not in sys.path:
+        sys.path.insert(0, os.getcwd())
     code = main()
     sys.stdout.flush()
     sys.stderr.flush()

@@ -34,6 +34,20 @@ def register_envs() -> None:
 
 register_envs()
 
+
+def make_env(env_id: str, **kwargs: object) -> gym.Env:
+    """``gymnasium.make`` whose failures are one-line ``ValueError``s: an unknown id, a
+    ``module:Id`` whose module does not import, arguments the environment does not take."""
+    try:
+        return gym.make(env_id, **kwargs)
+    except gym.error.Error as err:
+        raise ValueError(f"unknown environment {env_id!r} ({err})") from None
+    except ImportError as err:
+        raise ValueError(f"environment {env_id!r}: {str(err).splitlines()[0]}") from None
+    except TypeError as err:
+        raise ValueError(f"bad env_kwargs {kwargs!r} for {env_id!r} ({err})") from None
+
+
 __all__ = [
     "DEFAULT_GOAL",
     "ENV_IDS",
@@ -43,6 +57,7 @@ __all__ = [
     "FourRoomsEnv",
     "GridLayout",
     "TabularModel",
+    "make_env",
     "parse_layout",
     "register_envs",
     "tabular_model",

@@ -22,6 +22,9 @@ class TabularModel:
         observation: the environment's observation of each model state, shape (S,) (None:
             the identity); a model may hold terminal copies of observations.
         notes: what the model estimated rather than read (shown to the user).
+        reward_values, reward_probs: the reward's outcomes given (s, a, s') and their
+            probabilities, shape (S, A, S, K) each (unused entries have probability 0). None:
+            the reward is Normal(reward_mean, reward_var), as the frozen four rooms declares.
     """
 
     P: np.ndarray
@@ -31,6 +34,8 @@ class TabularModel:
     start: np.ndarray
     observation: np.ndarray | None = None
     notes: tuple[str, ...] = ()
+    reward_values: np.ndarray | None = None
+    reward_probs: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n_s, _, n_s2 = self.P.shape
@@ -48,6 +53,37 @@ class TabularModel:
         for name in ("P", "reward_mean", "reward_var", "start"):
             if not np.isfinite(getattr(self, name)).all():
                 raise ValueError(f"the model's {name} holds NaN or infinite values")
+        if (self.reward_values is None) != (self.reward_probs is None):
+            raise ValueError("reward_values and reward_probs come together")
+        if self.reward_probs is not None:
+            if self.reward_probs.shape[:3] != self.P.shape or (
+                self.reward_values.shape != self.reward_probs.shape
+            ):
+                raise ValueError(f"reward outcomes must have shape {self.P.shape} + (K,)")
+            totals = self.reward_probs.sum(axis=3)
+            if not np.allclose(totals[self.P > 0], 1.0) or (self.reward_probs < 0).any():
+                raise ValueError("the reward outcomes of every (s, a, s') must sum to 1")
+
+    def reward_draws(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """How learners and roll-outs draw R given (s, a, s'): outcome values and cumulative
+        probabilities (S, A, S, K), the number of outcomes (S, A, S) and the std of Normal noise
+        added after (S, A, S): one outcome of value ``reward_mean`` plus Normal noise for a
+        Gaussian model, the outcomes without noise otherwise."""
+        if self.reward_values is None:
+            values = self.reward_mean[..., None].astype(np.float64)
+            return (
+                values,
+                np.ones_like(values),
+                np.ones(self.P.shape, np.int64),
+                np.sqrt(self.reward_var),
+            )
+        count = np.maximum((self.reward_probs > 0).sum(axis=3), 1).astype(np.int64)
+        return (
+            np.ascontiguousarray(self.reward_values, dtype=np.float64),
+            np.ascontiguousarray(np.cumsum(self.reward_probs, axis=3)),
+            count,
+            np.zeros(self.P.shape),
+        )
 
     @property
     def n_states(self) -> int:
@@ -107,6 +143,7 @@ def model_from_toy_text(env: gym.Env) -> TabularModel:
     for copy in range(n_obs, n_s):  # absorbing, with no reward
         P[copy] = 0.0
         P[copy, :, copy] = 1.0
+    values, probs = reward_outcomes(outcomes, P)
     observation = np.concatenate([np.arange(n_obs), np.array(sorted(copies, key=copies.get))])
     start, notes = toy_text_start(env, n_obs)
     return TabularModel(
@@ -117,7 +154,31 @@ def model_from_toy_text(env: gym.Env) -> TabularModel:
         start=np.concatenate([start, np.zeros(len(copies))]),
         observation=observation.astype(np.int64),
         notes=notes,
+        reward_values=values,
+        reward_probs=probs,
     )
+
+
+def reward_outcomes(
+    outcomes: list[tuple[int, int, int, float, float]], P: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct rewards of each (s, a, s') and their probabilities given (s, a, s'), as
+    (S, A, S, K) arrays; a terminal copy's own rows get the outcome 0."""
+    by_destination: dict[tuple[int, int, int], dict[float, float]] = {}
+    for s, a, s2, p, r in outcomes:
+        if p > 0:
+            cell = by_destination.setdefault((s, a, s2), {})
+            cell[r] = cell.get(r, 0.0) + p
+    width = max((len(cell) for cell in by_destination.values()), default=1)
+    values = np.zeros((*P.shape, width))
+    probs = np.zeros((*P.shape, width))
+    probs[..., 0] = (P > 0) & (probs.sum(axis=3) == 0)
+    for (s, a, s2), cell in by_destination.items():
+        rewards = sorted(cell)
+        values[s, a, s2, : len(rewards)] = rewards
+        probs[s, a, s2, :] = 0.0
+        probs[s, a, s2, : len(rewards)] = [cell[r] / P[s, a, s2] for r in rewards]
+    return values, probs
 
 
 def toy_text_start(env: gym.Env, n_obs: int) -> tuple[np.ndarray, tuple[str, ...]]:

@@ -40,14 +40,17 @@ class CompiledModel:
     ``next_state[s, a, :next_count[s, a]]`` are the states s' with P(s'|s,a) > 0 in increasing
     order and ``next_cdf[s, a, k]`` the cumulative probability sum_{j <= next_state[s, a, k]}
     P(j|s,a) (the dense cumulative row at those states: the same draw as a search of the whole
-    row). Reward std is sqrt of the model's reward variance.
+    row). Rewards are drawn as ``TabularModel.reward_draws`` says: an outcome (one uniform, only
+    where there are several), then Normal noise (only where its std is positive).
     """
 
     start_cdf: np.ndarray
     next_state: np.ndarray
     next_cdf: np.ndarray
     next_count: np.ndarray
-    reward_mean: np.ndarray
+    reward_values: np.ndarray
+    reward_cdf: np.ndarray
+    reward_count: np.ndarray
     reward_std: np.ndarray
     terminal: np.ndarray
     frozen: np.ndarray
@@ -67,13 +70,16 @@ class CompiledModel:
                 states = np.flatnonzero(reached[s, a])
                 next_state[s, a, : len(states)] = states
                 next_cdf[s, a, : len(states)] = dense_cdf[s, a, states]
+        values, cdf, count, std = (np.ascontiguousarray(x) for x in model.reward_draws())
         return cls(
             start_cdf=np.cumsum(model.start),
             next_state=next_state,
             next_cdf=next_cdf,
             next_count=next_count,
-            reward_mean=np.ascontiguousarray(model.reward_mean, dtype=np.float64),
-            reward_std=np.ascontiguousarray(np.sqrt(model.reward_var)),
+            reward_values=values,
+            reward_cdf=cdf,
+            reward_count=count,
+            reward_std=std,
             terminal=np.ascontiguousarray(model.terminal, dtype=np.bool_),
             frozen=np.ascontiguousarray(frozen_mask, dtype=np.bool_),
         )
@@ -249,6 +255,22 @@ def draw_next_state(next_state, next_cdf, next_count, s, a, u):
 
 
 @fast
+def draw_reward(values, cdf, count, std, s, a, s2, rng):
+    """R given (s, a, s2): an outcome by inverse CDF (a uniform only where there are several),
+    plus Normal noise where its std is positive."""
+    n = count[s, a, s2]
+    k = 0
+    if n > 1:
+        x = rng.random() * cdf[s, a, s2, n - 1]
+        for j in range(n - 1):
+            k += cdf[s, a, s2, j] <= x
+    r = values[s, a, s2, k]
+    if std[s, a, s2] > 0.0:
+        r += std[s, a, s2] * rng.standard_normal()
+    return r
+
+
+@fast
 def expect(mu, s, values):
     """sum_w mu(w|s) values[s, w]."""
     acc = 0.0
@@ -305,7 +327,7 @@ def run_trial(rng, tb, c, psi, model, st, episodes, max_steps, metrics):
     theta, nu, kappa, Q, sigma = tb
     pi, Q_w, sigma_w, second_w, mu, beta = c
     start_cdf, next_state, next_cdf, next_count = model[:4]
-    reward_mean, reward_std, terminal, frozen = model[4:]
+    reward_values, reward_cdf, reward_count, reward_std, terminal, frozen = model[4:]
     gamma, T = st.gamma, st.T
     steps = 0
     for e in range(episodes):
@@ -324,10 +346,7 @@ def run_trial(rng, tb, c, psi, model, st, episodes, max_steps, metrics):
         while t < max_steps:
             a = draw_action(pi, s, w, rng.random())
             s2 = draw_next_state(next_state, next_cdf, next_count, s, a, rng.random())
-            r = reward_mean[s, a, s2]
-            std = reward_std[s, a, s2]
-            if std > 0.0:
-                r += std * rng.standard_normal()
+            r = draw_reward(reward_values, reward_cdf, reward_count, reward_std, s, a, s2, rng)
             done = terminal[s2]
 
             # Critics: U_Q, U_sigma at (s2, w); delta, delta_bar; Q and sigma at (s, w, a).
@@ -430,7 +449,9 @@ class ModelArrays(NamedTuple):
     next_state: np.ndarray
     next_cdf: np.ndarray
     next_count: np.ndarray
-    reward_mean: np.ndarray
+    reward_values: np.ndarray
+    reward_cdf: np.ndarray
+    reward_count: np.ndarray
     reward_std: np.ndarray
     terminal: np.ndarray
     frozen: np.ndarray

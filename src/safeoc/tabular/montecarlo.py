@@ -18,7 +18,7 @@ import numba
 import numpy as np
 
 from safeoc.envs.model import TabularModel
-from safeoc.tabular.engine import cdf_index
+from safeoc.tabular.engine import cdf_index, draw_reward
 from safeoc.tabular.exact import OptionPolicy
 from safeoc.tabular.soc import draw
 
@@ -50,7 +50,9 @@ def rollout_returns(
     beta,
     mu_cdf,
     next_cdf,
-    reward_mean,
+    reward_values,
+    reward_cdf,
+    reward_count,
     reward_std,
     terminal,
     starts,
@@ -69,10 +71,7 @@ def rollout_returns(
             for _ in range(horizon):
                 a = cdf_index(pi_cdf[s, w], rng.random())
                 s2 = cdf_index(next_cdf[s, a], rng.random())
-                r = reward_mean[s, a, s2]
-                std = reward_std[s, a, s2]
-                if std > 0.0:
-                    r += std * rng.standard_normal()
+                r = draw_reward(reward_values, reward_cdf, reward_count, reward_std, s, a, s2, rng)
                 total += discount * r
                 discount *= gamma
                 if terminal[s2]:
@@ -123,7 +122,7 @@ def monte_carlo(
     pi_cdf = np.cumsum(policy.pi, axis=-1)
     mu_cdf = np.cumsum(policy.mu, axis=-1)
     next_cdf = np.ascontiguousarray(np.cumsum(model.P, axis=2))
-    reward_std = np.sqrt(model.reward_var)
+    rewards = model.reward_draws()
     returns = np.zeros((trials, len(start_states), n_rollouts))
     children = np.random.SeedSequence(seed).spawn(trials)
 
@@ -135,8 +134,7 @@ def monte_carlo(
             np.ascontiguousarray(policy.beta[b]),
             np.ascontiguousarray(mu_cdf[b]),
             next_cdf,
-            model.reward_mean,
-            reward_std,
+            *rewards,
             model.terminal,
             start_states,
             n_rollouts,

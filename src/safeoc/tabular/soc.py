@@ -28,8 +28,9 @@ Algorithm 1 runs (critics first, then theta, nu, kappa), exactly as the compiled
 
 Random numbers: one ``numpy.random.Generator`` per trial; every draw is ``rng.random()``
 (categorical by inverse CDF, Bernoulli by comparison) or ``rng.standard_normal()`` (reward
-noise), in the order: start state, first option; then per step action, next state, reward noise
-(only where the reward variance is positive), termination, new option. The engine draws the same
+noise), in the order: start state, first option; then per step action, next state, reward
+outcome (only where (s, a, s') has several), reward noise (only where the model declares Normal
+noise of positive variance), termination, new option. The engine draws the same
 numbers in the same order, so both give the same tables from the same seed.
 """
 
@@ -384,27 +385,30 @@ class Sampler(Protocol):
 
 @dataclass
 class ModelSampler:
-    """Transitions drawn from a ``TabularModel`` with the trial's generator, as the engine does."""
+    """Transitions drawn from a ``TabularModel`` with the trial's generator, as the engine does:
+    the next state, then the reward as ``TabularModel.reward_draws`` says (an outcome where
+    there are several, then Normal noise where its std is positive)."""
 
     model: TabularModel
     start_cdf: np.ndarray = field(init=False)
     next_cdf: np.ndarray = field(init=False)
-    reward_std: np.ndarray = field(init=False)
+    rewards: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] = field(init=False)
 
     def __post_init__(self) -> None:
         self.start_cdf = np.cumsum(self.model.start)
         self.next_cdf = np.cumsum(self.model.P, axis=2)
-        self.reward_std = np.sqrt(self.model.reward_var)
+        self.rewards = self.model.reward_draws()
 
     def reset(self, rng: np.random.Generator) -> int:
         return cdf_draw(self.start_cdf, rng.random())
 
     def step(self, s: int, a: int, rng: np.random.Generator) -> tuple[int, float, bool, bool]:
         s_next = cdf_draw(self.next_cdf[s, a], rng.random())
-        r = float(self.model.reward_mean[s, a, s_next])
-        std = float(self.reward_std[s, a, s_next])
+        values, cdf, count, std = (x[s, a, s_next] for x in self.rewards)
+        k = cdf_draw(cdf[:count], rng.random()) if count > 1 else 0
+        r = float(values[k])
         if std > 0.0:
-            r += std * rng.standard_normal()
+            r += float(std) * rng.standard_normal()
         return s_next, r, bool(self.model.terminal[s_next]), False
 
 

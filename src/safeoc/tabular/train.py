@@ -29,6 +29,7 @@ from safeoc.checkpoint import (
     save_arrays,
 )
 from safeoc.checks import Diverged, check_int, check_memory, first_non_finite
+from safeoc.envs import make_env
 from safeoc.envs.model import TabularModel, tabular_model
 from safeoc.io import (
     CONFIG_VERSION,
@@ -124,12 +125,7 @@ def make_problem(cfg: TabularRunConfig) -> Problem:
     Raises:
         ValueError: for an unknown id or an environment without Discrete spaces or exact model.
     """
-    try:
-        env = gym.make(cfg.env, **cfg.env_kwargs)
-    except gym.error.Error as err:
-        raise ValueError(f"unknown environment {cfg.env!r} ({err})") from None
-    except TypeError as err:
-        raise ValueError(f"bad env_kwargs {cfg.env_kwargs!r} for {cfg.env!r} ({err})") from None
+    env = make_env(cfg.env, **cfg.env_kwargs)
     for name in ("observation_space", "action_space"):
         space = getattr(env, name)
         if not isinstance(space, gym.spaces.Discrete):
