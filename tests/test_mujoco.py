@@ -17,6 +17,7 @@ from safeoc.experiments.mujoco import (
     LAST,
     Fig5Settings,
     choose_psi,
+    read_runs,
     reproduce_mujoco,
     sweep_text,
     verdicts,
@@ -44,6 +45,23 @@ def test_the_committed_stage1_file_is_the_commands_stage1(tmp_path: Path) -> Non
     added = sorted(set(names(stage2, tmp_path)) - set(committed))
     assert len(added) == 5 + 10 + 10
     assert sum("Hopper" in n for n in added) == 5
+
+
+def test_the_committed_stage2_file_is_the_commands_stage2_with_the_rules_psi(
+    tmp_path: Path,
+) -> None:
+    """fig5_stage2.toml is stage 2 for the psi the rule gives on the committed sweep runs."""
+    runs = read_runs(ROOT / "results" / "mujoco" / "runs")
+    rows = [
+        {"env": r.env, "n_options": r.options, "psi": r.psi, "seed": r.seed}
+        | {"final_return": r.final_return}
+        for r in runs
+    ]
+    psi_star = choose_psi(rows, Fig5Settings())["psi_star"]
+    generated = tmp_path / "stage2.toml"
+    generated.write_text(sweep_text(Fig5Settings(), psi_star))
+    committed = names(ROOT / "examples" / "sweeps" / "fig5_stage2.toml", tmp_path)
+    assert psi_star == 1.0 and committed == names(generated, tmp_path)
 
 
 def rows_with(means: dict[float, list[float]]) -> list[dict[str, object]]:
