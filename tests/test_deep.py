@@ -368,7 +368,7 @@ def test_cartpole_learns() -> None:
     assert np.mean(agent.recent_returns[-20:]) > 195
 
 
-@pytest.mark.parametrize("env", ["CartPole-v1", "Hopper-v5"])
+@pytest.mark.parametrize("env", ["CartPole-v1", "Hopper-v5", "FrozenLake-v1"])
 def test_resume_equals_uninterrupted(tmp_path: Path, env: str) -> None:
     cfg = PPOCConfig(
         env=env,
@@ -416,7 +416,7 @@ def test_cli_train_deep(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
     assert "exists; pass --resume" in capsys.readouterr().err
     for extra, message in [
         (["--psi", "-1"], "psi must be a finite number in [0, 1e+06], got -1.0"),
-        (["--env", "FrozenLake-v1"], "needs a flat Box observation space"),
+        (["--env", "NoSuchEnv-v0"], "unknown environment 'NoSuchEnv-v0'"),
         (["--options", "0"], "n_options must be an int >= 1, got 0"),
     ]:
         assert main([*args[:-4], "--out", str(tmp_path / "bad"), *extra]) == 2

@@ -3,9 +3,11 @@
 
 from __future__ import annotations
 
+import json
 import math
 import subprocess
 import sys
+from dataclasses import asdict
 from pathlib import Path
 
 import gymnasium as gym
@@ -14,6 +16,8 @@ import pytest
 
 import safeoc  # noqa: F401
 from safeoc.cli import main
+from safeoc.deep.envs import make_env as make_deep_env
+from safeoc.deep.ppoc import PPOCConfig, load_checkpoint, train_deep
 from safeoc.envs import tabular_model
 from safeoc.envs.model import START_RESETS
 from safeoc.tabular.exact import OptionPolicy, evaluate
@@ -224,3 +228,72 @@ def test_the_documented_custom_environment_trains_by_module_id(
     )
     assert missing.returncode == 2 and "Traceback" not in missing.stderr
     assert missing.stderr.count("\n") == 1 and "No module named 'nomodule'" in missing.stderr
+
+
+# -- the deep trainer --------------------------------------------------------------------------
+
+DEEP_SMALL = dict(n_steps=64, num_envs=2, n_minibatches=4, n_epochs=1, compile=False)
+
+
+def test_deep_observations_are_flattened_discrete_one_hot_tuple_concatenated() -> None:
+    lake = make_deep_env("FrozenLake-v1", {"map_name": "8x8"})
+    obs, _ = lake.reset(seed=0)
+    assert obs.shape == (64,) and obs.sum() == 1.0 and obs[0] == 1.0  # one-hot of state 0
+    jack = make_deep_env("Blackjack-v1", {})
+    obs, _ = jack.reset(seed=0)
+    assert obs.shape == (32 + 11 + 2,) and obs.sum() == 3.0  # one-hot of each of the 3 parts
+
+
+def test_deep_env_kwargs_and_module_ids(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    (tmp_path / "deep_mod.py").write_text(
+        "import gymnasium as gym\n"
+        "gym.register('deepmod/Pend-v0', "
+        "entry_point='gymnasium.envs.classic_control.pendulum:PendulumEnv', "
+        "max_episode_steps=50)\n"
+    )
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    args = ["train", "deep", "--env", "deep_mod:deepmod/Pend-v0", "--steps", "128"]
+    args += ["--n-steps", "64", "--minibatches", "2", "--env-kwargs", '{"g": 3.7}']
+    assert main([*args, "--no-compile", "--no-progress", "--no-tensorboard", "--out", "r"]) == 0
+    saved = json.loads((tmp_path / "r" / "config.json").read_text())
+    assert saved["env_kwargs"] == {"g": 3.7} and saved["config_version"] == 2
+    assert make_deep_env("deep_mod:deepmod/Pend-v0", saved["env_kwargs"]).unwrapped.g == 3.7
+
+
+def test_a_deep_run_on_an_environment_without_snapshot_resumes_with_new_episodes(
+    tmp_path: Path,
+) -> None:
+    cfg = PPOCConfig(
+        env="Blackjack-v1", total_steps=4 * 128, seed=1, checkpoint_every=1, **DEEP_SMALL
+    )
+    notes: list[str] = []
+    train_deep(
+        tmp_path / "r", cfg, progress=False, tensorboard=False, max_updates=2, echo=notes.append
+    )
+    resumed = train_deep(
+        tmp_path / "r", resume=True, progress=False, tensorboard=False, echo=notes.append
+    )
+    assert resumed.update == 4 and len(notes) == 2  # once per call, before training
+    assert "cannot be snapshotted" in notes[0]
+    state = load_checkpoint(tmp_path / "r" / "checkpoint.pt")
+    assert all("restart" in snap for snap in state["envs"])
+
+
+def test_deep_configs_of_version_1_have_no_env_kwargs_and_later_ones_must_say() -> None:
+    old = asdict(PPOCConfig(env="CartPole-v1"))  # as a version-1 safeoc wrote it
+    del old["env_kwargs"]
+    assert PPOCConfig.from_dict({**old, "config_version": 1}).env_kwargs == {}
+    with pytest.raises(ValueError, match="env_kwargs"):
+        PPOCConfig.from_dict({**old, "config_version": 2})
+
+
+def test_sweep_files_carry_env_kwargs(tmp_path: Path) -> None:
+    sweep = tmp_path / "s.toml"
+    sweep.write_text(
+        'trainer = "tabular"\nseeds = [0]\n\n[base]\nenv = "FrozenLake-v1"\n'
+        "env_kwargs = { is_slippery = false }\ntrials = 1\nepisodes = 5\n\n[grid]\npsi = [0.0]\n"
+    )
+    assert main(["sweep", str(sweep), "--out", str(tmp_path / "sw")]) == 0
+    (run,) = (tmp_path / "sw").glob("psi=*")
+    assert load_run(run).cfg.env_kwargs == {"is_slippery": False}

@@ -277,6 +277,9 @@ def train_tabular_cmd(
 def train_deep_cmd(
     out: Annotated[Path, Opt(help="Run folder.")],
     env: Annotated[str | None, Opt(help="Gymnasium id [Hopper-v5].")] = None,
+    env_kwargs: Annotated[
+        str | None, Opt(help="Environment arguments as JSON, e.g. '{\"frame_skip\": 5}'.")
+    ] = None,
     psi: Annotated[float | None, Opt(help="Variance penalty, in scaled-reward units [0].")] = None,
     options: Annotated[int | None, Opt(help="Options; 1 is plain PPO [2].")] = None,
     steps: Annotated[int | None, Opt(help="Environment steps [1000000].")] = None,
@@ -319,6 +322,7 @@ def train_deep_cmd(
         ) from None
     values = {
         "env": env,
+        "env_kwargs": json_table("--env-kwargs", env_kwargs) if env_kwargs is not None else None,
         "psi": psi,
         "n_options": options,
         "total_steps": steps,
@@ -349,6 +353,7 @@ def train_deep_cmd(
                 progress=progress,
                 tensorboard=tensorboard,
                 max_updates=max_updates,
+                echo=note,
             )
     else:
         cfg = PPOCConfig(**given)
@@ -360,6 +365,7 @@ def train_deep_cmd(
                 progress=progress,
                 tensorboard=tensorboard,
                 max_updates=max_updates,
+                echo=note,
             )
     recent = agent.recent_returns
     mean = sum(recent) / len(recent) if recent else float("nan")

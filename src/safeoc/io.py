@@ -113,19 +113,23 @@ def read_table(path: str | os.PathLike[str]) -> dict[str, Any]:
     return data
 
 
-CONFIG_VERSION = 1  # of the config.json files safeoc writes
+# Of the config.json files safeoc writes. 2: deep configs hold env_kwargs (version 1 ones held
+# none, so theirs is {}). A config without the key is of version 1.
+CONFIG_VERSION = 2
 
 
 def read_config(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """A run's ``config.json`` as a dict without its bookkeeping keys; refused (``ValueError``
-    naming the file) if it is not a JSON object or comes from a newer safeoc."""
+    """A run's ``config.json`` as a dict without its bookkeeping keys but ``config_version``;
+    refused (``ValueError`` naming the file) if it is not a JSON object or comes from a newer
+    safeoc."""
     data = read_table(path)
-    version = data.get("config_version", CONFIG_VERSION)
+    version = data.get("config_version", 1)
     if not isinstance(version, int) or version > CONFIG_VERSION:
-        raise ValueError(f"{path} has config_version {version!r}; this safeoc reads up to 1")
-    return {
-        k: v for k, v in data.items() if k not in ("trainer", "safeoc_version", "config_version")
-    }
+        raise ValueError(
+            f"{path} has config_version {version!r}; this safeoc reads up to {CONFIG_VERSION}"
+        )
+    kept = {k: v for k, v in data.items() if k not in ("trainer", "safeoc_version")}
+    return kept | {"config_version": version}
 
 
 def require_fields(

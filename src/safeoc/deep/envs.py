@@ -11,6 +11,8 @@ restore every environment's state, so a resumed run continues exactly
 from __future__ import annotations
 
 import contextlib
+import json
+import os
 import socket
 import subprocess
 import sys
@@ -20,7 +22,8 @@ from typing import Any, Protocol
 import gymnasium as gym
 import numpy as np
 
-from safeoc.deep.envstate import restore, snapshot
+from safeoc.deep.envstate import can_snapshot, restore, snapshot
+from safeoc.envs import make_env as safeoc_make_env
 
 Step = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
@@ -32,8 +35,27 @@ class Environments(Protocol):
     def reset(self, seed: list[int]) -> np.ndarray: ...
     def step(self, actions: np.ndarray) -> Step: ...
     def snapshots(self) -> list[dict[str, np.ndarray]]: ...
-    def restore(self, snapshots: list[dict[str, np.ndarray]]) -> None: ...
+    def exact_snapshots(self) -> bool: ...
+    def restore(self, snapshots: list[dict[str, np.ndarray]]) -> list[Any]: ...
     def close(self) -> None: ...
+
+
+def make_env(env_id: str, env_kwargs: dict[str, Any], **extra: Any) -> gym.Env:
+    """The environment as Safe-PPOC sees it: ``gymnasium.make(env_id, **env_kwargs)`` (a
+    ``module:Id`` imports the module), with observations that are not a flat ``Box`` (a
+    ``Discrete`` one, an image, a ``Dict`` or ``Tuple``) flattened by Gymnasium's
+    ``FlattenObservation``: one-hot codes for the discrete parts, the rest concatenated."""
+    env = safeoc_make_env(env_id, **env_kwargs, **extra)
+    space = env.observation_space
+    if not (isinstance(space, gym.spaces.Box) and len(space.shape) == 1):
+        try:
+            env = gym.wrappers.FlattenObservation(env)
+        except (NotImplementedError, TypeError, ValueError) as err:
+            env.close()
+            raise ValueError(
+                f"{env_id!r}: its {type(space).__name__} observations cannot be flattened ({err})"
+            ) from None
+    return env
 
 
 def step_and_reset(env: gym.Env, action: Any) -> tuple[Any, float, bool, bool, Any]:
@@ -68,8 +90,8 @@ def gather(n: int, obs_shape: tuple[int, ...], results: list[tuple[Any, ...]]) -
 class EnvBatch:
     """N environments stepped in turn in this process."""
 
-    def __init__(self, env_id: str, n: int) -> None:
-        self.envs = [gym.make(env_id) for _ in range(n)]
+    def __init__(self, env_id: str, n: int, env_kwargs: dict[str, Any] | None = None) -> None:
+        self.envs = [make_env(env_id, env_kwargs or {}) for _ in range(n)]
         self.single_observation_space = self.envs[0].observation_space
         self.single_action_space = self.envs[0].action_space
 
@@ -94,20 +116,24 @@ class EnvBatch:
     def snapshots(self) -> list[dict[str, np.ndarray]]:
         return [snapshot(env) for env in self.envs]
 
-    def restore(self, snapshots: list[dict[str, np.ndarray]]) -> None:
-        for env, snap in zip(self.envs, snapshots, strict=True):
-            restore(env, snap)
+    def exact_snapshots(self) -> bool:
+        return all(can_snapshot(env) for env in self.envs)
+
+    def restore(self, snapshots: list[dict[str, np.ndarray]]) -> list[Any]:
+        """Restore every environment; the new episodes' first observations of those that
+        cannot be snapshotted, None for the others (``envstate.restore``)."""
+        return [restore(env, snap) for env, snap in zip(self.envs, snapshots, strict=True)]
 
     def close(self) -> None:
         for env in self.envs:
             env.close()
 
 
-def serve(env_id: str, fd: int) -> None:
+def serve(env_id: str, fd: int, env_kwargs_json: str = "{}") -> None:
     """A child process's loop: one environment, commands from the parent over the socket
-    ``fd`` (``python -c "from safeoc.deep.envs import serve; serve(ENV_ID, FD)"``)."""
+    ``fd`` (``python -c "from safeoc.deep.envs import serve; serve(ENV_ID, FD, KWARGS)"``)."""
     pipe = Connection(fd)
-    env = gym.make(env_id)
+    env = make_env(env_id, json.loads(env_kwargs_json))
     try:
         while True:
             command, arg = pipe.recv()
@@ -118,8 +144,7 @@ def serve(env_id: str, fd: int) -> None:
             elif command == "snapshot":
                 pipe.send(snapshot(env))
             elif command == "restore":
-                restore(env, arg)
-                pipe.send(None)
+                pipe.send(restore(env, arg))
             else:
                 break
     except (EOFError, OSError, KeyboardInterrupt):
@@ -133,19 +158,21 @@ class SubprocessEnvBatch:
     own, all stepped at the same time (the children are started as plain interpreters that
     import only Gymnasium and the environment; the calling script needs no main guard)."""
 
-    def __init__(self, env_id: str, n: int) -> None:
-        self.local = EnvBatch(env_id, 1)
+    def __init__(self, env_id: str, n: int, env_kwargs: dict[str, Any] | None = None) -> None:
+        self.local = EnvBatch(env_id, 1, env_kwargs)
         self.single_observation_space = self.local.single_observation_space
         self.single_action_space = self.local.single_action_space
         self.pipes: list[Connection] = []
         self.processes: list[subprocess.Popen[bytes]] = []
         code = (
-            "import sys; from safeoc.deep.envs import serve; serve(sys.argv[1], int(sys.argv[2]))"
+            "import sys; sys.path.insert(0, sys.argv[4]); from safeoc.deep.envs import serve; "
+            "serve(sys.argv[1], int(sys.argv[2]), sys.argv[3])"
         )
+        kwargs = json.dumps(env_kwargs or {})
         for _ in range(n - 1):
             ours, theirs = socket.socketpair()
             process = subprocess.Popen(
-                [sys.executable, "-c", code, env_id, str(theirs.fileno())],
+                [sys.executable, "-c", code, env_id, str(theirs.fileno()), kwargs, os.getcwd()],
                 pass_fds=[theirs.fileno()],
             )
             theirs.close()
@@ -181,10 +208,13 @@ class SubprocessEnvBatch:
         self.send("snapshot")
         return [*self.local.snapshots(), *self.answers()]
 
-    def restore(self, snapshots: list[dict[str, np.ndarray]]) -> None:
+    def exact_snapshots(self) -> bool:
+        return self.local.exact_snapshots()  # the children run the same environment
+
+    def restore(self, snapshots: list[dict[str, np.ndarray]]) -> list[Any]:
         self.send("restore", snapshots[1:])
-        self.local.restore(snapshots[:1])
-        self.answers()
+        first = self.local.restore(snapshots[:1])
+        return [*first, *self.answers()]
 
     def close(self) -> None:
         for pipe in self.pipes:
@@ -201,18 +231,17 @@ class SubprocessEnvBatch:
         self.local.close()
 
 
-def make_envs(env_id: str, n: int, subprocesses: bool) -> Environments:
-    """``n`` copies of the environment, checked for the spaces Safe-PPOC handles."""
-    try:
-        gym.spec(env_id)
-    except gym.error.Error as err:
-        raise ValueError(f"unknown environment {env_id!r} ({err})") from None
-    envs: Environments = SubprocessEnvBatch(env_id, n) if subprocesses else EnvBatch(env_id, n)
-    obs_space, act_space = envs.single_observation_space, envs.single_action_space
-    if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+def make_envs(
+    env_id: str, n: int, subprocesses: bool, env_kwargs: dict[str, Any] | None = None
+) -> Environments:
+    """``n`` copies of the environment (``make_env``), checked for the spaces Safe-PPOC
+    handles."""
+    batch = SubprocessEnvBatch if subprocesses else EnvBatch
+    envs: Environments = batch(env_id, n, env_kwargs)
+    if not isinstance(envs.single_action_space, (gym.spaces.Box, gym.spaces.Discrete)):
         envs.close()
-        raise ValueError(f"{env_id!r}: Safe-PPOC needs a flat Box observation space")
-    if not isinstance(act_space, (gym.spaces.Box, gym.spaces.Discrete)):
-        envs.close()
-        raise ValueError(f"{env_id!r}: actions must be Box or Discrete")
+        raise ValueError(
+            f"{env_id!r}: actions must be Box or Discrete, got "
+            f"{type(envs.single_action_space).__name__}"
+        )
     return envs

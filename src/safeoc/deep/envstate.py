@@ -1,8 +1,9 @@
 """Snapshots of environment state as arrays, so that a resumed run continues exactly.
 
-Supported: MuJoCo environments (``qpos``, ``qvel``, ``act``, ``ctrl``, ``qacc_warmstart``,
-``time``), classic-control environments with a ``state`` array, the ``TimeLimit`` step counter
-and the environment's generator.
+Exact: MuJoCo environments (``qpos``, ``qvel``, ``act``, ``ctrl``, ``qacc_warmstart``,
+``time``), classic-control environments with a ``state`` array and toy-text ones (``s``), with
+the ``TimeLimit`` step counter and the environment's generator. Any other environment is
+snapshotted by its generator only: on restore it starts a new episode.
 """
 
 from __future__ import annotations
@@ -37,22 +38,44 @@ def snapshot(env: gym.Env) -> dict[str, np.ndarray]:
         out["state"] = np.array(base.state, dtype=np.float64)
         steps_beyond = getattr(base, "steps_beyond_terminated", None)
         out["steps_beyond"] = np.array(-1 if steps_beyond is None else steps_beyond)
+    elif is_toy_text(base):
+        out["s"] = np.array(int(base.s), dtype=np.int64)
+        last = getattr(base, "lastaction", None)
+        out["lastaction"] = np.array(-1 if last is None else int(last), dtype=np.int64)
     else:
-        raise ValueError(
-            f"cannot snapshot {type(base).__name__}: resume needs MuJoCo or a "
-            "classic-control environment"
-        )
+        out["restart"] = np.array(1, dtype=np.int64)
     limit = _time_limit(env)
     if limit is not None:
         out["elapsed"] = np.array(limit._elapsed_steps or 0, dtype=np.int64)
     return out
 
 
-def restore(env: gym.Env, snap: dict[str, np.ndarray]) -> None:
-    """Put ``env`` back in the state of ``snapshot``."""
+def is_toy_text(base: gym.Env) -> bool:
+    return isinstance(getattr(base, "P", None), dict) and hasattr(base, "s")
+
+
+def can_snapshot(env: gym.Env) -> bool:
+    """Whether ``snapshot`` holds the whole state of ``env`` (MuJoCo, classic control with a
+    ``state`` array, toy text), so that a resumed run continues its episodes exactly."""
+    base = env.unwrapped
+    mujoco_like = hasattr(base, "data") and hasattr(base, "model")
+    return mujoco_like or getattr(base, "state", None) is not None or is_toy_text(base)
+
+
+def restore(env: gym.Env, snap: dict[str, np.ndarray]) -> Any:
+    """Put ``env`` back in the state of ``snapshot``; return None, or for an environment that
+    cannot be snapshotted the observation of a new episode (reset with the restored
+    generator), which replaces the episode that was running."""
     base = env.unwrapped
     base._np_random = generator_from_state(snap["rng"])
-    if "qpos" in snap:
+    if "restart" in snap:
+        obs, _ = env.reset()
+        return obs
+    if "s" in snap:
+        base.s = int(snap["s"])
+        last = int(snap["lastaction"])
+        base.lastaction = None if last < 0 else last
+    elif "qpos" in snap:
         import mujoco
 
         for name in MUJOCO_FIELDS:
@@ -71,3 +94,4 @@ def restore(env: gym.Env, snap: dict[str, np.ndarray]) -> None:
     limit = _time_limit(env)
     if limit is not None and "elapsed" in snap:
         limit._elapsed_steps = int(snap["elapsed"])
+    return None

@@ -14,6 +14,7 @@ import gymnasium as gym
 import numpy as np
 
 from safeoc.deep.acting import softmax
+from safeoc.deep.envs import make_env
 from safeoc.deep.networks import NumpyHeads
 from safeoc.deep.ppoc import CHECKPOINT_FILE, SafePPOC, config_from_run, load_checkpoint
 from safeoc.io import write_json, written_together
@@ -92,7 +93,7 @@ def evaluate_deep(
         "episodes": episodes,
     }
     for mode in ("deterministic", "stochastic"):
-        env = gym.make(agent.cfg.env)
+        env = make_env(agent.cfg.env, agent.cfg.env_kwargs)
         rng = np.random.default_rng(seed)
         results = [
             run_episode(agent, env, heads, mode == "deterministic", rng, seed + k)
@@ -121,7 +122,7 @@ def evaluate_deep(
 def write_gif(agent: SafePPOC, heads: NumpyHeads, path: Path, seed: int) -> str | None:
     """Write a GIF of one deterministic episode; None, or the reason why rendering failed."""
     try:
-        env = gym.make(agent.cfg.env, render_mode="rgb_array")
+        env = make_env(agent.cfg.env, agent.cfg.env_kwargs, render_mode="rgb_array")
         frames: list[np.ndarray] = []
         run_episode(agent, env, heads, True, np.random.default_rng(seed), seed, frames)
         env.close()

@@ -25,7 +25,8 @@ import math
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, fields
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, fields
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -66,6 +67,7 @@ class PPOCConfig:
     """Settings of Safe-PPOC (defaults: the PPOC reference, 2 options, psi 0)."""
 
     env: str = "Hopper-v5"
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
     num_envs: int = 1
     total_steps: int = 1_000_000
     seed: int = 0
@@ -98,6 +100,8 @@ class PPOCConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.env, str):
             raise ValueError(f"env must be an environment id, got {self.env!r}")
+        if not isinstance(self.env_kwargs, dict):
+            raise ValueError(f"env_kwargs must be a table of arguments, got {self.env_kwargs!r}")
         for name in (
             "num_envs",
             "total_steps",
@@ -157,7 +161,8 @@ class PPOCConfig:
     def from_dict(cls, data: dict[str, Any], where: str = "the config") -> PPOCConfig:
         """The config of a saved run (every field but the operational ones present)."""
         data = {k: v for k, v in data.items() if k not in ("trainer", "safeoc_version")}
-        data.pop("config_version", None)
+        if data.pop("config_version", 1) == 1:  # written before runs had env_kwargs
+            data.setdefault("env_kwargs", {})
         require_fields(data, {f.name for f in fields(cls)}, OPERATIONAL_FIELDS, where)
         try:
             return cls(**data)
@@ -197,7 +202,7 @@ class SafePPOC:
     def __init__(self, cfg: PPOCConfig) -> None:
         self.cfg = cfg
         torch.set_num_threads(cfg.threads)
-        self.envs = make_envs(cfg.env, cfg.num_envs, cfg.subprocess_envs)
+        self.envs = make_envs(cfg.env, cfg.num_envs, cfg.subprocess_envs, cfg.env_kwargs)
         obs_dim = self.envs.single_observation_space.shape[0]
         act_space = self.envs.single_action_space
         self.discrete = isinstance(act_space, gym.spaces.Discrete)
@@ -558,11 +563,19 @@ class SafePPOC:
         self.rng = generator_from_state(state["rng"].numpy().astype(np.uint64))
         if len(state["envs"]) != self.cfg.num_envs:
             raise CheckpointError(f"the checkpoint holds {len(state['envs'])} environments")
-        self.envs.restore([{k: v.numpy() for k, v in snap.items()} for snap in state["envs"]])
+        restarted = self.envs.restore(
+            [{k: v.numpy() for k, v in snap.items()} for snap in state["envs"]]
+        )
         self.obs = state["obs"].numpy().copy()
         self.option = state["option"].numpy().copy()
         self.episode_start = state["episode_start"].numpy().copy()
         self.episode_return = state["episode_return"].numpy().copy()
+        for i, raw in enumerate(restarted):  # an environment that cannot be snapshotted
+            if raw is not None:
+                self.obs[i] = self.normalise(np.asarray(raw, dtype=np.float64)[None], False)[0]
+                self.episode_start[i] = True
+                self.episode_return[i] = 0.0
+                self.running_return[i] = 0.0
         self.recent_returns = state["recent_returns"].tolist()
         self.global_step, self.update = int(state["global_step"]), int(state["update"])
 
@@ -690,11 +703,13 @@ def train_deep(
     progress: bool = True,
     tensorboard: bool = True,
     max_updates: int | None = None,
+    echo: Callable[[str], None] | None = None,
 ) -> SafePPOC:
     """Train (or resume) Safe-PPOC in the run folder ``out``.
 
     ``max_updates`` stops this call after that many updates (with a checkpoint), for
-    time-boxed jobs; ``resume=True`` continues from there.
+    time-boxed jobs; ``resume=True`` continues from there. ``echo`` gets a note when the
+    environment cannot be snapshotted (a resume then restarts the running episodes).
     """
     from safeoc.tabular.train import prepare_run_folder
 
@@ -710,6 +725,11 @@ def train_deep(
         if cfg is None:
             raise ValueError("a new run needs a configuration")
         agent = SafePPOC(cfg)  # checks the environment before anything is written
+    if echo is not None and not agent.envs.exact_snapshots():
+        echo(
+            f"note: {cfg.env} cannot be snapshotted: checkpoints keep everything but the "
+            "running episodes, which a resumed run starts anew"
+        )
     try:
         if not resume:
             prepare_run_folder(folder, overwrite)
