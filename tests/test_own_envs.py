@@ -297,3 +297,19 @@ def test_sweep_files_carry_env_kwargs(tmp_path: Path) -> None:
     assert main(["sweep", str(sweep), "--out", str(tmp_path / "sw")]) == 0
     (run,) = (tmp_path / "sw").glob("psi=*")
     assert load_run(run).cfg.env_kwargs == {"is_slippery": False}
+
+
+def test_a_resumed_deep_run_can_be_extended(tmp_path: Path) -> None:
+    """--resume --steps N: the run goes on to N steps; the learning rate follows the schedule
+    of a run of N steps, lr0 (1 - update / n_updates), from the update reached."""
+    base = ["train", "deep", "--env", "CartPole-v1", "--n-steps", "128", "--minibatches", "4"]
+    base += ["--no-compile", "--no-progress", "--no-tensorboard", "--out", str(tmp_path / "r")]
+    assert main([*base, "--steps", "256"]) == 0
+    assert main([*base, "--resume", "--steps", "128"]) == 2  # below the 256 steps done
+    extended = train_deep(tmp_path / "r", resume=True, total_steps=512, progress=False)
+    assert extended.update == 4 and extended.global_step == 512
+    lr0 = extended.cfg.learning_rate
+    assert extended.optimizer.param_groups[0]["lr"] == pytest.approx(lr0 * (1 - 3 / 4))
+    saved = json.loads((tmp_path / "r" / "config.json").read_text())
+    assert saved["total_steps"] == 512
+    assert (tmp_path / "r" / "progress.csv").read_text().count("\n") == 1 + 4

@@ -344,12 +344,17 @@ def train_deep_cmd(
     if resume:
         if overwrite:
             raise UserError("--resume and --overwrite exclude each other")
+        extend = given.pop("total_steps", None)
         if given:
-            raise UserError(f"a resumed run keeps its saved config; drop {sorted(given)}")
+            raise UserError(
+                f"a resumed run keeps its saved config; drop {sorted(given)} "
+                "(only --steps may change)"
+            )
         with stopped_by_ctrl_c(lambda: deep_stop(out)):
             agent = train_deep(
                 out,
                 resume=True,
+                total_steps=extend,
                 progress=progress,
                 tensorboard=tensorboard,
                 max_updates=max_updates,

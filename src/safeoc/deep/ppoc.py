@@ -26,7 +26,7 @@ import os
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -704,12 +704,16 @@ def train_deep(
     tensorboard: bool = True,
     max_updates: int | None = None,
     echo: Callable[[str], None] | None = None,
+    total_steps: int | None = None,
 ) -> SafePPOC:
     """Train (or resume) Safe-PPOC in the run folder ``out``.
 
     ``max_updates`` stops this call after that many updates (with a checkpoint), for
     time-boxed jobs; ``resume=True`` continues from there. ``echo`` gets a note when the
     environment cannot be snapshotted (a resume then restarts the running episodes).
+    ``total_steps`` on resume extends (or shortens, not below the steps done) the run: the
+    learning rate then follows the schedule of a run of that length, lr0 (1 - update /
+    n_updates), from the update reached (``docs/deep.md``).
     """
     from safeoc.tabular.train import prepare_run_folder
 
@@ -719,8 +723,18 @@ def train_deep(
             raise CheckpointError(f"{folder} is not a safeoc run folder (no {CONFIG_FILE})")
         cfg = PPOCConfig.from_dict(read_config(folder / CONFIG_FILE), str(folder / CONFIG_FILE))
         state = load_checkpoint(folder / CHECKPOINT_FILE)
+        if total_steps is not None:
+            done = int(state["global_step"])
+            if total_steps < done:
+                raise ValueError(
+                    f"--steps {total_steps} is below the {done} steps the run has done"
+                )
+            cfg = replace(cfg, total_steps=total_steps)
         agent = SafePPOC(cfg)
         agent.load_state_dict(state)
+        if total_steps is not None:
+            with run_lock(folder):
+                write_json(folder / CONFIG_FILE, config_json(cfg))
     else:
         if cfg is None:
             raise ValueError("a new run needs a configuration")
@@ -737,13 +751,19 @@ def train_deep(
             if resume:
                 truncate_progress(folder / PROGRESS_FILE, agent.update)
             else:
-                config = {**asdict(cfg), "trainer": "deep", "safeoc_version": safeoc.__version__}
                 with removed_on_failure(folder):
-                    write_json(folder / CONFIG_FILE, {**config, "config_version": CONFIG_VERSION})
+                    write_json(folder / CONFIG_FILE, config_json(cfg))
                     save_checkpoint(folder / CHECKPOINT_FILE, agent)  # resumable from its start
             return run_updates(folder, agent, progress, tensorboard, max_updates)
     finally:
         agent.envs.close()
+
+
+def config_json(cfg: PPOCConfig) -> dict[str, Any]:
+    """What ``config.json`` holds: every setting, the trainer, safeoc's and the format's
+    versions."""
+    data = {**asdict(cfg), "trainer": "deep", "safeoc_version": safeoc.__version__}
+    return data | {"config_version": CONFIG_VERSION}
 
 
 def run_updates(
