@@ -29,6 +29,34 @@ def load_agent(run: Path) -> SafePPOC:
     return agent
 
 
+def choose(
+    agent: SafePPOC,
+    heads: NumpyHeads,
+    raw: np.ndarray,
+    option: int | None,
+    deterministic: bool,
+    rng: np.random.Generator,
+    action_space: gym.spaces.Space[Any],
+) -> tuple[Any, int]:
+    """The agent's action and option for one observation ``raw`` (as the environment of
+    ``deep.envs.make_env`` gives it) with ``option`` running (None at an episode's start): the
+    option terminates with probability beta (deterministic: when beta > 1/2) and a new one is
+    drawn from mu (deterministic: its mode); the action is drawn from pi (deterministic: its
+    mean, or its mode for discrete actions), clipped to a Box action space."""
+    h = heads(agent.normalise(np.asarray(raw, dtype=np.float64)[None, :], update=False))
+    mu = softmax(h["option_logits"])[0]
+    if option is None or (
+        h["beta"][0, option] > 0.5 if deterministic else rng.random() < h["beta"][0, option]
+    ):
+        option = int(mu.argmax()) if deterministic else int(rng.choice(len(mu), p=mu))
+    out = h["pi_out"][0, option]
+    if agent.discrete:
+        action = int(out.argmax()) if deterministic else int(rng.choice(len(out), p=softmax(out)))
+        return action, option
+    action = out if deterministic else out + heads.std[option] * rng.standard_normal(out.shape)
+    return np.clip(action, action_space.low, action_space.high), option
+
+
 def run_episode(
     agent: SafePPOC,
     env: gym.Env,
@@ -40,26 +68,10 @@ def run_episode(
 ) -> tuple[float, list[int]]:
     """One episode; returns the undiscounted return and the option of every step."""
     raw, _ = env.reset(seed=seed)
-    option, total, trace, done = -1, 0.0, [], False
+    option: int | None = None
+    total, trace, done = 0.0, [], False
     while not done:
-        obs = agent.normalise(raw[None, :], update=False)
-        h = heads(obs)
-        mu = softmax(h["option_logits"])[0]
-        if option < 0 or (
-            h["beta"][0, option] > 0.5 if deterministic else rng.random() < h["beta"][0, option]
-        ):
-            option = int(mu.argmax()) if deterministic else int(rng.choice(len(mu), p=mu))
-        out = h["pi_out"][0, option]
-        if agent.discrete:
-            action = (
-                int(out.argmax()) if deterministic else int(rng.choice(len(out), p=softmax(out)))
-            )
-        else:
-            action = (
-                out if deterministic else out + heads.std[option] * rng.standard_normal(out.shape)
-            )
-            space = env.action_space
-            action = np.clip(action, space.low, space.high)
+        action, option = choose(agent, heads, raw, option, deterministic, rng, env.action_space)
         raw, reward, terminated, truncated, _ = env.step(action)
         if frames is not None:
             frames.append(env.render())
