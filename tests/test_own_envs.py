@@ -313,3 +313,42 @@ def test_a_resumed_deep_run_can_be_extended(tmp_path: Path) -> None:
     saved = json.loads((tmp_path / "r" / "config.json").read_text())
     assert saved["total_steps"] == 512
     assert (tmp_path / "r" / "progress.csv").read_text().count("\n") == 1 + 4
+
+
+class DictWalk(gym.Env):
+    """A Dict observation (a position Box and a Discrete flag) and a Box action: the position
+    moves by the action; the episode ends after 20 steps."""
+
+    observation_space = gym.spaces.Dict(
+        {"flag": gym.spaces.Discrete(2), "pos": gym.spaces.Box(-10.0, 10.0, (2,))}
+    )
+    action_space = gym.spaces.Box(-1.0, 1.0, (2,))
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.pos, self.t = self.np_random.normal(size=2), 0
+        return self.observe(), {}
+
+    def observe(self) -> dict:
+        return {"flag": int(self.pos[0] > 0), "pos": self.pos.astype(np.float32)}
+
+    def step(self, action):
+        self.pos = np.clip(self.pos + np.asarray(action), -10.0, 10.0)
+        self.t += 1
+        return self.observe(), -float(np.abs(self.pos).sum()), False, self.t >= 20, {}
+
+
+gym.register("test/DictWalk-v0", entry_point=DictWalk)
+
+
+def test_a_dict_observation_trains_and_its_run_resumes(tmp_path: Path) -> None:
+    env = make_deep_env("test/DictWalk-v0", {})
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (2 + 2,)  # one-hot flag, then the position
+    cfg = PPOCConfig(env="test/DictWalk-v0", total_steps=4 * 128, checkpoint_every=1, **DEEP_SMALL)
+    notes: list[str] = []
+    train_deep(tmp_path / "r", cfg, progress=False, tensorboard=False, max_updates=2)
+    agent = train_deep(
+        tmp_path / "r", resume=True, progress=False, tensorboard=False, echo=notes.append
+    )
+    assert agent.update == 4 and notes and "cannot be snapshotted" in notes[0]
