@@ -235,7 +235,27 @@ def test_the_documented_custom_environment_trains_by_module_id(
 DEEP_SMALL = dict(n_steps=64, num_envs=2, n_minibatches=4, n_epochs=1, compile=False)
 
 
+class Pixels(gym.Env):
+    """An image observation (4 x 4 x 3 bytes) and two actions."""
+
+    observation_space = gym.spaces.Box(0, 255, (4, 4, 3), dtype=np.uint8)
+    action_space = gym.spaces.Discrete(2)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), float(action), False, False, {}
+
+
+gym.register("test/Pixels-v0", entry_point=Pixels, max_episode_steps=10)
+
+
 def test_deep_observations_are_flattened_discrete_one_hot_tuple_concatenated() -> None:
+    pixels = make_deep_env("test/Pixels-v0", {})
+    obs, _ = pixels.reset(seed=0)
+    assert obs.shape == (48,)  # the image as a flat vector
     lake = make_deep_env("FrozenLake-v1", {"map_name": "8x8"})
     obs, _ = lake.reset(seed=0)
     assert obs.shape == (64,) and obs.sum() == 1.0 and obs[0] == 1.0  # one-hot of state 0
