@@ -54,3 +54,34 @@ def test_console_entry_point_flushes_output_and_exit_codes() -> None:
         text=True,
     )
     assert bad.returncode == 2 and bad.stderr.startswith("error: ") and bad.stderr.count("\n") == 1
+
+
+def test_tabular_help_shows_the_configs_true_defaults(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Every default in `train tabular --help` is the dataclass's (a typed-in one had drifted:
+    --temperature said 1.0), and bracketed text is shown, not read as markup."""
+    from dataclasses import fields
+
+    from safeoc.tabular.soc import SOCConfig
+    from safeoc.tabular.train import TabularRunConfig
+
+    monkeypatch.setenv("COLUMNS", "200")
+    assert main(["train", "tabular", "--help"]) == 0
+    entries = capsys.readouterr().out.split("\n  --")[1:]  # one per option, wrapped lines joined
+    lines = {"--" + e.split()[0]: " ".join(e.split()) for e in entries}
+    option = {"n_options": "--options"}
+    defaults = {f.name: f.default for f in fields(SOCConfig)}
+    defaults |= {n: getattr(TabularRunConfig(), n) for n in ("trials", "episodes", "seed")}
+    defaults["checkpoint_every"] = TabularRunConfig().checkpoint_every
+    for name, default in defaults.items():
+        flag = option.get(name, "--" + name.replace("_", "-"))
+        line = lines[flag]
+        shown = line.rsplit("[", 1)[1].split("]")[0]
+        if isinstance(default, bool):
+            assert shown == ("yes" if default else "no"), (name, line)
+        elif isinstance(default, str):
+            assert shown == default, (name, line)
+        else:
+            assert float(shown) == default, (name, line)
+    assert "Threads [all cores]" in lines["--workers"]

@@ -19,27 +19,35 @@ import typer
 import safeoc  # noqa: F401  (registers the environments)
 from safeoc.checks import Diverged
 from safeoc.io import Interrupted, read_table, run_lock
+from safeoc.tabular.soc import DEFAULT_TEMPERATURE
 
 MUJOCO_ENVS = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")  # experiments.mujoco.ENVS
 MUJOCO_PSI_GRID = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)  # experiments.mujoco.PSI_GRID
 
 app = typer.Typer(
+    rich_markup_mode=None,
     help="safeoc: Safe Option-Critic with a Bellman-style variance of return.",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
 )
-env_app = typer.Typer(help="Inspect the environments.", no_args_is_help=True)
+env_app = typer.Typer(rich_markup_mode=None, help="Inspect the environments.", no_args_is_help=True)
 app.add_typer(env_app, name="env")
-train_app = typer.Typer(help="Train agents.", no_args_is_help=True)
+train_app = typer.Typer(rich_markup_mode=None, help="Train agents.", no_args_is_help=True)
 app.add_typer(train_app, name="train")
-bench_app = typer.Typer(help="Benchmarks.", no_args_is_help=True)
+bench_app = typer.Typer(rich_markup_mode=None, help="Benchmarks.", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
-theory_app = typer.Typer(help="Numerical checks of the paper's theorems.", no_args_is_help=True)
+theory_app = typer.Typer(
+    rich_markup_mode=None, help="Numerical checks of the paper's theorems.", no_args_is_help=True
+)
 app.add_typer(theory_app, name="theory")
-reproduce_app = typer.Typer(help="Reproduce the paper's experiments.", no_args_is_help=True)
+reproduce_app = typer.Typer(
+    rich_markup_mode=None, help="Reproduce the paper's experiments.", no_args_is_help=True
+)
 app.add_typer(reproduce_app, name="reproduce")
-plot_app = typer.Typer(help="Figures of finished work.", no_args_is_help=True)
+plot_app = typer.Typer(
+    rich_markup_mode=None, help="Figures of finished work.", no_args_is_help=True
+)
 app.add_typer(plot_app, name="plot")
 
 
@@ -181,7 +189,9 @@ def train_tabular_cmd(
     episodes: Annotated[int | None, Opt(help="Episodes per trial [2000].")] = None,
     seed: Annotated[int | None, Opt(help="Seed of all generators [0].")] = None,
     options: Annotated[int | None, Opt(help="Number of options [4].")] = None,
-    temperature: Annotated[float | None, Opt(help="Softmax temperature T [1.0].")] = None,
+    temperature: Annotated[
+        float | None, Opt(help=f"Softmax temperature T [{DEFAULT_TEMPERATURE}].")
+    ] = None,
     gamma: Annotated[float | None, Opt(help="Discount [0.99].")] = None,
     alpha_q: Annotated[float | None, Opt(help="Critic step size [0.15].")] = None,
     alpha_sigma: Annotated[float | None, Opt(help="Variance step size [0.05].")] = None,
