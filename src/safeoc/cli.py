@@ -218,7 +218,7 @@ def train_tabular_cmd(
     progress: Annotated[bool, Opt(help="Show a progress bar.")] = True,
 ) -> None:
     """Train tabular Safe Option-Critic (Algorithm 1); psi = 0 is option-critic."""
-    from safeoc.tabular.soc import SOCConfig
+    from safeoc.tabular.soc import SOCConfig, metric
     from safeoc.tabular.train import TabularRunConfig, train_tabular
 
     if workers is not None and workers < 1:
@@ -271,7 +271,7 @@ def train_tabular_cmd(
             state = train_tabular(
                 out, cfg, overwrite=overwrite, workers=workers, progress=progress, echo=note
             )
-    last = state.metrics[:, -min(100, state.episode) :, 0]
+    last = metric(state.metrics[:, -min(100, state.episode) :], "return")
     from safeoc.experiments.stats import sample_std
 
     typer.echo(

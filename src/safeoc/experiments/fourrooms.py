@@ -41,7 +41,7 @@ from safeoc.plotting.grid import save_environment_figure, save_trajectories, sav
 from safeoc.tabular.engine import CompiledModel, run_trials
 from safeoc.tabular.exact import OptionPolicy, evaluate
 from safeoc.tabular.montecarlo import monte_carlo, sample_trajectory
-from safeoc.tabular.soc import SOCConfig, SOCTables, psi_table, trial_generators
+from safeoc.tabular.soc import SOCConfig, SOCTables, metric, psi_table, trial_generators
 
 ENV_ID = "safeoc/FrozenFourRooms-v0"
 ALGORITHMS = ("option-critic", "Safe OC")
@@ -176,10 +176,11 @@ def final_stats(metrics: np.ndarray, window: int) -> dict[str, np.ndarray]:
     """Per-trial means over the last ``window`` episodes."""
     last = metrics[:, -window:]
     return {
-        "return": last[:, :, 0].mean(axis=1),
-        "discounted_return": last[:, :, 1].mean(axis=1),
-        "length": last[:, :, 2].mean(axis=1),
-        "frozen_share": last[:, :, 5].sum(axis=1) / np.maximum(last[:, :, 2].sum(axis=1), 1),
+        "return": metric(last, "return").mean(axis=1),
+        "discounted_return": metric(last, "discounted_return").mean(axis=1),
+        "length": metric(last, "length").mean(axis=1),
+        "frozen_share": metric(last, "frozen_steps").sum(axis=1)
+        / np.maximum(metric(last, "length").sum(axis=1), 1),
     }
 
 
@@ -395,12 +396,12 @@ def run_stages(
     save_trajectories(folder / "fig3_trajectories.png", env.grid, env.goal_state, panels, n_options)
     save_learning_curves(
         folder / "fig2_return.png",
-        {n: m[:, :, 0] for n, (_, _, m) in results.items()},
+        {n: metric(m, "return") for n, (_, _, m) in results.items()},
         "undiscounted return per episode",
     )
     save_learning_curves(
         folder / "fig2_td_error.png",
-        {n: m[:, :, 3] for n, (_, _, m) in results.items()},
+        {n: metric(m, "abs_td_sum") for n, (_, _, m) in results.items()},
         "sum of |TD error| per episode",
     )
     ordered = {

@@ -283,6 +283,7 @@ def check_run_settings(folder: Path, trainer: str, cfg: Any) -> None:
 
 def train_tabular_run(folder: Path, cfg: Any) -> dict[str, float]:
     from safeoc.tabular.exact import OptionPolicy, evaluate
+    from safeoc.tabular.soc import metric
     from safeoc.tabular.train import CHECKPOINT_FILE, make_problem, train_tabular
 
     resume = (folder / CHECKPOINT_FILE).is_file()
@@ -297,10 +298,12 @@ def train_tabular_run(folder: Path, cfg: Any) -> dict[str, float]:
     values = evaluate(policy, problem.model, cfg.soc.gamma)
     starts = np.flatnonzero(problem.model.start > 0)
     return {
-        "final_return": float(last[:, :, 0].mean()),
-        "final_discounted_return": float(last[:, :, 1].mean()),
-        "return_std_across_trials": float(sample_std(last[:, :, 0].mean(axis=1))),
-        "frozen_share": float(last[:, :, 5].sum() / max(last[:, :, 2].sum(), 1)),
+        "final_return": float(metric(last, "return").mean()),
+        "final_discounted_return": float(metric(last, "discounted_return").mean()),
+        "return_std_across_trials": float(sample_std(metric(last, "return").mean(axis=1))),
+        "frozen_share": float(
+            metric(last, "frozen_steps").sum() / max(metric(last, "length").sum(), 1)
+        ),
         "exact_mean_return": float(values.start_mean[:, starts].mean()),
         "exact_variance": float(values.start_var[:, starts].mean()),
     }

@@ -445,6 +445,11 @@ METRIC_NAMES = (
 """Per-episode metrics, in the column order of the engine's metric arrays."""
 
 
+def metric(metrics: np.ndarray, name: str) -> np.ndarray:
+    """The column ``name`` of a (..., episodes, 6) metrics array (see ``METRIC_NAMES``)."""
+    return metrics[..., METRIC_NAMES.index(name)]
+
+
 def run_episode(
     tables: SOCTables,
     psi: np.ndarray,

@@ -43,7 +43,14 @@ from safeoc.io import (
     write_json,
 )
 from safeoc.tabular.engine import CompiledModel, run_trials
-from safeoc.tabular.soc import METRIC_NAMES, SOCConfig, SOCTables, psi_table, trial_generators
+from safeoc.tabular.soc import (
+    METRIC_NAMES,
+    SOCConfig,
+    SOCTables,
+    metric,
+    psi_table,
+    trial_generators,
+)
 
 CHECKPOINT_KIND = "safeoc-tabular-v1"
 CONFIG_FILE, CHECKPOINT_FILE, METRICS_FILE = "config.json", "checkpoint.npz", "metrics.parquet"
@@ -366,7 +373,7 @@ def run_chunks(
             if first_non_finite(state.tables.arrays()) is not None:
                 raise divergence(folder, problem, workers)
             save_run(folder, state)
-            recent = state.metrics[:, -chunk:, 0].mean()
+            recent = metric(state.metrics[:, -chunk:], "return").mean()
             bar.set_postfix_str(f"return {recent:.1f}, {rate / 1e6:.2f}M steps/s")
             bar.update(chunk)
     return state
