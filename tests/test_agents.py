@@ -12,7 +12,8 @@ import torch
 
 from safeoc.agents import SafeOptionCritic, SafePPOC
 from safeoc.deep.evaluate import evaluate_deep
-from safeoc.deep.ppoc import PPOCConfig, train_deep
+from safeoc.deep.ppoc import PPOCConfig
+from safeoc.deep.training import train_deep
 
 ROOT = Path(__file__).parents[1]
 SMALL = dict(n_steps=128, n_minibatches=4, n_epochs=2, compile=False)

@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from safeoc.cli import main
-from safeoc.deep.ppoc import load_checkpoint
+from safeoc.deep.training import load_checkpoint
 from safeoc.io import write_text
 from safeoc.tabular.train import load_run
 

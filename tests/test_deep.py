@@ -18,20 +18,21 @@ from safeoc.deep.acting import act_compiled, act_reference
 from safeoc.deep.envs import SubprocessEnvBatch
 from safeoc.deep.networks import NumpyHeads, OptionCriticNet
 from safeoc.deep.ppoc import (
-    CHECKPOINT_FILE,
     PPOCConfig,
     Rollout,
     SafePPOC,
     choice_normalised,
     clipped_loss,
-    load_checkpoint,
     normalised,
     surrogate,
-    train_deep,
     weighted_surrogate,
 )
 from safeoc.deep.running import RunningMeanStd, scale_rewards, standardise
+from safeoc.deep.training import load_checkpoint, train_deep
 from safeoc.returns import gae, td_errors, variance_rewards
+from safeoc.runs import CHECKPOINT_FILES
+
+CHECKPOINT_FILE = CHECKPOINT_FILES["deep"]
 
 TINY_DEEP_RUN = [
     "train",

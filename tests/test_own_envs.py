@@ -17,7 +17,8 @@ import pytest
 import safeoc  # noqa: F401
 from safeoc.cli import main
 from safeoc.deep.envs import make_env as make_deep_env
-from safeoc.deep.ppoc import PPOCConfig, load_checkpoint, train_deep
+from safeoc.deep.ppoc import PPOCConfig
+from safeoc.deep.training import load_checkpoint, train_deep
 from safeoc.envs import tabular_model
 from safeoc.envs.model import START_RESETS
 from safeoc.tabular.exact import OptionPolicy, evaluate

@@ -17,15 +17,12 @@ import pytest
 import safeoc  # noqa: F401
 from safeoc.checkpoint import CheckpointError, generator_from_state, generator_state
 from safeoc.cli import main
+from safeoc.runs import CHECKPOINT_FILES, METRICS_FILE
 from safeoc.tabular.engine import CompiledModel, run_trials
 from safeoc.tabular.soc import SOCConfig, SOCTables, psi_table, trial_generators
-from safeoc.tabular.train import (
-    CHECKPOINT_FILE,
-    METRICS_FILE,
-    TabularRunConfig,
-    load_run,
-    train_tabular,
-)
+from safeoc.tabular.train import TabularRunConfig, load_run, train_tabular
+
+CHECKPOINT_FILE = CHECKPOINT_FILES["tabular"]
 
 
 def engine_metrics(cfg: SOCConfig, trials: int, episodes: int, seed: int = 0) -> np.ndarray:

@@ -33,9 +33,12 @@ import numpy as np
 from safeoc.deep.envs import make_env as make_deep_env
 from safeoc.deep.evaluate import choose, load_agent
 from safeoc.deep.networks import NumpyHeads
-from safeoc.deep.ppoc import CHECKPOINT_FILE, PPOCConfig, train_deep
+from safeoc.deep.ppoc import PPOCConfig
+from safeoc.deep.training import TRAINER as DEEP
+from safeoc.deep.training import train_deep
 from safeoc.envs import make_env as make_tabular_env
 from safeoc.io import MARKER_FILE, prepare_output_folder
+from safeoc.runs import RunFolder
 from safeoc.tabular.exact import ExactValues, OptionPolicy, evaluate
 from safeoc.tabular.soc import SOCConfig, draw
 from safeoc.tabular.train import RunState, TabularRunConfig, load_run, make_problem, train_tabular
@@ -129,8 +132,9 @@ class SafePPOC:
         """The agent of a deep run folder (trained by ``learn`` or ``safeoc train deep``);
         ``learn`` goes on training it there."""
         folder = Path(run_dir)
-        if not (folder / CHECKPOINT_FILE).is_file():
-            raise ValueError(f"{folder} holds no Safe-PPOC checkpoint ({CHECKPOINT_FILE})")
+        checkpoint = RunFolder(folder).checkpoint_file(DEEP)
+        if not checkpoint.is_file():
+            raise ValueError(f"{folder} holds no Safe-PPOC checkpoint ({checkpoint.name})")
         agent = cls.__new__(cls)
         agent.run_dir = folder
         agent._ready(load_agent(folder))

@@ -18,7 +18,7 @@ import typer
 
 import safeoc  # noqa: F401  (registers the environments)
 from safeoc.checks import Diverged
-from safeoc.io import Interrupted, read_table, run_lock
+from safeoc.io import Interrupted, run_lock
 from safeoc.tabular.soc import DEFAULT_TEMPERATURE
 
 MUJOCO_ENVS = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")  # experiments.mujoco.ENVS
@@ -78,10 +78,12 @@ SWEEP_STOP = (
 
 def tabular_stop(out: Path) -> str:
     from safeoc.checkpoint import load_arrays
-    from safeoc.tabular.train import CHECKPOINT_FILE, CHECKPOINT_KIND
+    from safeoc.runs import RunFolder
+    from safeoc.tabular.train import CHECKPOINT_KIND, TRAINER
 
+    checkpoint = RunFolder(out).checkpoint_file(TRAINER)
     try:
-        episode = int(load_arrays(out / CHECKPOINT_FILE, CHECKPOINT_KIND, ("episode",))["episode"])
+        episode = int(load_arrays(checkpoint, CHECKPOINT_KIND, ("episode",))["episode"])
     except Exception:  # no checkpoint yet
         return f"{out} holds no checkpoint yet; start it again"
     return (
@@ -91,10 +93,11 @@ def tabular_stop(out: Path) -> str:
 
 
 def deep_stop(out: Path) -> str:
-    from safeoc.deep.ppoc import CHECKPOINT_FILE, load_checkpoint
+    from safeoc.deep.training import TRAINER, load_checkpoint
+    from safeoc.runs import RunFolder
 
     try:
-        update = int(load_checkpoint(out / CHECKPOINT_FILE)["update"])
+        update = int(load_checkpoint(RunFolder(out).checkpoint_file(TRAINER))["update"])
     except Exception:  # no checkpoint yet
         return f"{out} holds no checkpoint yet; start it again"
     return (
@@ -325,7 +328,8 @@ def train_deep_cmd(
     if max_updates is not None and max_updates < 1:
         raise UserError(f"--max-updates must be >= 1, got {max_updates}")
     try:
-        from safeoc.deep.ppoc import PPOCConfig, train_deep
+        from safeoc.deep.ppoc import PPOCConfig
+        from safeoc.deep.training import train_deep
     except ImportError as err:
         raise UserError(
             f"the deep trainer needs the 'deep' extra: pip install -e '.[deep]' ({err})"
@@ -425,12 +429,9 @@ def evaluate_cmd(
 ) -> None:
     """Evaluate a run: tabular runs exactly or by Monte Carlo, deep runs by roll-outs."""
 
-    if not (run / "config.json").is_file():
-        raise UserError(f"{run} is not a safeoc run folder (no config.json)")
-    trainer = read_table(run / "config.json").get("trainer")
-    if not isinstance(trainer, str):
-        raise UserError(f"{run}/config.json does not say which trainer made the run")
-    if trainer == "deep":
+    from safeoc.runs import RunFolder
+
+    if RunFolder(run).trainer() == "deep":
         if exact or monte_carlo is not None:
             raise UserError("--exact and --monte-carlo are for tabular runs")
         if episodes < 1:

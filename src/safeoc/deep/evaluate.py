@@ -16,15 +16,17 @@ import numpy as np
 from safeoc.deep.acting import softmax
 from safeoc.deep.envs import make_env
 from safeoc.deep.networks import NumpyHeads
-from safeoc.deep.ppoc import CHECKPOINT_FILE, SafePPOC, config_from_run, load_checkpoint
+from safeoc.deep.ppoc import PPOCConfig, SafePPOC
+from safeoc.deep.training import TRAINER, load_checkpoint
 from safeoc.io import write_json, written_together
+from safeoc.runs import EVALUATION_FILE, RunFolder
 
 
 def load_agent(run: Path) -> SafePPOC:
     """The agent of a deep run folder, restored from its checkpoint."""
-    cfg = config_from_run(run)
-    agent = SafePPOC(cfg)
-    agent.load_state_dict(load_checkpoint(run / CHECKPOINT_FILE))
+    folder = RunFolder(run)
+    agent = SafePPOC(folder.load_config(PPOCConfig))
+    agent.load_state_dict(load_checkpoint(folder.checkpoint_file(TRAINER)))
     agent.envs.close()
     return agent
 
@@ -123,11 +125,12 @@ def evaluate_deep(
             "first_episode_option_segments": option_segments(traces[0]),
         }
         env.close()
-    with written_together(folder / "eval") as staging:
+    eval_folder = RunFolder(folder).eval_folder
+    with written_together(eval_folder) as staging:
         if gif:
             failed = write_gif(agent, heads, staging / "episode.gif", seed)
-            out["gif"] = failed or str(folder / "eval" / "episode.gif")
-        write_json(staging / "evaluation.json", out)
+            out["gif"] = failed or str(eval_folder / "episode.gif")
+        write_json(staging / EVALUATION_FILE, out)
     return out
 
 

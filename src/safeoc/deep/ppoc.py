@@ -19,47 +19,35 @@ Truncation bootstraps; termination does not.
 
 from __future__ import annotations
 
-import csv
 import logging
 import math
-import os
-import sys
-import time
-from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from functools import partial
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
-from tqdm import tqdm
 
 import safeoc
 from safeoc.checkpoint import CheckpointError, generator_from_state, generator_state
-from safeoc.checks import Diverged, check_bool, check_int, check_number, first_non_finite
+from safeoc.checks import check_bool, check_int, check_number
 from safeoc.deep.acting import act_compiled, act_reference, softmax
 from safeoc.deep.envs import make_envs
 from safeoc.deep.fused import FusedAdamUpdate
 from safeoc.deep.networks import NumpyHeads, OptionCriticNet
 from safeoc.deep.running import RunningMeanStd, scale_rewards, standardise
 from safeoc.io import (
-    CONFIG_VERSION,
-    atomic_write,
-    check_same_settings,
-    read_config,
-    removed_on_failure,
     require_fields,
-    run_lock,
-    write_json,
 )
 from safeoc.returns import arrival_moments, mixture_moments, option_critic_advantages
 
 CHECKPOINT_KIND = "safeoc-ppoc-v2"
 COMPILE_FROM_STEPS = 100_000
 MAX_OPTIONS = 1024
+# Settings that change how fast a run goes, not what it computes: a saved config may lack them.
+OPERATIONAL_FIELDS = frozenset({"threads", "checkpoint_every", "compile", "subprocess_envs"})
 
 
 @dataclass(frozen=True)
@@ -670,229 +658,3 @@ def rollout_diagnostics(ro: Rollout, extra: dict[str, np.ndarray], psi: float) -
         "mean_option_duration": 1.0 / max(choice_rate, 1e-9),
         "abs_td_mean": float(np.abs(extra["delta"]).mean()),
     }
-
-
-def save_checkpoint(path: Path, agent: SafePPOC) -> None:
-    atomic_write(path, lambda tmp: torch.save(agent.state_dict(), tmp))
-
-
-def load_checkpoint(path: Path) -> dict[str, Any]:
-    """Load a Safe-PPOC checkpoint with ``weights_only=True``; refuse foreign or damaged files."""
-    if not path.is_file():
-        raise CheckpointError(f"no checkpoint at {path}")
-    try:
-        state = torch.load(path, weights_only=True, map_location="cpu")
-    except Exception as err:  # torch raises several types for damaged or foreign files
-        raise CheckpointError(
-            f"{path} is not a readable safeoc checkpoint ({type(err).__name__})"
-        ) from None
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_KIND:
-        raise CheckpointError(f"{path} is not a {CHECKPOINT_KIND} checkpoint")
-    return state
-
-
-CONFIG_FILE, CHECKPOINT_FILE, PROGRESS_FILE = "config.json", "checkpoint.pt", "progress.csv"
-
-
-def train_deep(
-    out: str | os.PathLike[str],
-    cfg: PPOCConfig | None = None,
-    *,
-    resume: bool = False,
-    overwrite: bool = False,
-    progress: bool = True,
-    tensorboard: bool = True,
-    max_updates: int | None = None,
-    echo: Callable[[str], None] | None = None,
-    total_steps: int | None = None,
-) -> SafePPOC:
-    """Train (or resume) Safe-PPOC in the run folder ``out``.
-
-    ``max_updates`` stops this call after that many updates (with a checkpoint), for
-    time-boxed jobs; ``resume=True`` continues from there. ``echo`` gets a note when the
-    environment cannot be snapshotted (a resume then restarts the running episodes).
-    ``total_steps`` on resume extends (or shortens, not below the steps done) the run: the
-    learning rate then follows the schedule of a run of that length, lr0 (1 - update /
-    n_updates), from the update reached (``docs/deep.md``).
-    """
-    from safeoc.tabular.train import prepare_run_folder
-
-    folder = Path(out)
-    if resume:
-        if not (folder / CONFIG_FILE).is_file():
-            raise CheckpointError(f"{folder} is not a safeoc run folder (no {CONFIG_FILE})")
-        cfg = PPOCConfig.from_dict(read_config(folder / CONFIG_FILE), str(folder / CONFIG_FILE))
-        state = load_checkpoint(folder / CHECKPOINT_FILE)
-        if total_steps is not None:
-            done = int(state["global_step"])
-            if total_steps < done:
-                raise ValueError(
-                    f"--steps {total_steps} is below the {done} steps the run has done"
-                )
-            cfg = replace(cfg, total_steps=total_steps)
-        agent = SafePPOC(cfg)
-        agent.load_state_dict(state)
-        if total_steps is not None:
-            with run_lock(folder):
-                write_json(folder / CONFIG_FILE, config_json(cfg))
-    else:
-        if cfg is None:
-            raise ValueError("a new run needs a configuration")
-        agent = SafePPOC(cfg)  # checks the environment before anything is written
-    if echo is not None and not agent.envs.exact_snapshots():
-        echo(
-            f"note: {cfg.env} cannot be snapshotted: checkpoints keep everything but the "
-            "running episodes, which a resumed run starts anew"
-        )
-    try:
-        if not resume:
-            prepare_run_folder(folder, overwrite)
-        with run_lock(folder):
-            if resume:
-                truncate_progress(folder / PROGRESS_FILE, agent.update)
-            else:
-                with removed_on_failure(folder):
-                    write_json(folder / CONFIG_FILE, config_json(cfg))
-                    save_checkpoint(folder / CHECKPOINT_FILE, agent)  # resumable from its start
-            return run_updates(folder, agent, progress, tensorboard, max_updates)
-    finally:
-        agent.envs.close()
-
-
-def config_json(cfg: PPOCConfig) -> dict[str, Any]:
-    """What ``config.json`` holds: every setting, the trainer, safeoc's and the format's
-    versions."""
-    data = {**asdict(cfg), "trainer": "deep", "safeoc_version": safeoc.__version__}
-    return data | {"config_version": CONFIG_VERSION}
-
-
-def run_updates(
-    folder: Path, agent: SafePPOC, progress: bool, tensorboard: bool, max_updates: int | None
-) -> SafePPOC:
-    """Collect and learn until the run's last update (or ``max_updates`` more), logging every
-    update and checkpointing every ``checkpoint_every``."""
-    cfg = agent.cfg
-    writer = None
-    if tensorboard:
-        from torch.utils.tensorboard import SummaryWriter
-
-        writer = SummaryWriter(str(folder / "tb"))
-    bar = tqdm(
-        total=cfg.n_updates * cfg.batch_size,
-        initial=agent.global_step,
-        unit="step",
-        disable=not progress,
-        file=sys.stderr,
-        desc=f"{cfg.env} psi={cfg.psi} W={cfg.n_options}",
-        leave=False,
-    )
-    with bar:
-        stop = (
-            cfg.n_updates if max_updates is None else min(cfg.n_updates, agent.update + max_updates)
-        )
-        saved = agent.update
-        while agent.update < stop:
-            start = time.perf_counter()
-            rollout = agent.collect()
-            middle = time.perf_counter()
-            stats = agent.learn(rollout)
-            end = time.perf_counter()
-            check_finite(folder, agent, stats, saved)
-            recent = float(np.mean(agent.recent_returns)) if agent.recent_returns else float("nan")
-            row = {
-                "update": agent.update,
-                "global_step": agent.global_step,
-                "episodic_return": recent,
-                "steps_per_second": cfg.batch_size / (end - start),
-                "rollout_seconds": middle - start,
-                "update_seconds": end - middle,
-                **stats,
-            }
-            append_progress(folder / PROGRESS_FILE, row)
-            if writer is not None:
-                for key, value in row.items():
-                    writer.add_scalar(f"{metric_group(key)}/{key}", value, agent.global_step)
-            if agent.update % cfg.checkpoint_every == 0 or agent.update == stop:
-                save_checkpoint(folder / CHECKPOINT_FILE, agent)
-                saved = agent.update
-            bar.set_postfix_str(f"return {recent:.1f}, {row['steps_per_second']:.0f} steps/s")
-            bar.update(cfg.batch_size)
-    if writer is not None:
-        writer.close()
-    return agent
-
-
-def check_finite(folder: Path, agent: SafePPOC, stats: dict[str, float], saved: int) -> None:
-    """Stop (``Diverged``, naming the update) when a loss, a weight, an Adam moment or an
-    observation statistic became NaN or infinite; the checkpoint of update ``saved`` stays."""
-    values: dict[str, Any] = {f"loss {k}": v for k, v in stats.items() if k in LOSS_TERMS}
-    values |= {f"weight {k}": p.detach() for k, p in agent.net.named_parameters()}
-    for moments in agent.optimizer.state.values():
-        values |= {f"Adam {k}": v for k, v in moments.items() if torch.is_tensor(v)}
-    values |= {f"observation {k}": v for k, v in agent.obs_rms.state().items()}
-    found = first_non_finite(values)
-    if found is not None:
-        raise Diverged(
-            f"{folder}: {found} became NaN or infinite in update {agent.update}; the run keeps "
-            f"its checkpoint at update {saved} (a smaller learning rate, or observations and "
-            "rewards free of NaN, avoid this)"
-        )
-
-
-LOSS_TERMS = frozenset(
-    {"total", "variance", "variance_raw", "policy", "option_policy", "value", "termination"}
-    | {"entropy", "option_entropy"}
-)
-
-
-def metric_group(key: str) -> str:
-    """TensorBoard group of a logged value: charts, losses or diagnostics."""
-    if key in ("episodic_return", "steps_per_second", "rollout_seconds", "update_seconds"):
-        return "charts"
-    return "losses" if key in LOSS_TERMS else "diagnostics"
-
-
-def append_progress(path: Path, row: dict[str, Any]) -> None:
-    """Append one row to the CSV log (header on first write)."""
-    new = not path.exists()
-    with path.open("a", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(row))
-        if new:
-            writer.writeheader()
-        writer.writerow(row)
-
-
-def truncate_progress(path: Path, update: int) -> None:
-    """Drop log rows written after the checkpoint (a run killed between checkpoints)."""
-    if not path.exists():
-        return
-    with path.open(newline="") as f:
-        rows = list(csv.DictReader(f))
-    kept = [r for r in rows if int(r["update"]) <= update]
-    if len(kept) != len(rows) and rows:
-
-        def write(tmp: Path) -> None:
-            with tmp.open("w", newline="") as f:
-                writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-                writer.writeheader()
-                writer.writerows(kept)
-
-        atomic_write(path, write)
-
-
-# Settings that change how fast a run goes, not what it computes.
-OPERATIONAL_FIELDS = frozenset({"threads", "checkpoint_every", "compile", "subprocess_envs"})
-
-
-def check_run_config(folder: Path, cfg: PPOCConfig) -> None:
-    """Refuse (``RunMismatch``, one line naming the fields) to keep or resume the run in
-    ``folder`` when it was started with settings other than ``cfg``; nothing to check when the
-    folder holds no run yet. A finished run is not extended by a larger ``total_steps``: the
-    learning-rate schedule depends on it, so that is another run."""
-    if (folder / CONFIG_FILE).is_file():
-        saved = asdict(config_from_run(folder))
-        check_same_settings(folder, saved, asdict(cfg), OPERATIONAL_FIELDS)
-
-
-def config_from_run(folder: Path) -> PPOCConfig:
-    return PPOCConfig.from_dict(read_config(folder / CONFIG_FILE), str(folder / CONFIG_FILE))

@@ -20,7 +20,6 @@ on Ray) into ``DIR/runs``, then an evaluation and a report:
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 from collections.abc import Callable
@@ -32,7 +31,8 @@ import numpy as np
 from scipy import stats
 
 from safeoc.experiments.stats import bootstrap_interval, iqm, mean_stat, sample_std
-from safeoc.io import atomic_write, read_json, write_json, write_text
+from safeoc.io import atomic_write, write_json, write_text
+from safeoc.runs import RunFolder
 
 ENVS = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")
 PSI_GRID = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
@@ -175,14 +175,14 @@ class Run:
 
 def read_run(folder: Path) -> Run | None:
     """A finished run (``result.json`` present), or None."""
-    if not (folder / "result.json").is_file():
+    run = RunFolder(folder)
+    if not run.is_finished():
         return None
-    cfg = read_json(folder / "config.json")
-    with (folder / "progress.csv").open(newline="") as f:
-        rows = list(csv.DictReader(f))
-    column = lambda key: np.array([float(r.get(key) or "nan") for r in rows])  # noqa: E731
-    evaluation = folder / "eval" / "evaluation.json"
-    stochastic = read_json(evaluation)["stochastic"] if evaluation.is_file() else {}
+    cfg = run.read_settings()
+    progress = run.read_progress()
+    nan = np.full(len(progress), np.nan)
+    column = lambda key: progress[key].to_numpy(float) if key in progress else nan  # noqa: E731
+    stochastic = (run.read_evaluation() or {}).get("stochastic", {})
     return Run(
         name=folder.name,
         env=cfg["env"],
@@ -192,7 +192,7 @@ def read_run(folder: Path) -> Run | None:
         steps=column("global_step"),
         returns=column("episodic_return"),
         psi_adv_ratio=column("psi_adv_ratio"),
-        final_return=float(read_json(folder / "result.json")["final_return"]),
+        final_return=float(run.read_result()["final_return"]),
         eval_std=float(stochastic.get("std_return", float("nan"))),
         eval_mean=float(stochastic.get("mean_return", float("nan"))),
     )
@@ -559,11 +559,12 @@ def report_mujoco(out: Path, settings: Fig5Settings) -> dict[str, Any]:
 def evaluate_missing(runs_dir: Path, episodes: int, echo: Callable[[str], None]) -> None:
     """Evaluate every finished run that has a checkpoint and no evaluation yet."""
     from safeoc.deep.evaluate import evaluate_deep
-    from safeoc.deep.ppoc import CHECKPOINT_FILE
+    from safeoc.deep.training import TRAINER
 
     for folder in sorted(p for p in runs_dir.iterdir() if p.is_dir()):
-        done = (folder / "result.json").is_file() and (folder / CHECKPOINT_FILE).is_file()
-        if done and not (folder / "eval" / "evaluation.json").is_file():
+        run = RunFolder(folder)
+        done = run.is_finished() and run.has_checkpoint(TRAINER)
+        if done and run.read_evaluation() is None:
             evaluate_deep(folder, episodes=episodes)
             echo(f"evaluated {folder.name}")
 

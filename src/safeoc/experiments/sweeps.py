@@ -51,19 +51,17 @@ from safeoc.io import (
     Interrupted,
     RunMismatch,
     atomic_write,
-    check_same_settings,
     made_folder,
-    read_config,
     read_json,
     read_parquet,
     write_json,
     write_text,
 )
+from safeoc.runs import RunFolder
 
 TRAINERS = ("tabular", "deep")
 MAX_RUNS = 100_000
 TOP_KEYS = {"trainer", "name", "seeds", "base", "grid", "runs"}
-RESULT_FILE = "result.json"
 
 
 class SweepError(ValueError):
@@ -101,13 +99,9 @@ def check_value(name: str, value: Any, expected: type, where: str) -> None:
 def build_config(trainer: str, flat: dict[str, Any]) -> Any:
     """The trainer's configuration object from flat settings."""
     if trainer == "tabular":
-        from safeoc.tabular.soc import SOCConfig
         from safeoc.tabular.train import TabularRunConfig
 
-        soc_names = {f.name for f in fields(SOCConfig)}
-        soc = {k: v for k, v in flat.items() if k in soc_names}
-        run = {k: v for k, v in flat.items() if k not in soc_names}
-        return TabularRunConfig(**run, soc=SOCConfig(**soc))
+        return TabularRunConfig.from_settings(flat)
     from safeoc.deep.ppoc import PPOCConfig
 
     return PPOCConfig(**flat)
@@ -242,11 +236,11 @@ def checked_seeds(seeds: Any, where: str) -> list[int]:
 
 def run_one(spec: RunSpec) -> dict[str, Any]:
     """Train (or resume, or skip) one run and return its result row."""
-    folder = Path(spec.folder)
+    folder, run = Path(spec.folder), RunFolder(spec.folder)
     cfg = build_config(spec.trainer, spec.config)
     check_run_settings(folder, spec.trainer, cfg)
-    if (folder / RESULT_FILE).is_file():
-        return read_json(folder / RESULT_FILE)
+    if run.is_finished():
+        return run.read_result()
     start = time.perf_counter()
     metrics = (
         train_tabular_run(folder, cfg) if spec.trainer == "tabular" else train_deep_run(folder, cfg)
@@ -257,41 +251,29 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
         "seconds": time.perf_counter() - start,
         "folder": folder.name,
     }
-    write_json(folder / RESULT_FILE, row)
+    run.write_result(row)
     return row
 
 
 def check_run_settings(folder: Path, trainer: str, cfg: Any) -> None:
     """Refuse to skip or resume a run whose saved configuration is not the requested one."""
     if trainer == "deep":
-        from safeoc.deep.ppoc import check_run_config
-
-        check_run_config(folder, cfg)
-        return
-    from safeoc.tabular.train import CONFIG_FILE, TabularRunConfig
-
-    def flat(config: TabularRunConfig) -> dict[str, Any]:
-        data = config.to_dict()
-        return {**data, **data.pop("soc")}
-
-    if (folder / CONFIG_FILE).is_file():
-        saved = TabularRunConfig.from_dict(
-            read_config(folder / CONFIG_FILE), str(folder / CONFIG_FILE)
-        )
-        check_same_settings(folder, flat(saved), flat(cfg), frozenset({"checkpoint_every"}))
+        from safeoc.deep.training import check_run_config
+    else:
+        from safeoc.tabular.train import check_run_config
+    check_run_config(folder, cfg)
 
 
 def train_tabular_run(folder: Path, cfg: Any) -> dict[str, float]:
     from safeoc.tabular.exact import OptionPolicy, evaluate
     from safeoc.tabular.soc import metric
-    from safeoc.tabular.train import CHECKPOINT_FILE, make_problem, train_tabular
+    from safeoc.tabular.train import TRAINER, final_window, make_problem, train_tabular
 
-    resume = (folder / CHECKPOINT_FILE).is_file()
+    resume = RunFolder(folder).has_checkpoint(TRAINER)
     state = train_tabular(
         folder, None if resume else cfg, resume=resume, overwrite=True, progress=False, workers=1
     )
-    window = max(1, min(100, cfg.episodes // 10))
-    last = state.metrics[:, -window:]
+    last = state.metrics[:, -final_window(cfg.episodes) :]
     problem = make_problem(cfg)
     t = state.tables
     policy = OptionPolicy.from_tables(t.theta, t.nu, t.kappa, cfg.soc.temperature)
@@ -310,9 +292,10 @@ def train_tabular_run(folder: Path, cfg: Any) -> dict[str, float]:
 
 
 def train_deep_run(folder: Path, cfg: Any) -> dict[str, float]:
-    from safeoc.deep.ppoc import CHECKPOINT_FILE, train_deep
+    from safeoc.deep.training import TRAINER, train_deep
 
-    resume = (folder / CHECKPOINT_FILE).is_file()
+    run = RunFolder(folder)
+    resume = run.has_checkpoint(TRAINER)
     train_deep(
         folder,
         None if resume else cfg,
@@ -321,7 +304,7 @@ def train_deep_run(folder: Path, cfg: Any) -> dict[str, float]:
         progress=False,
         tensorboard=False,
     )
-    progress = pd.read_csv(folder / "progress.csv")
+    progress = run.read_progress()
     tail = progress["episodic_return"].tail(10)
     return {"final_return": float(tail.mean()), "steps": int(progress["global_step"].iloc[-1])}
 
@@ -421,7 +404,7 @@ def run_sweep(
             folder / "sweep.json",
             {"name": sweep.name, "trainer": sweep.trainer, "settings": list(sweep.setting_names)},
         )
-    todo = [s for s in sweep.runs if not (Path(s.folder) / RESULT_FILE).is_file()]
+    todo = [s for s in sweep.runs if not RunFolder(s.folder).is_finished()]
     echo(
         f"sweep {sweep.name}: {len(sweep.runs)} runs, {len(sweep.runs) - len(todo)} already "
         f"finished, {len(todo)} to run on the {backend} backend"
@@ -440,11 +423,8 @@ def run_sweep(
                 f"sweep {sweep.name} stopped: finished runs are kept and unfinished ones resume "
                 "from their checkpoints when the same command is launched again"
             ) from None
-    all_rows = [
-        read_json(Path(s.folder) / RESULT_FILE)
-        for s in sweep.runs
-        if (Path(s.folder) / RESULT_FILE).is_file()
-    ]
+    finished = [RunFolder(s.folder) for s in sweep.runs if RunFolder(s.folder).is_finished()]
+    all_rows = [run.read_result() for run in finished]
     if all_rows:
         frame = pd.DataFrame(all_rows)
         atomic_write(folder / "results.parquet", lambda tmp: frame.to_parquet(tmp, index=False))
@@ -554,11 +534,11 @@ def plot_curves(sweep_dir: str | os.PathLike[str], window: int = 20) -> list[Pat
 
 def run_curve(run: Path, trainer: str) -> tuple[np.ndarray, np.ndarray]:
     """One run's learning curve: tabular mean over trials per episode, deep recent return."""
+    folder = RunFolder(run)
     if trainer == "tabular":
-        metrics = read_parquet(run / "metrics.parquet")
-        curve = metrics.groupby("episode")["return"].mean()
+        curve = folder.read_metrics().groupby("episode")["return"].mean()
         return curve.index.to_numpy() + 1, curve.to_numpy()
-    progress = pd.read_csv(run / "progress.csv")
+    progress = folder.read_progress()
     return progress["global_step"].to_numpy(), progress["episodic_return"].to_numpy()
 
 

@@ -1,8 +1,9 @@
-"""Tabular training runs: run folders, checkpoints, per-episode metrics, resume.
+"""Tabular training runs: checkpoints, per-episode metrics, resume.
 
-A run folder holds ``config.json`` (the full configuration), ``checkpoint.npz`` (the tables with
-a leading trial axis, every trial's generator state and the episode counter) and
-``metrics.parquet`` (one row per trial and episode). Every file is written atomically.
+A tabular run folder (``safeoc.runs.RunFolder``) holds ``config.json`` (the full
+configuration), ``checkpoint.npz`` (the tables with a leading trial axis, every trial's
+generator state and the episode counter) and ``metrics.parquet`` (one row per trial and
+episode). Every file is written atomically.
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-import safeoc
 from safeoc.checkpoint import (
     CheckpointError,
     generator_from_state,
@@ -32,16 +32,13 @@ from safeoc.checks import Diverged, check_int, check_memory, first_non_finite
 from safeoc.envs import make_env
 from safeoc.envs.model import TabularModel, tabular_model
 from safeoc.io import (
-    CONFIG_VERSION,
     atomic_write,
-    prepare_output_folder,
-    read_config,
-    read_parquet,
+    check_same_settings,
     removed_on_failure,
     require_fields,
     run_lock,
-    write_json,
 )
+from safeoc.runs import RunFolder
 from safeoc.tabular.engine import CompiledModel, run_trials
 from safeoc.tabular.soc import (
     METRIC_NAMES,
@@ -53,7 +50,7 @@ from safeoc.tabular.soc import (
 )
 
 CHECKPOINT_KIND = "safeoc-tabular-v1"
-CONFIG_FILE, CHECKPOINT_FILE, METRICS_FILE = "config.json", "checkpoint.npz", "metrics.parquet"
+TRAINER = "tabular"
 
 
 @dataclass(frozen=True)
@@ -83,9 +80,20 @@ class TabularRunConfig:
             raise ValueError(f"soc must be the algorithm's settings, got {self.soc!r}")
 
     def to_dict(self) -> dict[str, Any]:
-        data = asdict(self)
-        data["trainer"] = "tabular"
-        return data
+        return asdict(self)
+
+    @classmethod
+    def from_settings(cls, flat: dict[str, Any]) -> TabularRunConfig:
+        """The config of flat settings: ``SOCConfig`` fields go to ``soc``, the rest to the
+        run (a sweep's table, the command line's options)."""
+        soc_names = {f.name for f in fields(SOCConfig)}
+        soc = SOCConfig(**{k: v for k, v in flat.items() if k in soc_names})
+        return cls(**{k: v for k, v in flat.items() if k not in soc_names}, soc=soc)
+
+    def settings(self) -> dict[str, Any]:
+        """Inverse of ``from_settings``: every field, flat."""
+        data = self.to_dict()
+        return {**data, **data.pop("soc")}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], where: str = "the config") -> TabularRunConfig:
@@ -105,6 +113,22 @@ class TabularRunConfig:
 
 # Fields that change how a run goes, not what it computes: a saved config may lack them.
 OPERATIONAL = frozenset({"checkpoint_every"})
+
+
+def check_run_config(folder: Path, cfg: TabularRunConfig) -> None:
+    """Refuse (``RunMismatch``, one line naming the fields) to keep or resume the run in
+    ``folder`` when it was started with settings other than ``cfg``; nothing to check when the
+    folder holds no run yet."""
+    run = RunFolder(folder)
+    if run.has_config():
+        saved = run.load_config(TabularRunConfig).settings()
+        check_same_settings(folder, saved, cfg.settings(), OPERATIONAL)
+
+
+def final_window(episodes: int) -> int:
+    """The episodes at the end of a run over which its final performance is measured: a tenth
+    of the run, at least 1 and at most 100."""
+    return max(1, min(100, episodes // 10))
 
 
 @dataclass(frozen=True)
@@ -239,29 +263,28 @@ def metrics_array(frame: pd.DataFrame, trials: int, episodes: int) -> np.ndarray
 
 def save_run(out: Path, state: RunState) -> None:
     """Write metrics, then the checkpoint (a crash between them is repaired on resume)."""
+    run = RunFolder(out)
     atomic_write(
-        out / METRICS_FILE, lambda tmp: metrics_frame(state.metrics).to_parquet(tmp, index=False)
+        run.metrics_file, lambda tmp: metrics_frame(state.metrics).to_parquet(tmp, index=False)
     )
     arrays = state.tables.arrays()
     arrays["rng_state"] = np.stack([generator_state(rng) for rng in state.rngs])
     arrays["episode"] = np.array(state.episode, dtype=np.int64)
-    save_arrays(out / CHECKPOINT_FILE, arrays, CHECKPOINT_KIND)
+    save_arrays(run.checkpoint_file(TRAINER), arrays, CHECKPOINT_KIND)
 
 
 def load_run(out: Path) -> RunState:
     """Read a run folder written by ``save_run``."""
-    if not (out / CONFIG_FILE).is_file():
-        raise CheckpointError(f"{out} is not a safeoc run folder (no {CONFIG_FILE})")
-    cfg = TabularRunConfig.from_dict(read_config(out / CONFIG_FILE), str(out / CONFIG_FILE))
-    arrays = load_arrays(
-        out / CHECKPOINT_FILE, CHECKPOINT_KIND, (*SOCTables.NAMES, "rng_state", "episode")
-    )
+    run = RunFolder(out)
+    cfg = run.load_config(TabularRunConfig)
+    checkpoint = run.checkpoint_file(TRAINER)
+    arrays = load_arrays(checkpoint, CHECKPOINT_KIND, (*SOCTables.NAMES, "rng_state", "episode"))
     tables = SOCTables(*(np.array(arrays[name], dtype=float) for name in SOCTables.NAMES))
-    check_tables_fit(out / CHECKPOINT_FILE, tables, cfg)
+    check_tables_fit(checkpoint, tables, cfg)
     if arrays["rng_state"].shape != (cfg.trials, 6):
-        raise CheckpointError(f"{out / CHECKPOINT_FILE} does not hold {cfg.trials} trials")
+        raise CheckpointError(f"{checkpoint} does not hold {cfg.trials} trials")
     episode = int(arrays["episode"])
-    frame = read_parquet(out / METRICS_FILE) if episode else None
+    frame = run.read_metrics() if episode else None
     metrics = (
         metrics_array(frame, cfg.trials, episode)
         if frame is not None
@@ -269,14 +292,6 @@ def load_run(out: Path) -> RunState:
     )
     rngs = [generator_from_state(words) for words in arrays["rng_state"]]
     return RunState(cfg, tables, rngs, episode, metrics)
-
-
-def prepare_run_folder(out: Path, overwrite: bool) -> None:
-    """Refuse to write into an existing folder unless ``overwrite``, and then only into a
-    folder safeoc made (``io.prepare_output_folder``)."""
-    prepare_output_folder(
-        out, "run", overwrite, "pass --resume to continue it or --overwrite to replace it"
-    )
 
 
 def advance(state: RunState, problem: Problem, episodes: int, workers: int | None) -> int:
@@ -317,7 +332,7 @@ def train_tabular(
         episodes: on resume, a new total number of episodes (default: the saved one).
         echo: where the problem's notes go (what the model estimated, the time limit).
     """
-    folder = Path(out)
+    folder, run = Path(out), RunFolder(out)
     if resume:
         state = load_run(folder)
         problem = make_problem(state.cfg)
@@ -329,17 +344,17 @@ def train_tabular(
         with run_lock(folder):
             if episodes is not None:
                 state.cfg = replace(state.cfg, episodes=episodes)
-                write_json(folder / CONFIG_FILE, config_json(state.cfg))
+                run.write_config(state.cfg.to_dict(), TRAINER)
             return run_chunks(folder, state, problem, workers, progress)
     if cfg is None:
         raise ValueError("a new run needs a configuration")
     problem = make_problem(cfg)  # validates before anything is written
     tell_notes(problem, echo)
     check_memory(f"a run of {cfg.trials} trials x {cfg.episodes} episodes", run_bytes(cfg, problem))
-    prepare_run_folder(folder, overwrite)
+    run.prepare(overwrite)
     with run_lock(folder):
         with removed_on_failure(folder):
-            write_json(folder / CONFIG_FILE, config_json(cfg))
+            run.write_config(cfg.to_dict(), TRAINER)
             state = RunState.fresh(cfg, problem)
             save_run(folder, state)
         return run_chunks(folder, state, problem, workers, progress)
@@ -400,10 +415,3 @@ def divergence(folder: Path, problem: Problem, workers: int | None) -> Diverged:
         f"its checkpoint at episode {good} (smaller step sizes, or rewards of a smaller scale, "
         "avoid this)"
     )
-
-
-def config_json(cfg: TabularRunConfig) -> dict[str, Any]:
-    data = cfg.to_dict()
-    data["safeoc_version"] = safeoc.__version__
-    data["config_version"] = CONFIG_VERSION
-    return data

@@ -1,0 +1,235 @@
+"""Safe-PPOC runs on disk: train and resume in a run folder, checkpoints, the progress log and
+TensorBoard (the algorithm itself is ``deep/ppoc.py``).
+
+The run folder (``safeoc.runs.RunFolder``) holds ``config.json``, ``checkpoint.pt`` (every
+tensor and generator of the agent, ``SafePPOC.state_dict``, loaded with ``weights_only``),
+``progress.csv`` (one row per update: returns, speed, loss terms, diagnostics) and ``tb/``.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from safeoc.checkpoint import CheckpointError
+from safeoc.checks import Diverged, first_non_finite
+from safeoc.deep.ppoc import CHECKPOINT_KIND, OPERATIONAL_FIELDS, PPOCConfig, SafePPOC
+from safeoc.io import atomic_write, check_same_settings, removed_on_failure, run_lock
+from safeoc.runs import RunFolder
+
+TRAINER = "deep"
+
+
+def save_checkpoint(path: Path, agent: SafePPOC) -> None:
+    atomic_write(path, lambda tmp: torch.save(agent.state_dict(), tmp))
+
+
+def load_checkpoint(path: Path) -> dict[str, Any]:
+    """Load a Safe-PPOC checkpoint with ``weights_only=True``; refuse foreign or damaged files."""
+    if not path.is_file():
+        raise CheckpointError(f"no checkpoint at {path}")
+    try:
+        state = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as err:  # torch raises several types for damaged or foreign files
+        raise CheckpointError(
+            f"{path} is not a readable safeoc checkpoint ({type(err).__name__})"
+        ) from None
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_KIND:
+        raise CheckpointError(f"{path} is not a {CHECKPOINT_KIND} checkpoint")
+    return state
+
+
+def train_deep(
+    out: str | os.PathLike[str],
+    cfg: PPOCConfig | None = None,
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+    tensorboard: bool = True,
+    max_updates: int | None = None,
+    echo: Callable[[str], None] | None = None,
+    total_steps: int | None = None,
+) -> SafePPOC:
+    """Train (or resume) Safe-PPOC in the run folder ``out``.
+
+    ``max_updates`` stops this call after that many updates (with a checkpoint), for
+    time-boxed jobs; ``resume=True`` continues from there. ``echo`` gets a note when the
+    environment cannot be snapshotted (a resume then restarts the running episodes).
+    ``total_steps`` on resume extends (or shortens, not below the steps done) the run: the
+    learning rate then follows the schedule of a run of that length, lr0 (1 - update /
+    n_updates), from the update reached (``docs/deep.md``).
+    """
+    folder, run = Path(out), RunFolder(out)
+    if resume:
+        cfg = run.load_config(PPOCConfig)
+        state = load_checkpoint(run.checkpoint_file(TRAINER))
+        if total_steps is not None:
+            done = int(state["global_step"])
+            if total_steps < done:
+                raise ValueError(
+                    f"--steps {total_steps} is below the {done} steps the run has done"
+                )
+            cfg = replace(cfg, total_steps=total_steps)
+        agent = SafePPOC(cfg)
+        agent.load_state_dict(state)
+        if total_steps is not None:
+            with run_lock(folder):
+                run.write_config(asdict(cfg), TRAINER)
+    else:
+        if cfg is None:
+            raise ValueError("a new run needs a configuration")
+        agent = SafePPOC(cfg)  # checks the environment before anything is written
+    if echo is not None and not agent.envs.exact_snapshots():
+        echo(
+            f"note: {cfg.env} cannot be snapshotted: checkpoints keep everything but the "
+            "running episodes, which a resumed run starts anew"
+        )
+    try:
+        if not resume:
+            run.prepare(overwrite)
+        with run_lock(folder):
+            if resume:
+                truncate_progress(run.progress_file, agent.update)
+            else:
+                with removed_on_failure(folder):
+                    run.write_config(asdict(cfg), TRAINER)
+                    save_checkpoint(run.checkpoint_file(TRAINER), agent)  # resumable from its start
+            return run_updates(folder, agent, progress, tensorboard, max_updates)
+    finally:
+        agent.envs.close()
+
+
+def run_updates(
+    folder: Path, agent: SafePPOC, progress: bool, tensorboard: bool, max_updates: int | None
+) -> SafePPOC:
+    """Collect and learn until the run's last update (or ``max_updates`` more), logging every
+    update and checkpointing every ``checkpoint_every``."""
+    cfg, run = agent.cfg, RunFolder(folder)
+    writer = None
+    if tensorboard:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(run.tensorboard_folder))
+    bar = tqdm(
+        total=cfg.n_updates * cfg.batch_size,
+        initial=agent.global_step,
+        unit="step",
+        disable=not progress,
+        file=sys.stderr,
+        desc=f"{cfg.env} psi={cfg.psi} W={cfg.n_options}",
+        leave=False,
+    )
+    with bar:
+        stop = (
+            cfg.n_updates if max_updates is None else min(cfg.n_updates, agent.update + max_updates)
+        )
+        saved = agent.update
+        while agent.update < stop:
+            start = time.perf_counter()
+            rollout = agent.collect()
+            middle = time.perf_counter()
+            stats = agent.learn(rollout)
+            end = time.perf_counter()
+            check_finite(folder, agent, stats, saved)
+            recent = float(np.mean(agent.recent_returns)) if agent.recent_returns else float("nan")
+            row = {
+                "update": agent.update,
+                "global_step": agent.global_step,
+                "episodic_return": recent,
+                "steps_per_second": cfg.batch_size / (end - start),
+                "rollout_seconds": middle - start,
+                "update_seconds": end - middle,
+                **stats,
+            }
+            append_progress(run.progress_file, row)
+            if writer is not None:
+                for key, value in row.items():
+                    writer.add_scalar(f"{metric_group(key)}/{key}", value, agent.global_step)
+            if agent.update % cfg.checkpoint_every == 0 or agent.update == stop:
+                save_checkpoint(run.checkpoint_file(TRAINER), agent)
+                saved = agent.update
+            bar.set_postfix_str(f"return {recent:.1f}, {row['steps_per_second']:.0f} steps/s")
+            bar.update(cfg.batch_size)
+    if writer is not None:
+        writer.close()
+    return agent
+
+
+def check_finite(folder: Path, agent: SafePPOC, stats: dict[str, float], saved: int) -> None:
+    """Stop (``Diverged``, naming the update) when a loss, a weight, an Adam moment or an
+    observation statistic became NaN or infinite; the checkpoint of update ``saved`` stays."""
+    values: dict[str, Any] = {f"loss {k}": v for k, v in stats.items() if k in LOSS_TERMS}
+    values |= {f"weight {k}": p.detach() for k, p in agent.net.named_parameters()}
+    for moments in agent.optimizer.state.values():
+        values |= {f"Adam {k}": v for k, v in moments.items() if torch.is_tensor(v)}
+    values |= {f"observation {k}": v for k, v in agent.obs_rms.state().items()}
+    found = first_non_finite(values)
+    if found is not None:
+        raise Diverged(
+            f"{folder}: {found} became NaN or infinite in update {agent.update}; the run keeps "
+            f"its checkpoint at update {saved} (a smaller learning rate, or observations and "
+            "rewards free of NaN, avoid this)"
+        )
+
+
+LOSS_TERMS = frozenset(
+    {"total", "variance", "variance_raw", "policy", "option_policy", "value", "termination"}
+    | {"entropy", "option_entropy"}
+)
+
+
+def metric_group(key: str) -> str:
+    """TensorBoard group of a logged value: charts, losses or diagnostics."""
+    if key in ("episodic_return", "steps_per_second", "rollout_seconds", "update_seconds"):
+        return "charts"
+    return "losses" if key in LOSS_TERMS else "diagnostics"
+
+
+def append_progress(path: Path, row: dict[str, Any]) -> None:
+    """Append one row to the CSV log (header on first write)."""
+    new = not path.exists()
+    with path.open("a", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(row))
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+
+
+def truncate_progress(path: Path, update: int) -> None:
+    """Drop log rows written after the checkpoint (a run killed between checkpoints)."""
+    if not path.exists():
+        return
+    with path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    kept = [r for r in rows if int(r["update"]) <= update]
+    if len(kept) != len(rows) and rows:
+
+        def write(tmp: Path) -> None:
+            with tmp.open("w", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+                writer.writeheader()
+                writer.writerows(kept)
+
+        atomic_write(path, write)
+
+
+def check_run_config(folder: Path, cfg: PPOCConfig) -> None:
+    """Refuse (``RunMismatch``, one line naming the fields) to keep or resume the run in
+    ``folder`` when it was started with settings other than ``cfg``; nothing to check when the
+    folder holds no run yet. A finished run is not extended by a larger ``total_steps``: the
+    learning-rate schedule depends on it, so that is another run."""
+    run = RunFolder(folder)
+    if run.has_config():
+        saved = asdict(run.load_config(PPOCConfig))
+        check_same_settings(folder, saved, asdict(cfg), OPERATIONAL_FIELDS)
