@@ -293,3 +293,18 @@ def test_a_listed_run_may_have_its_own_seeds(tmp_path: Path) -> None:
     ]
     assert sweep.setting_names == ("psi", "seed")
     assert all("seeds" not in r.config for r in sweep.runs)
+
+
+def test_bootstrap_band_of_two_seeds_spans_them() -> None:
+    """With two seeds a resample's mean is a, (a+b)/2 or b (chances 1/4, 1/2, 1/4), so the
+    95% percentile band of 500 resamples is [min(a, b), max(a, b)] at every point; one seed
+    or equal seeds give the curve itself."""
+    from safeoc.experiments.stats import bootstrap_band
+
+    curves = np.array([[0.0, 1.0, 5.0, -2.0], [2.0, 1.0, 3.0, 4.0]])
+    low, high = bootstrap_band(curves, 500, seed=0)
+    np.testing.assert_array_equal(low, curves.min(axis=0))
+    np.testing.assert_array_equal(high, curves.max(axis=0))
+    one = curves[:1]
+    for edge in bootstrap_band(one, 500, seed=0):
+        np.testing.assert_array_equal(edge, one[0])

@@ -38,12 +38,27 @@ from safeoc.experiments.stats import (
 from safeoc.io import check_removable, mark_folder, write_json, write_text
 from safeoc.plotting.curves import save_learning_curves
 from safeoc.plotting.grid import save_environment_figure, save_trajectories, save_value_maps
-from safeoc.tabular.engine import CompiledModel, run_trials
 from safeoc.tabular.exact import OptionPolicy, evaluate
 from safeoc.tabular.montecarlo import monte_carlo, sample_trajectory
-from safeoc.tabular.soc import SOCConfig, SOCTables, metric, psi_table, trial_generators
+from safeoc.tabular.soc import SOCConfig, SOCTables, metric
+from safeoc.tabular.train import (
+    Problem,
+    TabularRunConfig,
+    final_window,
+    make_problem,
+    train_in_memory,
+)
 
 ENV_ID = "safeoc/FrozenFourRooms-v0"
+
+
+def four_rooms() -> FourRoomsEnv:
+    """The grid world itself, for its figures (the learner sees its exact model)."""
+    base = gym.make(ENV_ID).unwrapped
+    assert isinstance(base, FourRoomsEnv)
+    return base
+
+
 ALGORITHMS = ("option-critic", "Safe OC")
 
 
@@ -122,25 +137,7 @@ class FourRoomsSettings:
     @property
     def final_window(self) -> int:
         """Episodes at the end over which final performance is measured."""
-        return max(1, min(100, self.episodes // 10))
-
-
-@dataclass
-class Problem:
-    env: FourRoomsEnv
-    compiled: CompiledModel
-    max_steps: int
-
-
-def make_problem() -> Problem:
-    env = gym.make(ENV_ID)
-    base = env.unwrapped
-    assert isinstance(base, FourRoomsEnv)
-    return Problem(
-        base,
-        CompiledModel.from_model(base.model(), base.frozen_states),
-        int(env.spec.max_episode_steps if env.spec else 500),
-    )
+        return final_window(self.episodes)
 
 
 def train_trials(
@@ -151,25 +148,13 @@ def train_trials(
     seed: int,
     workers: int | None,
     desc: str,
-    chunk: int = 250,
 ) -> tuple[SOCTables, np.ndarray]:
     """Train ``trials`` trials for ``episodes`` episodes with a progress bar; tables, metrics."""
-    model = problem.env.model()
-    tables = SOCTables.initial(model.n_states, model.n_actions, cfg, trials=trials)
-    psi = psi_table(cfg.psi, model.n_states, cfg.n_options)
-    rngs = trial_generators(seed, trials)
-    parts = []
-    with tqdm(total=episodes, desc=desc, unit="ep", file=sys.stderr, leave=False) as bar:
-        done = 0
-        while done < episodes:
-            n = min(chunk, episodes - done)
-            metrics, _ = run_trials(
-                tables, psi, cfg, problem.compiled, rngs, n, problem.max_steps, workers
-            )
-            parts.append(metrics)
-            done += n
-            bar.update(n)
-    return tables, np.concatenate(parts, axis=1)
+    run = TabularRunConfig(
+        env=ENV_ID, trials=trials, episodes=episodes, seed=seed, checkpoint_every=250, soc=cfg
+    )
+    state = train_in_memory(run, problem, workers=workers, desc=desc)
+    return state.tables, state.metrics
 
 
 def final_stats(metrics: np.ndarray, window: int) -> dict[str, np.ndarray]:
@@ -190,7 +175,7 @@ def temperature_sweep(
     """Train both algorithms at each sweep temperature; pick the T with the best average final
     discounted return over the two algorithms (a rule that does not look at the variance)."""
     rows = []
-    window = max(1, min(100, settings.sweep_episodes // 10))
+    window = final_window(settings.sweep_episodes)
     for T in settings.sweep_temperatures:
         for name, psi in zip(ALGORITHMS, (0.0, settings.psi), strict=True):
             _, metrics = train_trials(
@@ -308,8 +293,8 @@ def run_stages(
     """The stages of ``reproduce_fourrooms``; returns the summary."""
     wall: dict[str, float] = {}
     clock = time.perf_counter()
-    problem = make_problem()
-    env, model = problem.env, problem.env.model()
+    problem = make_problem(TabularRunConfig(env=ENV_ID))
+    env, model = four_rooms(), problem.model
     save_environment_figure(
         folder / "fig1_environment.png",
         env.grid,

@@ -30,15 +30,23 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
-from safeoc.experiments.stats import bootstrap_interval, iqm, mean_stat, sample_std
-from safeoc.io import atomic_write, write_json, write_text
+from safeoc.experiments.stats import (
+    bootstrap_interval,
+    iqm,
+    iqm_stat,
+    mean_ratio,
+    mean_stat,
+    sample_std,
+    std_ratio,
+)
+from safeoc.io import write_json, write_text
 from safeoc.runs import RunFolder
 
 ENVS = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")
 PSI_GRID = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
 LAST = 50
 RESAMPLES = 10_000
-COLOURS = {"PPO": "tab:blue", "PPOC": "black", "Safe-PPOC": "tab:red"}
+ALGORITHMS = ("PPO", "PPOC", "Safe-PPOC")
 
 
 @dataclass(frozen=True)
@@ -206,20 +214,6 @@ def read_runs(runs_dir: Path) -> list[Run]:
 # -- statistics --------------------------------------------------------------------------------
 
 
-def iqm_stat(x: np.ndarray, axis: int = -1) -> np.ndarray:
-    return stats.trim_mean(x, 0.25, axis=axis)
-
-
-def std_ratio_stat(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
-    with np.errstate(divide="ignore", invalid="ignore"):  # a resample of equal values
-        return np.std(x, axis=axis, ddof=1) / np.std(y, axis=axis, ddof=1)
-
-
-def mean_ratio_stat(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.mean(x, axis=axis) / np.mean(y, axis=axis)
-
-
 def group_stats(runs: list[Run], seed: int) -> dict[str, Any]:
     """One algorithm on one task: final returns (mean of the last ``LAST`` logged returns of
     each seed), their mean and IQM with 95% bootstrap CIs, the across-seed std, the mean
@@ -254,13 +248,13 @@ def compare(safe: list[Run], ppoc: list[Run], seed: int) -> dict[str, Any]:
     y = np.array([np.nanmean(r.returns[-LAST:]) for r in ppoc])
     ex, ey = np.array([r.eval_std for r in safe]), np.array([r.eval_std for r in ppoc])
     return {
-        "std_ratio": float(std_ratio_stat(x, y)),
-        "std_ratio_ci95": bootstrap_interval((x, y), std_ratio_stat, RESAMPLES, seed),
+        "std_ratio": float(std_ratio(x, y)),
+        "std_ratio_ci95": bootstrap_interval((x, y), std_ratio, RESAMPLES, seed),
         "levene_p": float(stats.levene(x, y, center="median").pvalue),
-        "return_ratio": float(mean_ratio_stat(x, y)),
-        "return_ratio_ci95": bootstrap_interval((x, y), mean_ratio_stat, RESAMPLES, seed),
-        "eval_std_ratio": float(mean_ratio_stat(ex, ey)),
-        "eval_std_ratio_ci95": bootstrap_interval((ex, ey), mean_ratio_stat, RESAMPLES, seed),
+        "return_ratio": float(mean_ratio(x, y)),
+        "return_ratio_ci95": bootstrap_interval((x, y), mean_ratio, RESAMPLES, seed),
+        "eval_std_ratio": float(mean_ratio(ex, ey)),
+        "eval_std_ratio_ci95": bootstrap_interval((ex, ey), mean_ratio, RESAMPLES, seed),
     }
 
 
@@ -357,65 +351,6 @@ def figure_name(env: str) -> str:
     return f"fig5_{env.lower().replace('-', '_')}.png"
 
 
-def plot_task(path: Path, env: str, task: dict[str, Any]) -> None:
-    """Mean +- std over seeds of the logged return against steps, and bars of the std across
-    seeds of the final return (mean of the last ``LAST`` updates)."""
-    import matplotlib.pyplot as plt
-
-    fig, (ax, bars) = plt.subplots(
-        1, 2, figsize=(8.4, 4.0), dpi=100, gridspec_kw={"width_ratios": [4, 1]}
-    )
-    names = [n for n in COLOURS if n in task["curves"]]
-    for name in names:
-        c = task["curves"][name]
-        steps, mean, std = (np.array(c[k]) for k in ("steps", "mean", "std"))
-        ax.plot(steps, mean, color=COLOURS[name], lw=1.2, label=f"{name} ({len(c['seeds'])})")
-        ax.fill_between(steps, mean - std, mean + std, color=COLOURS[name], alpha=0.2, lw=0)
-    ax.set_xlabel("environment steps")
-    ax.set_ylabel("episodic return (mean of the last 100 episodes)")
-    ax.set_title(f"{env}: mean +- std over seeds", fontsize=9)
-    ax.legend(frameon=False, fontsize=8)
-    shown = [n for n in names if n in task and n != "curves"]
-    bars.bar(
-        range(len(shown)),
-        [task[n]["std_across_seeds"] for n in shown],
-        color=[COLOURS[n] for n in shown],
-    )
-    bars.set_xticks(range(len(shown)), shown, rotation=45, fontsize=8)
-    bars.set_title(f"std across seeds,\nlast {LAST} updates", fontsize=9)
-    fig.tight_layout()
-    try:
-        atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
-    finally:
-        plt.close(fig)
-
-
-def plot_risk_return(path: Path, sweep: dict[str, Any], env: str) -> None:
-    """Per psi of the sweep: mean final return against the across-seed std and against the
-    final policies' per-episode std at evaluation."""
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(8.4, 3.6), dpi=100, sharey=True)
-    psis = sorted(sweep, key=float)
-    y = [sweep[p]["final_return_mean"] for p in psis]
-    for ax, key, label in (
-        (axes[0], "std_across_seeds", "std of the final return across seeds"),
-        (axes[1], "eval_episode_std_mean", "per-episode return std at evaluation"),
-    ):
-        x = [sweep[p][key] for p in psis]
-        ax.plot(x, y, "o-", color="tab:red", lw=0.8)
-        for xi, yi, p in zip(x, y, psis, strict=True):
-            ax.annotate(f"psi {p}", (xi, yi), fontsize=7, xytext=(3, 3), textcoords="offset points")
-        ax.set_xlabel(label)
-    axes[0].set_ylabel("mean final return")
-    fig.suptitle(f"{env}: the psi sweep", fontsize=9)
-    fig.tight_layout()
-    try:
-        atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
-    finally:
-        plt.close(fig)
-
-
 def ci(values: tuple[float, float] | list[float]) -> str:
     return f"[{values[0]:.4g}, {values[1]:.4g}]"
 
@@ -455,7 +390,7 @@ def render_report(summary: dict[str, Any]) -> str:
             "std(A_Q), last 50 updates |",
             "|---|---|---|---|---|---|---|---|",
         ]
-        for name in COLOURS:
+        for name in ALGORITHMS:
             if name not in task:
                 continue
             g = task[name]
@@ -543,11 +478,13 @@ def report_mujoco(out: Path, settings: Fig5Settings) -> dict[str, Any]:
         else choose_psi(rows, settings)
     )
     summary = summarise(runs, settings, psi_rule)
+    from safeoc.plotting.fig5 import save_psi_sweep, save_task_figure
+
     for env, task in summary["tasks"].items():
         if task["curves"]:
-            plot_task(out / figure_name(env), env, task)
+            save_task_figure(out / figure_name(env), env, task, LAST)
     if summary["psi_sweep"]:
-        plot_risk_return(out / "risk_return.png", summary["psi_sweep"], settings.sweep_env)
+        save_psi_sweep(out / "risk_return.png", summary["psi_sweep"], settings.sweep_env)
     write_json(out / "summary.json", summary)
     write_text(out / "report.md", render_report(summary))
     return summary

@@ -29,6 +29,26 @@ def bootstrap_interval(
     return (float(result.confidence_interval.low), float(result.confidence_interval.high))
 
 
+def bootstrap_band(curves: np.ndarray, resamples: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """95% percentile bootstrap interval of the mean over seeds of ``curves`` (seeds, points),
+    at every point (seeds resampled); the mean itself where there is a single seed."""
+    curves = np.asarray(curves, dtype=float)
+    if len(curves) < 2 or np.all(curves == curves[0]):
+        mean = curves.mean(axis=0)
+        return mean, mean
+    result = stats.bootstrap(
+        (curves,),
+        mean_stat,
+        n_resamples=resamples,
+        method="percentile",
+        confidence_level=0.95,
+        vectorized=True,
+        axis=0,
+        random_state=np.random.default_rng(seed),
+    )
+    return result.confidence_interval.low, result.confidence_interval.high
+
+
 def mean_stat(x: np.ndarray, axis: int = -1) -> np.ndarray:
     return np.mean(x, axis=axis)
 
@@ -48,11 +68,18 @@ def std_stat(x: np.ndarray, axis: int = -1) -> np.ndarray:
 
 
 def mean_ratio(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
-    return np.mean(x, axis=axis) / np.mean(y, axis=axis)
+    with np.errstate(divide="ignore", invalid="ignore"):  # a resample of zeros
+        return np.mean(x, axis=axis) / np.mean(y, axis=axis)
 
 
 def std_ratio(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
-    return np.std(x, axis=axis, ddof=1) / np.std(y, axis=axis, ddof=1)
+    with np.errstate(divide="ignore", invalid="ignore"):  # a resample of equal values
+        return np.std(x, axis=axis, ddof=1) / np.std(y, axis=axis, ddof=1)
+
+
+def iqm_stat(x: np.ndarray, axis: int = -1) -> np.ndarray:
+    """The interquartile mean along ``axis`` (for the bootstrap)."""
+    return stats.trim_mean(x, 0.25, axis=axis)
 
 
 def iqm(x: np.ndarray) -> float:

@@ -46,7 +46,13 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-from safeoc.experiments.stats import bootstrap_interval, iqm, mean_stat, sample_std
+from safeoc.experiments.stats import (
+    bootstrap_band,
+    bootstrap_interval,
+    iqm,
+    mean_stat,
+    sample_std,
+)
 from safeoc.io import (
     Interrupted,
     RunMismatch,
@@ -489,47 +495,46 @@ def markdown_table(table: pd.DataFrame, groups: list[str], metrics: list[str]) -
 
 
 def plot_curves(sweep_dir: str | os.PathLike[str], window: int = 20) -> list[Path]:
-    """``curves.png``: per setting, the mean over seeds of each run's learning curve with a 95%
-    bootstrap band; for four-rooms tabular sweeps also ``risk_return.png`` (exact mean return
-    against exact variance of return, one point per setting, labelled by psi)."""
-    import matplotlib.pyplot as plt
-
+    """``curves.png``: per setting, the mean over seeds of each run's learning curve (trailing
+    moving average of ``window``) with a 95% bootstrap band; for tabular sweeps with exact
+    values also ``risk_return.png`` (exact mean return against exact variance of return, one
+    point per setting)."""
     from safeoc.plotting.curves import moving_average
+    from safeoc.plotting.sweeps import Band, Point, save_risk_return, save_sweep_curves
 
     frame, meta = load_results(sweep_dir)
     folder = Path(sweep_dir)
     groups = [s for s in meta["settings"] if s != "seed" and s in frame.columns]
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
+    bands, points = {}, {}
+    for label, sub in setting_groups(frame, groups):
+        runs = [run_curve(folder / run, meta["trainer"]) for run in sub["folder"]]
+        n = min(len(y) for _, y in runs)
+        x = min((x for x, _ in runs), key=len)[:n]
+        stack = np.stack([moving_average(y, window)[:n] for _, y in runs])
+        low, high = bootstrap_band(stack, BAND_RESAMPLES, seed=0)
+        bands[label or "all"] = Band(x, stack.mean(axis=0), low, high, len(stack))
+        if "exact_variance" in sub:
+            v, m = sub["exact_variance"].to_numpy(), sub["exact_mean_return"].to_numpy()
+            points[label] = Point(v.mean(), m.mean(), sample_std(v), sample_std(m))
+    xlabel = "episode" if meta["trainer"] == "tabular" else "environment steps"
+    title = f"{meta['name']}: mean over seeds, 95% bootstrap band"
+    paths = [save_sweep_curves(folder / "curves.png", bands, xlabel, title)]
+    if meta["trainer"] == "tabular" and "exact_variance" in frame.columns:
+        paths.append(save_risk_return(folder / "risk_return.png", points))
+    return paths
+
+
+BAND_RESAMPLES = 500
+
+
+def setting_groups(frame: pd.DataFrame, groups: list[str]) -> list[tuple[str, pd.DataFrame]]:
+    """The rows of each setting (all seeds), labelled ``name=value, ...``."""
     grouped = frame.groupby(groups, dropna=False) if groups else [((), frame)]
-    rng = np.random.default_rng(0)
+    out = []
     for key, sub in grouped:
         key = key if isinstance(key, tuple) else (key,)
-        curves, xs = [], None
-        for run in sub["folder"]:
-            x, y = run_curve(folder / run, meta["trainer"])
-            curves.append(moving_average(y, window))
-            xs = x if xs is None or len(x) < len(xs) else xs
-        n = min(len(c) for c in curves)
-        stack = np.stack([c[:n] for c in curves])
-        mean = stack.mean(axis=0)
-        boot = stack[rng.integers(0, len(stack), size=(500, len(stack)))].mean(axis=1)
-        lo, hi = np.quantile(boot, [0.025, 0.975], axis=0)
-        label = ", ".join(f"{g}={v}" for g, v in zip(groups, key, strict=True)) or "all"
-        (line,) = ax.plot(xs[:n], mean, lw=1.2, label=f"{label} ({len(stack)} seeds)")
-        ax.fill_between(xs[:n], lo, hi, color=line.get_color(), alpha=0.2, lw=0)
-    ax.set_xlabel("episode" if meta["trainer"] == "tabular" else "environment steps")
-    ax.set_ylabel("return")
-    ax.set_title(f"{meta['name']}: mean over seeds, 95% bootstrap band", fontsize=9)
-    ax.legend(frameon=False, fontsize=7)
-    fig.tight_layout()
-    paths = [folder / "curves.png"]
-    try:
-        atomic_write(paths[0], lambda tmp: fig.savefig(tmp, format="png"))
-    finally:
-        plt.close(fig)
-    if meta["trainer"] == "tabular" and "exact_variance" in frame.columns:
-        paths.append(plot_risk_return(folder, frame, groups))
-    return paths
+        out.append((", ".join(f"{g}={v}" for g, v in zip(groups, key, strict=True)), sub))
+    return out
 
 
 def run_curve(run: Path, trainer: str) -> tuple[np.ndarray, np.ndarray]:
@@ -540,28 +545,3 @@ def run_curve(run: Path, trainer: str) -> tuple[np.ndarray, np.ndarray]:
         return curve.index.to_numpy() + 1, curve.to_numpy()
     progress = folder.read_progress()
     return progress["global_step"].to_numpy(), progress["episodic_return"].to_numpy()
-
-
-def plot_risk_return(folder: Path, frame: pd.DataFrame, groups: list[str]) -> Path:
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5.2, 4.0), dpi=100)
-    grouped = frame.groupby(groups, dropna=False) if groups else [((), frame)]
-    for key, sub in grouped:
-        key = key if isinstance(key, tuple) else (key,)
-        x, y = sub["exact_variance"].to_numpy(), sub["exact_mean_return"].to_numpy()
-        ax.errorbar(x.mean(), y.mean(), xerr=sample_std(x), yerr=sample_std(y), fmt="o", capsize=3)
-        label = ", ".join(f"{g}={v}" for g, v in zip(groups, key, strict=True))
-        ax.annotate(
-            label, (x.mean(), y.mean()), textcoords="offset points", xytext=(5, 5), fontsize=7
-        )
-    ax.set_xlabel("variance of return (exact, mean over start states)")
-    ax.set_ylabel("mean return (exact, mean over start states)")
-    ax.set_title("risk against return (mean +- std over seeds)", fontsize=9)
-    fig.tight_layout()
-    path = folder / "risk_return.png"
-    try:
-        atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
-    finally:
-        plt.close(fig)
-    return path

@@ -8,7 +8,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-from safeoc.io import atomic_write
+from safeoc.plotting import save_png
 
 ALGORITHM_COLOURS = {"option-critic": "black", "Safe OC": "tab:red"}
 
@@ -64,7 +64,4 @@ def save_learning_curves(
     )
     ax.legend(frameon=False)
     fig.tight_layout()
-    try:
-        return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
-    finally:
-        plt.close(fig)
+    return save_png(fig, path)

@@ -12,7 +12,7 @@ from matplotlib.axes import Axes
 from matplotlib.colors import ListedColormap
 
 from safeoc.envs.fourrooms import GridLayout
-from safeoc.io import atomic_write
+from safeoc.plotting import save_png
 
 GRID_COLOURS = ListedColormap(["#f5f5f5", "#3c3c3c", "#96c8f0", "#3cb44b"])
 
@@ -66,10 +66,7 @@ def save_environment_figure(
     if title:
         ax.set_title(title)
     fig.tight_layout()
-    try:
-        return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
-    finally:
-        plt.close(fig)
+    return save_png(fig, path)
 
 
 def draw_value_map(
@@ -146,10 +143,7 @@ def save_value_maps(
         for k, image in shown.items():
             fig.colorbar(image, ax=axes[:, k].tolist(), location="bottom", shrink=0.9)
         fig.suptitle(f"{label}; one colour scale per column", fontsize=9)
-    try:
-        return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
-    finally:
-        plt.close(fig)
+    return save_png(fig, path)
 
 
 def save_trajectories(
@@ -198,7 +192,4 @@ def save_trajectories(
     fig.legend(
         handles=handles, loc="outside lower center", ncol=n_options + 1, frameon=False, fontsize=8
     )
-    try:
-        return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png"))
-    finally:
-        plt.close(fig)
+    return save_png(fig, path)

@@ -360,6 +360,40 @@ def train_tabular(
         return run_chunks(folder, state, problem, workers, progress)
 
 
+def train_in_memory(
+    cfg: TabularRunConfig,
+    problem: Problem | None = None,
+    *,
+    workers: int | None = None,
+    progress: bool = True,
+    desc: str | None = None,
+) -> RunState:
+    """Train a run without a folder (experiments that keep only what they measure): the same
+    tables, draws and metrics as ``train_tabular`` with the same config, in chunks of
+    ``checkpoint_every`` episodes (``Diverged`` naming the chunk if a table becomes NaN)."""
+    problem = problem if problem is not None else make_problem(cfg)
+    state = RunState.fresh(cfg, problem)
+    with tqdm(
+        total=cfg.episodes,
+        unit="ep",
+        disable=not progress,
+        desc=desc or f"{cfg.env} psi={cfg.soc.psi}",
+        file=sys.stderr,
+        leave=False,
+    ) as bar:
+        while state.episode < cfg.episodes:
+            chunk = min(cfg.checkpoint_every, cfg.episodes - state.episode)
+            advance(state, problem, chunk, workers)
+            found = first_non_finite(state.tables.arrays())
+            if found is not None:
+                raise Diverged(
+                    f"{found} became NaN or infinite in episodes "
+                    f"{state.episode - chunk + 1}-{state.episode} of {cfg.env} psi={cfg.soc.psi}"
+                )
+            bar.update(chunk)
+    return state
+
+
 def tell_notes(problem: Problem, echo: Callable[[str], None] | None) -> None:
     for note in problem.notes if echo is not None else ():
         echo(f"note: {note}")
