@@ -315,60 +315,106 @@ def algorithm1_step(
     option_just_chosen: bool,
     ctx: EpisodeContext | None = None,
 ) -> float:
-    """Apply one step of Algorithm 1 to ``tables`` in place; return delta.
-
-    With ``cfg.gradient == "true"`` the actor steps use ``true_weight`` and need ``ctx``.
-    """
-    theta, nu, kappa, Q, sigma = tables.theta, tables.nu, tables.kappa, tables.Q, tables.sigma
-    T, gamma = cfg.temperature, cfg.gamma
-    true = cfg.gradient == "true"
-    if true and ctx is None:
-        raise ValueError("gradient='true' needs the episode context")
+    """Apply one step of Algorithm 1 (the module docstring) to ``tables`` in place; return
+    delta. ``cfg.gradient == "true"`` takes ``true_gradient_step`` instead (it needs ``ctx``)."""
+    if cfg.gradient == "true":
+        if ctx is None:
+            raise ValueError("gradient='true' needs the episode context")
+        return true_gradient_step(
+            tables, cfg, s, w, a, r, s_next, terminal, option_just_chosen, ctx
+        )
+    theta, kappa, Q, sigma = tables.theta, tables.kappa, tables.Q, tables.sigma
+    T = cfg.temperature
     delta = critic_update(tables, cfg, s, w, a, r, s_next, terminal)
 
-    # Theorem 2: grad_theta log pi(a|s,w) = (onehot(a) - pi(.|s,w)) / T.
-    if true:
-        weight = true_weight(
-            Q[s, w, a], sigma[s, w, a] + Q[s, w, a] ** 2, ctx.discount, ctx.reward_sum, ctx
-        )
-    else:
-        weight = Q[s, w, a] - psi[s, w] * sigma[s, w, a]
-    grad_log_pi = -pi(theta, s, w, T)
-    grad_log_pi[a] += 1.0
-    theta[s, w] += cfg.alpha_theta * (grad_log_pi / T) * weight
+    # Theorem 2: Q(S,W,A) - psi sigma(S,W,A).
+    step_theta(tables, cfg, s, w, a, Q[s, w, a] - psi[s, w] * sigma[s, w, a])
 
-    # Theorem 3: grad_nu beta(s',w) = beta (1 - beta); no termination happens at a terminal s'.
+    # Theorem 3: A_Q(S',W) - psi A_sigma(S',W); no termination happens at a terminal S'.
     if not terminal:
         q_next = option_values(Q, theta, s_next, T)
         mu_next = mu(kappa, s_next, T)
-        if true:
-            second = option_second_moments(Q, sigma, theta, s_next, T)
-            d1, c1 = ctx.discount * gamma, ctx.reward_sum + ctx.discount * r
-            advantage = true_weight(q_next[w], second[w], d1, c1, ctx) - true_weight(
-                mu_next @ q_next, mu_next @ second, d1, c1, ctx
-            )
-        else:
-            sigma_next = option_values(sigma, theta, s_next, T)
-            advantage = (q_next[w] - mu_next @ q_next) - psi[s_next, w] * (
-                sigma_next[w] - mu_next @ sigma_next
-            )
-        b = beta(nu, s_next, w)
-        nu[s_next, w] -= cfg.alpha_nu * b * (1.0 - b) * advantage
+        sigma_next = option_values(sigma, theta, s_next, T)
+        advantage = (q_next[w] - mu_next @ q_next) - psi[s_next, w] * (
+            sigma_next[w] - mu_next @ sigma_next
+        )
+        step_nu(tables, cfg, s_next, w, advantage)
 
-    # Theorem 4: grad_kappa log mu(w|s) = (onehot(w) - mu(.|s)) / T.
+    # Theorem 4: Q(S,W) - psi sigma(S,W), when W was just chosen at S.
     if option_just_chosen:
         q_sw = pi(theta, s, w, T) @ Q[s, w]
-        if true:
-            second_sw = pi(theta, s, w, T) @ (sigma[s, w] + Q[s, w] ** 2)
-            if ctx.t == 0:  # the first option: its own Q(z0) and sigma(z0) are at stake
-                weight = q_sw - ctx.psi0 * (second_sw - q_sw * q_sw)
-            else:
-                weight = true_weight(q_sw, second_sw, ctx.discount, ctx.reward_sum, ctx)
+        step_kappa(tables, cfg, s, w, q_sw - psi[s, w] * (pi(theta, s, w, T) @ sigma[s, w]))
+    return delta
+
+
+def step_theta(tables: SOCTables, cfg: SOCConfig, s: int, w: int, a: int, weight: float) -> None:
+    """theta[s,w] += alpha_theta grad log pi(a|s,w) weight, with
+    grad_theta log pi(a|s,w) = (onehot(a) - pi(.|s,w)) / T."""
+    T = cfg.temperature
+    grad_log_pi = -pi(tables.theta, s, w, T)
+    grad_log_pi[a] += 1.0
+    tables.theta[s, w] += cfg.alpha_theta * (grad_log_pi / T) * weight
+
+
+def step_nu(tables: SOCTables, cfg: SOCConfig, s_next: int, w: int, advantage: float) -> None:
+    """nu[s',w] -= alpha_nu grad beta(s',w) advantage, with grad_nu beta = beta (1 - beta)."""
+    b = beta(tables.nu, s_next, w)
+    tables.nu[s_next, w] -= cfg.alpha_nu * b * (1.0 - b) * advantage
+
+
+def step_kappa(tables: SOCTables, cfg: SOCConfig, s: int, w: int, weight: float) -> None:
+    """kappa[s] += alpha_kappa grad log mu(w|s) weight, with
+    grad_kappa log mu(w|s) = (onehot(w) - mu(.|s)) / T."""
+    T = cfg.temperature
+    grad_log_mu = -mu(tables.kappa, s, T)
+    grad_log_mu[w] += 1.0
+    tables.kappa[s] += cfg.alpha_kappa * (grad_log_mu / T) * weight
+
+
+def true_gradient_step(
+    tables: SOCTables,
+    cfg: SOCConfig,
+    s: int,
+    w: int,
+    a: int,
+    r: float,
+    s_next: int,
+    terminal: bool,
+    option_just_chosen: bool,
+    ctx: EpisodeContext,
+) -> float:
+    """The extension beyond the paper (``gradient="true"``, docs/theory.md): Algorithm 1's
+    critic and actor steps with every actor weight replaced by ``true_weight``, the
+    likelihood-ratio gradient of J = E_d[Q - psi sigma] given the episode so far (``ctx``)."""
+    theta, kappa, Q, sigma = tables.theta, tables.kappa, tables.Q, tables.sigma
+    T, gamma = cfg.temperature, cfg.gamma
+    delta = critic_update(tables, cfg, s, w, a, r, s_next, terminal)
+    q_a = Q[s, w, a]
+    step_theta(
+        tables,
+        cfg,
+        s,
+        w,
+        a,
+        true_weight(q_a, sigma[s, w, a] + q_a**2, ctx.discount, ctx.reward_sum, ctx),
+    )
+    if not terminal:
+        q_next = option_values(Q, theta, s_next, T)
+        mu_next = mu(kappa, s_next, T)
+        second = option_second_moments(Q, sigma, theta, s_next, T)
+        d1, c1 = ctx.discount * gamma, ctx.reward_sum + ctx.discount * r
+        advantage = true_weight(q_next[w], second[w], d1, c1, ctx) - true_weight(
+            mu_next @ q_next, mu_next @ second, d1, c1, ctx
+        )
+        step_nu(tables, cfg, s_next, w, advantage)
+    if option_just_chosen:
+        q_sw = pi(theta, s, w, T) @ Q[s, w]
+        second_sw = pi(theta, s, w, T) @ (sigma[s, w] + Q[s, w] ** 2)
+        if ctx.t == 0:  # the first option: its own Q(z0) and sigma(z0) are at stake
+            weight = q_sw - ctx.psi0 * (second_sw - q_sw * q_sw)
         else:
-            weight = q_sw - psi[s, w] * (pi(theta, s, w, T) @ sigma[s, w])
-        grad_log_mu = -mu(kappa, s, T)
-        grad_log_mu[w] += 1.0
-        kappa[s] += cfg.alpha_kappa * (grad_log_mu / T) * weight
+            weight = true_weight(q_sw, second_sw, ctx.discount, ctx.reward_sum, ctx)
+        step_kappa(tables, cfg, s, w, weight)
     return delta
 
 
