@@ -13,7 +13,7 @@ mutmut run --max-children "${MUTMUT_CHILDREN:-2}" \
   "safeoc.returns*" \
   "safeoc.deep.ppoc.xǁSafePPOCǁadvantages*" "safeoc.deep.ppoc.xǁSafePPOCǁat_arrival*" \
   "safeoc.deep.ppoc.xǁSafePPOCǁbatch*" "safeoc.deep.ppoc.xǁSafePPOCǁlosses*" \
-  "safeoc.deep.ppoc.xǁSafePPOCǁprepare*" "safeoc.deep.ppoc.x_choice_normalised*" \
+  "safeoc.deep.ppoc.x_choice_normalised*" \
   "safeoc.deep.ppoc.x_clipped_loss*" "safeoc.deep.ppoc.x_surrogate*" \
   "safeoc.deep.ppoc.x_weighted_surrogate*" "safeoc.deep.ppoc.x_normalised*" \
   | tr '\r' '\n' > mutmut.log || true

@@ -18,6 +18,7 @@ from safeoc.deep.acting import act_compiled, act_reference
 from safeoc.deep.envs import SubprocessEnvBatch
 from safeoc.deep.networks import NumpyHeads, OptionCriticNet
 from safeoc.deep.ppoc import (
+    Minibatch,
     PPOCConfig,
     Rollout,
     SafePPOC,
@@ -57,9 +58,9 @@ def test_network_shapes_and_finite_gradients() -> None:
     assert h["option_logits"].shape == (7, 3) and h["pi_out"].shape == (7, 3, 2)
     assert (h["sigma"] >= 0).all() and ((h["beta"] > 0) & (h["beta"] < 1)).all()
     option = torch.tensor([0, 1, 2, 0, 1, 2, 0])
-    dist = net.policy_from(h["pi_out"], option)
+    dist = reference_policy(net, h["pi_out"], option)
     loss = (
-        net.log_prob(dist, torch.randn(7, 2)).sum()
+        dist.log_prob(torch.randn(7, 2)).sum()
         + h["q"].sum()
         + h["sigma"].sum()
         + net.beta(obs).sum()
@@ -114,11 +115,24 @@ def test_gae_matches_a_naive_loop() -> None:
         )
 
 
-def rollout_and_batch(cfg: PPOCConfig) -> tuple[SafePPOC, dict[str, torch.Tensor], Rollout]:
+def rollout_and_batch(cfg: PPOCConfig) -> tuple[SafePPOC, Minibatch, Rollout]:
     agent = SafePPOC(cfg)
     ro = agent.collect()
     batch = agent.batch(ro, agent.advantages(ro))
     return agent, batch, ro
+
+
+def reference_policy(
+    net: OptionCriticNet, pi_out: torch.Tensor, options: torch.Tensor
+) -> torch.distributions.Distribution:
+    """pi(. | s, w) of each row by torch.distributions, the reference for the loss's own
+    log-probabilities and entropies: Categorical over the logits, or a Normal per action
+    dimension (summed by ``Independent``) with the option's log-std."""
+    head = pi_out[torch.arange(pi_out.shape[0]), options]
+    if net.discrete:
+        return torch.distributions.Categorical(logits=head)
+    normal = torch.distributions.Normal(head, net.log_std[options].exp())
+    return torch.distributions.Independent(normal, 1)
 
 
 def ppo_loss(logp: torch.Tensor, old: torch.Tensor, adv: torch.Tensor) -> torch.Tensor:
@@ -152,28 +166,28 @@ def test_psi_zero_is_ppoc() -> None:
     # ... and over one epoch's minibatches the loss is a PPOC loss without any variance part.
     M = cfg.n_minibatches
     parts = torch.randperm(cfg.batch_size, generator=torch.Generator().manual_seed(1)).chunk(M)
-    ours = sum(agent.losses({k: v[i] for k, v in data.items()})["total"] for i in parts)
-    h = net.heads(data["obs"])
-    dist = net.policy_from(h["pi_out"], data["options"])
-    logp = net.log_prob(dist, data["actions"])
+    ours = sum(agent.losses(data.rows(i))["total"] for i in parts)
+    h = net.heads(data.obs)
+    dist = reference_policy(net, h["pi_out"], data.options)
+    logp = dist.log_prob(data.actions)
     rows = torch.arange(cfg.batch_size)
     ppoc = torch.zeros(())
     for i in parts:
-        adv = data["adv"][i]
-        pg = ppo_loss(logp[i], data["logp_a"][i], (adv - adv.mean()) / (adv.std() + 1e-8)).mean()
-        value = 0.5 * ((h["q"][rows[i], data["options"][i]] - data["ret_q"][i]) ** 2).mean()
+        adv = data.adv[i]
+        pg = ppo_loss(logp[i], data.logp_a[i], (adv - adv.mean()) / (adv.std() + 1e-8)).mean()
+        value = 0.5 * ((h["q"][rows[i], data.options[i]] - data.ret_q[i]) ** 2).mean()
         mu = torch.distributions.Categorical(logits=h["option_logits"][i])
         ppoc = ppoc + pg + 0.5 * value - 0.01 * mu.entropy().mean()
     chosen = torch.as_tensor(ro.chosen.reshape(-1) > 0)
     adv_w = torch.as_tensor(extra["adv_option"].reshape(-1), dtype=torch.float32)[chosen]
     adv_w = (adv_w - adv_w.mean()) / (adv_w.std() + 1e-8)
     logp_w = torch.log_softmax(h["option_logits"], -1)[chosen].gather(
-        1, data["options"][chosen][:, None]
+        1, data.options[chosen][:, None]
     )[:, 0]
-    ppoc = ppoc + M * ppo_loss(logp_w, data["logp_w"][chosen], adv_w).mean()
+    ppoc = ppoc + M * ppo_loss(logp_w, data.logp_w[chosen], adv_w).mean()
     live = torch.as_tensor(ro.terminated.reshape(-1) == 0)
-    beta = net.beta(data["next_obs"])[rows, data["options"]]
-    ppoc = ppoc + M * (beta * data["term_adv"])[live].mean()
+    beta = net.beta(data.next_obs)[rows, data.options]
+    ppoc = ppoc + M * (beta * data.term_adv)[live].mean()
     torch.testing.assert_close(ours, ppoc, rtol=1e-5, atol=1e-5)
     # The same gradients (the option loss is zero in value at the old policy: only its
     # gradient tells a sign or a weight apart).
@@ -210,7 +224,7 @@ def test_psi_zero_updates_do_not_depend_on_the_variance_critic() -> None:
 def test_one_option_is_ppo(env: str) -> None:
     cfg = PPOCConfig(env=env, psi=0.0, n_options=1, ent_coef=0.01, deliberation_cost=0.3, **SMALL)
     agent, mb, ro = rollout_and_batch(cfg)
-    assert mb["option_weight"].sum() == cfg.n_minibatches  # the option is chosen at starts only
+    assert mb.option_weight.sum() == cfg.n_minibatches  # the option is chosen at starts only
     assert ro.chosen.sum() == cfg.num_envs + ro.cut[:-1].sum()
     # Nothing terminates, so no deliberation cost: the arrival values are the option's own.
     inside = ro.cut[:-1] == 0
@@ -225,13 +239,13 @@ def test_one_option_is_ppo(env: str) -> None:
     terms["total"].backward()
     ours = [p.grad.clone() if p.grad is not None else torch.zeros_like(p) for p in net.parameters()]
     net.zero_grad()
-    h = net.heads(mb["obs"])
-    dist = net.policy_from(h["pi_out"], mb["options"])
-    adv = (mb["adv"] - mb["adv"].mean()) / (mb["adv"].std() + 1e-8)
-    entropy = net.entropy(dist).mean()
+    h = net.heads(mb.obs)
+    dist = reference_policy(net, h["pi_out"], mb.options)
+    adv = (mb.adv - mb.adv.mean()) / (mb.adv.std() + 1e-8)
+    entropy = dist.entropy().mean()
     ppo = (
-        ppo_loss(net.log_prob(dist, mb["actions"]), mb["logp_a"], adv).mean()
-        + 0.5 * 0.5 * ((h["q"][:, 0] - mb["ret_q"]) ** 2).mean()
+        ppo_loss(dist.log_prob(mb.actions), mb.logp_a, adv).mean()
+        + 0.5 * 0.5 * ((h["q"][:, 0] - mb.ret_q) ** 2).mean()
         - 0.01 * entropy
     )
     ppo.backward()
@@ -252,32 +266,32 @@ def test_loss_terms_by_hand(env: str) -> None:
     ro = agent.collect()
     data = agent.batch(ro, agent.advantages(ro))
     net = agent.net
-    h = net.heads(data["obs"])
-    dist = net.policy_from(h["pi_out"], data["options"])
-    logp = net.log_prob(dist, data["actions"]).detach()
+    h = net.heads(data.obs)
+    dist = reference_policy(net, h["pi_out"], data.options)
+    logp = dist.log_prob(data.actions).detach()
     # Before any update the loss's log-probabilities are the acting ones.
     unchanged = agent.losses(data)
     assert float(unchanged["approx_kl"]) == pytest.approx(0.0, abs=1e-6)
     assert float(unchanged["clip_fraction"]) == 0.0
     shift = torch.linspace(-0.3, 0.6, cfg.batch_size)
-    mb = {**data, "logp_a": logp - shift}
+    mb = data._replace(logp_a=logp - shift)
     terms = agent.losses(mb)
     ratio = shift.exp()
     assert float(terms["approx_kl"]) == pytest.approx(float(((ratio - 1) - shift).mean()), 1e-5)
     clipped = float(((ratio - 1).abs() > 0.2).float().mean())
     assert float(terms["clip_fraction"]) == pytest.approx(clipped) and 0 < clipped < 1
     rows = torch.arange(cfg.batch_size)
-    q = h["q"][rows, data["options"]]
-    sigma = h["sigma"][rows, data["options"]]
-    value = 0.5 * ((q - data["ret_q"]) ** 2).mean()
-    variance = 0.5 * ((sigma - data["ret_sigma"]) ** 2).mean()
+    q = h["q"][rows, data.options]
+    sigma = h["sigma"][rows, data.options]
+    value = 0.5 * ((q - data.ret_q) ** 2).mean()
+    variance = 0.5 * ((sigma - data.ret_sigma) ** 2).mean()
     torch.testing.assert_close(terms["value"], value)
     torch.testing.assert_close(terms["variance_raw"], variance)
     torch.testing.assert_close(terms["variance"], cfg.sigma_coef * variance)
-    torch.testing.assert_close(terms["entropy"], net.entropy(dist).mean())
+    torch.testing.assert_close(terms["entropy"], dist.entropy().mean())
     mu = torch.distributions.Categorical(logits=h["option_logits"])
     torch.testing.assert_close(terms["option_entropy"], mu.entropy().mean())
-    adv = (data["adv"] - data["adv"].mean()) / (data["adv"].std() + 1e-8)
+    adv = (data.adv - data.adv.mean()) / (data.adv.std() + 1e-8)
     surrogate = -torch.min(ratio * adv, ratio.clamp(0.8, 1.2) * adv).mean()
     torch.testing.assert_close(terms["policy"], surrogate)
     # The variance loss moves the variance critic only, scaled by sigma_coef.
@@ -329,8 +343,8 @@ def test_rollout_weights_with_one_choice_row() -> None:
     ro.chosen[:] = [[1.0], [0.0], [0.0], [0.0]]
     ro.terminated[:] = [[1.0], [1.0], [0.0], [1.0]]
     data = agent.batch(ro, agent.advantages(ro))
-    np.testing.assert_allclose(data["option_weight"].numpy(), [2.0, 0.0, 0.0, 0.0])
-    np.testing.assert_allclose(data["term_weight"].numpy(), [0.0, 0.0, 2.0, 0.0])
+    np.testing.assert_allclose(data.option_weight.numpy(), [2.0, 0.0, 0.0, 0.0])
+    np.testing.assert_allclose(data.term_weight.numpy(), [0.0, 0.0, 2.0, 0.0])
 
 
 def test_gae_refuses_arrays_of_different_shapes() -> None:
@@ -500,7 +514,7 @@ def test_logged_losses_are_minibatch_means_and_diagnostics_are_logged(tmp_path: 
     agent = SafePPOC(cfg)
     seen: list[dict[str, float]] = []
 
-    def recording(mb: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def recording(mb: Minibatch) -> dict[str, torch.Tensor]:
         terms = agent.losses(mb)
         seen.append({k: float(v.detach()) for k, v in terms.items()})
         return terms

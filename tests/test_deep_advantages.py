@@ -214,20 +214,18 @@ def test_the_update_consumes_these_arrays(rollout: Any) -> None:
     data = agent.batch(ro, agent.advantages(ro))
     flat = {k: np.stack([x[k] for x in expected], axis=1).reshape(-1) for k in expected[0]}
     for key in ("adv", "ret_q", "ret_sigma", "term_adv"):
-        np.testing.assert_allclose(data[key].numpy(), flat[key], rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(getattr(data, key).numpy(), flat[key], rtol=1e-6, atol=1e-6)
     chosen = ro.chosen.reshape(-1) > 0
     x = flat["adv_option"][chosen]
     want = np.zeros(T * N)
     want[chosen] = (x - x.mean()) / (x.std(ddof=1) + 1e-8)
-    np.testing.assert_allclose(data["adv_option_n"].numpy(), want, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(data.adv_option_n.numpy(), want, rtol=1e-5, atol=1e-6)
     # Summed over one epoch's minibatches, each loss is the mean over its rows.
     minibatches = agent.cfg.n_minibatches
     np.testing.assert_allclose(
-        data["option_weight"].numpy(), chosen * minibatches / chosen.sum(), rtol=1e-6
+        data.option_weight.numpy(), chosen * minibatches / chosen.sum(), rtol=1e-6
     )
     live = flat["live"]
-    np.testing.assert_allclose(
-        data["term_weight"].numpy(), live * minibatches / live.sum(), rtol=1e-6
-    )
-    assert math.isclose(float(data["term_weight"].sum()), minibatches, rel_tol=1e-6)
-    torch.testing.assert_close(data["options"], torch.as_tensor(ro.options.reshape(-1)))
+    np.testing.assert_allclose(data.term_weight.numpy(), live * minibatches / live.sum(), rtol=1e-6)
+    assert math.isclose(float(data.term_weight.sum()), minibatches, rel_tol=1e-6)
+    torch.testing.assert_close(data.options, torch.as_tensor(ro.options.reshape(-1)))

@@ -21,12 +21,23 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import torch
 from torch import nn
 from torch.func import functional_call, grad
 
-Losses = Callable[[dict[str, torch.Tensor]], dict[str, torch.Tensor]]
+Batch = Any  # a NamedTuple of tensors with one row per sample (``ppoc.Minibatch``)
+Losses = Callable[[Batch], dict[str, torch.Tensor]]
+
+
+class PackedRows(NamedTuple):
+    """A batch's tensors side by side in one float table, one row per sample."""
+
+    table: torch.Tensor
+
+    def rows(self, index: torch.Tensor | slice) -> PackedRows:
+        return PackedRows(self.table[index])
 
 
 class LossModule(nn.Module):
@@ -38,7 +49,7 @@ class LossModule(nn.Module):
         self.net = net
         self.losses = losses
 
-    def forward(self, mb: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def forward(self, mb: Batch) -> dict[str, torch.Tensor]:
         return self.losses(mb)
 
 
@@ -62,6 +73,7 @@ class FusedAdamUpdate:
         self.module = LossModule(net, losses)
         self.term_names = term_names
         self.columns: dict[str, tuple[int, int, torch.dtype, tuple[int, ...]]] = {}
+        self.batch_type: type = tuple
         names = {id(p): f"net.{name}" for name, p in net.named_parameters()}
         self.params = [p for group in groups for p in group]
         if sorted(map(id, self.params)) != sorted(names):
@@ -82,7 +94,7 @@ class FusedAdamUpdate:
         self.isa_known = trust_probed_vector_isa()
 
     def total_loss(
-        self, theta: torch.Tensor, mb: dict[str, torch.Tensor]
+        self, theta: torch.Tensor, mb: Batch
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """total + variance loss at the flat parameters ``theta``, and every loss term."""
         parts = torch.split(theta, self.sizes)
@@ -101,7 +113,7 @@ class FusedAdamUpdate:
         v: torch.Tensor,
         t: torch.Tensor,
         lr: torch.Tensor,
-        packed: dict[str, torch.Tensor],
+        packed: PackedRows,
     ) -> torch.Tensor:
         """One minibatch: the equations of the module docstring, in place on theta, m, v, t;
         returns the loss terms (in ``term_names`` order) before the step."""
@@ -118,31 +130,33 @@ class FusedAdamUpdate:
         theta.sub_(lr / (1.0 - self.beta1**t) * m / denom)
         return terms
 
-    def __call__(self, packed: dict[str, torch.Tensor], lr: torch.Tensor) -> torch.Tensor:
+    def __call__(self, packed: PackedRows, lr: torch.Tensor) -> torch.Tensor:
         """Update on a minibatch of ``pack``'s rows."""
         terms = self.step(self.theta, self.m, self.v, self.t, lr, packed)
         if not self.isa_known:
             self.isa_known = remember_vector_isa()
         return terms
 
-    def pack(self, data: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def pack(self, data: Batch) -> PackedRows:
         """The rollout's tensors as one float table, one row per sample (fewer tensors make
         shuffling, slicing and the compiled call's input checks cheaper); ``unpack`` undoes it."""
         columns, start = {}, 0
-        for key, x in data.items():
+        for key, x in data._asdict().items():
             width = x[0].numel()
             columns[key] = (start, start + width, x.dtype, tuple(x.shape[1:]))
             start += width
-        self.columns = columns
-        rows = next(iter(data.values())).shape[0]
-        return {"table": torch.cat([x.reshape(rows, -1).float() for x in data.values()], dim=1)}
+        self.columns, self.batch_type = columns, type(data)
+        rows = data[0].shape[0]
+        return PackedRows(torch.cat([x.reshape(rows, -1).float() for x in data], dim=1))
 
-    def unpack(self, packed: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        table = packed["table"]
-        return {
-            key: table[:, a:b].reshape(-1, *shape).to(dtype)
-            for key, (a, b, dtype, shape) in self.columns.items()
-        }
+    def unpack(self, packed: PackedRows) -> Batch:
+        table = packed.table
+        return self.batch_type(
+            **{
+                key: table[:, a:b].reshape(-1, *shape).to(dtype)
+                for key, (a, b, dtype, shape) in self.columns.items()
+            }
+        )
 
     def read(self) -> None:
         """Load the flat state from the network's parameters and the optimizer's state."""

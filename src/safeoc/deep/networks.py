@@ -17,7 +17,6 @@ import math
 import numpy as np
 import torch
 from torch import nn
-from torch.distributions import Categorical, Distribution, Normal
 
 
 def layer(n_in: int, n_out: int, std: float = math.sqrt(2.0), bias: float = 0.0) -> nn.Linear:
@@ -77,21 +76,6 @@ class OptionCriticNet(nn.Module):
         with torch.no_grad():
             features = self.critic(obs)
         return torch.sigmoid(self.beta_head(features))
-
-    def policy_from(self, pi_out: torch.Tensor, option: torch.Tensor) -> Distribution:
-        """pi(. | s, w) from the actor outputs for the option of each row."""
-        head = pi_out[torch.arange(pi_out.shape[0]), option]
-        if self.discrete:
-            return Categorical(logits=head, validate_args=False)
-        return Normal(head, self.log_std[option].exp(), validate_args=False)
-
-    def log_prob(self, dist: Distribution, action: torch.Tensor) -> torch.Tensor:
-        lp = dist.log_prob(action)
-        return lp if self.discrete else lp.sum(-1)
-
-    def entropy(self, dist: Distribution) -> torch.Tensor:
-        ent = dist.entropy()
-        return ent if self.discrete else ent.sum(-1)
 
 
 class NumpyHeads:

@@ -23,7 +23,7 @@ import logging
 import math
 from dataclasses import dataclass, field, fields
 from functools import partial
-from typing import Any
+from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -182,6 +182,28 @@ class Rollout:
     u_next: np.ndarray
     sigma_u_next: np.ndarray
     term_adv: np.ndarray
+
+
+class Minibatch(NamedTuple):
+    """What the loss reads, one row per (step, environment) of a rollout: the whole rollout
+    (``SafePPOC.batch``) or one minibatch of it (``rows``)."""
+
+    obs: torch.Tensor  # s_t, normalised (B, obs_dim)
+    next_obs: torch.Tensor  # s_{t+1} (the final observation where an episode ended)
+    actions: torch.Tensor  # a_t: (B, action_dim) floats, or (B,) ints for Discrete actions
+    options: torch.Tensor  # w_t (B,) ints
+    logp_a: torch.Tensor  # log pi(a_t | s_t, w_t) when acting
+    logp_w: torch.Tensor  # log mu(w_t | s_t) when acting
+    term_adv: torch.Tensor  # A_Q^beta - psi A_sigma^beta at (s_{t+1}, w_t)
+    adv: torch.Tensor  # intra-option advantage A_Q - psi A_sigma
+    ret_q: torch.Tensor  # critic targets A_Q + Q
+    ret_sigma: torch.Tensor  # variance-critic targets A_sigma + sigma
+    adv_option_n: torch.Tensor  # option advantage, normalised over the rollout's choice rows
+    option_weight: torch.Tensor  # per-row weights: an epoch's option loss is a mean over choices
+    term_weight: torch.Tensor  # per-row weights: an epoch's termination loss is a mean over s'
+
+    def rows(self, index: torch.Tensor | slice) -> Minibatch:
+        return Minibatch(*(x[index] for x in self))
 
 
 class SafePPOC:
@@ -361,32 +383,23 @@ class SafePPOC:
             cfg.deliberation_cost,
         )
 
-    def prepare(self, mb: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Per-minibatch constants: the intra-option advantage normalised over the minibatch
-        (as PPO does) and the row index (masks rather than indexing keep every shape fixed)."""
-        out = dict(mb)
-        out["adv_n"] = normalised(mb["adv"], self.cfg.norm_adv)
-        out["rows"] = torch.arange(mb["obs"].shape[0])
-        return out
-
-    def losses(self, mb: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """All loss terms of one minibatch (see docs/deep.md)."""
+    def losses(self, mb: Minibatch) -> dict[str, torch.Tensor]:
+        """All loss terms of one minibatch (see docs/deep.md); the intra-option advantage is
+        normalised over the minibatch, as PPO does."""
         cfg, net = self.cfg, self.net
-        if "rows" not in mb:
-            mb = self.prepare(mb)
-        rows, options = mb["rows"], mb["options"]
-        h = net.heads(mb["obs"], with_beta=False)
+        rows, options = torch.arange(mb.obs.shape[0]), mb.options
+        h = net.heads(mb.obs, with_beta=False)
         if net.discrete:
             log_pi = torch.log_softmax(h["pi_out"][rows, options], -1)
-            logp = log_pi.gather(1, mb["actions"][:, None])[:, 0]
+            logp = log_pi.gather(1, mb.actions[:, None])[:, 0]
             entropy = -(log_pi.exp() * log_pi).sum(-1).mean()
         else:
             log_std = net.log_std[options]
-            z = (mb["actions"] - h["pi_out"][rows, options]) / log_std.exp()
+            z = (mb.actions - h["pi_out"][rows, options]) / log_std.exp()
             logp = (-0.5 * z * z - log_std).sum(-1) - 0.5 * net.action_dim * LOG_2PI
             entropy = log_std.sum(-1).mean() + 0.5 * net.action_dim * (1.0 + LOG_2PI)
-        log_ratio = logp - mb["logp_a"]
-        pg = surrogate(log_ratio, mb["adv_n"], cfg.clip)
+        log_ratio = logp - mb.logp_a
+        pg = surrogate(log_ratio, normalised(mb.adv, cfg.norm_adv), cfg.clip)
 
         log_mu = torch.log_softmax(h["option_logits"], -1)
         option_entropy = -(log_mu.exp() * log_mu).sum(-1).mean()
@@ -394,16 +407,16 @@ class SafePPOC:
         if cfg.n_options > 1:
             logp_w = log_mu.gather(1, options[:, None])[:, 0]
             option_pg = weighted_surrogate(
-                logp_w - mb["logp_w"], mb["adv_option_n"], cfg.clip, mb["option_weight"]
+                logp_w - mb.logp_w, mb.adv_option_n, cfg.clip, mb.option_weight
             )
 
-        value = 0.5 * ((h["q"][rows, options] - mb["ret_q"]) ** 2).mean()
-        variance = 0.5 * ((h["sigma"][rows, options] - mb["ret_sigma"]) ** 2).mean()
+        value = 0.5 * ((h["q"][rows, options] - mb.ret_q) ** 2).mean()
+        variance = 0.5 * ((h["sigma"][rows, options] - mb.ret_sigma) ** 2).mean()
 
         term = torch.zeros(())
         if cfg.n_options > 1:
-            beta = net.beta(mb["next_obs"])[rows, options]
-            term = (mb["term_weight"] * beta * mb["term_adv"]).sum()
+            beta = net.beta(mb.next_obs)[rows, options]
+            term = (mb.term_weight * beta * mb.term_adv).sum()
 
         total = (
             pg
@@ -431,7 +444,7 @@ class SafePPOC:
             "clip_fraction": clip_fraction,
         }
 
-    def batch(self, ro: Rollout, extra: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    def batch(self, ro: Rollout, extra: dict[str, np.ndarray]) -> Minibatch:
         """The rollout and its advantages as flat tensors, one row per (step, environment).
 
         Rollout-level constants of the option and termination losses are added here: the option
@@ -457,9 +470,9 @@ class SafePPOC:
         data["options"] = data["options"].long()
         if self.discrete:
             data["actions"] = data["actions"].long()
-        return data
+        return Minibatch(**data)
 
-    def eager_step(self, mb: dict[str, torch.Tensor]) -> torch.Tensor:
+    def eager_step(self, mb: Minibatch) -> torch.Tensor:
         """One minibatch update by autograd: the gradient of total + variance loss, its norm
         clipped for the variance critic and for the rest apart, an Adam step; returns the
         loss terms in the order of ``TERM_NAMES``."""
@@ -489,9 +502,9 @@ class SafePPOC:
         sums = torch.zeros(len(TERM_NAMES))
         for _ in range(cfg.n_epochs):
             order = torch.randperm(cfg.batch_size, generator=self.generator)
-            shuffled = {k: v[order] for k, v in data.items()}  # minibatches are then views
+            shuffled = data.rows(order)  # minibatches are then views
             for start in range(0, cfg.batch_size, size):
-                sums += step({k: v[start : start + size] for k, v in shuffled.items()})
+                sums += step(shuffled.rows(slice(start, start + size)))
         if self.fused is not None:
             self.fused.write()
         self.update += 1

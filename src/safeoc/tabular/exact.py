@@ -83,7 +83,6 @@ class ExactValues:
     start_mean: np.ndarray
     start_var: np.ndarray
     U: np.ndarray
-    occupancy: np.ndarray | None = None
 
 
 def nonterminal_P(model: TabularModel) -> np.ndarray:
