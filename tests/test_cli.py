@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -56,32 +57,106 @@ def test_console_entry_point_flushes_output_and_exit_codes() -> None:
     assert bad.returncode == 2 and bad.stderr.startswith("error: ") and bad.stderr.count("\n") == 1
 
 
-def test_tabular_help_shows_the_configs_true_defaults(
-    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+RENAMED = {
+    "tabular": {"n_options": "--options"},
+    "deep": {
+        "n_options": "--options",
+        "total_steps": "--steps",
+        "n_epochs": "--epochs",
+        "n_minibatches": "--minibatches",
+        "learning_rate": "--lr",
+    },
+}
+
+
+def config_defaults(trainer: str) -> dict[str, object]:
+    """Every setting of a trainer's config with its default, flat."""
+    from dataclasses import asdict
+
+    from safeoc.deep.config import PPOCConfig
+    from safeoc.tabular.config import TabularRunConfig
+
+    if trainer == "deep":
+        return asdict(PPOCConfig())
+    data = asdict(TabularRunConfig())
+    soc = data.pop("soc")
+    return {**data, **soc}
+
+
+@pytest.mark.parametrize("trainer", ["tabular", "deep"])
+def test_help_lists_every_config_field_with_its_default_at_80_columns(
+    trainer: str, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Every default in `train tabular --help` is the dataclass's (a typed-in one had drifted:
-    --temperature said 1.0), and bracketed text is shown, not read as markup."""
-    from dataclasses import fields
-
-    from safeoc.tabular.soc import SOCConfig
-    from safeoc.tabular.train import TabularRunConfig
-
-    monkeypatch.setenv("COLUMNS", "200")
-    assert main(["train", "tabular", "--help"]) == 0
-    entries = capsys.readouterr().out.split("\n  --")[1:]  # one per option, wrapped lines joined
+    """`train TRAINER --help` has one option per config field, showing the dataclass's default
+    (a typed-in one had drifted: --temperature said 1.0), and reads at 80 columns: no line is
+    longer and no option name is cut."""
+    monkeypatch.setenv("COLUMNS", "80")
+    assert main(["train", trainer, "--help"]) == 0
+    text = capsys.readouterr().out
+    assert max(len(line) for line in text.splitlines()) <= 80
+    assert "\u2026" not in text
+    entries = text.split("\n  --")[1:]  # one per option, wrapped lines joined
     lines = {"--" + e.split()[0]: " ".join(e.split()) for e in entries}
-    option = {"n_options": "--options"}
-    defaults = {f.name: f.default for f in fields(SOCConfig)}
-    defaults |= {n: getattr(TabularRunConfig(), n) for n in ("trials", "episodes", "seed")}
-    defaults["checkpoint_every"] = TabularRunConfig().checkpoint_every
+    defaults = config_defaults(trainer)
+    assert len(defaults) > 20
     for name, default in defaults.items():
-        flag = option.get(name, "--" + name.replace("_", "-"))
+        flag = RENAMED[trainer].get(name, "--" + name.replace("_", "-"))
+        assert flag in lines, (name, sorted(lines))
         line = lines[flag]
         shown = line.rsplit("[", 1)[1].split("]")[0]
         if isinstance(default, bool):
+            assert line.startswith(f"{flag[2:]} / --no-{flag[2:]}"), line
             assert shown == ("yes" if default else "no"), (name, line)
+        elif default is None:
+            assert shown == "none", (name, line)
+        elif isinstance(default, dict):
+            assert json.loads(shown) == default, (name, line)
         elif isinstance(default, str):
             assert shown == default, (name, line)
         else:
             assert float(shown) == default, (name, line)
-    assert "Threads [all cores]" in lines["--workers"]
+
+
+def test_given_options_reach_the_saved_config(tmp_path: Path) -> None:
+    """Values given on the command line (renamed flags, choices, JSON, flags) are the saved
+    config's; the others keep the dataclass defaults."""
+    out = tmp_path / "run"
+    args = ["train", "tabular", "--out", str(out), "--trials", "2", "--episodes", "3"]
+    args += ["--options", "3", "--bootstrap", "expected", "--kappa-at-start", "--no-progress"]
+    args += ["--env", "FrozenLake-v1", "--env-kwargs", '{"is_slippery": false}', "--psi", "0.25"]
+    assert main(args) == 0
+    saved = json.loads((out / "config.json").read_text())
+    want = config_defaults("tabular") | {
+        "trials": 2,
+        "episodes": 3,
+        "n_options": 3,
+        "bootstrap": "expected",
+        "kappa_at_start": True,
+        "env": "FrozenLake-v1",
+        "env_kwargs": {"is_slippery": False},
+        "psi": 0.25,
+    }
+    soc = saved.pop("soc")
+    got = {**saved, **soc}
+    for name, value in want.items():
+        assert got[name] == value, name
+
+
+def test_every_config_field_has_a_docstring() -> None:
+    """The generated options need one docstring per field; a field without one is refused
+    when the options are built."""
+    from dataclasses import dataclass
+
+    from safeoc.options import config_options, field_docs
+    from safeoc.tabular.soc import SOCConfig
+
+    assert field_docs(SOCConfig)["alpha_q"] == "Critic step size alpha_x (paper: 0.15)."
+
+    @dataclass
+    class Half:
+        a: int = 1
+        """Documented."""
+        b: int = 2
+
+    with pytest.raises(TypeError, match=r"Half\.b has no docstring"):
+        config_options(Half)

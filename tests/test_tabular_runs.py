@@ -199,7 +199,7 @@ def test_cli_train_refuses_existing_folder(
     assert code == 0
     assert json.loads((tmp_path / "run" / "config.json").read_text())["soc"]["psi"] == 0.3
     code, _, err = run_cli(["train", "tabular", "--out", out, "--resume", "--psi", "1"], capsys)
-    assert code == 2 and "drop ['psi']" in err
+    assert code == 2 and "drop --psi (only --episodes may change)" in err
 
 
 def test_cli_overwrite_refuses_a_foreign_folder(

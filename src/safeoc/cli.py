@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import atexit
 import errno
-import json
 import os
 import sys
 import time
@@ -12,14 +11,17 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from enum import Enum
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
 import safeoc  # noqa: F401  (registers the environments)
 from safeoc.checks import Diverged
+from safeoc.deep.config import PPOCConfig
 from safeoc.io import Interrupted, run_lock
-from safeoc.tabular.soc import DEFAULT_TEMPERATURE
+from safeoc.options import ConfigOption, config_options, with_config_options
+from safeoc.tabular.config import TabularRunConfig
+from safeoc.tabular.soc import SOCConfig
 
 MUJOCO_ENVS = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")  # experiments.mujoco.ENVS
 MUJOCO_PSI_GRID = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)  # experiments.mujoco.PSI_GRID
@@ -111,17 +113,6 @@ class RenderKind(str, Enum):
     png = "png"
 
 
-def json_table(option: str, text: str) -> dict[str, object]:
-    """A command-line value that must be a JSON object."""
-    try:
-        value = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise UserError(f"{option} must be a JSON object, got {text!r} ({err})") from None
-    if not isinstance(value, dict):
-        raise UserError(f"{option} must be a JSON object, got {text!r}")
-    return value
-
-
 def note(message: str) -> None:
     """A remark about the run (what was estimated or chosen for it), on stderr."""
     typer.echo(message, err=True)
@@ -167,116 +158,72 @@ class BootstrapKind(str, Enum):
     expected = "expected"
 
 
-class SigmaTargetKind(str, Enum):
-    paper = "paper"
-    total = "total"
-
-
-class GradientKind(str, Enum):
-    paper = "paper"
-    true = "true"
-
-
 Opt = typer.Option
+
+# Flags shorter than their field's name (every other field is --field-name).
+TABULAR_FLAGS = {"n_options": "--options"}
+DEEP_FLAGS = {
+    "n_options": "--options",
+    "total_steps": "--steps",
+    "n_epochs": "--epochs",
+    "n_minibatches": "--minibatches",
+    "learning_rate": "--lr",
+}
+TABULAR_OPTIONS = config_options(TabularRunConfig, TABULAR_FLAGS, skip=("soc",))
+TABULAR_OPTIONS += config_options(SOCConfig, TABULAR_FLAGS)
+DEEP_OPTIONS = config_options(PPOCConfig, DEEP_FLAGS)
+
+
+def resumed_settings(
+    settings: dict[str, Any], options: list[ConfigOption], keep: str, overwrite: bool
+) -> Any:
+    """On resume the saved config is kept: refuse ``--overwrite`` and every given setting but
+    ``keep`` (returned, or None)."""
+    if overwrite:
+        raise UserError("--resume and --overwrite exclude each other")
+    given = dict(settings)
+    kept = given.pop(keep, None)
+    if given:
+        flags = sorted(o.flag for o in options if o.name in given)
+        flag = next(o.flag for o in options if o.name == keep)
+        dropped = ", ".join(flags)
+        raise UserError(
+            f"a resumed run keeps its saved config; drop {dropped} (only {flag} may change)"
+        )
+    return kept
 
 
 @train_app.command("tabular")
+@with_config_options(TABULAR_OPTIONS)
 def train_tabular_cmd(
     out: Annotated[Path, Opt(help="Run folder.")],
-    env: Annotated[str | None, Opt(help="Environment id [safeoc/FrozenFourRooms-v0].")] = None,
-    env_kwargs: Annotated[
-        str | None, Opt(help="Environment arguments as JSON, e.g. '{\"is_slippery\": false}'.")
-    ] = None,
-    psi: Annotated[float | None, Opt(help="Variance penalty psi [0.0].")] = None,
-    trials: Annotated[int | None, Opt(help="Independent trials [50].")] = None,
-    episodes: Annotated[int | None, Opt(help="Episodes per trial [2000].")] = None,
-    seed: Annotated[int | None, Opt(help="Seed of all generators [0].")] = None,
-    options: Annotated[int | None, Opt(help="Number of options [4].")] = None,
-    temperature: Annotated[
-        float | None, Opt(help=f"Softmax temperature T [{DEFAULT_TEMPERATURE}].")
-    ] = None,
-    gamma: Annotated[float | None, Opt(help="Discount [0.99].")] = None,
-    alpha_q: Annotated[float | None, Opt(help="Critic step size [0.15].")] = None,
-    alpha_sigma: Annotated[float | None, Opt(help="Variance step size [0.05].")] = None,
-    alpha_theta: Annotated[float | None, Opt(help="Intra-option step size [1e-3].")] = None,
-    alpha_nu: Annotated[float | None, Opt(help="Termination step size [5e-3].")] = None,
-    alpha_kappa: Annotated[float | None, Opt(help="Option-policy step size [5e-4].")] = None,
-    bootstrap: Annotated[BootstrapKind | None, Opt(help="Option bootstrap [greedy].")] = None,
-    sigma_target: Annotated[
-        SigmaTargetKind | None, Opt(help="Variance bootstrap: paper or total [paper].")
-    ] = None,
-    gradient: Annotated[
-        GradientKind | None, Opt(help="Actor update: paper (Thms 2-4) or true [paper].")
-    ] = None,
-    q_init: Annotated[float | None, Opt(help="Initial Q [0].")] = None,
-    sigma_init: Annotated[float | None, Opt(help="Initial sigma [0].")] = None,
-    kappa_at_start: Annotated[
-        bool | None, Opt(help="Update kappa for the first option too [no].")
-    ] = None,
-    max_episode_steps: Annotated[int | None, Opt(help="Time limit [the env's].")] = None,
-    checkpoint_every: Annotated[int | None, Opt(help="Episodes between checkpoints [100].")] = None,
     workers: Annotated[int | None, Opt(help="Threads [all cores].")] = None,
     resume: Annotated[bool, Opt(help="Continue the run in OUT.")] = False,
     overwrite: Annotated[bool, Opt(help="Replace the run in OUT.")] = False,
     progress: Annotated[bool, Opt(help="Show a progress bar.")] = True,
+    settings: dict[str, Any] | None = None,
 ) -> None:
     """Train tabular Safe Option-Critic (Algorithm 1); psi = 0 is option-critic."""
-    from safeoc.tabular.soc import SOCConfig, metric
-    from safeoc.tabular.train import TabularRunConfig, train_tabular
+    from safeoc.experiments.stats import sample_std
+    from safeoc.tabular.soc import metric
+    from safeoc.tabular.train import train_tabular
 
+    settings = settings or {}
     if workers is not None and workers < 1:
         raise UserError(f"--workers must be >= 1, got {workers}")
-    soc_values = {
-        "psi": psi,
-        "n_options": options,
-        "temperature": temperature,
-        "gamma": gamma,
-        "alpha_q": alpha_q,
-        "alpha_sigma": alpha_sigma,
-        "alpha_theta": alpha_theta,
-        "alpha_nu": alpha_nu,
-        "alpha_kappa": alpha_kappa,
-        "bootstrap": bootstrap.value if bootstrap else None,
-        "sigma_target": sigma_target.value if sigma_target else None,
-        "gradient": gradient.value if gradient else None,
-        "q_init": q_init,
-        "sigma_init": sigma_init,
-        "kappa_at_start": kappa_at_start,
-    }
-    run_values = {
-        "env": env,
-        "env_kwargs": json_table("--env-kwargs", env_kwargs) if env_kwargs is not None else None,
-        "trials": trials,
-        "seed": seed,
-        "max_episode_steps": max_episode_steps,
-        "checkpoint_every": checkpoint_every,
-    }
-    given = {k: v for k, v in {**soc_values, **run_values}.items() if v is not None}
     if resume:
-        if overwrite:
-            raise UserError("--resume and --overwrite exclude each other")
-        if given:
-            raise UserError(
-                f"a resumed run keeps its saved config; drop {sorted(given)} "
-                "(only --episodes may change)"
-            )
+        episodes = resumed_settings(settings, TABULAR_OPTIONS, "episodes", overwrite)
         with stopped_by_ctrl_c(lambda: tabular_stop(out)):
             state = train_tabular(
                 out, resume=True, episodes=episodes, workers=workers, progress=progress, echo=note
             )
     else:
-        soc = SOCConfig(**{k: v for k, v in soc_values.items() if v is not None})
-        run = {k: v for k, v in run_values.items() if v is not None}
-        if episodes is not None:
-            run["episodes"] = episodes
-        cfg = TabularRunConfig(**run, soc=soc)
+        cfg = TabularRunConfig.from_settings(settings)
         with stopped_by_ctrl_c(lambda: tabular_stop(out)):
             state = train_tabular(
                 out, cfg, overwrite=overwrite, workers=workers, progress=progress, echo=note
             )
     last = metric(state.metrics[:, -min(100, state.episode) :], "return")
-    from safeoc.experiments.stats import sample_std
-
     typer.echo(
         f"{state.cfg.env} psi={state.cfg.soc.psi}: {state.cfg.trials} trials x "
         f"{state.episode} episodes; mean undiscounted return of the last {last.shape[1]} "
@@ -287,34 +234,9 @@ def train_tabular_cmd(
 
 
 @train_app.command("deep")
+@with_config_options(DEEP_OPTIONS)
 def train_deep_cmd(
     out: Annotated[Path, Opt(help="Run folder.")],
-    env: Annotated[str | None, Opt(help="Gymnasium id [Hopper-v5].")] = None,
-    env_kwargs: Annotated[
-        str | None, Opt(help="Environment arguments as JSON, e.g. '{\"frame_skip\": 5}'.")
-    ] = None,
-    psi: Annotated[float | None, Opt(help="Variance penalty, in scaled-reward units [0].")] = None,
-    options: Annotated[int | None, Opt(help="Options; 1 is plain PPO [2].")] = None,
-    steps: Annotated[int | None, Opt(help="Environment steps [1000000].")] = None,
-    seed: Annotated[int | None, Opt(help="Seed [0].")] = None,
-    num_envs: Annotated[int | None, Opt(help="Parallel environments [1].")] = None,
-    subprocess_envs: Annotated[
-        bool | None,
-        Opt(help="Step each environment in its own process, on its own core [no]."),
-    ] = None,
-    n_steps: Annotated[int | None, Opt(help="Rollout length per environment [2048].")] = None,
-    epochs: Annotated[int | None, Opt(help="Epochs per update [10].")] = None,
-    minibatches: Annotated[int | None, Opt(help="Minibatches per epoch [32].")] = None,
-    lr: Annotated[float | None, Opt(help="Adam learning rate [3e-4].")] = None,
-    ent_coef: Annotated[float | None, Opt(help="Action entropy bonus [0].")] = None,
-    deliberation_cost: Annotated[float | None, Opt(help="Termination cost xi [0].")] = None,
-    normalize_obs: Annotated[bool | None, Opt(help="Normalise observations [yes].")] = None,
-    scale_rewards: Annotated[bool | None, Opt(help="Scale rewards by return std [yes].")] = None,
-    checkpoint_every: Annotated[int | None, Opt(help="Updates between checkpoints [10].")] = None,
-    compile: Annotated[
-        bool | None,
-        Opt(help="torch.compile the update [auto: on for runs of 100,000 steps or more]."),
-    ] = None,
     resume: Annotated[bool, Opt(help="Continue the run in OUT.")] = False,
     overwrite: Annotated[bool, Opt(help="Replace the run in OUT.")] = False,
     max_updates: Annotated[
@@ -323,47 +245,20 @@ def train_deep_cmd(
     ] = None,
     progress: Annotated[bool, Opt(help="Show a progress bar.")] = True,
     tensorboard: Annotated[bool, Opt(help="Write TensorBoard logs to OUT/tb.")] = True,
+    settings: dict[str, Any] | None = None,
 ) -> None:
     """Train Safe-PPOC (psi > 0), PPOC (psi = 0) or PPO (--options 1)."""
+    settings = settings or {}
     if max_updates is not None and max_updates < 1:
         raise UserError(f"--max-updates must be >= 1, got {max_updates}")
     try:
-        from safeoc.deep.ppoc import PPOCConfig
         from safeoc.deep.training import train_deep
     except ImportError as err:
         raise UserError(
             f"the deep trainer needs the 'deep' extra: pip install -e '.[deep]' ({err})"
         ) from None
-    values = {
-        "env": env,
-        "env_kwargs": json_table("--env-kwargs", env_kwargs) if env_kwargs is not None else None,
-        "psi": psi,
-        "n_options": options,
-        "total_steps": steps,
-        "seed": seed,
-        "num_envs": num_envs,
-        "subprocess_envs": subprocess_envs,
-        "n_steps": n_steps,
-        "n_epochs": epochs,
-        "n_minibatches": minibatches,
-        "learning_rate": lr,
-        "ent_coef": ent_coef,
-        "deliberation_cost": deliberation_cost,
-        "normalize_obs": normalize_obs,
-        "scale_rewards": scale_rewards,
-        "checkpoint_every": checkpoint_every,
-        "compile": compile,
-    }
-    given = {k: v for k, v in values.items() if v is not None}
     if resume:
-        if overwrite:
-            raise UserError("--resume and --overwrite exclude each other")
-        extend = given.pop("total_steps", None)
-        if given:
-            raise UserError(
-                f"a resumed run keeps its saved config; drop {sorted(given)} "
-                "(only --steps may change)"
-            )
+        extend = resumed_settings(settings, DEEP_OPTIONS, "total_steps", overwrite)
         with stopped_by_ctrl_c(lambda: deep_stop(out)):
             agent = train_deep(
                 out,
@@ -375,7 +270,7 @@ def train_deep_cmd(
                 echo=note,
             )
     else:
-        cfg = PPOCConfig(**given)
+        cfg = PPOCConfig(**settings)
         with stopped_by_ctrl_c(lambda: deep_stop(out)):
             agent = train_deep(
                 out,

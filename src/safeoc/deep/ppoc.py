@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -32,130 +32,15 @@ from torch import nn
 
 import safeoc
 from safeoc.checkpoint import CheckpointError, generator_from_state, generator_state
-from safeoc.checks import check_bool, check_int, check_number
 from safeoc.deep.acting import act_compiled, act_reference, softmax
+from safeoc.deep.config import PPOCConfig
 from safeoc.deep.envs import make_envs
 from safeoc.deep.fused import FusedAdamUpdate
 from safeoc.deep.networks import NumpyHeads, OptionCriticNet
 from safeoc.deep.running import RunningMeanStd, scale_rewards, standardise
-from safeoc.io import (
-    require_fields,
-)
 from safeoc.returns import arrival_moments, mixture_moments, option_critic_advantages
 
 CHECKPOINT_KIND = "safeoc-ppoc-v2"
-COMPILE_FROM_STEPS = 100_000
-MAX_OPTIONS = 1024
-# Settings that change how fast a run goes, not what it computes: a saved config may lack them.
-OPERATIONAL_FIELDS = frozenset({"threads", "checkpoint_every", "compile", "subprocess_envs"})
-
-
-@dataclass(frozen=True)
-class PPOCConfig:
-    """Settings of Safe-PPOC (defaults: the PPOC reference, 2 options, psi 0)."""
-
-    env: str = "Hopper-v5"
-    env_kwargs: dict[str, Any] = field(default_factory=dict)
-    num_envs: int = 1
-    total_steps: int = 1_000_000
-    seed: int = 0
-    n_options: int = 2
-    psi: float = 0.0
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    n_steps: int = 2048
-    n_epochs: int = 10
-    n_minibatches: int = 32
-    learning_rate: float = 3e-4
-    anneal_lr: bool = True
-    clip: float = 0.2
-    vf_coef: float = 0.5
-    sigma_coef: float = 0.5
-    ent_coef: float = 0.0
-    option_ent_coef: float = 0.01
-    deliberation_cost: float = 0.0
-    max_grad_norm: float = 0.5
-    norm_adv: bool = True
-    normalize_obs: bool = True
-    obs_clip: float = 5.0
-    scale_rewards: bool = True
-    reward_clip: float = 10.0
-    threads: int = 1
-    checkpoint_every: int = 10
-    compile: bool | None = None
-    subprocess_envs: bool = False
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.env, str):
-            raise ValueError(f"env must be an environment id, got {self.env!r}")
-        if not isinstance(self.env_kwargs, dict):
-            raise ValueError(f"env_kwargs must be a table of arguments, got {self.env_kwargs!r}")
-        for name in (
-            "num_envs",
-            "total_steps",
-            "n_options",
-            "n_steps",
-            "n_epochs",
-            "n_minibatches",
-            "threads",
-            "checkpoint_every",
-        ):
-            check_int(name, getattr(self, name), 1)
-        check_int("seed", self.seed, 0)
-        if self.n_options > MAX_OPTIONS:
-            raise ValueError(f"n_options must be at most {MAX_OPTIONS}, got {self.n_options}")
-        for name in ("gamma", "gae_lambda"):
-            check_number(name, getattr(self, name), 0.0, 1.0)
-        check_number("psi", self.psi, 0.0, 1e6)
-        check_number("learning_rate", self.learning_rate, 0.0, 1.0, open_low=True)
-        check_number("clip", self.clip, 0.0, 10.0, open_low=True)
-        for name in ("vf_coef", "sigma_coef", "ent_coef", "option_ent_coef", "deliberation_cost"):
-            check_number(name, getattr(self, name), 0.0, 1e6)
-        for name in ("max_grad_norm", "obs_clip", "reward_clip"):
-            check_number(name, getattr(self, name), 0.0, 1e9, open_low=True)
-        for name in ("anneal_lr", "norm_adv", "normalize_obs", "scale_rewards", "subprocess_envs"):
-            check_bool(name, getattr(self, name))
-        if self.compile not in (None, True, False):
-            raise ValueError(f"compile must be true, false or null (auto), got {self.compile!r}")
-        if self.total_steps < self.n_steps * self.num_envs:
-            raise ValueError(
-                f"total_steps {self.total_steps} is below one rollout of "
-                f"{self.n_steps * self.num_envs} steps (n_steps x num_envs)"
-            )
-        if (self.n_steps * self.num_envs) % self.n_minibatches:
-            raise ValueError(
-                f"n_steps x num_envs ({self.n_steps * self.num_envs}) must be a "
-                f"multiple of n_minibatches ({self.n_minibatches})"
-            )
-
-    @property
-    def batch_size(self) -> int:
-        return self.n_steps * self.num_envs
-
-    @property
-    def compiled(self) -> bool:
-        """Whether the update runs through ``torch.compile``: as set, or by default (None)
-        for runs of at least ``COMPILE_FROM_STEPS`` steps, where its one-off cost of some
-        seconds is small against the run."""
-        if self.compile is not None:
-            return self.compile
-        return self.total_steps >= COMPILE_FROM_STEPS
-
-    @property
-    def n_updates(self) -> int:
-        return max(1, self.total_steps // self.batch_size)
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any], where: str = "the config") -> PPOCConfig:
-        """The config of a saved run (every field but the operational ones present)."""
-        data = {k: v for k, v in data.items() if k not in ("trainer", "safeoc_version")}
-        if data.pop("config_version", 1) == 1:  # written before runs had env_kwargs
-            data.setdefault("env_kwargs", {})
-        require_fields(data, {f.name for f in fields(cls)}, OPERATIONAL_FIELDS, where)
-        try:
-            return cls(**data)
-        except ValueError as err:
-            raise ValueError(f"{where}: {err}") from None
 
 
 @dataclass
@@ -383,6 +268,34 @@ class SafePPOC:
             cfg.deliberation_cost,
         )
 
+    def batch(self, ro: Rollout, extra: dict[str, np.ndarray]) -> Minibatch:
+        """The rollout and its advantages as flat tensors, one row per (step, environment).
+
+        Rollout-level constants of the option and termination losses are added here: the option
+        advantage normalised over the rollout's choice rows, and per-row weights that make
+        each loss, summed over one epoch's minibatches, the mean over the rollout's choice rows
+        (option policy) and non-terminal next states (terminations)."""
+        cfg = self.cfg
+        B = cfg.batch_size
+        chosen, live = ro.chosen.reshape(-1), 1.0 - ro.terminated.reshape(-1)
+        flat = {
+            "obs": ro.obs.reshape(B, -1),
+            "next_obs": ro.next_obs.reshape(B, -1),
+            "actions": ro.actions.reshape(B, *ro.actions.shape[2:]),
+            **{k: getattr(ro, k).reshape(-1) for k in ("options", "logp_a", "logp_w", "term_adv")},
+            **{k: extra[k].reshape(-1) for k in ("adv", "ret_q", "ret_sigma")},
+            "adv_option_n": choice_normalised(
+                extra["adv_option"].reshape(-1), chosen, cfg.norm_adv
+            ),
+            "option_weight": chosen * cfg.n_minibatches / max(chosen.sum(), 1.0),
+            "term_weight": live * cfg.n_minibatches / max(live.sum(), 1.0),
+        }
+        data = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in flat.items()}
+        data["options"] = data["options"].long()
+        if self.discrete:
+            data["actions"] = data["actions"].long()
+        return Minibatch(**data)
+
     def losses(self, mb: Minibatch) -> dict[str, torch.Tensor]:
         """All loss terms of one minibatch (see docs/deep.md); the intra-option advantage is
         normalised over the minibatch, as PPO does."""
@@ -443,34 +356,6 @@ class SafePPOC:
             "approx_kl": approx_kl,
             "clip_fraction": clip_fraction,
         }
-
-    def batch(self, ro: Rollout, extra: dict[str, np.ndarray]) -> Minibatch:
-        """The rollout and its advantages as flat tensors, one row per (step, environment).
-
-        Rollout-level constants of the option and termination losses are added here: the option
-        advantage normalised over the rollout's choice rows, and per-row weights that make
-        each loss, summed over one epoch's minibatches, the mean over the rollout's choice rows
-        (option policy) and non-terminal next states (terminations)."""
-        cfg = self.cfg
-        B = cfg.batch_size
-        chosen, live = ro.chosen.reshape(-1), 1.0 - ro.terminated.reshape(-1)
-        flat = {
-            "obs": ro.obs.reshape(B, -1),
-            "next_obs": ro.next_obs.reshape(B, -1),
-            "actions": ro.actions.reshape(B, *ro.actions.shape[2:]),
-            **{k: getattr(ro, k).reshape(-1) for k in ("options", "logp_a", "logp_w", "term_adv")},
-            **{k: extra[k].reshape(-1) for k in ("adv", "ret_q", "ret_sigma")},
-            "adv_option_n": choice_normalised(
-                extra["adv_option"].reshape(-1), chosen, cfg.norm_adv
-            ),
-            "option_weight": chosen * cfg.n_minibatches / max(chosen.sum(), 1.0),
-            "term_weight": live * cfg.n_minibatches / max(live.sum(), 1.0),
-        }
-        data = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in flat.items()}
-        data["options"] = data["options"].long()
-        if self.discrete:
-            data["actions"] = data["actions"].long()
-        return Minibatch(**data)
 
     def eager_step(self, mb: Minibatch) -> torch.Tensor:
         """One minibatch update by autograd: the gradient of total + variance loss, its norm

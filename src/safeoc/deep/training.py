@@ -23,7 +23,8 @@ from tqdm import tqdm
 
 from safeoc.checkpoint import CheckpointError
 from safeoc.checks import Diverged, first_non_finite
-from safeoc.deep.ppoc import CHECKPOINT_KIND, OPERATIONAL_FIELDS, PPOCConfig, SafePPOC
+from safeoc.deep.config import OPERATIONAL_FIELDS, PPOCConfig
+from safeoc.deep.ppoc import CHECKPOINT_KIND, SafePPOC
 from safeoc.io import atomic_write, check_same_settings, removed_on_failure, run_lock
 from safeoc.runs import RunFolder
 

@@ -416,7 +416,8 @@ def run_stages(
     claims = claim_tests(per_alg, resamples, seed)
     wall["statistics"] = time.perf_counter() - clock
     lengths = {
-        name: float(m[:, -settings.final_window :, 2].mean()) for name, (_, _, m) in results.items()
+        name: float(metric(m[:, -settings.final_window :], "length").mean())
+        for name, (_, _, m) in results.items()
     }
     return {
         "safeoc_version": safeoc.__version__,

@@ -63,9 +63,8 @@ from safeoc.io import (
     write_json,
     write_text,
 )
-from safeoc.runs import RunFolder
+from safeoc.runs import TRAINERS, RunFolder
 
-TRAINERS = ("tabular", "deep")
 MAX_RUNS = 100_000
 TOP_KEYS = {"trainer", "name", "seeds", "base", "grid", "runs"}
 

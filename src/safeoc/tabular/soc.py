@@ -57,47 +57,53 @@ DEFAULT_TEMPERATURE = 0.5
 class SOCConfig:
     """Hyperparameters of Algorithm 1. Step sizes, gamma, psi and options follow the paper.
 
-    Attributes:
-        n_options: number of options (paper: 4).
-        gamma: discount (paper: 0.99).
-        temperature: T of the softmax policies (paper: not given; see docs/algorithm.md).
-        alpha_q: critic step size alpha_x (paper: 0.15).
-        alpha_sigma: variance step size alpha_y (paper: 0.05).
-        alpha_theta: intra-option policy step size (paper: 1e-3).
-        alpha_nu: termination step size (paper: 5e-3).
-        alpha_kappa: policy-over-options step size (paper: 5e-4).
-        psi: variance penalty (paper: 0 for option-critic, 0.1 for Safe OC); a table over
-            (s, w) can be given to the learner instead.
-        bootstrap: ``"greedy"`` (the paper's max over w' for Q, min for sigma) or
-            ``"expected"`` (expectation under mu, on-policy).
-        q_init: initial value of every Q entry.
-        sigma_init: initial value of every sigma entry.
-        kappa_at_start: also update kappa for the first option of an episode (Algorithm 1
-            starts with ``terminated = false``, so by default it does not).
-        sigma_target: ``"paper"`` bootstraps sigma with (1-beta) sigma(S',W) + beta
-            [min or mean] sigma(S',w'), sigma(s,w) = sum_a pi sigma(s,w,a); ``"total"`` uses the
-            variance of the return from arrival at (S', W) by the law of total variance,
-            sum_{w',a'} O(w'|S',W) pi(a'|S',w') [sigma + Q^2](S',w',a') - U(S',W)^2, so that
-            sigma learns the true variance (needs ``bootstrap="expected"``; docs/theory.md).
-        gradient: ``"paper"`` (Theorems 2-4) or ``"true"``: the likelihood-ratio gradient of
-            J = E_d[Q - psi sigma] (needs ``sigma_target="total"``; docs/theory.md).
+    Each field's docstring: its first line is its command-line help, the rest the detail.
     """
 
     n_options: int = 4
+    """Number of options (paper: 4)."""
     gamma: float = 0.99
+    """Discount (paper: 0.99)."""
     temperature: float = DEFAULT_TEMPERATURE
+    """Softmax temperature T of pi and mu (paper: not given; docs/algorithm.md)."""
     alpha_q: float = 0.15
+    """Critic step size alpha_x (paper: 0.15)."""
     alpha_sigma: float = 0.05
+    """Variance step size alpha_y (paper: 0.05)."""
     alpha_theta: float = 1e-3
+    """Intra-option policy step size (paper: 1e-3)."""
     alpha_nu: float = 5e-3
+    """Termination step size (paper: 5e-3)."""
     alpha_kappa: float = 5e-4
+    """Policy-over-options step size (paper: 5e-4)."""
     psi: float = 0.0
+    """Variance penalty psi (paper: 0 for option-critic, 0.1 for Safe OC).
+
+    The learner also takes a table over (s, w) instead (``psi_table``)."""
     bootstrap: Bootstrap = "greedy"
+    """Option bootstrap: greedy (max_w' Q, min_w' sigma) or expected (under mu).
+
+    ``"greedy"`` is the paper's; ``"expected"`` is the on-policy expectation under mu."""
     q_init: float = 0.0
+    """Initial value of every Q entry."""
     sigma_init: float = 0.0
+    """Initial value of every sigma entry."""
     kappa_at_start: bool = False
+    """Update kappa for the first option of an episode too.
+
+    Algorithm 1 starts with ``terminated = false``, so by default it does not."""
     sigma_target: SigmaTarget = "paper"
+    """Variance bootstrap: paper, or total (the law of total variance).
+
+    ``"paper"`` bootstraps sigma with (1-beta) sigma(S',W) + beta [min or mean] sigma(S',w'),
+    sigma(s,w) = sum_a pi sigma(s,w,a); ``"total"`` uses the variance of the return from arrival
+    at (S', W) by the law of total variance, sum_{w',a'} O(w'|S',W) pi(a'|S',w')
+    [sigma + Q^2](S',w',a') - U(S',W)^2, so that sigma learns the true variance (needs
+    ``bootstrap="expected"``; docs/theory.md)."""
     gradient: Gradient = "paper"
+    """Actor update: paper (Theorems 2-4) or true (needs sigma-target total).
+
+    ``"true"`` is the likelihood-ratio gradient of J = E_d[Q - psi sigma] (docs/theory.md)."""
 
     def __post_init__(self) -> None:
         check_int("n_options", self.n_options, 1)

@@ -12,9 +12,8 @@ import os
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -28,21 +27,20 @@ from safeoc.checkpoint import (
     load_arrays,
     save_arrays,
 )
-from safeoc.checks import Diverged, check_int, check_memory, first_non_finite
+from safeoc.checks import Diverged, check_memory, first_non_finite
 from safeoc.envs import make_env
 from safeoc.envs.model import TabularModel, tabular_model
 from safeoc.io import (
     atomic_write,
     check_same_settings,
     removed_on_failure,
-    require_fields,
     run_lock,
 )
 from safeoc.runs import RunFolder
+from safeoc.tabular.config import OPERATIONAL, TabularRunConfig
 from safeoc.tabular.engine import CompiledModel, run_trials
 from safeoc.tabular.soc import (
     METRIC_NAMES,
-    SOCConfig,
     SOCTables,
     metric,
     psi_table,
@@ -51,68 +49,6 @@ from safeoc.tabular.soc import (
 
 CHECKPOINT_KIND = "safeoc-tabular-v1"
 TRAINER = "tabular"
-
-
-@dataclass(frozen=True)
-class TabularRunConfig:
-    """Everything that determines a tabular run's result."""
-
-    env: str = "safeoc/FrozenFourRooms-v0"
-    env_kwargs: dict[str, Any] = field(default_factory=dict)
-    trials: int = 50
-    episodes: int = 2000
-    seed: int = 0
-    max_episode_steps: int | None = None
-    checkpoint_every: int = 100
-    soc: SOCConfig = field(default_factory=SOCConfig)
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.env, str):
-            raise ValueError(f"env must be an environment id, got {self.env!r}")
-        if not isinstance(self.env_kwargs, dict):
-            raise ValueError(f"env_kwargs must be a table of arguments, got {self.env_kwargs!r}")
-        for name in ("trials", "episodes", "checkpoint_every"):
-            check_int(name, getattr(self, name), 1)
-        check_int("seed", self.seed, 0)
-        if self.max_episode_steps is not None:
-            check_int("max_episode_steps", self.max_episode_steps, 1)
-        if not isinstance(self.soc, SOCConfig):
-            raise ValueError(f"soc must be the algorithm's settings, got {self.soc!r}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_settings(cls, flat: dict[str, Any]) -> TabularRunConfig:
-        """The config of flat settings: ``SOCConfig`` fields go to ``soc``, the rest to the
-        run (a sweep's table, the command line's options)."""
-        soc_names = {f.name for f in fields(SOCConfig)}
-        soc = SOCConfig(**{k: v for k, v in flat.items() if k in soc_names})
-        return cls(**{k: v for k, v in flat.items() if k not in soc_names}, soc=soc)
-
-    def settings(self) -> dict[str, Any]:
-        """Inverse of ``from_settings``: every field, flat."""
-        data = self.to_dict()
-        return {**data, **data.pop("soc")}
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any], where: str = "the config") -> TabularRunConfig:
-        """The config of a saved ``to_dict`` (every field present: none is defaulted)."""
-        data = {k: v for k, v in data.items() if k not in ("trainer", "safeoc_version")}
-        data.pop("config_version", None)
-        require_fields(data, {f.name for f in fields(cls)}, OPERATIONAL, where)
-        soc = data.pop("soc")
-        if not isinstance(soc, dict):
-            raise ValueError(f"{where}: soc must be a table of settings, got {soc!r}")
-        require_fields(soc, {f.name for f in fields(SOCConfig)}, frozenset(), f"{where} (soc)")
-        try:
-            return cls(**data, soc=SOCConfig(**soc))
-        except ValueError as err:
-            raise ValueError(f"{where}: {err}") from None
-
-
-# Fields that change how a run goes, not what it computes: a saved config may lack them.
-OPERATIONAL = frozenset({"checkpoint_every"})
 
 
 def check_run_config(folder: Path, cfg: TabularRunConfig) -> None:

@@ -1,0 +1,155 @@
+"""Settings of Safe-PPOC: a frozen dataclass, checked on creation, with one docstring per
+field (its first line is the field's command-line help). Kept apart from ``ppoc.py`` so that
+reading or checking settings needs no PyTorch."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+from safeoc.checks import check_bool, check_int, check_number
+from safeoc.io import require_fields
+
+COMPILE_FROM_STEPS = 100_000
+MAX_OPTIONS = 1024
+# Settings that change how fast a run goes, not what it computes: a saved config may lack them.
+OPERATIONAL_FIELDS = frozenset({"threads", "checkpoint_every", "compile", "subprocess_envs"})
+
+
+@dataclass(frozen=True)
+class PPOCConfig:
+    """Settings of Safe-PPOC (defaults: the PPOC reference, 2 options, psi 0). Each field's
+    docstring: its first line is its command-line help, the rest the detail."""
+
+    env: str = "Hopper-v5"
+    """Gymnasium id (Box observations; Box or Discrete actions)."""
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    """Environment arguments, as JSON on the command line, e.g. '{"frame_skip": 5}'."""
+    num_envs: int = 1
+    """Parallel environments."""
+    total_steps: int = 1_000_000
+    """Environment steps of the run (all environments together)."""
+    seed: int = 0
+    """Seed of the network, the generators and the environments."""
+    n_options: int = 2
+    """Options; 1 is plain PPO."""
+    psi: float = 0.0
+    """Variance penalty psi, in scaled-reward units (0: PPOC)."""
+    gamma: float = 0.99
+    """Discount."""
+    gae_lambda: float = 0.95
+    """GAE lambda, for A_Q and A_sigma alike."""
+    n_steps: int = 2048
+    """Rollout length per environment."""
+    n_epochs: int = 10
+    """Epochs per update."""
+    n_minibatches: int = 32
+    """Minibatches per epoch."""
+    learning_rate: float = 3e-4
+    """Adam learning rate."""
+    anneal_lr: bool = True
+    """Decay the learning rate linearly to 0 over the run."""
+    clip: float = 0.2
+    """PPO clip range epsilon."""
+    vf_coef: float = 0.5
+    """Weight of the critic loss."""
+    sigma_coef: float = 0.5
+    """Weight of the variance-critic loss."""
+    ent_coef: float = 0.0
+    """Action entropy bonus."""
+    option_ent_coef: float = 0.01
+    """Option-policy entropy bonus."""
+    deliberation_cost: float = 0.0
+    """Termination cost xi."""
+    max_grad_norm: float = 0.5
+    """Gradient-norm clip, per group (variance critic; the rest)."""
+    norm_adv: bool = True
+    """Normalise the advantages."""
+    normalize_obs: bool = True
+    """Normalise observations by running statistics."""
+    obs_clip: float = 5.0
+    """Clip of the normalised observations."""
+    scale_rewards: bool = True
+    """Scale rewards by the running std of the discounted return."""
+    reward_clip: float = 10.0
+    """Clip of the scaled rewards."""
+    threads: int = 1
+    """PyTorch threads."""
+    checkpoint_every: int = 10
+    """Updates between checkpoints."""
+    compile: bool | None = None
+    """torch.compile the update (none: on for runs of 100,000 steps or more)."""
+    subprocess_envs: bool = False
+    """Step each environment in its own process, on its own core."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.env, str):
+            raise ValueError(f"env must be an environment id, got {self.env!r}")
+        if not isinstance(self.env_kwargs, dict):
+            raise ValueError(f"env_kwargs must be a table of arguments, got {self.env_kwargs!r}")
+        for name in (
+            "num_envs",
+            "total_steps",
+            "n_options",
+            "n_steps",
+            "n_epochs",
+            "n_minibatches",
+            "threads",
+            "checkpoint_every",
+        ):
+            check_int(name, getattr(self, name), 1)
+        check_int("seed", self.seed, 0)
+        if self.n_options > MAX_OPTIONS:
+            raise ValueError(f"n_options must be at most {MAX_OPTIONS}, got {self.n_options}")
+        for name in ("gamma", "gae_lambda"):
+            check_number(name, getattr(self, name), 0.0, 1.0)
+        check_number("psi", self.psi, 0.0, 1e6)
+        check_number("learning_rate", self.learning_rate, 0.0, 1.0, open_low=True)
+        check_number("clip", self.clip, 0.0, 10.0, open_low=True)
+        for name in ("vf_coef", "sigma_coef", "ent_coef", "option_ent_coef", "deliberation_cost"):
+            check_number(name, getattr(self, name), 0.0, 1e6)
+        for name in ("max_grad_norm", "obs_clip", "reward_clip"):
+            check_number(name, getattr(self, name), 0.0, 1e9, open_low=True)
+        for name in ("anneal_lr", "norm_adv", "normalize_obs", "scale_rewards", "subprocess_envs"):
+            check_bool(name, getattr(self, name))
+        if self.compile not in (None, True, False):
+            raise ValueError(f"compile must be true, false or null (auto), got {self.compile!r}")
+        if self.total_steps < self.n_steps * self.num_envs:
+            raise ValueError(
+                f"total_steps {self.total_steps} is below one rollout of "
+                f"{self.n_steps * self.num_envs} steps (n_steps x num_envs)"
+            )
+        if (self.n_steps * self.num_envs) % self.n_minibatches:
+            raise ValueError(
+                f"n_steps x num_envs ({self.n_steps * self.num_envs}) must be a "
+                f"multiple of n_minibatches ({self.n_minibatches})"
+            )
+
+    @property
+    def batch_size(self) -> int:
+        return self.n_steps * self.num_envs
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the update runs through ``torch.compile``: as set, or by default (None)
+        for runs of at least ``COMPILE_FROM_STEPS`` steps, where its one-off cost of some
+        seconds is small against the run."""
+        if self.compile is not None:
+            return self.compile
+        return self.total_steps >= COMPILE_FROM_STEPS
+
+    @property
+    def n_updates(self) -> int:
+        return max(1, self.total_steps // self.batch_size)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], where: str = "the config") -> PPOCConfig:
+        """The config of a saved run (every field but the operational ones present)."""
+        data = {k: v for k, v in data.items() if k not in ("trainer", "safeoc_version")}
+        if data.pop("config_version", 1) == 1:  # written before runs had env_kwargs
+            data.setdefault("env_kwargs", {})
+        require_fields(data, {f.name for f in fields(cls)}, OPERATIONAL_FIELDS, where)
+        try:
+            return cls(**data)
+        except ValueError as err:
+            raise ValueError(f"{where}: {err}") from None
