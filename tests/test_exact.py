@@ -20,7 +20,6 @@ from safeoc.tabular.gradients import (
     Params,
     autodiff_gradient,
     cosine,
-    finite_difference_gradient,
     objective,
     paper_direction,
 )
@@ -49,6 +48,33 @@ def noisy_chain(p: float, m: float, v: float) -> TabularModel:
         terminal=np.array([False, True]),
         start=np.array([1.0, 0.0]),
     )
+
+
+def finite_difference_gradient(
+    params: Params,
+    temperature: float,
+    model: TabularModel,
+    gamma: float,
+    psi: np.ndarray,
+    eps: float = 1e-5,
+    batch: int = 64,
+) -> Params:
+    """dJ/dTheta by central differences of the exact J, ``batch`` perturbations at a time."""
+    flat = np.concatenate([params.theta.ravel(), params.nu.ravel(), params.kappa.ravel()])
+    sizes = [params.theta.size, params.nu.size, params.kappa.size]
+    shapes = [params.theta.shape, params.nu.shape, params.kappa.shape]
+    grad = np.empty_like(flat)
+    for lo in range(0, flat.size, batch):
+        idx = np.arange(lo, min(lo + batch, flat.size))
+        both = np.repeat(flat[None, :], 2 * len(idx), axis=0)
+        both[np.arange(len(idx)), idx] += eps
+        both[len(idx) + np.arange(len(idx)), idx] -= eps
+        parts = np.split(both, np.cumsum(sizes)[:-1], axis=1)
+        batched = Params(*(p.reshape(-1, *shape) for p, shape in zip(parts, shapes, strict=True)))
+        J = objective(batched, temperature, model, gamma, psi)
+        grad[idx] = (J[: len(idx)] - J[len(idx) :]) / (2.0 * eps)
+    pieces = np.split(grad, np.cumsum(sizes)[:-1])
+    return Params(*(p.reshape(shape) for p, shape in zip(pieces, shapes, strict=True)))
 
 
 def test_noisy_two_state_chain_by_hand() -> None:
