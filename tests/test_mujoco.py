@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -188,6 +189,13 @@ def test_report_is_rebuilt_from_run_folders(
         assert (tmp_path / "fig5" / name).is_file()
     report = (tmp_path / "fig5" / "report.md").read_text()
     assert "**psi* = 0.5**" in report and "Brown-Forsythe" in report
+    assert "not recorded (no provenance.json)" in report
+    (tmp_path / "fig5" / "provenance.json").write_text(
+        json.dumps({"commit": "abc123", "resumed_by": [{"commit": "def456"}]})
+    )
+    assert main(args) == 0
+    report = (tmp_path / "fig5" / "report.md").read_text()
+    assert "Trained by safeoc commit `abc123`, resumed by `def456`." in report
     # Nothing to report on is one line.
     assert main(["reproduce", "mujoco", "--out", str(tmp_path / "none"), "--report-only"]) == 2
     assert "holds no runs" in capsys.readouterr().err
@@ -214,6 +222,17 @@ def test_reproduce_mujoco_small_runs_both_stages_and_skips_finished_runs(tmp_pat
     assert (
         len(list((tmp_path / "fig5" / "runs").glob("*/eval/evaluation.json"))) == 2 + 2 + 1 + 2 + 1
     )
+    # The runs' code is recorded: this checkout's commit (None outside a git checkout).
+    commit = subprocess.run(
+        ["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True
+    ).stdout.strip()
+    provenance = json.loads((tmp_path / "fig5" / "provenance.json").read_text())
+    if commit:
+        assert provenance["commit"].startswith(commit) and len(commit) == 40
+        report = (tmp_path / "fig5" / "report.md").read_text()
+        assert f"Trained by safeoc commit `{commit}" in report
+    else:
+        assert provenance["commit"] is None
     again: list[str] = []
     reproduce_mujoco(tmp_path / "fig5", settings, echo=again.append)
     assert not any(line.startswith("[") for line in again)  # nothing trained again

@@ -16,6 +16,9 @@ on Ray) into ``DIR/runs``, then an evaluation and a report:
    sweep's risk-return figure (``report_mujoco``), which need only each run's ``config.json``,
    ``result.json``, ``progress.csv`` and ``eval/evaluation.json``: ``--report-only`` rebuilds
    them from the committed run files.
+
+``DIR/provenance.json`` names the code that trained the runs (the git commit of the source
+tree, written when the command starts runs; the report quotes it).
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ from safeoc.experiments.stats import (
     sample_std,
     std_ratio,
 )
-from safeoc.io import write_json, write_text
+from safeoc.io import made_folder, read_json, write_json, write_text
 from safeoc.runs import RunFolder
 
 ENVS = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")
@@ -370,7 +373,11 @@ def render_report(summary: dict[str, Any]) -> str:
         f"{s['sweep_seeds']} seeds. Return: the mean of the last 100 training episodes, logged at "
         f"every update; final return: its mean over the last {LAST} updates of a run. psi acts "
         "on the scaled reward (reward / running std of the discounted return; docs/deep.md). "
-        "Every std is the sample std (ddof 1).",
+        "Every std is the sample std (ddof 1). IQM: the interquartile mean (rliable's "
+        "definition, scipy.stats.trim_mean 0.25); its CI is the percentile bootstrap over seeds, "
+        "which is rliable's stratified bootstrap for a single task.",
+        "",
+        summary.get("provenance", ""),
         "",
         "## psi* (rule fixed before the main runs)",
         "",
@@ -454,6 +461,58 @@ def psi_rule_lines(s: dict[str, Any], rule: dict[str, Any]) -> list[str]:
     ]
 
 
+PROVENANCE_FILE = "provenance.json"
+
+
+def git_output(*args: str) -> str | None:
+    """A git command's output in the source tree safeoc runs from, or None outside git."""
+    import subprocess
+
+    try:
+        done = subprocess.run(
+            ["git", *args], cwd=Path(__file__).parent, capture_output=True, text=True, timeout=10
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return done.stdout.strip() if done.returncode == 0 else None
+
+
+def code_commit() -> str | None:
+    """The git commit of the source tree safeoc runs from (marked when the tracked files have
+    uncommitted changes), or None outside a git checkout."""
+    commit = git_output("rev-parse", "HEAD")
+    if not commit:
+        return None
+    dirty = git_output("status", "--porcelain", "--untracked-files=no")
+    return commit + (" (with uncommitted changes)" if dirty else "")
+
+
+def record_provenance(out: Path) -> None:
+    """Write ``provenance.json`` (the training code's commit) unless the folder has one; a
+    later commit that resumes the runs is added under ``resumed_by``."""
+    import safeoc
+
+    path = out / PROVENANCE_FILE
+    now = {"commit": code_commit(), "safeoc_version": safeoc.__version__}
+    if not path.is_file():
+        write_json(path, now)
+        return
+    saved = read_json(path)
+    if saved.get("commit") != now["commit"] and now not in saved.get("resumed_by", []):
+        write_json(path, saved | {"resumed_by": [*saved.get("resumed_by", []), now]})
+
+
+def provenance_line(out: Path) -> str:
+    """The report's sentence on the code that trained the runs."""
+    path = out / PROVENANCE_FILE
+    if not path.is_file():
+        return "The commit that trained these runs is not recorded (no provenance.json)."
+    saved = read_json(path)
+    line = f"Trained by safeoc commit `{saved.get('commit') or 'unknown'}`"
+    later = [r.get("commit") or "unknown" for r in saved.get("resumed_by", [])]
+    return line + (f", resumed by {', '.join(f'`{c}`' for c in later)}." if later else ".")
+
+
 def report_mujoco(out: Path, settings: Fig5Settings) -> dict[str, Any]:
     """Summary, figures and report from the finished runs in ``out/runs``."""
     runs = read_runs(out / "runs")
@@ -478,6 +537,7 @@ def report_mujoco(out: Path, settings: Fig5Settings) -> dict[str, Any]:
         else choose_psi(rows, settings)
     )
     summary = summarise(runs, settings, psi_rule)
+    summary["provenance"] = provenance_line(out)
     from safeoc.plotting.fig5 import save_psi_sweep, save_task_figure
 
     for env, task in summary["tasks"].items():
@@ -532,6 +592,8 @@ def reproduce_mujoco(
         if outcome.failures:
             raise SweepError(f"{len(outcome.failures)} runs failed; launch the command again")
 
+    with made_folder(folder):
+        record_provenance(folder)
     stage(None)
     psi_star = settings.psi
     if psi_star is None:
