@@ -160,3 +160,24 @@ def test_every_config_field_has_a_docstring() -> None:
 
     with pytest.raises(TypeError, match=r"Half\.b has no docstring"):
         config_options(Half)
+
+
+def test_a_missing_optional_dependency_is_one_line_naming_its_extra(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Evaluating a deep run where PyTorch is not installed (the base install): one line that
+    names the extra to install, exit 2, no traceback."""
+    import sys
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"trainer": "deep"}))
+    monkeypatch.setitem(sys.modules, "torch", None)  # ``import torch`` now fails
+    for name in [
+        m for m in sys.modules if m.startswith("safeoc.deep.") and m != "safeoc.deep.config"
+    ]:
+        monkeypatch.delitem(sys.modules, name)
+    assert main(["evaluate", str(run)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1
+    assert "torch" in err and "pip install -e '.[deep]'" in err

@@ -72,6 +72,8 @@ BAD_PATH_ERRNOS = frozenset(
     {errno.ENOENT, errno.EACCES, errno.EPERM, errno.EROFS, errno.ENAMETOOLONG}
     | {errno.ENOTDIR, errno.EISDIR, errno.EEXIST, errno.EINVAL}
 )
+# The extra that installs each optional dependency (pyproject.toml).
+OPTIONAL_EXTRAS = {"torch": "deep", "mujoco": "deep", "tensorboard": "deep", "ray": "ray"}
 SWEEP_STOP = (
     "stopped: finished runs are kept and unfinished ones resume from their checkpoints when "
     "the same command is launched again"
@@ -583,6 +585,12 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except (UserError, ValueError) as err:
         typer.echo(f"error: {err}", err=True)
+        return 2
+    except ImportError as err:  # an optional dependency that is not installed
+        missing = (err.name or "").split(".")[0]
+        extra = OPTIONAL_EXTRAS.get(missing)
+        hint = f": pip install -e '.[{extra}]'" if extra else ""
+        typer.echo(f"error: {err}{hint}", err=True)
         return 2
     except MemoryError:
         typer.echo("error: out of memory; ask for fewer trials, options or roll-outs", err=True)
