@@ -161,16 +161,17 @@ def softmax_kappa(kappa, s, T, mu):
 
 
 @fast
-def refresh_option(theta, Q, sigma, pi, Q_w, sigma_w, second_w, st, s, w):
+def refresh_option(theta, Q, sigma, pi, Q_w, sigma_w, second_w, T, s, w, second):
     """Cache entries of (s, w) after theta, Q or sigma changed there: pi(.|s,w) = softmax(
-    theta[s, w] / T), Q(s,w) = sum_a pi Q(s,w,a), sigma(s,w) likewise, second(s,w)."""
+    theta[s, w] / T), Q(s,w) = sum_a pi Q(s,w,a), sigma(s,w) likewise, and (if ``second``)
+    second(s,w)."""
     n = theta.shape[2]
     m = theta[s, w, 0]
     for i in range(1, n):
         m = max(m, theta[s, w, i])
     total = 0.0
     for i in range(n):
-        e = math.exp((theta[s, w, i] - m) / st.T)
+        e = math.exp((theta[s, w, i] - m) / T)
         pi[s, w, i] = e
         total += e
     q = 0.0
@@ -182,7 +183,7 @@ def refresh_option(theta, Q, sigma, pi, Q_w, sigma_w, second_w, st, s, w):
         v += p * sigma[s, w, i]
     Q_w[s, w] = q
     sigma_w[s, w] = v
-    if st.total or st.true:
+    if second:
         x2 = 0.0
         for i in range(n):
             x2 += pi[s, w, i] * (sigma[s, w, i] + Q[s, w, i] * Q[s, w, i])
@@ -303,19 +304,26 @@ def true_weight(x, x2, discount, reward_sum, q0, psi0):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def fill_cache(tb, c, st):
+def fill_cache(tb, c, T, second):
     for s in range(tb.theta.shape[0]):
         for w in range(tb.theta.shape[1]):
-            refresh_option(tb.theta, tb.Q, tb.sigma, c.pi, c.Q_w, c.sigma_w, c.second_w, st, s, w)
+            refresh_option(
+                tb.theta, tb.Q, tb.sigma, c.pi, c.Q_w, c.sigma_w, c.second_w, T, s, w, second
+            )
             c.beta[s, w] = sigmoid(tb.nu[s, w])
-        softmax_kappa(tb.kappa, s, st.T, c.mu)
+        softmax_kappa(tb.kappa, s, T, c.mu)
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def run_trial(rng, tb, c, psi, model, st, episodes, max_steps, metrics):
+@fast
+def trial_loop(
+    rng, tb, c, psi, model, st, episodes, max_steps, metrics, expected, total_sigma, true_gradient
+):
     """Run ``episodes`` episodes of Algorithm 1 on one trial's tables ``tb`` (``Tables``),
     with the cache ``c`` (``Cache``) and the model (``ModelArrays``); fill ``metrics`` (one row
     per episode, the columns of ``METRIC_NAMES``); return the number of agent steps.
+    ``expected``, ``total_sigma`` and ``true_gradient`` are the modes of ``Settings``, passed
+    as constants by each ``run_trial_*`` so that the compiled loop holds only its mode's
+    branches.
 
     The step of Algorithm 1 is written out in the loop, in ``soc.algorithm1_step``'s order
     (critics, theta, nu, kappa; every value read from the tables, through the cache, as they
@@ -323,14 +331,15 @@ def run_trial(rng, tb, c, psi, model, st, episodes, max_steps, metrics):
     tables costs Numba a reference count per array per step (measured: steps 1.7x slower), so
     the arrays are unpacked once and only small helpers are called.
     """
-    fill_cache(tb, c, st)
+    second = total_sigma or true_gradient
+    fill_cache(tb, c, st.T, second)
     theta, nu, kappa, Q, sigma = tb
     pi, Q_w, sigma_w, second_w, mu, beta = c
     start_cdf, next_state, next_cdf, next_count = model[:4]
     reward_values, reward_cdf, reward_count, reward_std, terminal, frozen = model[4:]
     gamma, T = st.gamma, st.T
     steps = 0
-    for e in range(episodes):
+    for episode in range(episodes):
         s = cdf_index(start_cdf, rng.random())
         w = draw_option(mu, s, rng.random())
         chosen = st.kappa_at_start
@@ -354,14 +363,14 @@ def run_trial(rng, tb, c, psi, model, st, episodes, max_steps, metrics):
             u_sigma = 0.0
             if not done:
                 b = beta[s2, w]
-                if st.expected:
+                if expected:
                     q_switch = expect(mu, s2, Q_w)
                     sigma_switch = expect(mu, s2, sigma_w)
                 else:
                     q_switch = row_max(Q_w, s2)
                     sigma_switch = row_min(sigma_w, s2)
                 u_q = (1.0 - b) * Q_w[s2, w] + b * q_switch
-                if st.total:
+                if total_sigma:
                     u_sigma = (1.0 - b) * second_w[s2, w] + b * expect(mu, s2, second_w)
                     u_sigma -= u_q * u_q
                 else:
@@ -372,7 +381,7 @@ def run_trial(rng, tb, c, psi, model, st, episodes, max_steps, metrics):
             sigma[s, w, a] += st.alpha_sigma * delta_bar
 
             # theta[s, w] (Theorem 2, or the true gradient); pi[s, w] is still the old policy.
-            if st.true:
+            if true_gradient:
                 q_a = Q[s, w, a]
                 weight = true_weight(q_a, sigma[s, w, a] + q_a**2, discount, reward_sum, q0, psi0)
             else:
@@ -380,11 +389,11 @@ def run_trial(rng, tb, c, psi, model, st, episodes, max_steps, metrics):
             for b_ in range(theta.shape[2]):
                 grad = (1.0 if b_ == a else 0.0) - pi[s, w, b_]
                 theta[s, w, b_] += st.alpha_theta * (grad / T) * weight
-            refresh_option(theta, Q, sigma, pi, Q_w, sigma_w, second_w, st, s, w)
+            refresh_option(theta, Q, sigma, pi, Q_w, sigma_w, second_w, T, s, w, second)
 
             # nu[s2, w] (Theorem 3), with the option values at s2 as they stand now.
             if not done:
-                if st.true:
+                if true_gradient:
                     d1 = discount * gamma
                     c1 = reward_sum + discount * r
                     stay = true_weight(Q_w[s2, w], second_w[s2, w], d1, c1, q0, psi0)
@@ -403,7 +412,7 @@ def run_trial(rng, tb, c, psi, model, st, episodes, max_steps, metrics):
             # kappa[s] (Theorem 4) when w was chosen at s; mu[s] is still the old policy.
             if chosen:
                 q_sw = Q_w[s, w]
-                if st.true:
+                if true_gradient:
                     second_sw = 0.0
                     for b_ in range(theta.shape[2]):
                         second_sw += pi[s, w, b_] * (sigma[s, w, b_] + Q[s, w, b_] ** 2)
@@ -434,14 +443,57 @@ def run_trial(rng, tb, c, psi, model, st, episodes, max_steps, metrics):
                     switches += 1
                 w = w2
             s = s2
-        metrics[e, 0] = total
-        metrics[e, 1] = reward_sum
-        metrics[e, 2] = t
-        metrics[e, 3] = abs_td
-        metrics[e, 4] = switches
-        metrics[e, 5] = frozen_steps
+        metrics[episode, 0] = total
+        metrics[episode, 1] = reward_sum
+        metrics[episode, 2] = t
+        metrics[episode, 3] = abs_td
+        metrics[episode, 4] = switches
+        metrics[episode, 5] = frozen_steps
         steps += t
     return steps
+
+
+# One compiled loop per mode of Algorithm 1 (``Settings.expected``, ``total``, ``true``; the
+# config allows these four), each with its mode's branches only: ~10% faster a step than one
+# loop that tests the modes at every step (benchmarks/RESULTS.md). The tables are the same.
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def run_trial_paper(rng, tb, c, psi, model, st, episodes, max_steps, metrics):
+    """``trial_loop`` with the paper's greedy bootstrap, variance target and gradient."""
+    return trial_loop(rng, tb, c, psi, model, st, episodes, max_steps, metrics, False, False, False)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def run_trial_expected(rng, tb, c, psi, model, st, episodes, max_steps, metrics):
+    """``trial_loop`` with the expected bootstrap."""
+    return trial_loop(rng, tb, c, psi, model, st, episodes, max_steps, metrics, True, False, False)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def run_trial_total(rng, tb, c, psi, model, st, episodes, max_steps, metrics):
+    """``trial_loop`` with the expected bootstrap and the total-variance target."""
+    return trial_loop(rng, tb, c, psi, model, st, episodes, max_steps, metrics, True, True, False)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def run_trial_true(rng, tb, c, psi, model, st, episodes, max_steps, metrics):
+    """``trial_loop`` with the true gradient (expected bootstrap, total-variance target)."""
+    return trial_loop(rng, tb, c, psi, model, st, episodes, max_steps, metrics, True, True, True)
+
+
+RUN_TRIAL = {
+    (False, False, False): run_trial_paper,
+    (True, False, False): run_trial_expected,
+    (True, True, False): run_trial_total,
+    (True, True, True): run_trial_true,
+}
+
+
+def run_trial(  # type: ignore[no-untyped-def]
+    rng, tb, c, psi, model, st, episodes, max_steps, metrics
+):
+    """``trial_loop`` compiled for the mode of ``st`` (``Settings``)."""
+    loop = RUN_TRIAL[(st.expected, st.total, st.true)]
+    return loop(rng, tb, c, psi, model, st, episodes, max_steps, metrics)
 
 
 class ModelArrays(NamedTuple):
