@@ -12,7 +12,9 @@ the policies and option values of every (s, w) in a ``Cache`` and refreshes an e
 after its inputs change: A + 1 exponentials a step (W more when an option is chosen) instead of
 W A + A + W + 3 (A + 2 W more). The values are those the readable learner recomputes from the
 tables (same formulas on the same numbers, so the same bits). Next states are drawn from the
-nonzero entries of P's cumulative rows. benchmarks/RESULTS.md records what each of these gained.
+nonzero entries of P's cumulative rows, and each mode of the algorithm (bootstrap, variance
+target, gradient) has its own compiled loop. benchmarks/RESULTS.md records what each of these
+gained.
 """
 
 from __future__ import annotations
