@@ -237,3 +237,18 @@ def test_reproduce_mujoco_small_runs_both_stages_and_skips_finished_runs(tmp_pat
     reproduce_mujoco(tmp_path / "fig5", settings, echo=again.append)
     assert not any(line.startswith("[") for line in again)  # nothing trained again
     assert any("already finished, 0 to run" in line for line in again)
+
+
+def test_provenance_keeps_the_first_commit_and_lists_later_ones(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    commits = iter(["aaa", "aaa", "bbb", "bbb", "ccc"])
+    monkeypatch.setattr(mujoco, "code_commit", lambda: next(commits))
+    for _ in range(5):
+        mujoco.record_provenance(tmp_path)
+    saved = json.loads((tmp_path / "provenance.json").read_text())
+    assert saved["commit"] == "aaa"
+    assert [r["commit"] for r in saved["resumed_by"]] == ["bbb", "ccc"]
+    assert mujoco.provenance_line(tmp_path) == (
+        "Trained by safeoc commit `aaa`, resumed by `bbb`, `ccc`."
+    )
