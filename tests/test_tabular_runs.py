@@ -259,3 +259,28 @@ def test_cli_train_other_discrete_env(tmp_path: Path, capsys: pytest.CaptureFixt
     assert code == 0 and "FrozenLake-v1" in stdout
     # 16 observations and 5 terminal copies (holes and goal) of the model's states
     assert load_run(tmp_path / "lake").tables.theta.shape == (2, 21, 4, 4)
+
+
+def test_training_in_memory_equals_a_run_folder_and_stops_on_nan(tmp_path: Path) -> None:
+    """train_in_memory gives train_tabular's tables and metrics bit for bit; a reward whose
+    square overflows makes it raise Diverged naming the chunk, not return NaN tables."""
+    from dataclasses import replace
+
+    from safeoc.checks import Diverged
+    from safeoc.envs.model import random_model
+    from safeoc.tabular.train import Problem, make_problem, train_in_memory
+
+    cfg = TabularRunConfig(trials=2, episodes=30, seed=4, checkpoint_every=7)
+    kept = train_in_memory(cfg, progress=False)
+    saved = train_tabular(tmp_path / "run", cfg, progress=False, workers=1)
+    for name in SOCTables.NAMES:
+        np.testing.assert_array_equal(getattr(kept.tables, name), getattr(saved.tables, name))
+    np.testing.assert_array_equal(kept.metrics, saved.metrics)
+    assert make_problem(cfg).max_steps == 500
+
+    model = random_model(5, 2, np.random.default_rng(0))
+    huge = replace(model, reward_mean=np.full_like(model.reward_mean, 1e160))
+    problem = Problem(model=huge, frozen=np.zeros(5, dtype=bool), max_steps=50)
+    small = TabularRunConfig(trials=1, episodes=20, checkpoint_every=5, soc=SOCConfig(n_options=2))
+    with pytest.raises(Diverged, match=r"became NaN or infinite in episodes 1-5"):
+        train_in_memory(small, problem, progress=False)

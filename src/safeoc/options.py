@@ -170,11 +170,8 @@ def with_config_options(
 
         @functools.wraps(command)
         def run(**values: Any) -> Any:
-            settings = {
-                o.name: o.value(values.pop(o.name)) for o in options if values[o.name] is not None
-            }
-            for o in options:
-                values.pop(o.name, None)
+            given = [(o, values.pop(o.name)) for o in options]
+            settings = {o.name: o.value(v) for o, v in given if v is not None}
             return command(**values, settings=settings)
 
         run.__signature__ = inspect.Signature(  # type: ignore[attr-defined]
