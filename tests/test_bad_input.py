@@ -245,7 +245,7 @@ def test_a_sweep_with_a_failed_run_exits_1(tmp_path: Path) -> None:
             ["train", "deep", "--deliberation-cost", "inf"],
             "deliberation_cost must be a finite number",
         ),
-        (["train", "deep", "--psi", "1e300"], "psi must be a finite number in [0, 1e+06]"),
+        (["train", "deep", "--psi", "1e300"], "psi must be a finite number in [-1e+06, 1e+06]"),
         (["train", "deep", "--steps", "10"], "total_steps 10 is below one rollout of 2048 steps"),
         (["train", "deep", "--lr", "0"], "learning_rate must be a finite number in (0, 1]"),
     ],
@@ -631,3 +631,69 @@ def test_plot_curves_with_a_runs_metrics_deleted_is_one_line(tmp_path: Path) -> 
     before = hashes(tmp_path)
     assert_refused(safeoc(["plot", "curves", "sw"], tmp_path), str(metrics.relative_to(tmp_path)))
     assert hashes(tmp_path) == before
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["train", "tabular", "--env", ":::", "--out", "new"], "bad environment id ':::'"),
+        (["train", "tabular", "--env", "a:", "--out", "new"], "expected Id (e.g. 'Hopper-v5'"),
+        (["train", "deep", "--env", "x:y:z", "--out", "new"], "or module:Id"),
+        (["evaluate", "run", "--monte-carlo", "10", "--seed", "-1"], "--seed must be >= 0, got -1"),
+        (["evaluate", "run", "--exact", "--seed", "-3"], "--seed must be >= 0, got -3"),
+        (["theory", "check", "--seed", "-1"], "--seed must be >= 0, got -1"),
+        (["reproduce", "fourrooms", "--quick", "--seed", "-2", "--out", "new"], "got -2"),
+        (["train", "tabular", "--alpha-nu", "-1", "--out", "new"], "alpha_nu must be a finite"),
+        (["train", "tabular", "--alpha-sigma", "1.5", "--out", "new"], "in [0, 1], got 1.5"),
+    ],
+)
+def test_the_last_bad_inputs_name_their_value(
+    workspace: Path, args: list[str], message: str
+) -> None:
+    before = hashes(workspace)
+    assert_refused(safeoc(args, workspace), message)
+    assert hashes(workspace) == before and not (workspace / "new").exists()
+
+
+def test_version_names_safeoc_and_its_dependencies(tmp_path: Path) -> None:
+    from importlib.metadata import version
+
+    import safeoc as package
+
+    result = safeoc(["--version"], tmp_path)
+    assert result.returncode == 0 and result.stderr == ""
+    assert result.stdout.startswith(f"safeoc {package.__version__} (")
+    assert f"torch {version('torch')}" in result.stdout
+    assert f"gymnasium {version('gymnasium')}" in result.stdout
+    assert result.stdout.count("\n") == 1
+
+
+def test_a_bare_command_group_prints_its_help(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main([]) == 0
+    assert "Commands:" in capsys.readouterr().out
+    assert main(["train"]) == 0
+    out = capsys.readouterr().out
+    assert "tabular" in out and "deep" in out
+
+
+def test_actor_step_sizes_above_1_train(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    tiny = ["--trials", "1", "--episodes", "3", "--no-progress", "--alpha-theta", "2"]
+    assert main(["train", "tabular", *tiny, "--alpha-kappa", "5", "--out", str(tmp_path)]) == 0
+    soc = json.loads((tmp_path / "config.json").read_text())["soc"]
+    assert soc["alpha_theta"] == 2.0 and soc["alpha_kappa"] == 5.0
+
+
+def test_negative_psi_trains_as_risk_seeking_with_a_note(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    tiny = ["--trials", "1", "--episodes", "3", "--no-progress", "--psi", "-0.5"]
+    assert main(["train", "tabular", *tiny, "--out", str(tmp_path / "tab")]) == 0
+    err = capsys.readouterr().err
+    assert "note: psi = -0.5 < 0 rewards the variance of return (a risk-seeking agent)" in err
+    deep = ["--steps", "256", "--n-steps", "128", "--minibatches", "4", "--no-tensorboard"]
+    args = ["train", "deep", "--env", "CartPole-v1", *deep, "--no-progress", "--psi", "-2"]
+    assert main([*args, "--out", str(tmp_path / "deep")]) == 0
+    assert "note: psi = -2 < 0 rewards" in capsys.readouterr().err
+    assert json.loads((tmp_path / "deep" / "config.json").read_text())["psi"] == -2.0
+    assert main(["train", "tabular", *tiny[:-1], "0", "--out", str(tmp_path / "oc")]) == 0
+    assert "risk-seeking" not in capsys.readouterr().err

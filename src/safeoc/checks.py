@@ -14,14 +14,31 @@ def is_number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
-def check_number(name: str, value: Any, low: float, high: float, open_low: bool = False) -> None:
-    """``value`` is a finite number in [low, high] (or (low, high] with ``open_low``)."""
+def check_number(
+    name: str, value: Any, low: float, high: float = math.inf, open_low: bool = False
+) -> None:
+    """``value`` is a finite number in [low, high] (or (low, high] with ``open_low``); an
+    infinite ``high`` is no upper bound."""
     below = value <= low if open_low and is_number(value) else is_number(value) and value < low
     if not is_number(value) or not math.isfinite(value) or below or value > high:
+        if math.isinf(high):
+            bound = f"{'>' if open_low else '>='} {low:g}"
+            raise ValueError(f"{name} must be a finite number {bound}, got {value!r}")
         bracket = "(" if open_low else "["
         raise ValueError(
             f"{name} must be a finite number in {bracket}{low:g}, {high:g}], got {value!r}"
         )
+
+
+def risk_seeking_note(psi: float) -> str | None:
+    """The note a run with a negative psi gets: the objective Q - psi sigma then rewards
+    variance (risk-seeking); None for psi >= 0."""
+    if psi >= 0:
+        return None
+    return (
+        f"note: psi = {psi:g} < 0 rewards the variance of return (a risk-seeking agent); "
+        "psi > 0 penalises it, psi = 0 is the risk-neutral option-critic"
+    )
 
 
 def check_int(name: str, value: Any, low: int) -> None:

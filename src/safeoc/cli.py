@@ -15,7 +15,7 @@ from typing import Annotated, Any
 
 import typer
 
-import safeoc  # noqa: F401  (registers the environments)
+import safeoc  # registers the environments; its version for --version
 from safeoc.checks import Diverged
 from safeoc.deep.config import PPOCConfig
 from safeoc.io import Interrupted, run_lock
@@ -53,6 +53,44 @@ plot_app = typer.Typer(
 app.add_typer(plot_app, name="plot")
 
 
+VERSIONED_PACKAGES = ("torch", "gymnasium", "mujoco", "numpy", "numba", "ray")
+
+
+def version_line() -> str:
+    """``safeoc X.Y.Z`` and the versions of its main dependencies that are installed (read
+    from the installed metadata, without importing them)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    found = []
+    for name in VERSIONED_PACKAGES:
+        try:
+            found.append(f"{name} {version(name)}")
+        except PackageNotFoundError:
+            continue
+    return f"safeoc {safeoc.__version__} ({', '.join(found)}; Python {sys.version.split()[0]})"
+
+
+def print_version(value: bool) -> None:
+    if value:
+        typer.echo(version_line())
+        raise typer.Exit()
+
+
+@app.callback()
+def main_options(
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version",
+            is_eager=True,
+            callback=print_version,
+            help="Print the versions of safeoc and its main dependencies, then exit.",
+        ),
+    ] = False,
+) -> None:
+    """safeoc: Safe Option-Critic with a Bellman-style variance of return."""
+
+
 class UserError(Exception):
     """A bad value from the user: reported as one line, exit status 2."""
 
@@ -78,6 +116,12 @@ SWEEP_STOP = (
     "stopped: finished runs are kept and unfinished ones resume from their checkpoints when "
     "the same command is launched again"
 )
+
+
+def check_seed(seed: int | None, flag: str = "--seed") -> None:
+    """A seed option is a non-negative integer (NumPy's generators take no negative seed)."""
+    if seed is not None and seed < 0:
+        raise UserError(f"{flag} must be >= 0, got {seed}")
 
 
 def tabular_stop(out: Path) -> str:
@@ -325,6 +369,7 @@ def evaluate_cmd(
     out: Annotated[Path | None, Opt(help="Tabular output folder [RUN/eval_*].")] = None,
 ) -> None:
     """Evaluate a run: tabular runs exactly or by Monte Carlo, deep runs by roll-outs."""
+    check_seed(seed)
 
     from safeoc.runs import RunFolder
 
@@ -390,8 +435,7 @@ def check_critic_cmd(
             f"check-critic needs the 'deep' extra: pip install -e '.[deep]' ({err})"
         ) from None
     check_settings(states, rollouts, horizon, prefix="--")
-    if seed < 0:
-        raise UserError(f"--seed must be >= 0, got {seed}")
+    check_seed(seed)
     with stopped_by_ctrl_c(lambda: "stopped: nothing written"):
         result = check_critic(run, states, rollouts, seed, horizon, out, progress=progress)
     typer.echo(summary_table(result))
@@ -410,6 +454,7 @@ def theory_check_cmd(
 
     if not 1 <= partly < trained:
         raise UserError(f"need 1 <= --partly < --trained, got {partly} and {trained}")
+    check_seed(seed)
     result = theory_check(partly=partly, trained=trained, seed=seed, echo=typer.echo)
     if out is not None:
         from safeoc.io import write_json
@@ -435,6 +480,7 @@ def reproduce_fourrooms_cmd(
     overwrite: Annotated[bool, Opt(help="Replace an existing OUT.")] = False,
 ) -> None:
     """Figures 1-4 of the paper, a report and a summary, for option-critic and Safe OC."""
+    check_seed(seed)
     from dataclasses import replace
 
     from safeoc.experiments.fourrooms import FourRoomsSettings, reproduce_fourrooms
@@ -491,6 +537,7 @@ def reproduce_critic_study_cmd(
     ] = None,
 ) -> None:
     """Every variance target against the Monte Carlo oracle, on every run of the study."""
+    check_seed(seed)
     try:
         from safeoc.experiments.critic_check import check_settings
         from safeoc.experiments.critic_study import check_study, study_report
@@ -636,7 +683,8 @@ def main(argv: list[str] | None = None) -> int:
         # Outside standalone mode Click returns a command's ``typer.Exit`` code, not raises it.
         code = app(args=argv, prog_name="safeoc", standalone_mode=False)
     except typer.TyperException as err:  # usage errors from the command-line parser
-        if type(err).__name__ == "NoArgsIsHelpError":  # the help is already printed
+        if type(err).__name__ == "NoArgsIsHelpError":  # a bare group: its help, not an error
+            typer.echo(err.format_message())
             return 0
         typer.echo(f"error: {err.format_message()}".replace("\n", " "), err=True)
         return err.exit_code

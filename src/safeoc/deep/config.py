@@ -35,7 +35,7 @@ class PPOCConfig:
     n_options: int = 2
     """Options; 1 is plain PPO."""
     psi: float = 0.0
-    """Variance penalty psi, in scaled-reward units (0: PPOC)."""
+    """Variance penalty psi, in scaled-reward units (0: PPOC; < 0 risk-seeking)."""
     gamma: float = 0.99
     """Discount."""
     gae_lambda: float = 0.95
@@ -123,7 +123,7 @@ class PPOCConfig:
             )
         for name in ("gamma", "gae_lambda", "variance_lambda"):
             check_number(name, getattr(self, name), 0.0, 1.0)
-        check_number("psi", self.psi, 0.0, 1e6)
+        check_number("psi", self.psi, -1e6, 1e6)
         check_number("learning_rate", self.learning_rate, 0.0, 1.0, open_low=True)
         check_number("clip", self.clip, 0.0, 10.0, open_low=True)
         for name in ("vf_coef", "sigma_coef", "ent_coef", "option_ent_coef", "deliberation_cost"):

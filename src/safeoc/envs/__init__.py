@@ -48,9 +48,22 @@ def register_envs() -> None:
 register_envs()
 
 
+def check_env_id(env_id: str) -> None:
+    """``env_id`` has one of the forms ``gymnasium.make`` accepts: ``Id`` (``Hopper-v5``,
+    ``safeoc/FourRooms-v0``) or ``module:Id`` (the module is imported first)."""
+    parts = env_id.split(":") if isinstance(env_id, str) else []
+    if not parts or len(parts) > 2 or not all(p.strip() for p in parts):
+        raise ValueError(
+            f"bad environment id {env_id!r}: expected Id (e.g. 'Hopper-v5', "
+            "'safeoc/FourRooms-v0') or module:Id (e.g. 'my_envs:MyEnv-v0')"
+        )
+
+
 def make_env(env_id: str, **kwargs: object) -> gym.Env:
     """``gymnasium.make`` whose failures are one-line ``ValueError``s: an unknown id, a
-    ``module:Id`` whose module does not import, arguments the environment does not take."""
+    ``module:Id`` whose module does not import, arguments the environment does not take,
+    an id of neither accepted form (``check_env_id``)."""
+    check_env_id(env_id)
     try:
         return gym.make(env_id, **kwargs)
     except gym.error.Error as err:
@@ -72,6 +85,7 @@ __all__ = [
     "FourRoomsEnv",
     "GridLayout",
     "TabularModel",
+    "check_env_id",
     "make_env",
     "parse_layout",
     "register_envs",

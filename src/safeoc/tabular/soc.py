@@ -67,17 +67,23 @@ class SOCConfig:
     temperature: float = DEFAULT_TEMPERATURE
     """Softmax temperature T of pi and mu (paper: not given; docs/algorithm.md)."""
     alpha_q: float = 0.15
-    """Critic step size alpha_x (paper: 0.15)."""
+    """Critic step size alpha_x in [0, 1] (paper: 0.15).
+
+    A TD step ``Q += alpha (target - Q)`` above 1 moves past its target (and diverges from 2),
+    so the critics' step sizes are bounded by 1."""
     alpha_sigma: float = 0.05
-    """Variance step size alpha_y (paper: 0.05)."""
+    """Variance step size alpha_y in [0, 1] (paper: 0.05)."""
     alpha_theta: float = 1e-3
-    """Intra-option policy step size (paper: 1e-3)."""
+    """Intra-option policy step size, any finite value >= 0 (paper: 1e-3).
+
+    The actors' parameters are softmax and sigmoid logits, for which no step size bound
+    holds (the paper gives none)."""
     alpha_nu: float = 5e-3
-    """Termination step size (paper: 5e-3)."""
+    """Termination step size, any finite value >= 0 (paper: 5e-3)."""
     alpha_kappa: float = 5e-4
-    """Policy-over-options step size (paper: 5e-4)."""
+    """Policy-over-options step size, any finite value >= 0 (paper: 5e-4)."""
     psi: float = 0.0
-    """Variance penalty psi (paper: 0 for option-critic, 0.1 for Safe OC).
+    """Variance penalty psi (paper: 0 for option-critic, 0.1 for Safe OC; < 0 risk-seeking).
 
     The learner also takes a table over (s, w) instead (``psi_table``)."""
     bootstrap: Bootstrap = "greedy"
@@ -109,8 +115,10 @@ class SOCConfig:
         check_int("n_options", self.n_options, 1)
         check_number("gamma", self.gamma, 0.0, 1.0)
         check_number("temperature", self.temperature, 1e-6, 1e6)
-        for name in ("alpha_q", "alpha_sigma", "alpha_theta", "alpha_nu", "alpha_kappa"):
+        for name in ("alpha_q", "alpha_sigma"):  # a TD step above 1 overshoots its target
             check_number(name, getattr(self, name), 0.0, 1.0)
+        for name in ("alpha_theta", "alpha_nu", "alpha_kappa"):  # softmax/sigmoid logits
+            check_number(name, getattr(self, name), 0.0)
         check_number("psi", self.psi, -1e6, 1e6)
         check_number("q_init", self.q_init, -1e9, 1e9)
         check_number("sigma_init", self.sigma_init, 0.0, 1e12)
