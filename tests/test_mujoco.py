@@ -18,6 +18,7 @@ from safeoc.experiments.mujoco import (
     LAST,
     Fig5Settings,
     choose_psi,
+    main_runs_psi,
     read_runs,
     reproduce_mujoco,
     sweep_text,
@@ -59,10 +60,16 @@ def test_the_committed_stage2_file_is_the_commands_stage2_with_the_rules_psi(
         for r in runs
     ]
     psi_star = choose_psi(rows, Fig5Settings())["psi_star"]
+    # Stage 2 ran with psi 1.0, the rule's choice when it averaged the last 10 logged returns;
+    # with the one definition of the final return (the last 50) the rule gives 0.5, and the
+    # report says both (CHANGELOG).
+    assert psi_star == 0.5 and main_runs_psi(runs, Fig5Settings()) == 1.0
     generated = tmp_path / "stage2.toml"
-    generated.write_text(sweep_text(Fig5Settings(), psi_star))
+    generated.write_text(sweep_text(Fig5Settings(), 1.0))
     committed = names(ROOT / "examples" / "sweeps" / "fig5_stage2.toml", tmp_path)
-    assert psi_star == 1.0 and committed == names(generated, tmp_path)
+    assert committed == names(generated, tmp_path)
+    report = (ROOT / "results" / "mujoco" / "report.md").read_text()
+    assert "trained with psi = 1.0, not the psi* = 0.5" in report
 
 
 def rows_with(means: dict[float, list[float]]) -> list[dict[str, object]]:
@@ -130,8 +137,8 @@ def write_run(
         writer.writerow(["update", "global_step", "episodic_return", "psi_adv_ratio"])
         for k, r in enumerate(returns):
             writer.writerow([k + 1, 2048 * (k + 1), r, 0.01 * psi])
-    final = float(returns[-10:].mean())
-    (folder / "result.json").write_text(json.dumps({**config, "final_return": final}))
+    # A result.json from another definition of the final return: nothing may read it.
+    (folder / "result.json").write_text(json.dumps({**config, "final_return": -1e9}))
     (folder / "eval").mkdir()
     episodes = level + rng.normal(0, 50 if psi == 0 else 10, size=20)
     evaluation = {
@@ -170,7 +177,11 @@ def test_report_is_rebuilt_from_run_folders(
     summary = json.loads((tmp_path / "fig5" / "summary.json").read_text())
     assert summary["psi_rule"]["psi_star"] == 0.5
     task = summary["tasks"]["Walker2d-v5"]
-    final = {k: np.array([r[-LAST:].mean() for r in v]) for k, v in series.items()}
+    final = {k: np.array([r[-50:].mean() for r in v]) for k, v in series.items()}
+    assert LAST == 50
+    by_psi = summary["psi_rule"]["mean_final_return_by_psi"]
+    assert by_psi["0.5"] == pytest.approx(final[(2, 0.5)].mean())
+    assert by_psi["0.0"] == pytest.approx(final[(2, 0.0)].mean())
     safe, ppoc, ppo = final[(2, 0.5)], final[(2, 0.0)], final[(1, 0.0)]
     assert task["Safe-PPOC"]["final_return_mean"] == pytest.approx(safe.mean())
     assert task["PPOC"]["std_across_seeds"] == pytest.approx(ppoc.std(ddof=1))

@@ -265,6 +265,16 @@ def test_deep_trainer_sweep(tmp_path: Path) -> None:
     assert set(frame["n_options"]) == {1, 2} and (frame["steps"] == 256).all()
 
 
+def test_a_deep_final_return_is_the_mean_of_the_last_50_logged_returns() -> None:
+    from safeoc.runs import deep_final_return
+
+    logged = [float(k) for k in range(70)]
+    assert deep_final_return(logged) == pytest.approx(sum(range(20, 70)) / 50)
+    logged[65] = float("nan")  # an update that ended no episode
+    assert deep_final_return(logged) == pytest.approx((sum(range(20, 70)) - 65) / 49)
+    assert deep_final_return([3.0, 5.0]) == 4.0
+
+
 def test_a_finished_run_with_other_settings_is_refused(tmp_path: Path) -> None:
     out = tmp_path / "deep"
     sweep_file = write(tmp_path, TINY_DEEP_SWEEP)

@@ -21,9 +21,9 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
-import pandas as pd
+import numpy as np
 
 import safeoc
 from safeoc.checkpoint import CheckpointError
@@ -46,7 +46,22 @@ EVALUATION_FILE = "evaluation.json"
 TENSORBOARD_FOLDER = "tb"
 CHECKPOINT_FILES = {"tabular": "checkpoint.npz", "deep": "checkpoint.pt"}
 TRAINERS = tuple(CHECKPOINT_FILES)
+FINAL_UPDATES = 50
+"""A deep run's final return averages its last ``FINAL_UPDATES`` logged returns."""
 
+
+def deep_final_return(episodic_returns: Any) -> float:
+    """A deep run's final return: the mean of the last ``FINAL_UPDATES`` values of
+    progress.csv's ``episodic_return`` (each the mean undiscounted return of the last 100
+    training episodes at that update), updates that logged none (NaN) left out. The one
+    definition that result.json, the Fig. 5 psi rule and the Fig. 5 report use."""
+    tail = np.asarray(episodic_returns, dtype=float)[-FINAL_UPDATES:]
+    logged = tail[~np.isnan(tail)]
+    return float(logged.mean()) if logged.size else float("nan")
+
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 C = TypeVar("C")
 
@@ -163,6 +178,8 @@ class RunFolder:
 
     def read_progress(self) -> pd.DataFrame:
         """Deep: one row per update (columns as ``deep.training`` logs them)."""
+        import pandas as pd  # ~0.4 s to import: only where a table is read
+
         return pd.read_csv(self.progress_file)
 
     def read_evaluation(self) -> dict[str, Any] | None:

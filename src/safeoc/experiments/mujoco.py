@@ -43,11 +43,11 @@ from safeoc.experiments.stats import (
     std_ratio,
 )
 from safeoc.io import made_folder, read_json, write_json, write_text
-from safeoc.runs import RunFolder
+from safeoc.runs import FINAL_UPDATES, RunFolder, deep_final_return
 
 ENVS = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")
 PSI_GRID = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
-LAST = 50
+LAST = FINAL_UPDATES  # the window of the final return and of the within-run std
 RESAMPLES = 10_000
 ALGORITHMS = ("PPO", "PPOC", "Safe-PPOC")
 
@@ -130,7 +130,8 @@ def sweep_text(settings: Fig5Settings, psi_star: float | None) -> str:
 def choose_psi(rows: list[dict[str, Any]], settings: Fig5Settings) -> dict[str, Any]:
     """psi*: the largest psi > 0 of the sweep whose mean final return over its seeds is at
     least ``tolerance`` x the mean final return of PPOC (psi = 0) on the same seeds, on the sweep
-    task (``result.json``'s ``final_return``: the mean of the last 10 logged returns). With no
+    task (``runs.deep_final_return``: the mean of the last 50 logged returns, as in the
+    report's tables and result.json). With no
     such psi, the smallest psi > 0 of the grid (and the report says so)."""
     seeds = set(range(settings.sweep_seeds))
     means = {}
@@ -203,7 +204,7 @@ def read_run(folder: Path) -> Run | None:
         steps=column("global_step"),
         returns=column("episodic_return"),
         psi_adv_ratio=column("psi_adv_ratio"),
-        final_return=float(run.read_result()["final_return"]),
+        final_return=deep_final_return(progress["episodic_return"]),
         eval_std=float(stochastic.get("std_return", float("nan"))),
         eval_mean=float(stochastic.get("mean_return", float("nan"))),
     )
@@ -222,7 +223,7 @@ def group_stats(runs: list[Run], seed: int) -> dict[str, Any]:
     each seed), their mean and IQM with 95% bootstrap CIs, the across-seed std, the mean
     within-run std over the last ``LAST`` updates, the evaluation's per-episode std, psi's
     logged effect."""
-    final = np.array([np.nanmean(r.returns[-LAST:]) for r in runs])
+    final = np.array([r.final_return for r in runs])
     within = np.array([np.nanstd(r.returns[-LAST:], ddof=1) for r in runs])
     return {
         "seeds": sorted(r.seed for r in runs),
@@ -247,8 +248,8 @@ def compare(safe: list[Run], ppoc: list[Run], seed: int) -> dict[str, Any]:
     """Safe-PPOC against PPOC on one task: the ratios of across-seed std, of mean final return
     and of mean per-episode evaluation std (95% bootstrap CIs, seeds resampled within each
     algorithm), and the Brown-Forsythe (Levene, median-centred) test of equal spread."""
-    x = np.array([np.nanmean(r.returns[-LAST:]) for r in safe])
-    y = np.array([np.nanmean(r.returns[-LAST:]) for r in ppoc])
+    x = np.array([r.final_return for r in safe])
+    y = np.array([r.final_return for r in ppoc])
     ex, ey = np.array([r.eval_std for r in safe]), np.array([r.eval_std for r in ppoc])
     return {
         "std_ratio": float(std_ratio(x, y)),
@@ -300,9 +301,21 @@ def verdicts(c: dict[str, Any]) -> dict[str, str]:
     }
 
 
+def main_runs_psi(runs: list[Run], settings: Fig5Settings) -> float | None:
+    """The psi that stage 2 trained Safe-PPOC with: the one psi > 0 of the option runs on the
+    tasks other than the sweep's (None before stage 2, or if they disagree)."""
+    found = {
+        r.psi
+        for r in runs
+        if r.env in settings.envs and r.env != settings.sweep_env and r.options == 2 and r.psi > 0
+    }
+    return found.pop() if len(found) == 1 else None
+
+
 def summarise(runs: list[Run], settings: Fig5Settings, psi_rule: dict[str, Any]) -> dict[str, Any]:
-    """Everything the report shows, from the finished runs."""
-    psi_star = psi_rule["psi_star"]
+    """Everything the report shows, from the finished runs: Safe-PPOC is psi_rule's
+    ``main_runs_psi`` where stage 2 has run, its ``psi_star`` otherwise."""
+    psi_star = psi_rule.get("main_runs_psi") or psi_rule["psi_star"]
     out: dict[str, Any] = {"settings": asdict(settings), "psi_rule": psi_rule, "tasks": {}}
     for k, env in enumerate(settings.envs):
         groups = {
@@ -492,15 +505,30 @@ def psi_rule_lines(s: dict[str, Any], rule: dict[str, Any]) -> list[str]:
     means = rule["mean_final_return_by_psi"]
     fallback = " (no psi reached the bar: the smallest psi of the grid)"
     return [
-        f"The largest psi of the sweep whose mean final return (result.json, last 10 logged "
-        f"returns) over seeds 0-{s['sweep_seeds'] - 1} is at least {s['tolerance']:.0%} of "
-        f"PPOC's (psi = 0) on {s['sweep_env']}: bar {rule['bar']:.1f}.",
+        f"The largest psi of the sweep whose mean final return (as in every table here: the "
+        f"mean over the last {LAST} updates) over seeds 0-{s['sweep_seeds'] - 1} is at least "
+        f"{s['tolerance']:.0%} of PPOC's (psi = 0) on {s['sweep_env']}: bar {rule['bar']:.1f}.",
         "",
         "| psi | " + " | ".join(means) + " |",
         "|---|" + "---|" * len(means),
         "| mean final return | " + " | ".join(f"{v:.1f}" for v in means.values()) + " |",
         "",
         f"**psi* = {rule['psi_star']}**" + (fallback if rule["no_psi_within_bar"] else ""),
+        *main_runs_psi_lines(rule),
+    ]
+
+
+def main_runs_psi_lines(rule: dict[str, Any]) -> list[str]:
+    """A warning, where stage 2's runs were trained with a psi other than the rule's psi*."""
+    trained = rule.get("main_runs_psi")
+    if trained is None or trained == rule["psi_star"]:
+        return []
+    return [
+        "",
+        f"**The main runs (stage 2) were trained with psi = {trained}, not the psi* = "
+        f"{rule['psi_star']} that the rule gives on these runs**: stage 2 was launched with the "
+        "psi* of an earlier definition of the final return (the mean of the last 10 logged "
+        "returns; CHANGELOG). Every table below is of the runs as trained.",
     ]
 
 
@@ -579,6 +607,7 @@ def report_mujoco(out: Path, settings: Fig5Settings) -> dict[str, Any]:
         if settings.psi is not None
         else choose_psi(rows, settings)
     )
+    psi_rule["main_runs_psi"] = main_runs_psi(runs, settings)
     summary = summarise(runs, settings, psi_rule)
     summary["provenance"] = provenance_line(out)
     if (out / CALIBRATION_FILE).is_file():

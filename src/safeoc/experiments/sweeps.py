@@ -63,7 +63,7 @@ from safeoc.io import (
     write_json,
     write_text,
 )
-from safeoc.runs import TRAINERS, RunFolder
+from safeoc.runs import TRAINERS, RunFolder, deep_final_return
 
 MAX_RUNS = 100_000
 TOP_KEYS = {"trainer", "name", "seeds", "base", "grid", "runs"}
@@ -310,8 +310,10 @@ def train_deep_run(folder: Path, cfg: Any) -> dict[str, float]:
         tensorboard=False,
     )
     progress = run.read_progress()
-    tail = progress["episodic_return"].tail(10)
-    return {"final_return": float(tail.mean()), "steps": int(progress["global_step"].iloc[-1])}
+    return {
+        "final_return": deep_final_return(progress["episodic_return"]),
+        "steps": int(progress["global_step"].iloc[-1]),
+    }
 
 
 def single_thread() -> None:
