@@ -6,6 +6,7 @@ import copy
 import dataclasses
 import json
 from pathlib import Path
+from typing import NamedTuple
 
 import gymnasium as gym
 import numpy as np
@@ -16,6 +17,7 @@ from safeoc.checkpoint import CheckpointError
 from safeoc.cli import main
 from safeoc.deep.acting import act_compiled, act_reference
 from safeoc.deep.envs import SubprocessEnvBatch
+from safeoc.deep.fused import FusedAdamUpdate
 from safeoc.deep.networks import NumpyHeads, OptionCriticNet
 from safeoc.deep.ppoc import (
     Minibatch,
@@ -462,9 +464,12 @@ def test_compiled_update_equals_the_eager_one(target: str, side: bool) -> None:
     # same weights and the same Adam state (which checkpoints store); floating-point order
     # differs. Measured: weights 1.8e-7 at most (1.0 between two seeds), Adam moments 2e-5 of
     # their largest entry. Also with another target and the side variance heads (their own
-    # clip groups and loss term).
+    # clip groups and loss term). The run is 4 rollouts long, so the annealed learning rate
+    # falls to 3/4, 1/2 and 1/4 of lr0 in these updates: a compiled path that kept lr0 would
+    # move the weights by a third more, far outside the tolerances.
     cfg = PPOCConfig(
         **{**SMALL, "env": "Pendulum-v1", "psi": 0.1, "max_grad_norm": 0.05},
+        total_steps=4 * SMALL["n_steps"] * SMALL["num_envs"],
         variance_target=target,
         side_variance_heads=side,
     )
@@ -475,7 +480,7 @@ def test_compiled_update_equals_the_eager_one(target: str, side: bool) -> None:
         stats_a, stats_b = a.learn(a.collect()), b.learn(b.collect())
         for key in ("total", "variance", "policy", "value", "termination", "approx_kl"):
             assert stats_a[key] == pytest.approx(stats_b[key], rel=1e-4, abs=1e-6), key
-    assert a.optimizer.param_groups[0]["lr"] < cfg.learning_rate
+    assert a.optimizer.param_groups[0]["lr"] == pytest.approx(cfg.learning_rate / 2)
     for (name, pa), pb in zip(a.net.named_parameters(), b.net.parameters(), strict=True):
         torch.testing.assert_close(pa, pb, rtol=1e-5, atol=1e-6, msg=name)
         sa, sb = a.optimizer.state[pa], b.optimizer.state[pb]
@@ -489,6 +494,57 @@ def test_compiled_update_equals_the_eager_one(target: str, side: bool) -> None:
     for (name, pa), pb in zip(a.net.named_parameters(), b.net.parameters(), strict=True):
         torch.testing.assert_close(pa, pb, rtol=1e-5, atol=1e-6, msg=name)
     assert PPOCConfig(total_steps=100_000).compiled and not PPOCConfig(total_steps=99_999).compiled
+
+
+class ClipBatch(NamedTuple):
+    x: torch.Tensor
+
+
+class TwoGroups(torch.nn.Module):
+    """Two parameter groups whose quadratic losses have gradients of known norms."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.big = torch.nn.Parameter(torch.full((5,), 3.0))
+        self.small = torch.nn.Parameter(torch.full((4,), 0.01))
+
+
+def test_compiled_clip_scales_only_gradients_above_the_norm() -> None:
+    # Gradient norms: ||big|| = mean(x) sqrt(5) 3 ~ 6.7 and ||small|| = sqrt(4) 0.01 = 0.02
+    # at the start, with the clip norm c = 0.5 between them: the first group is clipped and the
+    # second must be left as it is (the clamp at 1: unclamped, c / ||g|| = 25 would scale it
+    # up). Against clip_grad_norm_ per group and torch.optim.Adam over four steps.
+    max_grad_norm = 0.5
+    def losses(mb: ClipBatch) -> dict[str, torch.Tensor]:
+        return {
+            "total": 0.5 * mb.x.mean() * (net.big**2).sum(),
+            "variance": 0.5 * (net.small**2).sum(),
+        }
+
+    torch.manual_seed(0)
+    net, eager = TwoGroups(), TwoGroups()
+    batch = ClipBatch(1.0 + 0.1 * torch.rand(16, 1))
+    adam = torch.optim.Adam(net.parameters(), lr=0.1, eps=1e-5)
+    fused = FusedAdamUpdate(
+        net, losses, ("total", "variance"), ([net.big], [net.small]), adam, max_grad_norm
+    )
+    reference = torch.optim.Adam(eager.parameters(), lr=0.1, eps=1e-5)
+    fused.read()
+    packed = fused.pack(batch)
+    for _ in range(4):
+        fused(packed, lr=torch.tensor(0.1))
+        reference.zero_grad()
+        loss = 0.5 * batch.x.mean() * (eager.big**2).sum() + 0.5 * (eager.small**2).sum()
+        loss.backward()
+        for p in (eager.big, eager.small):
+            torch.nn.utils.clip_grad_norm_([p], max_grad_norm)
+        reference.step()
+    fused.write()
+    # Adam's step hardly sees a gradient's scale; its first moment holds the clipped gradient.
+    for p, q in ((net.big, eager.big), (net.small, eager.small)):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+        m, m_ref = adam.state[p]["exp_avg"], reference.state[q]["exp_avg"]
+        torch.testing.assert_close(m, m_ref, rtol=1e-5, atol=1e-9)
 
 
 def test_truncation_bootstraps_and_termination_does_not() -> None:
@@ -513,6 +569,28 @@ def test_truncation_bootstraps_and_termination_does_not() -> None:
     delta = cart.advantages(ro)["delta"]
     np.testing.assert_allclose(delta[ends], ro.rewards[ends] - ro.q[ends], rtol=1e-6)
     assert (live[ends] == 0).all()
+
+
+def test_an_option_is_redrawn_after_a_time_limit_truncation() -> None:
+    # Terminations never fire (beta ~ 1e-13) and mu picks option 1 (logit +30 against -30);
+    # the running option is set to 0 by hand, so it stays 0 until the episode ends. Pendulum-v1
+    # only truncates (at step 200): there the next episode's option is drawn from mu, so it is
+    # 1 from step 200 on. Skipping that redraw would keep option 0.
+    cfg = PPOCConfig(env="Pendulum-v1", n_steps=256, num_envs=1, n_minibatches=4, compile=False)
+    agent = SafePPOC(cfg)
+    with torch.no_grad():
+        for head, bias in (
+            (agent.net.beta_head, [-30.0, -30.0]),
+            (agent.net.option_head, [-30.0, 30.0]),
+        ):
+            head.weight.zero_()
+            head.bias.copy_(torch.tensor(bias))
+    agent.option[:] = 0
+    agent.episode_start[:] = False
+    ro = agent.collect()
+    assert ro.terminated.sum() == 0 and np.flatnonzero(ro.cut[:, 0]).tolist() == [199]
+    assert (ro.options[:200, 0] == 0).all() and (ro.options[200:, 0] == 1).all()
+    assert ro.chosen[200, 0] == 1 and ro.chosen[1:200, 0].sum() == 0
 
 
 def test_logged_losses_are_minibatch_means_and_diagnostics_are_logged(tmp_path: Path) -> None:
