@@ -1,6 +1,6 @@
 """Safe-PPOC's training speed against Stable-Baselines3 PPO and raw environment stepping.
 
-Run: ``python benchmarks/deep_speed.py [--env Hopper-v5] [--updates 20]``. Three whole
+Run: ``python benchmarks/deep_speed.py [--env Hopper-v5] [--updates 20] [--short]``. Three whole
 processes, one after the other, each on one thread, each timed from its start (imports
 included) to its end:
 
@@ -11,9 +11,14 @@ included) to its end:
   normalisation), for the same number of steps;
 - the raw environment, stepped with random actions for the same number of steps.
 
+``--short``: safeoc runs a default run of exactly ``--updates`` x 2048 steps instead (40,960 at
+the default 20: below the compile threshold, so the eager update), the run a user tries first.
+
 Prints the wall time and steps/s of each, safeoc's steady rate (updates after the first, from
-its log) and its first update (which holds the compilation), the share of safeoc's time in
-rollouts and in updates, the ratios, and a last line of JSON.
+its log) and its first update (which holds any compilation), the share of safeoc's time in
+rollouts and in updates, the ratios, and each process's fixed cost: its wall time minus the
+time inside its training loop (safeoc: the logged rollout and update seconds; SB3: ``learn``),
+which is start-up (imports, environment, model) and teardown. The last line is JSON.
 """
 
 from __future__ import annotations
@@ -31,7 +36,7 @@ from pathlib import Path
 BATCH = 2048
 
 
-def sb3_worker(env: str, steps: int) -> None:
+def sb3_worker(env: str, steps: int, timing: str) -> None:
     import gymnasium as gym
     import torch
     from stable_baselines3 import PPO
@@ -60,7 +65,9 @@ def sb3_worker(env: str, steps: int) -> None:
         seed=0,
         verbose=0,
     )
+    start = time.perf_counter()
     model.learn(steps)
+    Path(timing).write_text(json.dumps({"learn_s": time.perf_counter() - start}))
 
 
 def raw_worker(env: str, steps: int) -> None:
@@ -87,30 +94,44 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="Hopper-v5")
     parser.add_argument("--updates", type=int, default=20)
+    parser.add_argument(
+        "--short", action="store_true", help="a default run of --updates x 2048 steps (eager)"
+    )
     parser.add_argument("--worker", choices=["sb3", "raw"], help=argparse.SUPPRESS)
     parser.add_argument("--steps", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--timing", help=argparse.SUPPRESS)
     args = parser.parse_args()
-    if args.worker:
-        (sb3_worker if args.worker == "sb3" else raw_worker)(args.env, args.steps)
+    if args.worker == "sb3":
+        sb3_worker(args.env, args.steps, args.timing)
+        return
+    if args.worker == "raw":
+        raw_worker(args.env, args.steps)
         return
     steps = args.updates * BATCH
     me = [sys.executable, __file__, "--env", args.env, "--steps", str(steps)]
     with tempfile.TemporaryDirectory() as tmp:
         run = Path(tmp) / "run"
         command = [sys.executable, "-m", "safeoc.cli", "train", "deep", "--env", args.env]
-        options = ["--psi", "0.1", "--options", "2", "--max-updates", str(args.updates)]
+        options = ["--psi", "0.1", "--options", "2"]
+        options += ["--steps", str(steps)] if args.short else ["--max-updates", str(args.updates)]
         ours = timed([*command, *options, "--out", str(run), "--no-progress", "--no-tensorboard"])
         with (run / "progress.csv").open(newline="") as f:
             rows = list(csv.DictReader(f))
+        timing = Path(tmp) / "sb3.json"
+        theirs = timed([*me, "--worker", "sb3", "--timing", str(timing)])
+        sb3_learn = json.loads(timing.read_text())["learn_s"]
     first = float(rows[0]["rollout_seconds"]) + float(rows[0]["update_seconds"])
     rollout = sum(float(r["rollout_seconds"]) for r in rows[1:])
     update = sum(float(r["update_seconds"]) for r in rows[1:])
     steady = BATCH * (len(rows) - 1) / (rollout + update)
-    theirs = timed([*me, "--worker", "sb3"])
+    ours_fixed = ours - first - rollout - update
     raw = timed([*me, "--worker", "raw"])
     result = {
         "env": args.env,
         "steps": steps,
+        "mode": "short (eager)" if args.short else "1M-step run stopped (compiled)",
+        "safeoc_fixed_s": round(ours_fixed, 2),
+        "sb3_fixed_s": round(theirs - sb3_learn, 2),
         "safeoc_process_s": round(ours, 2),
         "safeoc_steps_per_s": round(steps / ours, 1),
         "safeoc_steady_steps_per_s": round(steady, 1),
@@ -132,6 +153,10 @@ def main() -> None:
         f"rollouts {shares[0]:.0%}, in updates {shares[1]:.0%}"
     )
     print(f"Stable-Baselines3 PPO: {theirs:.1f} s, {steps / theirs:,.0f} steps/s")
+    print(
+        f"fixed cost (wall time outside the training loop): safeoc {ours_fixed:.1f} s, "
+        f"Stable-Baselines3 {theirs - sb3_learn:.1f} s"
+    )
     print(f"raw {args.env} stepping, random actions: {raw:.1f} s, {steps / raw:,.0f} steps/s")
     print(
         f"ratio: {result['ratio_safeoc_over_sb3']:.2f}x Stable-Baselines3, "
