@@ -150,7 +150,7 @@ def test_every_config_field_has_a_docstring() -> None:
     from safeoc.options import config_options, field_docs
     from safeoc.tabular.soc import SOCConfig
 
-    assert field_docs(SOCConfig)["alpha_q"] == "Critic step size alpha_x (paper: 0.15)."
+    assert field_docs(SOCConfig)["gamma"] == "Discount (paper: 0.99)."
 
     @dataclass
     class Half:

@@ -432,7 +432,7 @@ def test_cli_train_deep(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
     assert main(args) == 2
     assert "exists; pass --resume" in capsys.readouterr().err
     for extra, message in [
-        (["--psi", "-1"], "psi must be a finite number in [0, 1e+06], got -1.0"),
+        (["--psi", "-2e6"], "psi must be a finite number in [-1e+06, 1e+06], got -2000000.0"),
         (["--env", "NoSuchEnv-v0"], "unknown environment 'NoSuchEnv-v0'"),
         (["--options", "0"], "n_options must be an int >= 1, got 0"),
     ]:
