@@ -515,6 +515,7 @@ def test_compiled_clip_scales_only_gradients_above_the_norm() -> None:
     # second must be left as it is (the clamp at 1: unclamped, c / ||g|| = 25 would scale it
     # up). Against clip_grad_norm_ per group and torch.optim.Adam over four steps.
     max_grad_norm = 0.5
+
     def losses(mb: ClipBatch) -> dict[str, torch.Tensor]:
         return {
             "total": 0.5 * mb.x.mean() * (net.big**2).sum(),

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -30,15 +31,14 @@ def check_number(
         )
 
 
-def risk_seeking_note(psi: float) -> str | None:
-    """The note a run with a negative psi gets: the objective Q - psi sigma then rewards
-    variance (risk-seeking); None for psi >= 0."""
-    if psi >= 0:
-        return None
-    return (
-        f"note: psi = {psi:g} < 0 rewards the variance of return (a risk-seeking agent); "
-        "psi > 0 penalises it, psi = 0 is the risk-neutral option-critic"
-    )
+def note_risk_seeking(psi: float, echo: Callable[[str], None] | None) -> None:
+    """Tell ``echo`` when a new run's psi is negative: the objective Q - psi sigma then rewards
+    variance (a risk-seeking agent)."""
+    if psi < 0 and echo is not None:
+        echo(
+            f"note: psi = {psi:g} < 0 rewards the variance of return (a risk-seeking agent); "
+            "psi > 0 penalises it, psi = 0 is the risk-neutral option-critic"
+        )
 
 
 def check_int(name: str, value: Any, low: int) -> None:

@@ -22,7 +22,7 @@ import torch
 from tqdm import tqdm
 
 from safeoc.checkpoint import CheckpointError
-from safeoc.checks import Diverged, first_non_finite, risk_seeking_note
+from safeoc.checks import Diverged, first_non_finite, note_risk_seeking
 from safeoc.deep.config import OPERATIONAL_FIELDS, PPOCConfig
 from safeoc.deep.ppoc import CHECKPOINT_KIND, SafePPOC
 from safeoc.io import atomic_write, check_same_settings, removed_on_failure, run_lock
@@ -91,9 +91,7 @@ def train_deep(
         if cfg is None:
             raise ValueError("a new run needs a configuration")
         agent = SafePPOC(cfg)  # checks the environment before anything is written
-        psi_note = risk_seeking_note(cfg.psi)
-        if echo is not None and psi_note is not None:
-            echo(psi_note)
+        note_risk_seeking(cfg.psi, echo)
     if echo is not None and not agent.envs.exact_snapshots():
         echo(
             f"note: {cfg.env} cannot be snapshotted: checkpoints keep everything but the "

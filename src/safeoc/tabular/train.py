@@ -27,7 +27,7 @@ from safeoc.checkpoint import (
     load_arrays,
     save_arrays,
 )
-from safeoc.checks import Diverged, check_memory, first_non_finite, risk_seeking_note
+from safeoc.checks import Diverged, check_memory, first_non_finite, note_risk_seeking
 from safeoc.envs import make_env
 from safeoc.envs.model import TabularModel, tabular_model
 from safeoc.io import (
@@ -286,9 +286,7 @@ def train_tabular(
         raise ValueError("a new run needs a configuration")
     problem = make_problem(cfg)  # validates before anything is written
     tell_notes(problem, echo)
-    psi_note = risk_seeking_note(cfg.soc.psi)
-    if echo is not None and psi_note is not None:
-        echo(psi_note)
+    note_risk_seeking(cfg.soc.psi, echo)
     check_memory(f"a run of {cfg.trials} trials x {cfg.episodes} episodes", run_bytes(cfg, problem))
     run.prepare(overwrite)
     with run_lock(folder):
