@@ -11,6 +11,9 @@ included) to its end:
   normalisation), for the same number of steps;
 - the raw environment, stepped with random actions for the same number of steps.
 
+``--variance-target td`` (or another target) passes that target to safeoc, to compare the
+speed of two targets run by run.
+
 ``--short``: safeoc runs a default run of exactly ``--updates`` x 2048 steps instead (40,960 at
 the default 20: below the compile threshold, so the eager update), the run a user tries first.
 
@@ -97,6 +100,11 @@ def main() -> None:
     parser.add_argument(
         "--short", action="store_true", help="a default run of --updates x 2048 steps (eager)"
     )
+    parser.add_argument(
+        "--variance-target",
+        choices=["td", "deviation", "dve"],
+        help="pass this variance target to safeoc (default: the trainer's default)",
+    )
     parser.add_argument("--worker", choices=["sb3", "raw"], help=argparse.SUPPRESS)
     parser.add_argument("--steps", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--timing", help=argparse.SUPPRESS)
@@ -114,6 +122,8 @@ def main() -> None:
         command = [sys.executable, "-m", "safeoc.cli", "train", "deep", "--env", args.env]
         options = ["--psi", "0.1", "--options", "2"]
         options += ["--steps", str(steps)] if args.short else ["--max-updates", str(args.updates)]
+        if args.variance_target:
+            options += ["--variance-target", args.variance_target]
         ours = timed([*command, *options, "--out", str(run), "--no-progress", "--no-tensorboard"])
         with (run / "progress.csv").open(newline="") as f:
             rows = list(csv.DictReader(f))
@@ -130,6 +140,7 @@ def main() -> None:
         "env": args.env,
         "steps": steps,
         "mode": "short (eager)" if args.short else "1M-step run stopped (compiled)",
+        "variance_target": args.variance_target or "default",
         "safeoc_fixed_s": round(ours_fixed, 2),
         "sb3_fixed_s": round(theirs - sb3_learn, 2),
         "safeoc_process_s": round(ours, 2),

@@ -797,6 +797,7 @@ def test_side_variance_heads_change_nothing_else() -> None:
 def test_configs_from_before_the_variance_target_read_as_the_papers() -> None:
     # config.json of version 2 (the committed Fig. 5 runs) lacks the three fields: those runs
     # learned the paper's target without side heads, whatever today's defaults are.
+    assert PPOCConfig().variance_target == "deviation"  # today's default: the oracle's choice
     saved = {k: v for k, v in dataclasses.asdict(PPOCConfig()).items()}
     for name in ("variance_target", "variance_lambda", "side_variance_heads"):
         del saved[name]

@@ -37,7 +37,8 @@ def network_policy(agent: SafePPOC) -> OptionPolicy:
     return OptionPolicy(pi=softmax(h["pi_out"]), beta=h["beta"], mu=softmax(h["option_logits"]))
 
 
-def test_critic_targets_are_unbiased_at_the_exact_values() -> None:
+@pytest.mark.parametrize("target", ["td", "deviation"])
+def test_critic_targets_are_unbiased_at_the_exact_values(target: str) -> None:
     # Act with a fixed option policy and critics equal to its exact Q(s, w) and sigma(s, w):
     # the mean of the Q and sigma targets over the visits of each (s, w) must be the exact
     # value, within 4 standard errors (from 500 rollouts taken as batches) and 3% of the mean
@@ -47,7 +48,13 @@ def test_critic_targets_are_unbiased_at_the_exact_values() -> None:
     # spread of Q over the next option, which the variance on arrival must hold, is a large
     # part of sigma. Measured: at most 2.1 standard errors and 1.6%.
     agent = SafePPOC(
-        chain_config(env="safeoc_test/QuietChain-v0", n_steps=8, num_envs=64, n_minibatches=4)
+        chain_config(
+            env="safeoc_test/QuietChain-v0",
+            n_steps=8,
+            num_envs=64,
+            n_minibatches=4,
+            variance_target=target,
+        )
     )
     model = agent.envs.envs[0].unwrapped.model()
     S, W = model.n_states, 2
@@ -119,14 +126,22 @@ def train_critics_only(cfg: PPOCConfig) -> tuple[SafePPOC, OptionPolicy, ExactVa
     return agent, policy, evaluate(policy, model, cfg.gamma)
 
 
-def test_trained_critics_equal_the_exact_mean_and_variance() -> None:
+@pytest.mark.parametrize("target", ["td", "deviation"])
+def test_trained_critics_equal_the_exact_mean_and_variance(target: str) -> None:
     # 100k steps with the policies fixed: learned Q(s, w) and sigma(s, w) against the exact
     # values of that policy, errors averaged with the expected visits of (s, w) as weights.
     # sigma: within 10% of the exact sigma; Q: within 7% of the return's standard deviation
     # sqrt(sigma) (the scale of the noise Q is learned from; |Q| ~ 1 is smaller than that
     # std ~ 3, so a bound relative to |Q| would measure noise). Measured on seeds 0-3: sigma
     # 1.1-5.1%, Q 2.5-4.6% (seed 0: 4.5%, 3.5%).
-    cfg = chain_config(n_steps=64, num_envs=8, n_minibatches=4, n_epochs=4, total_steps=102_400)
+    cfg = chain_config(
+        n_steps=64,
+        num_envs=8,
+        n_minibatches=4,
+        n_epochs=4,
+        total_steps=102_400,
+        variance_target=target,
+    )
     cfg = PPOCConfig(**{**cfg.__dict__, "learning_rate": 3e-3, "option_ent_coef": 0.0})
     agent, policy, exact = train_critics_only(cfg)
     model = agent.envs.envs[0].unwrapped.model()

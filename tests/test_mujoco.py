@@ -13,6 +13,7 @@ from scipy import stats
 
 from safeoc import cli
 from safeoc.cli import main
+from safeoc.deep.config import PPOCConfig
 from safeoc.experiments import mujoco
 from safeoc.experiments.mujoco import (
     LAST,
@@ -70,6 +71,24 @@ def test_the_committed_stage2_file_is_the_commands_stage2_with_the_rules_psi(
     assert committed == names(generated, tmp_path)
     report = (ROOT / "results" / "mujoco" / "report.md").read_text()
     assert "trained with psi = 1.0, not the psi* = 0.5" in report
+
+
+def test_every_committed_run_is_a_run_of_the_stage2_file_with_its_settings(
+    tmp_path: Path,
+) -> None:
+    """A relaunch of fig5_stage2.toml into results/mujoco/runs skips every committed run: each
+    folder is one of the file's runs by name, and its saved settings are the requested ones
+    (the paper's variance target, whatever the trainer's default is)."""
+    from safeoc.deep.training import check_run_config
+
+    runs_dir = ROOT / "results" / "mujoco" / "runs"
+    sweep = load_sweep(ROOT / "examples" / "sweeps" / "fig5_stage2.toml", runs_dir)
+    assert sorted(Path(r.folder).name for r in sweep.runs) == sorted(
+        d.name for d in runs_dir.iterdir()
+    )
+    for spec in sweep.runs:
+        assert spec.config["variance_target"] == "td"
+        check_run_config(Path(spec.folder), PPOCConfig(**spec.config))
 
 
 def rows_with(means: dict[float, list[float]]) -> list[dict[str, object]]:

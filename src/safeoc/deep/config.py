@@ -56,13 +56,14 @@ class PPOCConfig:
     """Weight of the critic loss."""
     sigma_coef: float = 0.5
     """Weight of the variance-critic loss."""
-    variance_target: Literal["td", "deviation", "dve"] = "td"
-    """Variance critic's target: td (the paper's), deviation, dve (docs/deep.md).
+    variance_target: Literal["td", "deviation", "dve"] = "deviation"
+    """Variance critic's target: deviation, td (the paper's), dve (docs/deep.md).
 
-    td: reward delta^2, discount gamma^2 (Theorem 1); deviation: the squared deviation of the
-    lambda-return from Q with the variance bootstrapped where it bootstraps (lambda:
-    ``variance_lambda``); dve: Sherstan et al.'s direct estimator of the lambda-return's
-    variance (reward delta^2, discount (gamma lambda)^2)."""
+    deviation (the default, chosen by the Monte Carlo oracle of the critic study): the squared
+    deviation of the lambda-return from Q with the variance bootstrapped where it bootstraps
+    (lambda: ``variance_lambda``); td: reward delta^2, discount gamma^2 (Theorem 1), which
+    counts Q's error at every future state; dve: Sherstan et al.'s direct estimator of the
+    lambda-return's variance (reward delta^2, discount (gamma lambda)^2)."""
     variance_lambda: float = 1.0
     """Lambda of the deviation target (1: the return to the rollout's end)."""
     side_variance_heads: bool = False

@@ -66,6 +66,9 @@ class Fig5Settings:
     psi: float | None = None  # None: psi* by the rule of ``choose_psi``
     tolerance: float = 0.9
     eval_episodes: int = 20
+    # Every run's variance target, written into the sweep files so that they do not follow the
+    # trainer's default: Fig. 5 tests the paper's estimator (delta^2 reward, gamma^2 discount).
+    variance_target: str = "td"
     extra: dict[str, Any] = field(default_factory=dict)  # other PPOCConfig fields, all runs
 
     def __post_init__(self) -> None:
@@ -78,6 +81,8 @@ class Fig5Settings:
             raise ValueError(f"psi_grid must hold 0 (PPOC) and no negative psi: {self.psi_grid}")
         if self.psi is not None and not self.psi > 0:
             raise ValueError(f"psi of Safe-PPOC must be > 0, got {self.psi!r}")
+        if "variance_target" in self.extra:
+            raise ValueError("set Fig. 5's variance target with variance_target, not in extra")
         if not 0 < self.tolerance <= 1:
             raise ValueError(f"tolerance must be in (0, 1], got {self.tolerance!r}")
 
@@ -117,6 +122,7 @@ def sweep_text(settings: Fig5Settings, psi_star: float | None) -> str:
         "",
         "[base]",
         f"total_steps = {settings.steps}",
+        f"variance_target = {json.dumps(settings.variance_target)}",
     ]
     lines += [f"{k} = {json.dumps(v)}" for k, v in sorted(settings.extra.items())]
     for run in stage_runs(settings, psi_star):
