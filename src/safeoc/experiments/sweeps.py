@@ -14,6 +14,10 @@ the seeds::
     [[runs]]                       # optional explicit settings, combined with the grid
     temperature = 0.5
 
+A deep sweep may also set ``eval_episodes = N`` (top level): each run's final policy is then
+evaluated over N episodes (``safeoc evaluate``'s ``RUN/eval/evaluation.json``, both modes) as
+soon as the run finishes, by the worker that trained it, while its checkpoint is there.
+
 Any field of the trainer's configuration can be set (tabular: ``TabularRunConfig`` and
 ``SOCConfig`` fields, e.g. ``psi``, ``temperature``, ``bootstrap``, ``alpha_theta``; deep:
 ``PPOCConfig`` fields, e.g. ``psi``, ``n_options``, ``env``). Every run gets a folder named
@@ -66,7 +70,7 @@ from safeoc.io import (
 from safeoc.runs import TRAINERS, RunFolder, deep_final_return
 
 MAX_RUNS = 100_000
-TOP_KEYS = {"trainer", "name", "seeds", "base", "grid", "runs"}
+TOP_KEYS = {"trainer", "name", "seeds", "base", "grid", "runs", "eval_episodes"}
 
 
 class SweepError(ValueError):
@@ -120,6 +124,7 @@ class RunSpec:
     settings: dict[str, Any]
     config: dict[str, Any]
     folder: str
+    eval_episodes: int = 0  # deep: evaluate the final policy over this many episodes
 
 
 @dataclass(frozen=True)
@@ -156,6 +161,13 @@ def load_sweep(path: str | os.PathLike[str], out: str | os.PathLike[str] | None 
     if trainer not in TRAINERS:
         raise SweepError(f"{p}: trainer must be one of {list(TRAINERS)}, got {trainer!r}")
     seeds = checked_seeds(data.get("seeds", [0]), str(p))
+    eval_episodes = data.get("eval_episodes", 0)
+    if type(eval_episodes) is not int or not 0 <= eval_episodes <= 100_000:
+        raise SweepError(
+            f"{p}: eval_episodes must be an integer in [0, 100000], got {eval_episodes!r}"
+        )
+    if eval_episodes and trainer != "deep":
+        raise SweepError(f"{p}: eval_episodes is for the deep trainer, not {trainer!r}")
     types = field_types(trainer)
 
     def check(table: dict[str, Any], where: str, is_grid: bool = False) -> None:
@@ -213,6 +225,7 @@ def load_sweep(path: str | os.PathLike[str], out: str | os.PathLike[str] | None 
                         settings,
                         config,
                         str(folder.resolve() / run_name(settings, config)),
+                        eval_episodes,
                     )
                 )
     folders = [spec.folder for spec in runs]
@@ -245,19 +258,31 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     cfg = build_config(spec.trainer, spec.config)
     check_run_settings(folder, spec.trainer, cfg)
     if run.is_finished():
-        return run.read_result()
-    start = time.perf_counter()
-    metrics = (
-        train_tabular_run(folder, cfg) if spec.trainer == "tabular" else train_deep_run(folder, cfg)
-    )
-    row = {
-        **spec.settings,
-        **metrics,
-        "seconds": time.perf_counter() - start,
-        "folder": folder.name,
-    }
-    run.write_result(row)
+        row = run.read_result()
+    else:
+        start = time.perf_counter()
+        trained = train_tabular_run if spec.trainer == "tabular" else train_deep_run
+        metrics = trained(folder, cfg)
+        row = {
+            **spec.settings,
+            **metrics,
+            "seconds": time.perf_counter() - start,
+            "folder": folder.name,
+        }
+        run.write_result(row)
+    if spec.eval_episodes:
+        evaluate_finished_run(folder, spec.eval_episodes)
     return row
+
+
+def evaluate_finished_run(folder: Path, episodes: int) -> None:
+    """Evaluate a finished deep run's final policy once (while its checkpoint is there)."""
+    from safeoc.deep.evaluate import evaluate_deep
+    from safeoc.deep.training import TRAINER
+
+    run = RunFolder(folder)
+    if run.read_evaluation() is None and run.has_checkpoint(TRAINER):
+        evaluate_deep(folder, episodes=episodes)
 
 
 def check_run_settings(folder: Path, trainer: str, cfg: Any) -> None:
