@@ -764,6 +764,25 @@ def test_running_statistics_equal_the_weighted_moments_of_all_rows() -> None:
         np.testing.assert_array_equal(running, g)
 
 
+@pytest.mark.parametrize("compiled", [False, True])
+def test_at_psi_0_the_variance_target_changes_only_the_variance_critic(compiled: bool) -> None:
+    # PPOC (psi 0) is the baseline of Safe-PPOC with any variance target (the risky-task
+    # experiment trains it once): the variance critic has its own trunk, loss and clip group,
+    # so training with td or deviation leaves every other parameter the same bit for bit.
+    cfg = PPOCConfig(**{**SMALL, "env": "Pendulum-v1", "psi": 0.0, "compile": compiled})
+    a = SafePPOC(dataclasses.replace(cfg, variance_target="td"))
+    b = SafePPOC(dataclasses.replace(cfg, variance_target="deviation"))
+    for _ in range(2):
+        a.learn(a.collect())
+        b.learn(b.collect())
+    differ = {
+        name
+        for name, p in a.net.state_dict().items()
+        if not torch.equal(p, b.net.state_dict()[name])
+    }
+    assert differ and all(n.startswith(("variance.", "sigma_head.")) for n in differ), differ
+
+
 def test_side_variance_heads_change_nothing_else() -> None:
     # psi acts through the main variance critic only: with the side heads trained beside it
     # (their own trunks, clip groups and loss), every other parameter and logged value is the

@@ -54,6 +54,9 @@ def write(tmp_path: Path, text: str, name: str = "sweep.toml") -> Path:
         ('trainer = "tabular"\n[[runs]]\nseeds = [1, 1]', "[[runs]] #1: seeds must be"),
         ('trainer = "tabular"\n[[runs]]\nseeds = -1', "seeds must be a non-empty list"),
         ('trainer = "tabular"\n[base]\nseeds = [1]', "unknown field 'seeds'"),
+        ('trainer = "deep"\neval_episodes = -1', "eval_episodes must be an integer in [0, 100000]"),
+        ('trainer = "deep"\neval_episodes = 2.5', "eval_episodes must be an integer in"),
+        ('trainer = "tabular"\neval_episodes = 5', "eval_episodes is for the deep trainer"),
         (
             'trainer = "tabular"\n[[runs]]\npsi = 0.1\n[[runs]]\npsi = 0.1',
             "the run {'psi': 0.1, 'seed': 0} is listed more than once",
@@ -263,6 +266,24 @@ def test_deep_trainer_sweep(tmp_path: Path) -> None:
     assert not outcome.failures and len(outcome.rows) == 2
     frame = pd.read_parquet(out / "results.parquet")
     assert set(frame["n_options"]) == {1, 2} and (frame["steps"] == 256).all()
+
+
+def test_a_sweep_evaluates_each_finished_run_once(tmp_path: Path) -> None:
+    text = "eval_episodes = 3\n" + TINY_DEEP_SWEEP
+    out = tmp_path / "deep"
+    outcome = run_sweep(write(tmp_path, text), out)
+    assert not outcome.failures
+    (folder,) = [p for p in out.iterdir() if p.is_dir()]
+    evaluation = json.loads((folder / "eval" / "evaluation.json").read_text())
+    assert evaluation["episodes"] == 3 and len(evaluation["stochastic"]["returns"]) == 3
+    # Launched again, the finished run is neither retrained nor evaluated again.
+    stamp = (folder / "eval" / "evaluation.json").stat().st_mtime_ns
+    run_sweep(write(tmp_path, text), out)
+    assert (folder / "eval" / "evaluation.json").stat().st_mtime_ns == stamp
+    # Without the key nothing is evaluated.
+    plain = tmp_path / "plain"
+    run_sweep(write(tmp_path, TINY_DEEP_SWEEP, "plain.toml"), plain)
+    assert not list(plain.glob("*/eval"))
 
 
 def test_a_deep_final_return_is_the_mean_of_the_last_50_logged_returns() -> None:
