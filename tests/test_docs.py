@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import importlib
 import inspect
-import os
 import re
 from pathlib import Path
 
@@ -59,3 +58,77 @@ def test_the_link_check_sees_a_broken_link(tmp_path: Path) -> None:
     page = tmp_path / "page.md"
     page.write_text("[ok](page.md) [gone](missing.md#x) `[code](nope.md)` [web](https://x.org)\n")
     assert relative_links(page) == ["page.md", "missing.md#x"]
+
+
+API_MODULES = (
+    "safeoc.agents",
+    "safeoc.envs",
+    "safeoc.returns",
+    "safeoc.tabular.soc",
+    "safeoc.tabular.exact",
+    "safeoc.tabular.montecarlo",
+    "safeoc.runs",
+)
+
+
+def public_callables() -> list[tuple[str, object]]:
+    """Every public function and class of the API reference's modules, and every public
+    method of those classes."""
+    found = []
+    for name in API_MODULES:
+        module = importlib.import_module(name)
+        for attr in sorted(vars(module)):
+            obj = getattr(module, attr)
+            if attr.startswith("_") or getattr(obj, "__module__", None) != module.__name__:
+                continue
+            if inspect.isfunction(obj):
+                found.append((f"{name}.{attr}", obj))
+            elif inspect.isclass(obj):
+                found.append((f"{name}.{attr}", obj))
+                for m, member in vars(obj).items():
+                    if not m.startswith("_") and inspect.isfunction(member):
+                        found.append((f"{name}.{attr}.{m}", member))
+    return found
+
+
+def undocumented(obj: object) -> list[str]:
+    """What a docstring lacks: all of it, or the names of the parameters it does not mention."""
+    doc = inspect.getdoc(obj) or ""
+    if not doc.strip():
+        return ["a docstring"]
+    if not inspect.isfunction(obj):
+        return []
+    params = [p for p in inspect.signature(obj).parameters if p not in ("self", "cls")]
+    return [p for p in params if not re.search(rf"\b{re.escape(p)}\b", doc)]
+
+
+def test_every_public_name_has_a_docstring_naming_its_arguments() -> None:
+    gaps = {name: gap for name, obj in public_callables() if (gap := undocumented(obj))}
+    assert not gaps, gaps
+
+
+def test_the_docstring_check_sees_a_missing_argument() -> None:
+    def documented(alpha: float, beta: float) -> float:
+        """alpha times 2.
+
+        Args:
+            alpha: a number.
+        """
+        return 2 * alpha + 0 * beta
+
+    assert undocumented(documented) == ["beta"]
+    assert undocumented(lambda: None) == ["a docstring"]
+
+
+def test_the_cli_reference_lists_every_command_and_option() -> None:
+    from safeoc.cli_reference import cli_reference, command_tree, walk
+
+    page = cli_reference()
+    for words, command in walk(command_tree(), ("safeoc",)):
+        assert f"## `{' '.join(words)}`" in page
+        for param in command.params:
+            if param.param_type_name == "option" and not param.hidden:
+                assert f"`{param.opts[0]}`" in page, (words, param.opts)
+    (line,) = [x for x in page.splitlines() if x.startswith("| `--variance-target` |")]
+    assert line.startswith("| `--variance-target` | td \\| deviation \\| dve |")
+    assert line.endswith("[deviation] |")  # the deep trainer's defaults come from PPOCConfig
