@@ -11,6 +11,7 @@ exclude_docs: |
   *.json
 theme:
   name: material
+  font: false  # system fonts: the site loads nothing from the network
   features:
     - navigation.sections
     - navigation.indexes

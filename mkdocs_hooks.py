@@ -43,9 +43,7 @@ def site_path_of(repo_path: str) -> str | None:
 
 def on_files(files: Files, config: Any) -> Files:
     for repo_path, site_path in outside_pages().items():
-        files.append(
-            File.generated(config, site_path, abs_src_path=str(ROOT / repo_path))
-        )
+        files.append(File.generated(config, site_path, abs_src_path=str(ROOT / repo_path)))
     from safeoc.cli_reference import cli_reference
 
     files.append(File.generated(config, "cli.md", content=cli_reference()))

@@ -29,7 +29,7 @@ PAGES = {
     "benchmarks.html": ["Stable-Baselines3"],
     "changelog.html": ["Unreleased"],
     "cli.html": ["safeoc train deep", "--variance-target", "safeoc reproduce mujoco"],
-    "api.html": ["safe_ppoc_advantages", "PPOCConfig", "RunFolder", "evaluate"],
+    "api.html": ["option_critic_advantages", "deviation_variance_advantages", "PPOCConfig", "RunFolder", "evaluate"],
 }
 
 
@@ -56,7 +56,8 @@ def test_pages_render_with_their_images_in_a_browser(site: Path) -> None:
             for text in texts:
                 assert text in body, (name, text)
             broken = page.eval_on_selector_all(
-                "article img", "els => els.filter(e => !(e.complete && e.naturalWidth > 0))"
+                "article img",
+                "els => els.filter(e => !(e.complete && e.naturalWidth > 0))"
                 ".map(e => e.getAttribute('src'))",
             )
             assert not broken, (name, broken)

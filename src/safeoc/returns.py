@@ -15,7 +15,18 @@ import numpy as np
 def td_errors(
     r_t: np.ndarray, discount_t: np.ndarray, v_tm1: np.ndarray, v_t: np.ndarray
 ) -> np.ndarray:
-    """delta_t = r_t + discount_t v_t - v_tm1 (v_tm1: value of the state acted in)."""
+    """delta_t = r_t + discount_t v_t - v_tm1 (v_tm1: value of the state acted in).
+
+    Args:
+        r_t: rewards, shape (T, ...).
+        discount_t: per-step discount gamma (1 - terminated_t), shape (T, ...).
+        v_tm1: values of the states acted in, s_t, shape (T, ...).
+        v_t: values of the next states s_{t+1} (of the final observation after a
+            truncation), shape (T, ...).
+
+    Returns:
+        delta_t, shape (T, ...).
+    """
     return r_t + discount_t * v_t - v_tm1
 
 
@@ -29,6 +40,12 @@ def gae(
         discount_t: per-step discount (0 after termination), shape (T, ...).
         lambda_: the GAE lambda in [0, 1].
         cut_t: 1 where the trajectory ends at step t (terminated or truncated), shape (T, ...).
+
+    Returns:
+        A_t, float64, of the shape of ``delta_t``.
+
+    Raises:
+        ValueError: where the shapes of ``delta_t``, ``discount_t`` and ``cut_t`` differ.
     """
     if delta_t.shape != discount_t.shape or delta_t.shape != cut_t.shape:
         raise ValueError(f"shapes differ: {delta_t.shape}, {discount_t.shape}, {cut_t.shape}")
@@ -41,7 +58,14 @@ def gae(
 
 
 def variance_rewards(delta_t: np.ndarray) -> np.ndarray:
-    """The reward of the variance Bellman equation: delta_t^2 (discount gamma^2)."""
+    """The reward of the variance Bellman equation: delta_t^2 (discount gamma^2).
+
+    Args:
+        delta_t: TD errors of the mean critic, shape (T, ...).
+
+    Returns:
+        delta_t^2, of the shape of ``delta_t``.
+    """
     return delta_t * delta_t
 
 
@@ -55,6 +79,14 @@ def mixture_moments(p: np.ndarray, mean: np.ndarray, var: np.ndarray) -> tuple[n
 
     With ``p = mu(.|s)``, ``mean = Q(s, .)`` and ``var = sigma(s, .)`` this is V(s) and the
     variance of the return at s when the option is still to be chosen, sigma_V(s).
+
+    Args:
+        p: the mixture's weights (summing to 1) on the last axis, shape (..., K).
+        mean: the components' means, shape (..., K).
+        var: the components' variances, shape (..., K).
+
+    Returns:
+        ``(m, v)``: the mixture's mean and variance, each of shape (...).
     """
     m = (p * mean).sum(-1)
     return m, (p * (var + (mean - m[..., None]) ** 2)).sum(-1)
@@ -79,6 +111,18 @@ def arrival_moments(
         A_sigma^beta = sigma - sigma_V + (2 beta - 1) (Q - V + xi)^2  (= -dsigma_U / dbeta)
 
     Returns (U, sigma_U, A_Q^beta, A_sigma^beta).
+
+    Args:
+        beta: beta(s', w), the running option's termination probability at s', shape (...).
+        q_w: Q(s', w), the running option's mean of return at s'.
+        sigma_w: sigma(s', w), its variance of return at s'.
+        v: V(s') = sum_w' mu(w'|s') Q(s', w'), the mean when the option is to be chosen.
+        sigma_v: sigma_V(s'), the variance when the option is to be chosen
+            (``mixture_moments``).
+        xi: the deliberation cost xi of a termination.
+
+    Returns:
+        ``(U, sigma_U, A_Q^beta, A_sigma^beta)``, arrays of the inputs' broadcast shape.
     """
     a_q = q_w - v + xi
     u = q_w - beta * a_q
@@ -112,7 +156,23 @@ def lambda_return_advantages(
     """The lambda-return of ``reward_t`` with ``discount_t``, bootstrapped from a head with
     values ``v_t`` at s_t and ``v_next`` at s_{t+1}, minus v_t, in GAE form:
 
-        A_t = GAE(reward_t + discount_t v_next - v_t; discount, lambda)."""
+        A_t = GAE(reward_t + discount_t v_next - v_t; discount, lambda).
+
+    Args:
+        reward_t: the rewards of the return, shape (T, ...).
+        discount_t: per-step discount (0 after termination), shape (T, ...).
+        cut_t: 1 where the trajectory segment ends at step t (terminated or truncated), shape
+            (T, ...).
+        v_t: the head's values at s_t, shape (T, ...).
+        v_next: the head's values at s_{t+1}, shape (T, ...).
+        lambda_: the lambda of the lambda-return, in [0, 1].
+
+    Returns:
+        A_t, shape (T, ...); A_t + v_t is the lambda-return.
+
+    Raises:
+        ValueError: where the arrays' shapes differ (``gae``).
+    """
     return gae(td_errors(reward_t, discount_t, v_t, v_next), discount_t, lambda_, cut_t)
 
 
@@ -131,7 +191,25 @@ def td_variance_advantages(
         A_sigma = GAE(delta_bar; gamma^2, lambda).
 
     Fixed point: sigma(s) = E[sum_k gamma^2k delta_{t+k}^2 | s_t = s] whatever lambda; with
-    Q = Q* + eps every future state's error enters squared, (gamma eps_{k+1} - eps_k)^2."""
+    Q = Q* + eps every future state's error enters squared, (gamma eps_{k+1} - eps_k)^2.
+
+    Args:
+        delta_t: TD errors of the mean critic, shape (T, ...).
+        live_t: 1 - terminated_t, shape (T, ...).
+        cut_t: 1 where the trajectory segment ends at step t (terminated or truncated), shape
+            (T, ...).
+        sigma_t: the variance head's values at s_t, shape (T, ...).
+        sigma_next: its values at s_{t+1} (``next_values``: the sampled next option's inside a
+            segment, the arrival moment sigma_U at its end), shape (T, ...).
+        gamma: the discount gamma.
+        lambda_: the GAE lambda, in [0, 1].
+
+    Returns:
+        A_sigma, shape (T, ...); A_sigma + sigma_t is the variance target R_sigma_t.
+
+    Raises:
+        ValueError: where the arrays' shapes differ (``gae``).
+    """
     discount = gamma**2 * live_t
     return lambda_return_advantages(
         variance_rewards(delta_t), discount, cut_t, sigma_t, sigma_next, lambda_
@@ -161,7 +239,25 @@ def deviation_variance_advantages(
 
     The paper's delta_t^2 is the lambda = 0 case; the cross term 2 gamma lambda delta_t D_{t+1},
     zero in expectation for exact Q (the paper's Lemma 1), makes the errors of Q telescope:
-    at lambda = 1 the target is (G_t - Q(s_t))^2 and Q = Q* + eps biases it by eps(s_t)^2 only."""
+    at lambda = 1 the target is (G_t - Q(s_t))^2 and Q = Q* + eps biases it by eps(s_t)^2 only.
+
+    Args:
+        delta_t: TD errors of the mean critic, shape (T, ...).
+        live_t: 1 - terminated_t, shape (T, ...).
+        cut_t: 1 where the trajectory segment ends at step t (terminated or truncated), shape
+            (T, ...).
+        sigma_t: the variance head's values at s_t, shape (T, ...).
+        sigma_next: its values at s_{t+1} (``next_values``: the sampled next option's inside a
+            segment, the arrival moment sigma_U at its end), shape (T, ...).
+        gamma: the discount gamma.
+        lambda_: the lambda of the lambda-return (of D and of the GAE), in [0, 1].
+
+    Returns:
+        A_sigma, shape (T, ...); A_sigma + sigma_t is the variance target R_sigma_t.
+
+    Raises:
+        ValueError: where the arrays' shapes differ (``gae``).
+    """
     cont = 1.0 - cut_t
     cont[-1] = 0.0
     d = gae(delta_t, gamma * live_t, lambda_, cut_t)
@@ -189,7 +285,25 @@ def dve_variance_advantages(
     Fixed point: Var[G^lambda_t | s_t] for exact Q (the variance of the lambda-return the mean
     critic regresses on, not of the return: lower than Var[G] where rewards are noisy); with
     Q = Q* + eps the errors compound as in ``td_variance_advantages`` but over a horizon of
-    1 / (1 - gamma^2 lambda^2) steps instead of 1 / (1 - gamma^2)."""
+    1 / (1 - gamma^2 lambda^2) steps instead of 1 / (1 - gamma^2).
+
+    Args:
+        delta_t: TD errors of the mean critic, shape (T, ...).
+        live_t: 1 - terminated_t, shape (T, ...).
+        cut_t: 1 where the trajectory segment ends at step t (terminated or truncated), shape
+            (T, ...).
+        sigma_t: the variance head's values at s_t, shape (T, ...).
+        sigma_next: its values at s_{t+1} (``next_values``: the sampled next option's inside a
+            segment, the arrival moment sigma_U at its end), shape (T, ...).
+        gamma: the discount gamma.
+        lambda_: the lambda of the lambda-return (in the discount and of the GAE), in [0, 1].
+
+    Returns:
+        A_sigma, shape (T, ...); A_sigma + sigma_t is the variance target R_sigma_t.
+
+    Raises:
+        ValueError: where the arrays' shapes differ (``gae``).
+    """
     discount = (gamma * lambda_) ** 2 * live_t
     return lambda_return_advantages(
         variance_rewards(delta_t), discount, cut_t, sigma_t, sigma_next, lambda_
@@ -212,7 +326,25 @@ def second_moment_advantages(
         A_M  = GAE(r^2 + 2 gamma live r Q_next + gamma^2 live M_next - M; gamma^2, lambda),
 
     and the variance M - Q^2 (indirect). Its error is M's error plus 2 Q eps: relative errors of
-    M are multiplied by Q^2 / Var[G], large where the return's spread is small against its mean."""
+    M are multiplied by Q^2 / Var[G], large where the return's spread is small against its mean.
+
+    Args:
+        reward_t: the rewards r_t (after deliberation costs), shape (T, ...).
+        live_t: 1 - terminated_t, shape (T, ...).
+        cut_t: 1 where the trajectory segment ends at step t (terminated or truncated), shape
+            (T, ...).
+        q_next: the mean critic's Q at s_{t+1} (``next_values``), shape (T, ...).
+        m_t: the second-moment head's values M at s_t, shape (T, ...).
+        m_next: its values M at s_{t+1} (``next_values``), shape (T, ...).
+        gamma: the discount gamma.
+        lambda_: the GAE lambda, in [0, 1].
+
+    Returns:
+        A_M, shape (T, ...); A_M + m_t is the target of M.
+
+    Raises:
+        ValueError: where the arrays' shapes differ (``gae``).
+    """
     discount = gamma**2 * live_t
     reward = reward_t * reward_t + 2.0 * gamma * live_t * reward_t * q_next
     return lambda_return_advantages(reward, discount, cut_t, m_t, m_next, lambda_)
@@ -227,7 +359,18 @@ VARIANCE_ADVANTAGES = {
 
 def next_values(x_t: np.ndarray, x_end: np.ndarray, cut_t: np.ndarray) -> np.ndarray:
     """x at s_{t+1} with the sampled next option inside a segment (row t + 1), ``x_end`` (the
-    arrival value) where the segment ends at t (cut, or the rollout's last row)."""
+    arrival value) where the segment ends at t (cut, or the rollout's last row).
+
+    Args:
+        x_t: a head's values at s_t with the sampled option w_t, shape (T, ...).
+        x_end: its arrival values at s_{t+1} with w_t, shape (T, ...).
+        cut_t: 1 where the trajectory segment ends at step t (terminated or truncated), shape
+            (T, ...).
+
+    Returns:
+        x at s_{t+1}, shape (T, ...): ``x_t[t + 1]`` inside a segment, ``x_end[t]`` where it
+        ends.
+    """
     inside = np.zeros(x_t.shape, dtype=bool)
     inside[:-1] = cut_t[:-1] == 0
     return np.where(inside, np.roll(x_t, -1, axis=0), x_end)
@@ -281,6 +424,36 @@ def option_critic_advantages(
     ``ret_side_<name>`` and act on nothing else. ``ret_dev1`` is the lambda = 1 "deviation"
     target of the main head, (G_t - Q)^2 to the segment's end plus the bootstrapped variance:
     a cheap check of sigma's scale (``sigma`` should match its mean).
+
+    Args:
+        r_t: rewards, shape (T, N) (N parallel environments).
+        terminated_t: 1 where the episode terminated at step t, shape (T, N).
+        cut_t: 1 where the segment ends at step t (terminated, truncated), shape (T, N).
+        switch_t: 1 where w_t was drawn because the previous option terminated at s_t,
+            shape (T, N).
+        q_t: Q(s_t, w_t), shape (T, N).
+        sigma_t: sigma(s_t, w_t), shape (T, N).
+        v_t: V(s_t), shape (T, N).
+        sigma_v_t: sigma_V(s_t), shape (T, N).
+        u_next: the arrival mean U at s_{t+1} with w_t, shape (T, N).
+        sigma_u_next: the arrival variance sigma_U at s_{t+1} with w_t, shape (T, N).
+        gamma: the discount gamma.
+        lambda_: the GAE lambda of A_Q (and of the "td" and "dve" targets), in [0, 1].
+        psi: the variance penalty psi.
+        xi: the deliberation cost xi of a switch.
+        variance_target: the main head's target, a key of ``VARIANCE_ADVANTAGES``.
+        variance_lambda: the lambda of the "deviation" target (main or side head).
+        side: the side heads, name ("td", "deviation", "dve" or "moment") -> (values at s_t,
+            arrival values at s_{t+1}), each of shape (T, N); None for none.
+
+    Returns:
+        Arrays of shape (T, N) under the keys ``"a_q"`` (A_Q), ``"a_sigma"`` (A_sigma),
+        ``"adv"``, ``"adv_option"``, ``"ret_q"``, ``"ret_sigma"``, ``"delta"`` (the TD errors,
+        switch costs included), ``"ret_dev1"`` and one ``"ret_side_<name>"`` per side head.
+
+    Raises:
+        KeyError: where ``variance_target`` or a side head's name is not a known target.
+        ValueError: where the arrays' shapes differ (``gae``).
     """
     live = 1.0 - terminated_t
     q_next = next_values(q_t, u_next, cut_t)

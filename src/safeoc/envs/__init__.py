@@ -24,7 +24,11 @@ RISKY_MAX_EPISODE_STEPS = 1000
 
 
 def register_envs() -> None:
-    """Register the safeoc environments (idempotent)."""
+    """Register the safeoc environments (idempotent).
+
+    Registers ``ENV_IDS`` (the four rooms, ``MAX_EPISODE_STEPS`` steps) and ``RISKY_ENV_IDS``
+    (``RISKY_MAX_EPISODE_STEPS`` steps) with Gymnasium, each one only if it is not registered yet.
+    """
     entry = "safeoc.envs.fourrooms:FourRoomsEnv"
     layouts = {ENV_IDS[0]: FROZEN_FOUR_ROOMS_LAYOUT, ENV_IDS[1]: FOUR_ROOMS_LAYOUT}
     for env_id, layout in layouts.items():
@@ -50,7 +54,16 @@ register_envs()
 
 def check_env_id(env_id: str) -> None:
     """``env_id`` has one of the forms ``gymnasium.make`` accepts: ``Id`` (``Hopper-v5``,
-    ``safeoc/FourRooms-v0``) or ``module:Id`` (the module is imported first)."""
+    ``safeoc/FourRooms-v0``) or ``module:Id`` (the module is imported first).
+
+    Args:
+        env_id: the environment id to check (only its form: whether it is registered is
+            ``make_env``'s concern).
+
+    Raises:
+        ValueError: where ``env_id`` is not a string, or has more than one ``:`` or a blank
+            part.
+    """
     parts = env_id.split(":") if isinstance(env_id, str) else []
     if not parts or len(parts) > 2 or not all(p.strip() for p in parts):
         raise ValueError(
@@ -62,7 +75,20 @@ def check_env_id(env_id: str) -> None:
 def make_env(env_id: str, **kwargs: object) -> gym.Env:
     """``gymnasium.make`` whose failures are one-line ``ValueError``s: an unknown id, a
     ``module:Id`` whose module does not import, arguments the environment does not take,
-    an id of neither accepted form (``check_env_id``)."""
+    an id of neither accepted form (``check_env_id``).
+
+    Args:
+        env_id: the environment id, ``Id`` or ``module:Id``.
+        **kwargs: keyword arguments of ``gymnasium.make`` (the environment's arguments, or
+            ``max_episode_steps``, ``render_mode``, ...).
+
+    Returns:
+        The environment, with the wrappers ``gymnasium.make`` adds (time limit, checks).
+
+    Raises:
+        ValueError: where the id is malformed or unknown, its module does not import, or the
+            environment does not take ``kwargs``.
+    """
     check_env_id(env_id)
     try:
         return gym.make(env_id, **kwargs)

@@ -36,14 +36,29 @@ from safeoc.envs.model import TabularModel
 
 
 def softmax(x: np.ndarray, temperature: float, axis: int = -1) -> np.ndarray:
-    """softmax(x / T) along ``axis``."""
+    """softmax(x / T) along ``axis``.
+
+    Args:
+        x: logits, any shape (e.g. theta (..., S, W, A) or kappa (..., S, W)).
+        temperature: the temperature T > 0.
+        axis: the axis the probabilities sum over.
+
+    Returns:
+        Probabilities of the shape of ``x``.
+    """
     z = np.exp((x - x.max(axis=axis, keepdims=True)) / temperature)
     return z / z.sum(axis=axis, keepdims=True)
 
 
 @dataclass(frozen=True)
 class OptionPolicy:
-    """Probabilities of a tabular option policy: pi (...,S,W,A), beta (...,S,W), mu (...,S,W)."""
+    """Probabilities of a tabular option policy: pi (...,S,W,A), beta (...,S,W), mu (...,S,W).
+
+    Attributes:
+        pi: the intra-option policies pi(a | s, w), shape (..., S, W, A).
+        beta: the terminations beta(s, w), shape (..., S, W).
+        mu: the policy over options mu(w | s), shape (..., S, W).
+    """
 
     pi: np.ndarray
     beta: np.ndarray
@@ -53,7 +68,17 @@ class OptionPolicy:
     def from_tables(
         cls, theta: np.ndarray, nu: np.ndarray, kappa: np.ndarray, temperature: float
     ) -> OptionPolicy:
-        """pi = softmax(theta / T), beta = sigmoid(nu), mu = softmax(kappa / T)."""
+        """pi = softmax(theta / T), beta = sigmoid(nu), mu = softmax(kappa / T).
+
+        Args:
+            theta: intra-option policy logits, shape (..., S, W, A).
+            nu: termination logits, shape (..., S, W).
+            kappa: policy-over-options logits, shape (..., S, W).
+            temperature: the temperature T of pi and mu.
+
+        Returns:
+            The policy, with the tables' leading axes.
+        """
         return cls(
             pi=softmax(theta, temperature),
             beta=0.5 * (1.0 + np.tanh(0.5 * nu)),
@@ -61,7 +86,12 @@ class OptionPolicy:
         )
 
     def option_transition(self) -> np.ndarray:
-        """O[..., s', w, w'] = (1 - beta(s',w)) 1[w'=w] + beta(s',w) mu(w'|s')."""
+        """O[..., s', w, w'] = (1 - beta(s',w)) 1[w'=w] + beta(s',w) mu(w'|s').
+
+        Returns:
+            O, the option in control on arrival at s' given the running option, shape
+            (..., S, W, W).
+        """
         n_w = self.beta.shape[-1]
         stay = (1.0 - self.beta)[..., None] * np.eye(n_w)
         return stay + self.beta[..., None] * self.mu[..., None, :]
@@ -73,6 +103,16 @@ class ExactValues:
 
     ``sigma_*`` are variances of the discounted return; ``start_mean``/``start_var`` are from a
     start state with the first option drawn from mu. Terminal states have zero everywhere.
+
+    Attributes:
+        Q_swa: Q(s, w, a), shape (..., S, W, A).
+        Q_sw: Q(s, w) = sum_a pi(a|s,w) Q(s, w, a), shape (..., S, W).
+        V: V(s) = sum_w mu(w|s) Q(s, w), shape (..., S).
+        sigma_swa: sigma(s, w, a), the variance of return after (s, w, a), shape (..., S, W, A).
+        sigma_sw: sigma(s, w), the variance of return from (s, w), shape (..., S, W).
+        start_mean: the mean of return from start state s (equal to V), shape (..., S).
+        start_var: the variance of return from start state s, shape (..., S).
+        U: U(s', w) = sum_w' O(w'|s',w) Q(s', w'), the value on arrival, shape (..., S, W).
     """
 
     Q_swa: np.ndarray
@@ -86,20 +126,47 @@ class ExactValues:
 
 
 def nonterminal_P(model: TabularModel) -> np.ndarray:
-    """P(s'|s,a) with terminal s' removed and terminal s rows zeroed (no return after the end)."""
+    """P(s'|s,a) with terminal s' removed and terminal s rows zeroed (no return after the end).
+
+    Args:
+        model: the exact model (``P`` and ``terminal``).
+
+    Returns:
+        P_nt, a new array of shape (S, A, S).
+    """
     P = model.P * (~model.terminal)[None, None, :]
     P[model.terminal] = 0.0
     return P
 
 
 def chain_matrix(policy: OptionPolicy, P_nt: np.ndarray) -> np.ndarray:
-    """M[..., s, w, s', w'] = sum_a pi(a|s,w) P_nt(s'|s,a) O(w'|s',w)."""
+    """M[..., s, w, s', w'] = sum_a pi(a|s,w) P_nt(s'|s,a) O(w'|s',w).
+
+    Args:
+        policy: the option policy, optionally with leading batch axes.
+        P_nt: the non-terminal transitions (``nonterminal_P``), shape (S, A, S).
+
+    Returns:
+        M, shape (..., S, W, S, W).
+    """
     O = policy.option_transition()
     return np.einsum("...swa,sat,...twv->...swtv", policy.pi, P_nt, O)
 
 
 def solve_on_chain(M: np.ndarray, discount: float, rhs: np.ndarray) -> np.ndarray:
-    """Solve (I - discount M) x = rhs on the flattened state-option space; x shape (..., S, W)."""
+    """Solve (I - discount M) x = rhs on the flattened state-option space; x shape (..., S, W).
+
+    Args:
+        M: the chain matrix (``chain_matrix``), shape (..., S, W, S, W).
+        discount: the discount of the solve (gamma, or gamma^2 for second moments).
+        rhs: the right-hand side, shape (..., S, W).
+
+    Returns:
+        x, shape (..., S, W).
+
+    Raises:
+        numpy.linalg.LinAlgError: where I - discount M is singular.
+    """
     n_s, n_w = rhs.shape[-2:]
     n = n_s * n_w
     A = np.eye(n) - discount * M.reshape(*M.shape[:-4], n, n)
@@ -110,6 +177,14 @@ def occupancy(policy: OptionPolicy, model: TabularModel, discount: float) -> np.
     """rho(s,w) = sum_t discount^t Pr(Z_t = (s,w)) from d(s,w) = start(s) mu(w|s) (unbatched).
 
     With ``discount=1`` this is the expected number of visits per episode.
+
+    Args:
+        policy: one option policy, without batch axes (pi (S, W, A), beta and mu (S, W)).
+        model: the exact model (start distribution and transitions).
+        discount: the discount of the occupancy, in [0, 1] (1 needs episodes that end).
+
+    Returns:
+        rho, shape (S, W).
     """
     M = chain_matrix(policy, nonterminal_P(model))
     n_s, n_w = policy.beta.shape
@@ -119,7 +194,19 @@ def occupancy(policy: OptionPolicy, model: TabularModel, discount: float) -> np.
 
 
 def evaluate(policy: OptionPolicy, model: TabularModel, gamma: float) -> ExactValues:
-    """Exact Q, V, sigma and the per-start-state mean and variance of the return (see module)."""
+    """Exact Q, V, sigma and the per-start-state mean and variance of the return (see module).
+
+    Args:
+        policy: the option policy, optionally with leading batch axes (trials).
+        model: the exact model (transitions, reward mean and variance, terminal states).
+        gamma: the discount gamma, in [0, 1).
+
+    Returns:
+        The exact values, with the policy's leading axes.
+
+    Raises:
+        ValueError: where ``gamma`` is not in [0, 1).
+    """
     if not 0.0 <= gamma < 1.0:
         raise ValueError(f"exact evaluation needs gamma in [0, 1), got {gamma!r}")
     P_nt = nonterminal_P(model)
@@ -177,6 +264,18 @@ def variance_fixed_point(
       fixed point of the learner's sigma for a fixed policy with ``bootstrap="expected"``.
 
     One linear solve on the (s, w, a) space.
+
+    Args:
+        policy: the option policy, optionally with leading batch axes (trials).
+        model: the exact model.
+        gamma: the discount gamma, in [0, 1).
+        form: the form of delta: ``"sampled"``, ``"lemma1"`` or ``"algorithm1"``.
+
+    Returns:
+        sigma(z, a), shape (..., S, W, A).
+
+    Raises:
+        ValueError: where ``form`` is not one of ``DELTA_FORMS`` or ``gamma`` is not in [0, 1).
     """
     if form not in DELTA_FORMS:
         raise ValueError(f"form must be one of {DELTA_FORMS}, got {form!r}")
@@ -207,5 +306,12 @@ def variance_fixed_point(
 
 
 def arrival(x: np.ndarray) -> np.ndarray:
-    """An arrival table x[..., s', w] laid out as [..., 1, w, 1, s'] (broadcasts on s,w,a,s')."""
+    """An arrival table x[..., s', w] laid out as [..., 1, w, 1, s'] (broadcasts on s,w,a,s').
+
+    Args:
+        x: a table over arrivals (s', w), shape (..., S, W).
+
+    Returns:
+        A view of shape (..., 1, W, 1, S).
+    """
     return np.swapaxes(x, -1, -2)[..., None, :, None, :]

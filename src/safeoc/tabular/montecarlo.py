@@ -25,7 +25,15 @@ from safeoc.tabular.soc import draw
 
 @dataclass(frozen=True)
 class MonteCarloEstimate:
-    """Per-start-state estimates, shapes (trials, S); NaN where no roll-out started."""
+    """Per-start-state estimates, shapes (trials, S); NaN where no roll-out started.
+
+    Attributes:
+        mean: the sample mean of the discounted return.
+        var: its unbiased sample variance.
+        se_mean: the standard error of ``mean``, sqrt(s^2 / n).
+        se_var: the standard error of ``var`` (module docstring).
+        n_rollouts: the number of roll-outs n per start state.
+    """
 
     mean: np.ndarray
     var: np.ndarray
@@ -35,7 +43,18 @@ class MonteCarloEstimate:
 
 
 def default_horizon(gamma: float, tolerance: float = 1e-12) -> int:
-    """Steps after which gamma^t < tolerance: the discounted tail is negligible."""
+    """Steps after which gamma^t < tolerance: the discounted tail is negligible.
+
+    Args:
+        gamma: the discount gamma.
+        tolerance: the weight gamma^t below which the tail is dropped.
+
+    Returns:
+        The horizon in steps (1 for gamma <= 0).
+
+    Raises:
+        ValueError: where ``gamma`` >= 1.
+    """
     if gamma <= 0.0:
         return 1
     if gamma >= 1.0:
@@ -61,7 +80,26 @@ def rollout_returns(
     horizon,
     out,
 ):
-    """Fill ``out[i, k]`` with the discounted return of roll-out k from ``starts[i]``."""
+    """Fill ``out[i, k]`` with the discounted return of roll-out k from ``starts[i]``.
+
+    Args:
+        rng (numpy.random.Generator): the trial's generator.
+        pi_cdf (numpy.ndarray): cumulative pi(. | s, w), shape (S, W, A).
+        beta (numpy.ndarray): beta(s, w), shape (S, W).
+        mu_cdf (numpy.ndarray): cumulative mu(. | s), shape (S, W).
+        next_cdf (numpy.ndarray): cumulative P(. | s, a), shape (S, A, S).
+        reward_values (numpy.ndarray): reward outcome values (``TabularModel.reward_draws``),
+            shape (S, A, S, K).
+        reward_cdf (numpy.ndarray): their cumulative probabilities, shape (S, A, S, K).
+        reward_count (numpy.ndarray): the number of outcomes, shape (S, A, S).
+        reward_std (numpy.ndarray): the std of the Normal noise added, shape (S, A, S).
+        terminal (numpy.ndarray): True where an episode ends on arrival, shape (S,).
+        starts (numpy.ndarray): the start states, int64, shape (n_starts,).
+        n_rollouts (int): the roll-outs per start state.
+        gamma (float): the discount gamma.
+        horizon (int): the maximum steps per roll-out.
+        out (numpy.ndarray): the returns, shape (n_starts, n_rollouts), written in place.
+    """
     for i in range(starts.shape[0]):
         for k in range(n_rollouts):
             s = starts[i]
@@ -83,7 +121,14 @@ def rollout_returns(
 
 
 def sample_moments(returns: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Mean, unbiased variance and their standard errors along the last axis."""
+    """Mean, unbiased variance and their standard errors along the last axis.
+
+    Args:
+        returns: samples on the last axis, shape (..., n) with n >= 2.
+
+    Returns:
+        ``(mean, var, se_mean, se_var)``, each of shape (...).
+    """
     n = returns.shape[-1]
     mean = returns.mean(axis=-1)
     centred = returns - mean[..., None]
@@ -107,8 +152,21 @@ def monte_carlo(
 
     Args:
         policy: probabilities with a leading trial axis (pi (B,S,W,A), beta and mu (B,S,W)).
+        model: the exact model the roll-outs follow.
+        gamma: the discount gamma of the return.
+        n_rollouts: roll-outs per start state and trial (>= 2).
+        seed: the root seed; trial b draws from the b-th child of its ``SeedSequence``.
         starts: start states (default: every state with positive start probability).
         horizon: maximum steps per roll-out (default: until gamma^t < 1e-12).
+        workers: threads running trials at once (default: the number of CPUs; at most one
+            per trial).
+
+    Returns:
+        The estimates, shapes (B, S); NaN in the states not among ``starts``.
+
+    Raises:
+        ValueError: where ``n_rollouts`` < 2, the policy has no leading trial axis, or
+            gamma >= 1 without a ``horizon``.
     """
     if n_rollouts < 2:
         raise ValueError(f"n_rollouts must be >= 2, got {n_rollouts}")
@@ -161,6 +219,16 @@ def sample_trajectory(
     """One test-time episode of a single (unbatched) policy from ``start``.
 
     Returns the visited states (length T+1) and the option in control of each move (length T).
+
+    Args:
+        policy: one option policy, without batch axes (pi (S, W, A), beta and mu (S, W)).
+        model: the exact model (transitions, terminal states).
+        start: the start state.
+        rng: the generator of every draw.
+        max_steps: the most moves T.
+
+    Returns:
+        ``(states, options)``: integer arrays of lengths T + 1 and T.
     """
     states, options = [start], []
     s = start

@@ -58,6 +58,11 @@ class SOCConfig:
     """Hyperparameters of Algorithm 1. Step sizes, gamma, psi and options follow the paper.
 
     Each field's docstring: its first line is its command-line help, the rest the detail.
+
+    Raises:
+        ValueError: where a field is out of range or of the wrong type, or the settings do not
+            fit together (``sigma_target="total"`` needs ``bootstrap="expected"``,
+            ``gradient="true"`` needs ``sigma_target="total"``).
     """
 
     n_options: int = 4
@@ -104,7 +109,7 @@ class SOCConfig:
     ``"paper"`` bootstraps sigma with (1-beta) sigma(S',W) + beta [min or mean] sigma(S',w'),
     sigma(s,w) = sum_a pi sigma(s,w,a); ``"total"`` uses the variance of the return from arrival
     at (S', W) by the law of total variance, sum_{w',a'} O(w'|S',W) pi(a'|S',w')
-    [sigma + Q^2](S',w',a') - U(S',W)^2, so that sigma learns the true variance (needs
+    [sigma + Q^2] at (S',w',a') - U(S',W)^2, so that sigma learns the true variance (needs
     ``bootstrap="expected"``; docs/theory.md)."""
     gradient: Gradient = "paper"
     """Actor update: paper (Theorems 2-4) or true (needs sigma-target total).
@@ -134,6 +139,11 @@ class SOCConfig:
             )
 
     def to_dict(self) -> dict[str, Any]:
+        """The settings as a plain table (``dataclasses.asdict``).
+
+        Returns:
+            One key per field (``n_options``, ``gamma``, ...), mapped to its value.
+        """
         return asdict(self)
 
 
@@ -142,6 +152,13 @@ class SOCTables:
     """The learned tables, with an optional leading trial axis.
 
     Shapes (single trial): theta (S,W,A), nu (S,W), kappa (S,W), Q (S,W,A), sigma (S,W,A).
+
+    Attributes:
+        theta: intra-option policy logits, pi(a|s,w) = softmax_a(theta[s, w, :] / T).
+        nu: termination logits, beta(s, w) = sigmoid(nu[s, w]).
+        kappa: policy-over-options logits, mu(w|s) = softmax_w(kappa[s, :] / T).
+        Q: the mean-of-return critic Q(s, w, a).
+        sigma: the variance-of-return critic sigma(s, w, a).
     """
 
     theta: np.ndarray
@@ -156,7 +173,17 @@ class SOCTables:
     def initial(
         cls, n_states: int, n_actions: int, cfg: SOCConfig, trials: int | None = None
     ) -> SOCTables:
-        """Zero policy parameters (uniform pi and mu, beta = 1/2); critics at their init values."""
+        """Zero policy parameters (uniform pi and mu, beta = 1/2); critics at their init values.
+
+        Args:
+            n_states: the number of states S.
+            n_actions: the number of actions A.
+            cfg: the settings (``n_options`` W, ``q_init``, ``sigma_init``).
+            trials: the size of a leading trial axis; None for a single trial without one.
+
+        Returns:
+            New tables of the shapes of the class docstring, after the trial axis if any.
+        """
         lead = () if trials is None else (trials,)
         sw, swa = (*lead, n_states, cfg.n_options), (*lead, n_states, cfg.n_options, n_actions)
         return cls(
@@ -168,15 +195,41 @@ class SOCTables:
         )
 
     def trial(self, i: int) -> SOCTables:
-        """Views of trial ``i`` (updates through them change this object)."""
+        """Views of trial ``i`` (updates through them change this object).
+
+        Args:
+            i: the trial's index on the leading axis.
+
+        Returns:
+            Tables of single-trial shapes whose arrays are views into this object's.
+        """
         return SOCTables(*(getattr(self, name)[i] for name in self.NAMES))
 
     def arrays(self) -> dict[str, np.ndarray]:
+        """The tables by name, in the order of ``NAMES``.
+
+        Returns:
+            ``"theta"``, ``"nu"``, ``"kappa"``, ``"Q"`` and ``"sigma"`` mapped to the arrays
+            themselves (not copies).
+        """
         return {name: getattr(self, name) for name in self.NAMES}
 
 
 def psi_table(psi: float | np.ndarray, n_states: int, n_options: int) -> np.ndarray:
-    """psi as a (S, W) table: a scalar is broadcast; a table must have that shape."""
+    """psi as a (S, W) table: a scalar is broadcast; a table must have that shape.
+
+    Args:
+        psi: the variance penalty psi, a scalar or an (S, W) table.
+        n_states: the number of states S.
+        n_options: the number of options W.
+
+    Returns:
+        A new float array of shape (S, W).
+
+    Raises:
+        ValueError: where ``psi`` does not broadcast to (S, W) or has an entry that is not
+            finite.
+    """
     table = np.broadcast_to(np.asarray(psi, dtype=float), (n_states, n_options)).copy()
     if not np.isfinite(table).all():
         raise ValueError("psi must be finite")
@@ -187,13 +240,28 @@ def psi_table(psi: float | np.ndarray, n_states: int, n_options: int) -> np.ndar
 
 
 def softmax(x: np.ndarray, temperature: float) -> np.ndarray:
-    """softmax(x / T), shifted by the max for stability."""
+    """softmax(x / T), shifted by the max for stability.
+
+    Args:
+        x: logits, shape (K,).
+        temperature: the temperature T > 0.
+
+    Returns:
+        Probabilities of shape (K,), summing to 1.
+    """
     z = np.exp((x - x.max()) / temperature)
     return z / z.sum()
 
 
 def sigmoid(x: float) -> float:
-    """1 / (1 + exp(-x)), in a form that never overflows."""
+    """1 / (1 + exp(-x)), in a form that never overflows.
+
+    Args:
+        x: a logit.
+
+    Returns:
+        sigmoid(x), in [0, 1].
+    """
     if x >= 0.0:
         return 1.0 / (1.0 + math.exp(-x))
     e = math.exp(x)
@@ -201,36 +269,93 @@ def sigmoid(x: float) -> float:
 
 
 def pi(theta: np.ndarray, s: int, w: int, temperature: float) -> np.ndarray:
-    """pi(. | s, w) = softmax(theta[s, w, :] / T)."""
+    """pi(. | s, w) = softmax(theta[s, w, :] / T).
+
+    Args:
+        theta: intra-option policy logits, shape (S, W, A).
+        s: the state.
+        w: the option.
+        temperature: the temperature T.
+
+    Returns:
+        pi(. | s, w), shape (A,).
+    """
     return softmax(theta[s, w], temperature)
 
 
 def beta(nu: np.ndarray, s: int, w: int) -> float:
-    """beta(s, w) = sigmoid(nu[s, w])."""
+    """beta(s, w) = sigmoid(nu[s, w]).
+
+    Args:
+        nu: termination logits, shape (S, W).
+        s: the state.
+        w: the option.
+
+    Returns:
+        beta(s, w), the probability that option w terminates in s.
+    """
     return sigmoid(float(nu[s, w]))
 
 
 def mu(kappa: np.ndarray, s: int, temperature: float) -> np.ndarray:
-    """mu(. | s) = softmax(kappa[s, :] / T)."""
+    """mu(. | s) = softmax(kappa[s, :] / T).
+
+    Args:
+        kappa: policy-over-options logits, shape (S, W).
+        s: the state.
+        temperature: the temperature T.
+
+    Returns:
+        mu(. | s), shape (W,).
+    """
     return softmax(kappa[s], temperature)
 
 
 def option_values(table: np.ndarray, theta: np.ndarray, s: int, temperature: float) -> np.ndarray:
-    """X(s, w) = sum_a pi(a|s,w) X(s, w, a) for every w, for X = Q or sigma; shape (W,)."""
+    """X(s, w) = sum_a pi(a|s,w) X(s, w, a) for every w, for X = Q or sigma; shape (W,).
+
+    Args:
+        table: X(s, w, a), the table Q or sigma, shape (S, W, A).
+        theta: intra-option policy logits, shape (S, W, A).
+        s: the state.
+        temperature: the temperature T of pi.
+
+    Returns:
+        X(s, .), shape (W,).
+    """
     return np.array([pi(theta, s, w, temperature) @ table[s, w] for w in range(theta.shape[1])])
 
 
 def option_second_moments(
     Q: np.ndarray, sigma: np.ndarray, theta: np.ndarray, s: int, temperature: float
 ) -> np.ndarray:
-    """E[G^2 | s, w] = sum_a pi(a|s,w) (sigma(s,w,a) + Q(s,w,a)^2) for every w; shape (W,)."""
+    """E[G^2 | s, w] = sum_a pi(a|s,w) (sigma(s,w,a) + Q(s,w,a)^2) for every w; shape (W,).
+
+    Args:
+        Q: the mean critic Q(s, w, a), shape (S, W, A).
+        sigma: the variance critic sigma(s, w, a), shape (S, W, A).
+        theta: intra-option policy logits, shape (S, W, A).
+        s: the state.
+        temperature: the temperature T of pi.
+
+    Returns:
+        E[G^2 | s, .], shape (W,).
+    """
     return np.array(
         [pi(theta, s, w, temperature) @ (sigma[s, w] + Q[s, w] ** 2) for w in range(theta.shape[1])]
     )
 
 
 def draw(probs: np.ndarray, u: float) -> int:
-    """Inverse-CDF draw from a categorical distribution with a uniform ``u`` in [0, 1)."""
+    """Inverse-CDF draw from a categorical distribution with a uniform ``u`` in [0, 1).
+
+    Args:
+        probs: the probabilities, shape (K,) (normalised by their sum).
+        u: a uniform draw in [0, 1) (``rng.random()``).
+
+    Returns:
+        The drawn index, in [0, K).
+    """
     return cdf_draw(np.cumsum(probs), u)
 
 
@@ -240,7 +365,17 @@ def draw(probs: np.ndarray, u: float) -> int:
 def switch_values(
     q_next: np.ndarray, sigma_next: np.ndarray, mu_next: np.ndarray, bootstrap: Bootstrap
 ) -> tuple[float, float]:
-    """Values after a termination at S': (max_w' Q, min_w' sigma) or their mu-expectations."""
+    """Values after a termination at S': (max_w' Q, min_w' sigma) or their mu-expectations.
+
+    Args:
+        q_next: Q(S', .), shape (W,).
+        sigma_next: sigma(S', .), shape (W,).
+        mu_next: mu(. | S'), shape (W,) (read with ``"expected"`` only).
+        bootstrap: ``"greedy"`` (max and min) or ``"expected"`` (expectations under mu).
+
+    Returns:
+        ``(q_switch, sigma_switch)``.
+    """
     if bootstrap == "greedy":
         return float(q_next.max()), float(sigma_next.min())
     return float(mu_next @ q_next), float(mu_next @ sigma_next)
@@ -265,6 +400,12 @@ class EpisodeContext:
     psi0: float = 0.0
 
     def advance(self, r: float, gamma: float) -> None:
+        """Move past one transition: reward_sum += gamma^t r, discount *= gamma, t += 1.
+
+        Args:
+            r: the transition's reward R_{t+1}.
+            gamma: the discount gamma.
+        """
         self.reward_sum += self.discount * r
         self.discount *= gamma
         self.t += 1
@@ -280,7 +421,21 @@ def critic_update(
     s_next: int,
     terminal: bool,
 ) -> float:
-    """Update Q(S,W,A) with delta and sigma(S,W,A) with delta_bar; return delta."""
+    """Update Q(S,W,A) with delta and sigma(S,W,A) with delta_bar; return delta.
+
+    Args:
+        tables: one trial's tables (single-trial shapes); Q and sigma are updated in place.
+        cfg: the settings (temperature, gamma, alpha_q, alpha_sigma, bootstrap, sigma_target).
+        s: the state S acted in.
+        w: the running option W.
+        a: the action A.
+        r: the reward R.
+        s_next: the next state S'.
+        terminal: whether S' is terminal (then U_Q = U_sigma = 0).
+
+    Returns:
+        delta = R + gamma U_Q - Q(S,W,A), with Q before the update.
+    """
     theta, nu, kappa, Q, sigma = tables.theta, tables.nu, tables.kappa, tables.Q, tables.sigma
     T, gamma = cfg.temperature, cfg.gamma
     u_q = u_sigma = 0.0
@@ -311,6 +466,16 @@ def true_weight(
     E[G_0^2 | history, decision] = C^2 + 2 C d x + d^2 x2 with d = gamma^t and C the reward so
     far; with J = Q(z0) - psi0 (E[G_0^2] - Q(z0)^2) the weight is
     d x (1 + 2 psi0 (Q(z0) - C)) - psi0 d^2 x2.
+
+    Args:
+        x: the mean of the return from the decision on (e.g. Q(s, w, a)).
+        x2: its second moment (e.g. sigma(s, w, a) + Q(s, w, a)^2).
+        discount: d = gamma^t at the decision.
+        reward_sum: C, the discounted reward of the episode before the decision.
+        ctx: the episode so far; its ``q0`` = Q(z0) and ``psi0`` are read.
+
+    Returns:
+        The actor weight d x (1 + 2 psi0 (Q(z0) - C)) - psi0 d^2 x2.
     """
     psi0 = ctx.psi0
     return discount * x * (1.0 + 2.0 * psi0 * (ctx.q0 - reward_sum)) - psi0 * discount**2 * x2
@@ -330,7 +495,30 @@ def algorithm1_step(
     ctx: EpisodeContext | None = None,
 ) -> float:
     """Apply one step of Algorithm 1 (the module docstring) to ``tables`` in place; return
-    delta. ``cfg.gradient == "true"`` takes ``true_gradient_step`` instead (it needs ``ctx``)."""
+    delta. ``cfg.gradient == "true"`` takes ``true_gradient_step`` instead (it needs ``ctx``).
+
+    Args:
+        tables: one trial's tables (single-trial shapes), updated in place.
+        psi: the variance penalty as an (S, W) table (``psi_table``); with
+            ``gradient="true"`` only psi(s0, w0), from ``ctx``, enters.
+        cfg: the settings (step sizes, temperature, gamma, bootstrap, sigma_target,
+            gradient).
+        s: the state S acted in.
+        w: the running option W.
+        a: the action A.
+        r: the reward R.
+        s_next: the next state S'.
+        terminal: whether S' is terminal (then U_Q = U_sigma = 0 and nu is not updated).
+        option_just_chosen: whether W was chosen at S because the previous option terminated
+            there (or at the episode's start with ``kappa_at_start``): then kappa is updated.
+        ctx: the episode so far (``EpisodeContext``); needed by ``gradient="true"`` only.
+
+    Returns:
+        delta, the TD error of the critic update.
+
+    Raises:
+        ValueError: where ``cfg.gradient == "true"`` and ``ctx`` is None.
+    """
     if cfg.gradient == "true":
         if ctx is None:
             raise ValueError("gradient='true' needs the episode context")
@@ -363,7 +551,16 @@ def algorithm1_step(
 
 def step_theta(tables: SOCTables, cfg: SOCConfig, s: int, w: int, a: int, weight: float) -> None:
     """theta[s,w] += alpha_theta grad log pi(a|s,w) weight, with
-    grad_theta log pi(a|s,w) = (onehot(a) - pi(.|s,w)) / T."""
+    grad_theta log pi(a|s,w) = (onehot(a) - pi(.|s,w)) / T.
+
+    Args:
+        tables: one trial's tables; theta is updated in place.
+        cfg: the settings (alpha_theta, temperature).
+        s: the state.
+        w: the option.
+        a: the action taken.
+        weight: the actor's weight (Q(s,w,a) - psi sigma(s,w,a), or ``true_weight``).
+    """
     T = cfg.temperature
     grad_log_pi = -pi(tables.theta, s, w, T)
     grad_log_pi[a] += 1.0
@@ -371,14 +568,31 @@ def step_theta(tables: SOCTables, cfg: SOCConfig, s: int, w: int, a: int, weight
 
 
 def step_nu(tables: SOCTables, cfg: SOCConfig, s_next: int, w: int, advantage: float) -> None:
-    """nu[s',w] -= alpha_nu grad beta(s',w) advantage, with grad_nu beta = beta (1 - beta)."""
+    """nu[s',w] -= alpha_nu grad beta(s',w) advantage, with grad_nu beta = beta (1 - beta).
+
+    Args:
+        tables: one trial's tables; nu is updated in place.
+        cfg: the settings (alpha_nu).
+        s_next: the state s' the option arrives in.
+        w: the running option.
+        advantage: the termination advantage (A_Q(s',w) - psi A_sigma(s',w), or its
+            true-gradient form).
+    """
     b = beta(tables.nu, s_next, w)
     tables.nu[s_next, w] -= cfg.alpha_nu * b * (1.0 - b) * advantage
 
 
 def step_kappa(tables: SOCTables, cfg: SOCConfig, s: int, w: int, weight: float) -> None:
     """kappa[s] += alpha_kappa grad log mu(w|s) weight, with
-    grad_kappa log mu(w|s) = (onehot(w) - mu(.|s)) / T."""
+    grad_kappa log mu(w|s) = (onehot(w) - mu(.|s)) / T.
+
+    Args:
+        tables: one trial's tables; kappa is updated in place.
+        cfg: the settings (alpha_kappa, temperature).
+        s: the state the option was chosen in.
+        w: the chosen option.
+        weight: the actor's weight (Q(s,w) - psi sigma(s,w), or ``true_weight``).
+    """
     T = cfg.temperature
     grad_log_mu = -mu(tables.kappa, s, T)
     grad_log_mu[w] += 1.0
@@ -399,7 +613,25 @@ def true_gradient_step(
 ) -> float:
     """The extension beyond the paper (``gradient="true"``, docs/theory.md): Algorithm 1's
     critic and actor steps with every actor weight replaced by ``true_weight``, the
-    likelihood-ratio gradient of J = E_d[Q - psi sigma] given the episode so far (``ctx``)."""
+    likelihood-ratio gradient of J = E_d[Q - psi sigma] given the episode so far (``ctx``).
+
+    Args:
+        tables: one trial's tables (single-trial shapes), updated in place.
+        cfg: the settings (step sizes, temperature, gamma; ``sigma_target="total"``).
+        s: the state S acted in.
+        w: the running option W.
+        a: the action A.
+        r: the reward R.
+        s_next: the next state S'.
+        terminal: whether S' is terminal (then U_Q = U_sigma = 0 and nu is not updated).
+        option_just_chosen: whether W was chosen at S because the previous option terminated
+            there (or at the episode's start with ``kappa_at_start``): then kappa is updated.
+        ctx: the episode up to this transition (t, gamma^t, the reward so far, Q(z0), psi0),
+            not yet advanced past it.
+
+    Returns:
+        delta, the TD error of the critic update.
+    """
     theta, kappa, Q, sigma = tables.theta, tables.kappa, tables.Q, tables.sigma
     T, gamma = cfg.temperature, cfg.gamma
     delta = critic_update(tables, cfg, s, w, a, r, s_next, terminal)
@@ -438,16 +670,44 @@ def true_gradient_step(
 class Sampler(Protocol):
     """Where transitions come from: the exact model or a Gymnasium environment."""
 
-    def reset(self, rng: np.random.Generator) -> int: ...
+    def reset(self, rng: np.random.Generator) -> int:
+        """Start an episode.
 
-    def step(self, s: int, a: int, rng: np.random.Generator) -> tuple[int, float, bool, bool]: ...
+        Args:
+            rng: the trial's generator.
+
+        Returns:
+            The start state.
+        """
+        ...
+
+    def step(self, s: int, a: int, rng: np.random.Generator) -> tuple[int, float, bool, bool]:
+        """One transition from state ``s`` with action ``a``.
+
+        Args:
+            s: the current state.
+            a: the action.
+            rng: the trial's generator.
+
+        Returns:
+            ``(s_next, reward, terminated, truncated)``.
+        """
+        ...
 
 
 @dataclass
 class ModelSampler:
     """Transitions drawn from a ``TabularModel`` with the trial's generator, as the engine does:
     the next state, then the reward as ``TabularModel.reward_draws`` says (an outcome where
-    there are several, then Normal noise where its std is positive)."""
+    there are several, then Normal noise where its std is positive).
+
+    Attributes:
+        model: the exact model transitions are drawn from.
+        start_cdf: cumulative start distribution, shape (S,) (from ``model``).
+        next_cdf: cumulative P(. | s, a), shape (S, A, S) (from ``model``).
+        rewards: ``model.reward_draws()``: outcome values and cumulative probabilities
+            (S, A, S, K), outcome counts and noise std (S, A, S).
+    """
 
     model: TabularModel
     start_cdf: np.ndarray = field(init=False)
@@ -460,9 +720,28 @@ class ModelSampler:
         self.rewards = self.model.reward_draws()
 
     def reset(self, rng: np.random.Generator) -> int:
+        """Draw the start state from ``model.start`` (one ``rng.random()``).
+
+        Args:
+            rng: the trial's generator.
+
+        Returns:
+            The start state.
+        """
         return cdf_draw(self.start_cdf, rng.random())
 
     def step(self, s: int, a: int, rng: np.random.Generator) -> tuple[int, float, bool, bool]:
+        """Draw s' ~ P(. | s, a), then the reward given (s, a, s').
+
+        Args:
+            s: the current state.
+            a: the action.
+            rng: the trial's generator.
+
+        Returns:
+            ``(s_next, reward, terminated, truncated)``: terminated where s' is terminal,
+            truncated never (the caller's ``max_steps`` is the time limit).
+        """
         s_next = cdf_draw(self.next_cdf[s, a], rng.random())
         values, cdf, count, std = (x[s, a, s_next] for x in self.rewards)
         k = cdf_draw(cdf[:count], rng.random()) if count > 1 else 0
@@ -473,23 +752,55 @@ class ModelSampler:
 
 
 def cdf_draw(cdf: np.ndarray, u: float) -> int:
-    """Index of the first cumulative probability above ``u * total`` (a categorical draw)."""
+    """Index of the first cumulative probability above ``u * total`` (a categorical draw).
+
+    Args:
+        cdf: cumulative probabilities, non-decreasing, shape (K,); total = ``cdf[-1]``.
+        u: a uniform draw in [0, 1).
+
+    Returns:
+        The drawn index, in [0, K).
+    """
     return int(min(np.searchsorted(cdf, u * cdf[-1], side="right"), len(cdf) - 1))
 
 
 @dataclass
 class GymSampler:
-    """Transitions from a Gymnasium environment with ``Discrete`` spaces (its own randomness)."""
+    """Transitions from a Gymnasium environment with ``Discrete`` spaces (its own randomness).
+
+    Attributes:
+        env: the environment, with ``Discrete`` observation and action spaces.
+        seed: the seed of the next reset; None after the first reset, so that later episodes
+            go on with the environment's own generator.
+    """
 
     env: gym.Env
     seed: int | None = None
 
     def reset(self, rng: np.random.Generator) -> int:
+        """Reset the environment (with ``seed`` the first time).
+
+        Args:
+            rng: unused (the environment draws with its own generator).
+
+        Returns:
+            The start state (the observation).
+        """
         obs, _ = self.env.reset(seed=self.seed)
         self.seed = None
         return int(obs)
 
     def step(self, s: int, a: int, rng: np.random.Generator) -> tuple[int, float, bool, bool]:
+        """Step the environment with action ``a``.
+
+        Args:
+            s: unused (the environment holds its state).
+            a: the action.
+            rng: unused (the environment draws with its own generator).
+
+        Returns:
+            ``(s_next, reward, terminated, truncated)`` as the environment gives them.
+        """
         obs, r, terminated, truncated, _ = self.env.step(a)
         return int(obs), float(r), bool(terminated), bool(truncated)
 
@@ -506,7 +817,18 @@ METRIC_NAMES = (
 
 
 def metric(metrics: np.ndarray, name: str) -> np.ndarray:
-    """The column ``name`` of a (..., episodes, 6) metrics array (see ``METRIC_NAMES``)."""
+    """The column ``name`` of a (..., episodes, 6) metrics array (see ``METRIC_NAMES``).
+
+    Args:
+        metrics: per-episode metrics, shape (..., episodes, 6).
+        name: one of ``METRIC_NAMES``.
+
+    Returns:
+        The metric, shape (..., episodes) (a view).
+
+    Raises:
+        ValueError: where ``name`` is not one of ``METRIC_NAMES``.
+    """
     return metrics[..., METRIC_NAMES.index(name)]
 
 
@@ -522,6 +844,20 @@ def run_episode(
     """Run one learning episode of Algorithm 1; return its metrics (see ``METRIC_NAMES``).
 
     ``frozen[s]`` marks the states whose arrivals count as frozen steps.
+
+    Args:
+        tables: one trial's tables (single-trial shapes), learned in place.
+        psi: the variance penalty as an (S, W) table (``psi_table``).
+        cfg: the settings.
+        sampler: where transitions come from (``ModelSampler`` or ``GymSampler``).
+        rng: the trial's generator; every draw in the order of the module docstring.
+        max_steps: the time limit of the episode, in steps.
+        frozen: boolean mask of the frozen states, shape (S,); None: none.
+
+    Returns:
+        The episode's metrics, shape (6,), in the order of ``METRIC_NAMES``: undiscounted and
+        discounted return, length, sum of |delta|, option switches (to a different option),
+        frozen steps.
     """
     T = cfg.temperature
     s = sampler.reset(rng)
@@ -561,13 +897,35 @@ def train(
     max_steps: int,
     frozen: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Run ``episodes`` learning episodes on one trial's tables; metrics of shape (episodes, 6)."""
+    """Run ``episodes`` learning episodes on one trial's tables; metrics of shape (episodes, 6).
+
+    Args:
+        tables: one trial's tables (single-trial shapes), learned in place.
+        psi: the variance penalty as an (S, W) table (``psi_table``).
+        cfg: the settings.
+        sampler: where transitions come from (``ModelSampler`` or ``GymSampler``).
+        rng: the trial's generator.
+        episodes: the number of episodes.
+        max_steps: the time limit of each episode, in steps.
+        frozen: boolean mask of the frozen states, shape (S,); None: none.
+
+    Returns:
+        The metrics of every episode (``run_episode``), shape (episodes, 6).
+    """
     return np.stack(
         [run_episode(tables, psi, cfg, sampler, rng, max_steps, frozen) for _ in range(episodes)]
     )
 
 
 def trial_generators(seed: int, trials: int) -> list[np.random.Generator]:
-    """One independent generator per trial, spawned from ``seed`` (PCG64)."""
+    """One independent generator per trial, spawned from ``seed`` (PCG64).
+
+    Args:
+        seed: the root seed (of a ``numpy.random.SeedSequence``).
+        trials: the number of trials.
+
+    Returns:
+        ``trials`` generators, one per trial in order.
+    """
     children = np.random.SeedSequence(seed).spawn(trials)
     return [np.random.Generator(np.random.PCG64(child)) for child in children]
