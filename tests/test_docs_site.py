@@ -29,7 +29,13 @@ PAGES = {
     "benchmarks.html": ["Stable-Baselines3"],
     "changelog.html": ["Unreleased"],
     "cli.html": ["safeoc train deep", "--variance-target", "safeoc reproduce mujoco"],
-    "api.html": ["option_critic_advantages", "deviation_variance_advantages", "PPOCConfig", "RunFolder", "evaluate"],
+    "api.html": [
+        "option_critic_advantages",
+        "deviation_variance_advantages",
+        "PPOCConfig",
+        "RunFolder",
+        "evaluate",
+    ],
 }
 
 
