@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -10,8 +11,10 @@ from safeoc.experiments.risky_mujoco import (
     PPOC_TARGET,
     RiskySettings,
     choose_psis,
+    reproduce_risky,
     stage_runs,
     sweep_text,
+    verdict,
 )
 from safeoc.experiments.sweeps import load_sweep
 
@@ -109,3 +112,83 @@ def test_psi_star_is_the_largest_psi_within_the_bar_for_each_target() -> None:
 def test_bad_settings_are_refused(kw: dict[str, object], message: str) -> None:
     with pytest.raises(ValueError, match=message):
         RiskySettings(**kw)  # type: ignore[arg-type]
+
+
+def write_run(
+    runs: Path, psi: float, target: str, seed: int, level: float, spread: float, cvar: float
+) -> None:
+    """A finished run as the sweep leaves it (no checkpoint): config, result, progress, eval."""
+    folder = runs / f"psi={psi}_target={target}_seed={seed}"
+    folder.mkdir(parents=True)
+    config = {"env": "safeoc/RiskyHopper-v0", "psi": psi, "variance_target": target, "seed": seed}
+    (folder / "config.json").write_text(json.dumps({**config, "n_options": 2}))
+    (folder / "result.json").write_text(json.dumps(config))
+    rows = ["update,global_step,episodic_return"]
+    rows += [f"{k + 1},{2048 * (k + 1)},{level + (k % 3)}" for k in range(60)]
+    (folder / "progress.csv").write_text("\n".join(rows) + "\n")
+    (folder / "eval").mkdir()
+    stochastic = {
+        "mean_return": level,
+        "std_return": spread,
+        "cvar_10": cvar,
+        "penalty_events": {"per_episode": spread / 100},
+    }
+    (folder / "eval" / "evaluation.json").write_text(json.dumps({"stochastic": stochastic}))
+
+
+SMALL = RiskySettings(
+    envs=("safeoc/RiskyHopper-v0",), psi_grid=(0.5, 1.0), seeds=4, sweep_seeds=2, steps=4096
+)
+
+
+def test_the_report_decides_the_claims_by_the_stated_rules(tmp_path: Path) -> None:
+    # PPOC: return ~1000, spread 100. td: psi 1.0 loses too much return, so psi* = 0.5 (same
+    # as PPOC); deviation: psi 1.0 keeps 95% of the return with half the spread and a higher
+    # CVaR, so psi* = 1.0 and its claims against PPOC hold; against td at psi 0.5 as well.
+    runs = tmp_path / "risky" / "runs"
+    for seed in range(4):
+        write_run(runs, 0.0, "deviation", seed, 1000 + seed, 100 + seed, 700 + seed)
+        write_run(runs, 0.5, "td", seed, 1000 - seed, 100 - seed, 700 - seed)
+        write_run(runs, 1.0, "deviation", seed, 950 + seed, 50 + seed, 800 + seed)
+        if seed < 2:
+            write_run(runs, 1.0, "td", seed, 500, 10, 300)
+            write_run(runs, 0.5, "deviation", seed, 990, 90, 710)
+    summary = reproduce_risky(tmp_path / "risky", SMALL, report_only=True)
+    rule = summary["psi_rule"]["targets"]
+    assert (rule["td"]["psi_star"], rule["deviation"]["psi_star"]) == (0.5, 1.0)
+    claims = summary["tasks"]["safeoc/RiskyHopper-v0"]["claims"]
+    vs_ppoc = claims["Safe-PPOC (deviation) vs PPOC"]
+    assert vs_ppoc["std_ratio"] == pytest.approx(51.5 / 101.5)
+    assert vs_ppoc["cvar_difference"] == pytest.approx(100.0)
+    assert vs_ppoc["verdicts"] == {
+        "higher CVaR_10%": "holds",
+        "lower per-episode std": "holds",
+        "fewer penalty events": "holds",
+    }
+    assert set(claims["Safe-PPOC (deviation) vs Safe-PPOC (td)"]["verdicts"].values()) == {"holds"}
+    report = (tmp_path / "risky" / "report.md").read_text()
+    assert "**Runs finished: 16 of 16**" in report and "- deviation: **psi* = 1.0**" in report
+    assert "at 0.95 of PPOC's mean return" in report
+    # --report-only rebuilds the same files byte for byte.
+    files = ("report.md", "summary.json", "risk_return.png", "curves_riskyhopper_v0.png")
+    before = {f: (tmp_path / "risky" / f).read_bytes() for f in files}
+    reproduce_risky(tmp_path / "risky", SMALL, report_only=True)
+    assert before == {f: (tmp_path / "risky" / f).read_bytes() for f in files}
+
+
+@pytest.mark.parametrize(
+    ("ci", "below", "above", "ratio", "expected"),
+    [
+        ((0.5, 0.9), 1.0, None, 0.95, "holds"),
+        ((0.5, 0.9), 1.0, None, 0.85, "holds at a return cost"),
+        ((1.1, 1.5), 1.0, None, 0.95, "is contradicted"),
+        ((0.9, 1.1), 1.0, None, 0.95, "inconclusive"),
+        ((5.0, 9.0), None, 0.0, 1.0, "holds"),
+        ((-9.0, -5.0), None, 0.0, 1.0, "is contradicted"),
+        ((float("nan"), float("nan")), 1.0, None, 1.0, "inconclusive"),
+    ],
+)
+def test_a_claims_verdict(
+    ci: tuple[float, float], below: float | None, above: float | None, ratio: float, expected: str
+) -> None:
+    assert verdict(ci, below, above, ratio) == expected

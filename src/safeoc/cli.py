@@ -627,6 +627,63 @@ def reproduce_mujoco_cmd(
     typer.echo(f"wrote {out}/report.md, summary.json and the figures")
 
 
+@reproduce_app.command("risky-mujoco")
+def reproduce_risky_cmd(
+    out: Annotated[Path, Opt(help="Output folder (runs/, sweep files, figures, report.md).")],
+    envs: Annotated[str, Opt(help="Risky tasks, comma-separated.")] = (
+        "safeoc/RiskyHopper-v0,safeoc/RiskyHalfCheetah-v0"
+    ),
+    sweep_env: Annotated[str, Opt(help="Task of the psi sweeps.")] = "safeoc/RiskyHopper-v0",
+    psi_grid: Annotated[str, Opt(help="psi values of each target's sweep (> 0).")] = (
+        "0.05,0.1,0.2,0.5,1.0"
+    ),
+    seeds: Annotated[int, Opt(help="Seeds of every arm per task.")] = 10,
+    sweep_seeds: Annotated[int, Opt(help="Seeds per psi of the sweeps.")] = 3,
+    steps: Annotated[int, Opt(help="Environment steps per run.")] = 1_000_000,
+    eval_episodes: Annotated[int, Opt(help="Evaluation episodes per run and mode.")] = 100,
+    backend: Annotated[BackendKind, Opt(help="Where runs train.")] = BackendKind.local,
+    workers: Annotated[int, Opt(help="Local backend: runs in parallel, one thread each.")] = 1,
+    address: Annotated[str | None, Opt(help="Ray backend: HOST:PORT of the cluster.")] = None,
+    report_only: Annotated[
+        bool, Opt(help="Only rebuild the report and figures from the finished runs in OUT/runs.")
+    ] = False,
+) -> None:
+    """PPOC against Safe-PPOC (the paper's target and the default) on the risky MuJoCo tasks."""
+    try:
+        from safeoc.experiments.risky_mujoco import RiskySettings, reproduce_risky
+    except ImportError as err:
+        raise UserError(f"needs the 'deep' extra: pip install -e '.[deep]' ({err})") from None
+    try:
+        grid = tuple(float(p) for p in psi_grid.split(","))
+    except ValueError:
+        raise UserError(f"--psi-grid must be comma-separated numbers, got {psi_grid!r}") from None
+    settings = RiskySettings(
+        envs=tuple(e.strip() for e in envs.split(",") if e.strip()),
+        sweep_env=sweep_env,
+        psi_grid=grid,
+        seeds=seeds,
+        sweep_seeds=sweep_seeds,
+        steps=steps,
+        eval_episodes=eval_episodes,
+    )
+    with stopped_by_ctrl_c(lambda: SWEEP_STOP):
+        summary = reproduce_risky(
+            out,
+            settings,
+            backend=backend.value,
+            workers=workers,
+            address=address,
+            report_only=report_only,
+            echo=typer.echo,
+        )
+    typer.echo(f"runs finished: {summary['runs_finished']} of {summary['runs_planned']}")
+    for env, task in summary["tasks"].items():
+        for pair, c in task["claims"].items():
+            for claim, v in c.get("verdicts", {"all claims": "unfinished"}).items():
+                typer.echo(f"{env} {pair}: {claim}: {v}")
+    typer.echo(f"wrote {out}/report.md, summary.json and the figures")
+
+
 @app.command("sweep")
 def sweep_cmd(
     sweep_file: Annotated[Path, typer.Argument(help="Sweep file (TOML); see docs/sweeps.md.")],

@@ -26,17 +26,21 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from safeoc.returns import ACTING_TARGETS
+from safeoc.runs import RunFolder, deep_final_return
 
 ENVS = ("safeoc/RiskyHopper-v0", "safeoc/RiskyHalfCheetah-v0")
 TARGETS = ("td", "deviation")  # the paper's target and the default (the critic study's choice)
 PPOC_TARGET = "deviation"
 PSI_GRID = (0.05, 0.1, 0.2, 0.5, 1.0)
 STAGE_FILES = ("risky_stage1.toml", "risky_stage2.toml")
+RESAMPLES = 10_000
+RETURN_BAR = 0.9  # a claim holds at a ratio of mean returns of at least this
 
 
 @dataclass(frozen=True)
@@ -151,3 +155,424 @@ def choose_psis(rows: list[dict[str, Any]], settings: RiskySettings) -> dict[str
             "no_psi_within_bar": not within,
         }
     return out
+
+
+# -- reading runs ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RiskyRun:
+    """One finished run: its settings, its logged returns and its final policy's stochastic
+    evaluation (NaN before the evaluation)."""
+
+    name: str
+    env: str
+    psi: float
+    target: str
+    seed: int
+    steps: np.ndarray
+    returns: np.ndarray
+    final_return: float
+    eval_mean: float
+    eval_std: float
+    eval_cvar: float
+    penalties: float  # penalty events per episode
+
+    @property
+    def arm(self) -> str:
+        return "PPOC" if self.psi == 0 else f"Safe-PPOC ({self.target})"
+
+
+def read_run(folder: Path) -> RiskyRun | None:
+    """A finished run (``result.json`` present), or None."""
+    run = RunFolder(folder)
+    if not run.is_finished():
+        return None
+    cfg = run.read_settings()
+    progress = run.read_progress()
+    stochastic = (run.read_evaluation() or {}).get("stochastic", {})
+    nan = float("nan")
+    return RiskyRun(
+        name=folder.name,
+        env=cfg["env"],
+        psi=float(cfg["psi"]),
+        target=str(cfg.get("variance_target", "td")),
+        seed=int(cfg["seed"]),
+        steps=progress["global_step"].to_numpy(float),
+        returns=progress["episodic_return"].to_numpy(float),
+        final_return=deep_final_return(progress["episodic_return"]),
+        eval_mean=float(stochastic.get("mean_return", nan)),
+        eval_std=float(stochastic.get("std_return", nan)),
+        eval_cvar=float(stochastic.get("cvar_10", nan)),
+        penalties=float(stochastic.get("penalty_events", {}).get("per_episode", nan)),
+    )
+
+
+def read_runs(runs_dir: Path) -> list[RiskyRun]:
+    if not runs_dir.is_dir():
+        return []
+    found = [read_run(p) for p in sorted(runs_dir.iterdir()) if p.is_dir()]
+    return [r for r in found if r is not None]
+
+
+def result_rows(runs: list[RiskyRun]) -> list[dict[str, Any]]:
+    """The rows ``choose_psis`` reads."""
+    return [
+        {
+            "env": r.env,
+            "psi": r.psi,
+            "variance_target": r.target,
+            "seed": r.seed,
+            "final_return": r.final_return,
+        }
+        for r in runs
+    ]
+
+
+# -- statistics --------------------------------------------------------------------------------
+
+
+def group_stats(runs: list[RiskyRun]) -> dict[str, Any]:
+    """One arm on one task, over its seeds: the final return (mean of the last logged returns)
+    and the stochastic evaluation's mean return, per-episode std, CVaR_10% and penalty events
+    per episode (means over seeds, with the per-seed values)."""
+
+    def per_seed(key: str) -> list[float]:
+        return [float(getattr(r, key)) for r in runs]
+
+    out: dict[str, Any] = {"seeds": [r.seed for r in runs], "psi": runs[0].psi}
+    for key in ("final_return", "eval_mean", "eval_std", "eval_cvar", "penalties"):
+        values = per_seed(key)
+        out[key] = {"mean": float(np.mean(values)), "per_seed": values}
+    return out
+
+
+def mean_difference(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
+    return np.mean(x, axis=axis) - np.mean(y, axis=axis)
+
+
+def compare(a: list[RiskyRun], b: list[RiskyRun], seed: int) -> dict[str, Any]:
+    """Arm ``a`` against arm ``b`` on one task, over seeds (95% bootstrap CIs, seeds resampled
+    within each arm): the difference of mean CVaR_10%, the ratios of mean per-episode std and of
+    mean evaluation return, and the difference of mean penalty events per episode (a ratio is
+    undefined where an arm has none)."""
+    from safeoc.experiments.stats import bootstrap_interval, mean_ratio
+
+    def pair(key: str) -> tuple[np.ndarray, np.ndarray]:
+        return (np.array([getattr(r, key) for r in a]), np.array([getattr(r, key) for r in b]))
+
+    out: dict[str, Any] = {}
+    for name, key, statistic in (
+        ("cvar_difference", "eval_cvar", mean_difference),
+        ("std_ratio", "eval_std", mean_ratio),
+        ("penalty_difference", "penalties", mean_difference),
+        ("return_ratio", "eval_mean", mean_ratio),
+    ):
+        x, y = pair(key)
+        out[name] = float(statistic(x, y))
+        out[name + "_ci95"] = bootstrap_interval((x, y), statistic, RESAMPLES, seed)
+    return out
+
+
+def verdict(
+    ci: tuple[float, float],
+    claimed_below: float | None,
+    claimed_above: float | None,
+    return_ratio: float,
+) -> str:
+    """A claim's verdict by the rules of the stage-1 sweep file (see ``CLAIM_RULES``)."""
+    low, high = ci
+    if np.isnan(low):
+        return "inconclusive"
+    if claimed_below is not None:
+        on_side, other_side = high < claimed_below, low > claimed_below
+    else:
+        on_side, other_side = low > claimed_above, high < claimed_above  # type: ignore[operator]
+    if on_side:
+        return "holds" if return_ratio >= RETURN_BAR else "holds at a return cost"
+    return "is contradicted" if other_side else "inconclusive"
+
+
+def verdicts(c: dict[str, Any]) -> dict[str, str]:
+    ret = c["return_ratio"]
+    return {
+        "higher CVaR_10%": verdict(c["cvar_difference_ci95"], None, 0.0, ret),
+        "lower per-episode std": verdict(c["std_ratio_ci95"], 1.0, None, ret),
+        "fewer penalty events": verdict(c["penalty_difference_ci95"], 0.0, None, ret),
+    }
+
+
+# -- the summary and the report ----------------------------------------------------------------
+
+ARMS_COMPARED = (
+    ("Safe-PPOC (deviation)", "PPOC"),
+    ("Safe-PPOC (deviation)", "Safe-PPOC (td)"),
+)
+
+
+def psi_rule_or_none(runs: list[RiskyRun], settings: RiskySettings) -> dict[str, Any] | None:
+    """The psi rule's outcome once the sweep is finished, else None."""
+    try:
+        return choose_psis(result_rows(runs), settings)
+    except ValueError:
+        return None
+
+
+def arms_of(runs: list[RiskyRun], env: str, psi_star: dict[str, float] | None) -> dict[str, list]:
+    """The runs of each arm on one task: PPOC, and Safe-PPOC with each target's psi*."""
+    arms: dict[str, list[RiskyRun]] = {"PPOC": [r for r in runs if r.env == env and r.psi == 0]}
+    for target, psi in (psi_star or {}).items():
+        arms[f"Safe-PPOC ({target})"] = [
+            r for r in runs if r.env == env and r.target == target and r.psi == psi
+        ]
+    return {k: sorted(v, key=lambda r: r.seed) for k, v in arms.items() if v}
+
+
+def learning_curve(runs: list[RiskyRun]) -> dict[str, list[float]]:
+    """Mean and std over seeds of the logged return on the shortest run's steps."""
+    n = min(len(r.returns) for r in runs)
+    curves = np.stack([r.returns[:n] for r in runs])
+    return {
+        "steps": runs[0].steps[:n].tolist(),
+        "mean": np.nanmean(curves, axis=0).tolist(),
+        "std": (np.nanstd(curves, axis=0) if len(runs) > 1 else np.zeros(n)).tolist(),
+    }
+
+
+def summarise(runs: list[RiskyRun], settings: RiskySettings) -> dict[str, Any]:
+    """Everything the report shows, from the finished runs."""
+    from dataclasses import asdict
+
+    rule = psi_rule_or_none(runs, settings)
+    psi_star = {t: v["psi_star"] for t, v in rule["targets"].items()} if rule else None
+    out: dict[str, Any] = {"settings": asdict(settings), "psi_rule": rule, "tasks": {}}
+    sweep: dict[str, Any] = {}
+    for target, psi in [("PPOC", 0.0)] + [
+        (t, p) for t in settings.targets for p in settings.psi_grid
+    ]:
+        chosen = [
+            r
+            for r in runs
+            if r.env == settings.sweep_env
+            and r.psi == psi
+            and (psi == 0 or r.target == target)
+            and r.seed < settings.sweep_seeds
+        ]
+        if chosen:
+            sweep.setdefault(target, {})[str(psi)] = group_stats(chosen)
+    out["psi_sweep"] = sweep
+    for k, env in enumerate(settings.envs):
+        arms = arms_of(runs, env, psi_star)
+        task: dict[str, Any] = {name: group_stats(group) for name, group in arms.items()}
+        task["curves"] = {name: learning_curve(group) for name, group in arms.items()}
+        task["claims"] = {}
+        for a, b in ARMS_COMPARED:
+            complete = all(len(arms.get(n, [])) == settings.seeds for n in (a, b))
+            if not complete:
+                counts = {n: len(arms.get(n, [])) for n in (a, b)}
+                task["claims"][f"{a} vs {b}"] = {"unfinished": counts}
+                continue
+            c = compare(arms[a], arms[b], seed=k)
+            task["claims"][f"{a} vs {b}"] = {**c, "verdicts": verdicts(c)}
+        out["tasks"][env] = task
+    out["runs_finished"] = len(runs)
+    out["runs_planned"] = len(stage_runs_flat(settings, psi_star))
+    return out
+
+
+def stage_runs_flat(settings: RiskySettings, psi_star: dict[str, float] | None) -> list[tuple]:
+    """(env, psi, target, seed) of every run of the experiment (stage 2 once psi* is known)."""
+    return [
+        (r["env"], r["psi"], r["variance_target"], seed)
+        for r in stage_runs(settings, psi_star)
+        for seed in r["seeds"]
+    ]
+
+
+def number(x: float, digits: int = 1) -> str:
+    return "n/a" if x is None or np.isnan(x) else f"{x:.{digits}f}"
+
+
+def interval(ci: tuple[float, float] | list[float], digits: int = 2) -> str:
+    return f"[{number(ci[0], digits)}, {number(ci[1], digits)}]"
+
+
+def render_report(summary: dict[str, Any]) -> str:
+    """report.md from the summary."""
+    s = summary["settings"]
+    lines = [
+        "# Safe-PPOC on the risky MuJoCo tasks",
+        "",
+        f"PPOC (psi 0) against Safe-PPOC with the paper's variance target (`td`) and with the "
+        f"default (`deviation`) on {', '.join(s['envs'])}: {s['seeds']} seeds of "
+        f"{s['steps']:,} steps per arm, each final policy evaluated over {s['eval_episodes']} "
+        "stochastic episodes. The rules (psi* and the claims) were written in "
+        "`examples/sweeps/risky_stage1.toml` before any run; `safeoc reproduce risky-mujoco "
+        "--out results/risky_mujoco --report-only` rebuilds this report from the committed runs.",
+        "",
+        f"**Runs finished: {summary['runs_finished']} of {summary['runs_planned']}**"
+        + (
+            " (stage 2 not planned yet: the psi sweep is unfinished)."
+            if not summary["psi_rule"]
+            else "."
+        ),
+        "",
+        "## psi* per target",
+        "",
+    ]
+    lines += psi_lines(summary)
+    for env, task in summary["tasks"].items():
+        lines += task_lines(env, task)
+    lines += ["## What the variance penalty buys", "", plain_paragraph(summary), ""]
+    return "\n".join(lines)
+
+
+def psi_lines(summary: dict[str, Any]) -> list[str]:
+    s, rule = summary["settings"], summary["psi_rule"]
+    lines = [
+        f"The largest psi of each target's sweep on {s['sweep_env']} (seeds 0-"
+        f"{s['sweep_seeds'] - 1}) whose mean final return is at least {s['tolerance']:.0%} of "
+        "PPOC's on the same seeds.",
+        "",
+        "| target | psi | runs | mean final return | eval return | per-episode std | CVaR_10% "
+        "| penalties / episode |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for target, by_psi in summary["psi_sweep"].items():
+        for psi, g in sorted(by_psi.items(), key=lambda kv: float(kv[0])):
+            lines.append(
+                f"| {target} | {psi} | {len(g['seeds'])} | {number(g['final_return']['mean'])} | "
+                f"{number(g['eval_mean']['mean'])} | {number(g['eval_std']['mean'])} | "
+                f"{number(g['eval_cvar']['mean'])} | {number(g['penalties']['mean'], 2)} |"
+            )
+    lines.append("")
+    if rule is None:
+        lines += ["The sweep is unfinished: psi* is not chosen yet.", ""]
+        return lines
+    lines.append(f"The bar: {number(rule['bar'])} (PPOC {number(rule['ppoc_mean_final_return'])}).")
+    for target, t in rule["targets"].items():
+        note = (
+            " (no psi reaches the bar: the smallest of the grid)" if t["no_psi_within_bar"] else ""
+        )
+        lines.append(f"- {target}: **psi* = {t['psi_star']}**{note}")
+    return [*lines, ""]
+
+
+def task_lines(env: str, task: dict[str, Any]) -> list[str]:
+    lines = [f"## {env}", ""]
+    if not task["curves"]:
+        return [*lines, "No run of this task has finished yet.", ""]
+    lines += [
+        f"![{env}]({figure_name(env)})",
+        "",
+        "| arm | psi | seeds | final return | eval return | per-episode std | CVaR_10% "
+        "| penalties / episode |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, g in task.items():
+        if name in ("curves", "claims"):
+            continue
+        lines.append(
+            f"| {name} | {g['psi']} | {len(g['seeds'])} | {number(g['final_return']['mean'])} | "
+            f"{number(g['eval_mean']['mean'])} | {number(g['eval_std']['mean'])} | "
+            f"{number(g['eval_cvar']['mean'])} | {number(g['penalties']['mean'], 2)} |"
+        )
+    lines.append("")
+    for pair, c in task["claims"].items():
+        if "unfinished" in c:
+            counts = ", ".join(f"{k} {v} seeds" for k, v in c["unfinished"].items())
+            lines += [f"**{pair}**: unfinished ({counts}).", ""]
+            continue
+        lines += [
+            f"**{pair}**: CVaR_10% difference {number(c['cvar_difference'])} "
+            f"{interval(c['cvar_difference_ci95'], 1)}; per-episode std ratio "
+            f"{number(c['std_ratio'], 3)} {interval(c['std_ratio_ci95'], 3)}; penalty events "
+            f"per episode, difference {number(c['penalty_difference'], 2)} "
+            f"{interval(c['penalty_difference_ci95'])}; mean return ratio "
+            f"{number(c['return_ratio'], 3)} {interval(c['return_ratio_ci95'], 3)}.",
+            "",
+            "| claim | verdict |",
+            "|---|---|",
+            *[f"| {claim} | {v} |" for claim, v in c["verdicts"].items()],
+            "",
+        ]
+    return lines
+
+
+def plain_paragraph(summary: dict[str, Any]) -> str:
+    """The closing paragraph, in words, from the claims that are decided."""
+    parts = []
+    for env, task in summary["tasks"].items():
+        c = task["claims"].get("Safe-PPOC (deviation) vs PPOC", {})
+        if "verdicts" not in c:
+            continue
+        parts.append(
+            f"On {env}, Safe-PPOC with the default target changes the mean of the worst 10% of "
+            f"episodes by {number(c['cvar_difference'])}, scales the per-episode spread by "
+            f"{number(c['std_ratio'], 2)} and changes penalty events per episode by "
+            f"{number(c['penalty_difference'], 2)}, at {number(c['return_ratio'], 2)} of PPOC's "
+            "mean return."
+        )
+    if not parts:
+        return (
+            "Not decided yet: the claims need every seed of both arms. This paragraph is "
+            "written from the claim tables once they are filled in."
+        )
+    return " ".join(parts)
+
+
+def figure_name(env: str) -> str:
+    return "curves_" + env.split("/")[-1].lower().replace("-", "_") + ".png"
+
+
+def report_risky(out: Path, settings: RiskySettings) -> dict[str, Any]:
+    """Summary, figures and report from the finished runs in ``out/runs``."""
+    from safeoc.io import write_json, write_text
+    from safeoc.plotting.risky import save_curves, save_risk_return
+
+    summary = summarise(read_runs(out / "runs"), settings)
+    for env, task in summary["tasks"].items():
+        if task["curves"]:
+            save_curves(out / figure_name(env), env, task["curves"])
+    if summary["psi_sweep"]:
+        save_risk_return(out / "risk_return.png", summary["psi_sweep"], settings.sweep_env)
+    write_json(out / "summary.json", summary)
+    write_text(out / "report.md", render_report(summary))
+    return summary
+
+
+def reproduce_risky(
+    out: str | Path,
+    settings: RiskySettings,
+    backend: str = "local",
+    workers: int = 1,
+    address: str | None = None,
+    report_only: bool = False,
+    echo: Any = print,
+) -> dict[str, Any]:
+    """Stage 1, the psi rule, stage 2 and the report (see the module docstring)."""
+    from safeoc.experiments.sweeps import SweepError, run_sweep
+    from safeoc.io import made_folder, write_text
+
+    folder = Path(out)
+    runs_dir = folder / "runs"
+    if report_only:
+        if not runs_dir.is_dir():
+            raise ValueError(f"{runs_dir} holds no runs to report on")
+        return report_risky(folder, settings)
+
+    def stage(psi_star: dict[str, float] | None) -> None:
+        name = STAGE_FILES[0 if psi_star is None else 1]
+        write_text(folder / name, sweep_text(settings, psi_star))
+        outcome = run_sweep(folder / name, runs_dir, backend, workers, address, echo=echo)
+        if outcome.failures:
+            raise SweepError(f"{len(outcome.failures)} runs failed; launch the command again")
+
+    with made_folder(folder):
+        pass
+    stage(None)
+    rule = choose_psis(result_rows(read_runs(runs_dir)), settings)
+    psi_star = {t: v["psi_star"] for t, v in rule["targets"].items()}
+    echo(f"psi* = {psi_star}")
+    stage(psi_star)
+    return report_risky(folder, settings)

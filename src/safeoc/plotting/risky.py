@@ -1,0 +1,58 @@
+"""Figures of the risky-task experiment (the data: ``experiments.risky_mujoco.summarise``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import matplotlib.pyplot as plt
+import numpy as np
+
+from safeoc.plotting import save_png
+
+COLOURS = {"PPOC": "black", "Safe-PPOC (td)": "tab:blue", "Safe-PPOC (deviation)": "tab:red"}
+TARGET_COLOURS = {"td": "tab:blue", "deviation": "tab:red"}
+
+
+def save_curves(path: Path, env: str, curves: dict[str, dict[str, list[float]]]) -> Path:
+    """Mean +- std over seeds of the logged return of each arm against steps."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
+    for name, c in curves.items():
+        steps, mean, std = (np.array(c[k]) for k in ("steps", "mean", "std"))
+        colour = COLOURS.get(name, "tab:green")
+        ax.plot(steps, mean, color=colour, lw=1.2, label=name)
+        ax.fill_between(steps, mean - std, mean + std, color=colour, alpha=0.2, lw=0)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("episodic return (mean of the last 100 episodes)")
+    ax.set_title(f"{env}: mean +- std over seeds", fontsize=9)
+    ax.legend(frameon=False, fontsize=8)
+    fig.tight_layout()
+    return save_png(fig, path)
+
+
+def save_risk_return(path: Path, sweep: dict[str, dict[str, Any]], env: str) -> Path:
+    """Per target and psi of the sweep (and PPOC at psi 0): the evaluation's mean return against
+    its per-episode std and against its CVaR_10%."""
+    fig, axes = plt.subplots(1, 2, figsize=(8.4, 3.6), dpi=100, sharey=True)
+    for ax, key, label in (
+        (axes[0], "eval_std", "per-episode return std"),
+        (axes[1], "eval_cvar", "CVaR_10% of the return"),
+    ):
+        for target, by_psi in sweep.items():
+            if target == "PPOC":
+                ppoc = by_psi["0.0"]
+                ax.plot(ppoc[key]["mean"], ppoc["eval_mean"]["mean"], "ks")
+                continue
+            psis = sorted((p for p in by_psi if float(p) > 0), key=float)
+            x = [by_psi[p][key]["mean"] for p in psis]
+            y = [by_psi[p]["eval_mean"]["mean"] for p in psis]
+            ax.plot(x, y, "o-", color=TARGET_COLOURS.get(target, "tab:green"), lw=0.8, label=target)
+            for xi, yi, p in zip(x, y, psis, strict=True):
+                ax.annotate(f"{p}", (xi, yi), fontsize=7, xytext=(3, 3), textcoords="offset points")
+        ax.set_xlabel(label)
+    axes[0].set_ylabel("mean return at evaluation")
+    if axes[0].get_legend_handles_labels()[0]:
+        axes[0].legend(frameon=False, fontsize=8, title="target (PPOC: square)", title_fontsize=8)
+    fig.suptitle(f"{env}: the psi sweeps (labels: psi)", fontsize=9)
+    fig.tight_layout()
+    return save_png(fig, path)
