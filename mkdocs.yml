@@ -75,6 +75,7 @@ nav:
       - The four rooms (Figs. 1-4): reports/fourrooms/report.md
       - Fig. 5 on MuJoCo: reports/mujoco/report.md
       - The critic study: reports/critic_study/report.md
+      - The risky MuJoCo tasks: reports/risky_mujoco/report.md
       - Benchmarks: benchmarks.md
   - Reference:
       - Command line: cli.md
