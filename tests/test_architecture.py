@@ -14,7 +14,7 @@ ROOMS = {
     "deep": ("safeoc.deep",),
     "plotting": ("safeoc.plotting",),
     "experiments": ("safeoc.experiments",),
-    "interface": ("safeoc.agents", "safeoc.options", "safeoc.cli"),
+    "interface": ("safeoc.agents", "safeoc.options", "safeoc.cli", "safeoc.cli_reference"),
 }
 MAY_IMPORT = {
     "base": {"base"},
