@@ -62,7 +62,8 @@ nav:
       - The Python interface on Pendulum: tutorials/pendulum.md
       - The Python interface on the four rooms: tutorials/fourrooms.md
       - Your own environment: own-environment.md
-      - A sweep on a Ray cluster: sweeps.md
+      - A sweep on a Ray cluster: tutorials/ray.md
+  - Sweeps: sweeps.md
   - Guide:
       - Tabular Safe Option-Critic: algorithm.md
       - The theory, checked: theory.md

@@ -6,14 +6,22 @@ from __future__ import annotations
 import importlib
 import inspect
 import re
+import shutil
+import socket
+import subprocess
 from pathlib import Path
 
+import pandas as pd
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-TUTORIALS = sorted((ROOT / "docs" / "tutorials").glob("*.md"))
+TUTORIALS = [
+    p for p in sorted((ROOT / "docs" / "tutorials").glob("*.md")) if "```python" in p.read_text()
+]
+RAY_TUTORIAL = ROOT / "docs" / "tutorials" / "ray.md"
 LINK = re.compile(r"!?\[[^\]]*\]\(([^)\s]+)\)")
 FENCE = re.compile(r"^```python\n(.*?)^```", re.S | re.M)
+BASH = re.compile(r"^```bash\n(.*?)^```", re.S | re.M)
 
 
 def python_blocks(page: Path) -> list[str]:
@@ -30,6 +38,32 @@ def test_a_tutorials_code_runs_as_written(
     namespace: dict[str, object] = {"__name__": "__tutorial__"}
     for block in blocks:  # one session, as a reader typing them in order would
         exec(compile(block, str(page), "exec"), namespace)
+
+
+def test_the_ray_tutorial_runs_as_written(tmp_path: Path) -> None:
+    # Its bash blocks in one shell, from a copy of the repository's examples, with a free port
+    # where the page says 6380; the sweep's results must be there at the end.
+    if shutil.which("ray") is None:
+        pytest.skip("ray is not installed (pip install -e '.[ray]')")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    script = "\n".join(BASH.findall(RAY_TUTORIAL.read_text())).replace("6380", str(port))
+    shutil.copytree(ROOT / "examples", tmp_path / "examples")
+    try:
+        done = subprocess.run(
+            ["bash", "-euo", "pipefail", "-c", script],
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
+    finally:
+        subprocess.run(["ray", "stop", "--force"], capture_output=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    frame = pd.read_parquet(tmp_path / "runs" / "ray_tiny" / "results.parquet")
+    assert len(frame) == 4 and set(frame["psi"]) == {0.0, 0.1}
+    assert (tmp_path / "runs" / "ray_tiny" / "aggregate.md").is_file()
 
 
 def relative_links(page: Path) -> list[str]:
