@@ -282,3 +282,32 @@ def test_provenance_keeps_the_first_commit_and_lists_later_ones(
     assert mujoco.provenance_line(tmp_path) == (
         "Trained by safeoc commit `aaa`, resumed by `bbb`, `ccc`."
     )
+
+
+def test_stage3_adds_the_new_targets_sweep_and_keeps_every_committed_run(tmp_path: Path) -> None:
+    runs_dir = ROOT / "results" / "mujoco" / "runs"
+    generated = tmp_path / "stage3.toml"
+    generated.write_text(sweep_text(Fig5Settings(), 1.0, new_arm=True))
+    committed = names(ROOT / "examples" / "sweeps" / "fig5_stage3.toml", runs_dir)
+    assert committed == names(generated, runs_dir)
+    added = set(committed) - {d.name for d in runs_dir.iterdir()}
+    assert len(added) == 7 * 5 and all("variance_target=deviation" in n for n in added)
+    # Stage 4 with a psi of the grid: seeds 5-9 of Hopper-v5 and 0-9 of the other two tasks.
+    stage4 = tmp_path / "stage4.toml"
+    stage4.write_text(sweep_text(Fig5Settings(), 1.0, new_arm=True, new_psi_star=0.2))
+    assert len(set(names(stage4, runs_dir)) - set(committed)) == 5 + 10 + 10
+    with pytest.raises(ValueError, match="after stage 2"):
+        sweep_text(Fig5Settings(), None, new_arm=True)
+
+
+def test_the_psi_rule_reads_each_targets_own_sweep() -> None:
+    s = Fig5Settings(psi_grid=(0.0, 0.5, 1.0), sweep_seeds=2)
+    rows = rows_with({0.0: [100.0, 100.0], 0.5: [95.0, 95.0], 1.0: [50.0, 50.0]})
+    rows += [
+        {**r, "variance_target": "deviation", "final_return": value}
+        for r, value in zip(rows[2:], [50.0, 50.0, 92.0, 92.0], strict=True)
+    ]
+    assert choose_psi(rows, s)["psi_star"] == 0.5  # td, the files' [base] target
+    assert choose_psi(rows, s, "deviation")["psi_star"] == 1.0
+    with pytest.raises(ValueError, match="psi sweep of dve is not finished"):
+        choose_psi(rows, s, "dve")

@@ -575,6 +575,10 @@ def reproduce_mujoco_cmd(
         float | None, Opt(help="Safe-PPOC's psi [the rule: largest psi within 10% of PPOC].")
     ] = None,
     eval_episodes: Annotated[int, Opt(help="Evaluation episodes per run and mode.")] = 20,
+    new_arm: Annotated[
+        bool,
+        Opt(help="Also Safe-PPOC with the default variance target (stages 3-4; Fig. 5: td)."),
+    ] = False,
     backend: Annotated[BackendKind, Opt(help="Where runs train.")] = BackendKind.local,
     workers: Annotated[int, Opt(help="Local backend: runs in parallel, one thread each.")] = 1,
     address: Annotated[str | None, Opt(help="Ray backend: HOST:PORT of the cluster.")] = None,
@@ -601,6 +605,7 @@ def reproduce_mujoco_cmd(
         steps=steps,
         psi=psi,
         eval_episodes=eval_episodes,
+        new_arm=new_arm,
     )
     with stopped_by_ctrl_c(lambda: SWEEP_STOP):
         summary = reproduce_mujoco(

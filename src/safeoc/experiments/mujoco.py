@@ -69,6 +69,9 @@ class Fig5Settings:
     # Every run's variance target, written into the sweep files so that they do not follow the
     # trainer's default: Fig. 5 tests the paper's estimator (delta^2 reward, gamma^2 discount).
     variance_target: str = "td"
+    # The variance target of the second Safe-PPOC arm (stages 3 and 4): the trainer's default.
+    new_target: str = "deviation"
+    new_arm: bool = False  # train that arm too (stages 3 and 4)
     extra: dict[str, Any] = field(default_factory=dict)  # other PPOCConfig fields, all runs
 
     def __post_init__(self) -> None:
@@ -87,8 +90,29 @@ class Fig5Settings:
             raise ValueError(f"tolerance must be in (0, 1], got {self.tolerance!r}")
 
 
-def entry(env: str, options: int, psi: float, seeds: range) -> dict[str, Any]:
-    return {"env": env, "n_options": options, "psi": float(psi), "seeds": list(seeds)}
+def entry(
+    env: str, options: int, psi: float, seeds: range, target: str | None = None
+) -> dict[str, Any]:
+    run: dict[str, Any] = {"env": env, "n_options": options, "psi": float(psi)}
+    if target is not None:  # else the variance target of the file's [base]
+        run["variance_target"] = target
+    return run | {"seeds": list(seeds)}
+
+
+def new_arm_runs(settings: Fig5Settings, new_psi_star: float | None) -> list[dict[str, Any]]:
+    """The Safe-PPOC arm with ``settings.new_target``: its psi sweep (stage 3) on the sweep task,
+    and with its own psi* (``new_psi_star``, stage 4) on ``seeds`` seeds of every task. PPOC and
+    PPO are the runs of stages 1-2 (their path is unchanged: benchmarks/baseline_unchanged.py)."""
+    s, t = settings, settings.new_target
+    runs = [entry(s.sweep_env, 2, psi, range(s.sweep_seeds), t) for psi in s.psi_grid if psi > 0]
+    if new_psi_star is None:
+        return runs
+    swept = new_psi_star in s.psi_grid
+    for env in s.envs:
+        first = s.sweep_seeds if env == s.sweep_env and swept else 0
+        if first < s.seeds:
+            runs.append(entry(env, 2, new_psi_star, range(first, s.seeds), t))
+    return runs
 
 
 def stage_runs(settings: Fig5Settings, psi_star: float | None) -> list[dict[str, Any]]:
@@ -112,20 +136,32 @@ def stage_runs(settings: Fig5Settings, psi_star: float | None) -> list[dict[str,
     return runs
 
 
-def sweep_text(settings: Fig5Settings, psi_star: float | None) -> str:
-    """The sweep file of a stage (TOML)."""
-    stage = 1 if psi_star is None else 2
+def sweep_text(
+    settings: Fig5Settings,
+    psi_star: float | None,
+    new_arm: bool = False,
+    new_psi_star: float | None = None,
+) -> str:
+    """The sweep file of a stage (TOML): 1 (``psi_star`` None), 2, and with ``new_arm`` the
+    stages of the Safe-PPOC arm with the new variance target, 3 (its psi sweep) and 4 (its
+    psi*): each stage holds every run of the stages before it."""
+    if new_arm and psi_star is None:
+        raise ValueError("the new target's arm comes after stage 2: give stage 2's psi")
+    stage = 1 if psi_star is None else 2 if not new_arm else 3 if new_psi_star is None else 4
     lines = [
         f"# Fig. 5, stage {stage} (written by safeoc reproduce mujoco)",
         'trainer = "deep"',
         'name = "fig5"',
+        f"eval_episodes = {settings.eval_episodes}",
         "",
         "[base]",
         f"total_steps = {settings.steps}",
         f"variance_target = {json.dumps(settings.variance_target)}",
     ]
     lines += [f"{k} = {json.dumps(v)}" for k, v in sorted(settings.extra.items())]
-    for run in stage_runs(settings, psi_star):
+    runs = stage_runs(settings, psi_star)
+    runs += new_arm_runs(settings, new_psi_star) if new_arm else []
+    for run in runs:
         lines += ["", "[[runs]]"] + [f"{k} = {json.dumps(v)}" for k, v in run.items()]
     return "\n".join(lines) + "\n"
 
@@ -133,12 +169,22 @@ def sweep_text(settings: Fig5Settings, psi_star: float | None) -> str:
 # -- the psi rule ------------------------------------------------------------------------------
 
 
-def choose_psi(rows: list[dict[str, Any]], settings: Fig5Settings) -> dict[str, Any]:
+def row_target(row: dict[str, Any], settings: Fig5Settings) -> str:
+    """A result row's variance target (rows of runs that did not set it: the files' [base])."""
+    target = row.get("variance_target")
+    return target if isinstance(target, str) else settings.variance_target
+
+
+def choose_psi(
+    rows: list[dict[str, Any]], settings: Fig5Settings, target: str | None = None
+) -> dict[str, Any]:
     """psi*: the largest psi > 0 of the sweep whose mean final return over its seeds is at
     least ``tolerance`` x the mean final return of PPOC (psi = 0) on the same seeds, on the sweep
     task (``runs.deep_final_return``: the mean of the last 50 logged returns, as in the
     report's tables and result.json). With no
-    such psi, the smallest psi > 0 of the grid (and the report says so)."""
+    such psi, the smallest psi > 0 of the grid (and the report says so). ``target``: the
+    variance target of the Safe-PPOC runs swept (default: ``settings.variance_target``)."""
+    target = target or settings.variance_target
     seeds = set(range(settings.sweep_seeds))
     means = {}
     for psi in settings.psi_grid:
@@ -148,11 +194,13 @@ def choose_psi(rows: list[dict[str, Any]], settings: Fig5Settings) -> dict[str, 
             if r["env"] == settings.sweep_env
             and r["n_options"] == 2
             and float(r["psi"]) == psi
+            and (psi == 0 or row_target(r, settings) == target)
             and r["seed"] in seeds
         ]
         if len(values) != len(seeds):
             raise ValueError(
-                f"the psi sweep is not finished: psi {psi} has {len(values)} of {len(seeds)} runs"
+                f"the psi sweep of {target} is not finished: psi {psi} has {len(values)} of "
+                f"{len(seeds)} runs"
             )
         means[psi] = float(np.mean(values))
     bar = settings.tolerance * means[0.0]
@@ -185,6 +233,7 @@ class Run:
     final_return: float
     eval_std: float
     eval_mean: float
+    target: str = "td"  # the variance target (configs written before it was a setting: td)
 
     @property
     def algorithm(self) -> str:
@@ -213,6 +262,7 @@ def read_run(folder: Path) -> Run | None:
         final_return=deep_final_return(progress["episodic_return"]),
         eval_std=float(stochastic.get("std_return", float("nan"))),
         eval_mean=float(stochastic.get("mean_return", float("nan"))),
+        target=str(cfg.get("variance_target", "td")),
     )
 
 
@@ -313,7 +363,11 @@ def main_runs_psi(runs: list[Run], settings: Fig5Settings) -> float | None:
     found = {
         r.psi
         for r in runs
-        if r.env in settings.envs and r.env != settings.sweep_env and r.options == 2 and r.psi > 0
+        if r.env in settings.envs
+        and r.env != settings.sweep_env
+        and r.options == 2
+        and r.psi > 0
+        and r.target == settings.variance_target
     }
     return found.pop() if len(found) == 1 else None
 
@@ -327,7 +381,14 @@ def summarise(runs: list[Run], settings: Fig5Settings, psi_rule: dict[str, Any])
         groups = {
             "PPO": [r for r in runs if r.env == env and r.options == 1],
             "PPOC": [r for r in runs if r.env == env and r.options == 2 and r.psi == 0],
-            "Safe-PPOC": [r for r in runs if r.env == env and r.options == 2 and r.psi == psi_star],
+            "Safe-PPOC": [
+                r
+                for r in runs
+                if r.env == env
+                and r.options == 2
+                and r.psi == psi_star
+                and r.target == settings.variance_target
+            ],
         }
         groups["PPOC"] = [r for r in groups["PPOC"] if r.seed < settings.seeds]
         groups["Safe-PPOC"] = [r for r in groups["Safe-PPOC"] if r.seed < settings.seeds]
@@ -347,6 +408,7 @@ def summarise(runs: list[Run], settings: Fig5Settings, psi_rule: dict[str, Any])
             if r.env == settings.sweep_env
             and r.options == 2
             and r.psi == psi
+            and (psi == 0 or r.target == settings.variance_target)
             and r.seed < settings.sweep_seeds
         ]
         if len(g) >= 2:
@@ -600,6 +662,7 @@ def report_mujoco(out: Path, settings: Fig5Settings) -> dict[str, Any]:
             "psi": r.psi,
             "seed": r.seed,
             "final_return": r.final_return,
+            "variance_target": r.target,
         }
         for r in runs
     ]
@@ -665,21 +728,31 @@ def reproduce_mujoco(
             raise ValueError(f"{runs_dir} holds no runs to report on")
         return report_mujoco(folder, settings)
 
-    def stage(psi_star: float | None) -> None:
-        name = "fig5_stage1.toml" if psi_star is None else "fig5_stage2.toml"
-        write_text(folder / name, sweep_text(settings, psi_star))
+    def stage(number: int, text: str) -> None:
+        name = f"fig5_stage{number}.toml"
+        write_text(folder / name, text)
         outcome = run_sweep(folder / name, runs_dir, backend, workers, address, echo=echo)
         if outcome.failures:
             raise SweepError(f"{len(outcome.failures)} runs failed; launch the command again")
 
+    def rule(target: str | None = None) -> float:
+        frame, _ = load_results(runs_dir)
+        return choose_psi(frame.to_dict("records"), settings, target)["psi_star"]
+
     with made_folder(folder):
         record_provenance(folder)
-    stage(None)
-    psi_star = settings.psi
-    if psi_star is None:
-        frame, _ = load_results(runs_dir)
-        psi_star = choose_psi(frame.to_dict("records"), settings)["psi_star"]
+    stage(1, sweep_text(settings, None))
+    psi_star = settings.psi if settings.psi is not None else rule()
+    trained = main_runs_psi(read_runs(runs_dir), settings)
+    if trained is not None and trained != psi_star:
+        echo(f"note: stage 2 was trained with psi {trained}, not psi* {psi_star}; it goes on")
+        psi_star = trained
     echo(f"psi* = {psi_star}")
-    stage(psi_star)
+    stage(2, sweep_text(settings, psi_star))
+    if settings.new_arm:
+        stage(3, sweep_text(settings, psi_star, new_arm=True))
+        new_psi = rule(settings.new_target)
+        echo(f"psi* of {settings.new_target} = {new_psi}")
+        stage(4, sweep_text(settings, psi_star, new_arm=True, new_psi_star=new_psi))
     evaluate_missing(runs_dir, settings.eval_episodes, echo)
     return report_mujoco(folder, settings)
