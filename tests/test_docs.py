@@ -132,8 +132,15 @@ def undocumented(obj: object) -> list[str]:
         return ["a docstring"]
     if not inspect.isfunction(obj):
         return []
-    params = [p for p in inspect.signature(obj).parameters if p not in ("self", "cls")]
-    return [p for p in params if not re.search(rf"\b{re.escape(p)}\b", doc)]
+    signature = inspect.signature(obj)
+    params = [p for p in signature.parameters if p not in ("self", "cls")]
+    gaps = [p for p in params if not re.search(rf"\b{re.escape(p)}\b", doc)]
+    returns = signature.return_annotation
+    if returns not in (None, "None", inspect.Signature.empty) and not re.search(
+        r"^(Returns|Yields):", doc, re.M
+    ):
+        gaps.append("a Returns section")
+    return gaps
 
 
 def test_every_public_name_has_a_docstring_naming_its_arguments() -> None:
@@ -150,7 +157,7 @@ def test_the_docstring_check_sees_a_missing_argument() -> None:
         """
         return 2 * alpha + 0 * beta
 
-    assert undocumented(documented) == ["beta"]
+    assert undocumented(documented) == ["beta", "a Returns section"]
     assert undocumented(lambda: None) == ["a docstring"]
 
 
