@@ -311,3 +311,32 @@ def test_the_psi_rule_reads_each_targets_own_sweep() -> None:
     assert choose_psi(rows, s, "deviation")["psi_star"] == 1.0
     with pytest.raises(ValueError, match="psi sweep of dve is not finished"):
         choose_psi(rows, s, "dve")
+
+
+def test_reproduce_mujoco_with_the_new_arm_runs_four_stages(tmp_path: Path) -> None:
+    # Stages 3-4 add Safe-PPOC with the default target beside the paper's, psi* by its own
+    # sweep; the report sets both arms against the same PPOC runs.
+    settings = Fig5Settings(
+        envs=("CartPole-v1",),
+        sweep_env="CartPole-v1",
+        psi_grid=(0.0, 0.5),
+        seeds=3,
+        sweep_seeds=2,
+        ppo_seeds=2,
+        steps=512,
+        eval_episodes=2,
+        new_arm=True,
+        extra={"n_steps": 128, "n_minibatches": 4, "n_epochs": 1},
+    )
+    lines: list[str] = []
+    summary = reproduce_mujoco(tmp_path / "fig5", settings, echo=lines.append)
+    assert "psi* of deviation = 0.5" in lines
+    task = summary["tasks"]["CartPole-v1"]
+    assert task["Safe-PPOC"]["seeds"] == task["Safe-PPOC (deviation)"]["seeds"] == [0, 1, 2]
+    assert task["claims_new"] == verdicts(task["comparison_new"])
+    assert summary["psi_rule_new"]["psi_star"] == 0.5
+    runs = list((tmp_path / "fig5" / "runs").glob("*variance_target=deviation*"))
+    assert len(runs) == 3  # two sweep seeds, then seed 2 in stage 4
+    report = (tmp_path / "fig5" / "report.md").read_text()
+    assert "| claim, Safe-PPOC (deviation) | verdict |" in report
+    assert "Safe-PPOC with the deviation target scales" in report

@@ -376,7 +376,11 @@ def summarise(runs: list[Run], settings: Fig5Settings, psi_rule: dict[str, Any])
     """Everything the report shows, from the finished runs: Safe-PPOC is psi_rule's
     ``main_runs_psi`` where stage 2 has run, its ``psi_star`` otherwise."""
     psi_star = psi_rule.get("main_runs_psi") or psi_rule["psi_star"]
+    new_rule = new_arm_rule(runs, settings)
+    new_psi = new_rule["psi_star"] if new_rule else None
     out: dict[str, Any] = {"settings": asdict(settings), "psi_rule": psi_rule, "tasks": {}}
+    if new_rule:
+        out["psi_rule_new"] = new_rule
     for k, env in enumerate(settings.envs):
         groups = {
             "PPO": [r for r in runs if r.env == env and r.options == 1],
@@ -390,14 +394,27 @@ def summarise(runs: list[Run], settings: Fig5Settings, psi_rule: dict[str, Any])
                 and r.target == settings.variance_target
             ],
         }
-        groups["PPOC"] = [r for r in groups["PPOC"] if r.seed < settings.seeds]
-        groups["Safe-PPOC"] = [r for r in groups["Safe-PPOC"] if r.seed < settings.seeds]
+        if new_psi is not None:
+            groups[new_arm_name(settings)] = [
+                r
+                for r in runs
+                if r.env == env
+                and r.options == 2
+                and r.psi == new_psi
+                and r.target == settings.new_target
+            ]
+        for name in ("PPOC", "Safe-PPOC", new_arm_name(settings)):
+            if name in groups:
+                groups[name] = [r for r in groups[name] if r.seed < settings.seeds]
         task: dict[str, Any] = {
             name: group_stats(g, seed=k) for name, g in groups.items() if len(g) >= 2
         }
         if "PPOC" in task and "Safe-PPOC" in task:
             task["comparison"] = compare(groups["Safe-PPOC"], groups["PPOC"], seed=k)
             task["claims"] = verdicts(task["comparison"])
+        if "PPOC" in task and new_arm_name(settings) in task:
+            task["comparison_new"] = compare(groups[new_arm_name(settings)], groups["PPOC"], k)
+            task["claims_new"] = verdicts(task["comparison_new"])
         task["curves"] = {name: curve(g) for name, g in groups.items() if g}
         out["tasks"][env] = task
     sweep = {}
@@ -414,7 +431,50 @@ def summarise(runs: list[Run], settings: Fig5Settings, psi_rule: dict[str, Any])
         if len(g) >= 2:
             sweep[str(psi)] = group_stats(g, seed=100)
     out["psi_sweep"] = sweep
+    new_sweep = {}
+    for psi in settings.psi_grid:
+        g = [
+            r
+            for r in runs
+            if r.env == settings.sweep_env
+            and r.options == 2
+            and r.psi == psi
+            and psi > 0
+            and r.target == settings.new_target
+            and r.seed < settings.sweep_seeds
+        ]
+        if len(g) >= 2:
+            new_sweep[str(psi)] = group_stats(g, seed=100)
+    if new_sweep:
+        out["psi_sweep_new"] = new_sweep
     return out
+
+
+def new_arm_name(settings: Fig5Settings) -> str:
+    return f"Safe-PPOC ({settings.new_target})"
+
+
+def new_arm_rule(runs: list[Run], settings: Fig5Settings) -> dict[str, Any] | None:
+    """psi* of the new target's arm by ``choose_psi`` once its sweep (stage 3) is finished."""
+    if settings.new_target == settings.variance_target or not any(
+        r.target == settings.new_target and r.psi > 0 for r in runs
+    ):
+        return None
+    rows = [
+        {
+            "env": r.env,
+            "n_options": r.options,
+            "psi": r.psi,
+            "seed": r.seed,
+            "final_return": r.final_return,
+            "variance_target": r.target,
+        }
+        for r in runs
+    ]
+    try:
+        return choose_psi(rows, settings, settings.new_target)
+    except ValueError:
+        return None
 
 
 def curve(runs: list[Run]) -> dict[str, list[float]]:
@@ -478,7 +538,7 @@ def render_report(summary: dict[str, Any]) -> str:
             "std(A_Q), last 50 updates |",
             "|---|---|---|---|---|---|---|---|",
         ]
-        for name in ALGORITHMS:
+        for name in (*ALGORITHMS, f"Safe-PPOC ({s['new_target']})"):
             if name not in task:
                 continue
             g = task[name]
@@ -502,6 +562,19 @@ def render_report(summary: dict[str, Any]) -> str:
                 "|---|---|",
                 *(f"| {k} | {v} |" for k, v in task["claims"].items()),
             ]
+        if "comparison_new" in task:
+            c = task["comparison_new"]
+            lines += [
+                "",
+                f"Safe-PPOC ({s['new_target']}) / PPOC: std across seeds {c['std_ratio']:.3g} "
+                f"{ci(c['std_ratio_ci95'])} (Brown-Forsythe p = {c['levene_p']:.3g}); mean final "
+                f"return {c['return_ratio']:.3g} {ci(c['return_ratio_ci95'])}; per-episode std "
+                f"at evaluation {c['eval_std_ratio']:.3g} {ci(c['eval_std_ratio_ci95'])}.",
+                "",
+                f"| claim, Safe-PPOC ({s['new_target']}) | verdict |",
+                "|---|---|",
+                *(f"| {k} | {v} |" for k, v in task["claims_new"].items()),
+            ]
         lines.append("")
     lines += calibration_lines(summary.get("critic_calibration"))
     if summary["psi_sweep"]:
@@ -521,7 +594,59 @@ def render_report(summary: dict[str, Any]) -> str:
                 f"{g['eval_episode_std_mean']:.1f} | {g['psi_adv_ratio_last_updates']:.3g} |"
             )
         lines.append("")
+    lines += new_sweep_lines(summary)
+    lines += ["## What the variance penalty buys", "", plain_paragraph(summary), ""]
     return "\n".join(lines)
+
+
+def new_sweep_lines(summary: dict[str, Any]) -> list[str]:
+    """The psi sweep and psi* of the Safe-PPOC arm with the new target (stages 3-4)."""
+    s, sweep = summary["settings"], summary.get("psi_sweep_new")
+    if not sweep:
+        return []
+    lines = [
+        f"## The psi sweep of Safe-PPOC ({s['new_target']}) on {s['sweep_env']}",
+        "",
+        "| psi | seeds | final return: mean [95% CI] | std across seeds | per-episode std at "
+        "evaluation |",
+        "|---|---|---|---|---|",
+    ]
+    for psi, g in sweep.items():
+        lines.append(
+            f"| {psi} | {len(g['seeds'])} | {g['final_return_mean']:.1f} "
+            f"{ci(g['final_return_mean_ci95'])} | {g['std_across_seeds']:.1f} | "
+            f"{g['eval_episode_std_mean']:.1f} |"
+        )
+    rule = summary.get("psi_rule_new")
+    if rule:
+        fallback = " (no psi reached the bar: the smallest psi of the grid)"
+        lines += [
+            "",
+            f"By the rule of psi* (bar {rule['bar']:.1f}): **psi* = {rule['psi_star']}**"
+            + (fallback if rule["no_psi_within_bar"] else ""),
+        ]
+    else:
+        lines += ["", "The sweep is unfinished: its psi* is not chosen yet."]
+    return [*lines, ""]
+
+
+def plain_paragraph(summary: dict[str, Any]) -> str:
+    """The closing paragraph, in words, from each Safe-PPOC arm's comparison with PPOC."""
+    s = summary["settings"]
+    parts = []
+    for env, task in summary["tasks"].items():
+        for key, arm in (("comparison", s["variance_target"]), ("comparison_new", s["new_target"])):
+            c = task.get(key)
+            if c is None:
+                continue
+            parts.append(
+                f"On {env}, Safe-PPOC with the {arm} target scales the per-episode spread of the "
+                f"final policy's return by {c['eval_std_ratio']:.2f} and the spread across seeds "
+                f"by {c['std_ratio']:.2f}, at {c['return_ratio']:.2f} of PPOC's mean final return."
+            )
+    if not parts:
+        return "Not decided yet: no task has finished runs of both Safe-PPOC and PPOC."
+    return " ".join(parts)
 
 
 CALIBRATION_FILE = "critic_calibration.json"

@@ -11,7 +11,12 @@ import numpy as np
 
 from safeoc.plotting import save_png
 
-COLOURS = {"PPO": "tab:blue", "PPOC": "black", "Safe-PPOC": "tab:red"}
+COLOURS = {
+    "PPO": "tab:blue",
+    "PPOC": "black",
+    "Safe-PPOC": "tab:red",
+    "Safe-PPOC (deviation)": "tab:orange",
+}
 
 
 def save_task_figure(path: Path, env: str, task: dict[str, Any], last: int) -> Path:
