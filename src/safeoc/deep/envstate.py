@@ -1,8 +1,9 @@
 """Snapshots of environment state as arrays, so that a resumed run continues exactly.
 
 Exact: MuJoCo environments (``qpos``, ``qvel``, ``act``, ``ctrl``, ``qacc_warmstart``,
-``time``), classic-control environments with a ``state`` array and toy-text ones (``s``), with
-the ``TimeLimit`` step counter and the environment's generator. Any other environment is
+``time``), classic-control environments with a ``state`` array, toy-text ones (``s``) and
+MinAtar's games (their variables as JSON text and arrays, their ``RandomState``), with the
+``TimeLimit`` step counter and the environment's generator. Any other environment is
 snapshotted by its generator only: on restore it starts a new episode. An environment with more
 state of its own (a counter) may define ``extra_state() -> dict[str, np.ndarray]`` and
 ``set_extra_state(arrays)``; its arrays travel under ``extra_NAME`` keys (the risky MuJoCo
@@ -11,6 +12,7 @@ tasks keep their episode's penalty count so).
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
 import gymnasium as gym
@@ -38,6 +40,8 @@ def snapshot(env: gym.Env) -> dict[str, np.ndarray]:
         for name in MUJOCO_FIELDS:
             out[name] = np.array(getattr(base.data, name), dtype=np.float64)
         out["time"] = np.array(base.data.time, dtype=np.float64)
+    elif is_minatar(base):
+        out |= minatar_snapshot(base.game)
     elif getattr(base, "state", None) is not None:
         out["state"] = np.array(base.state, dtype=np.float64)
         steps_beyond = getattr(base, "steps_beyond_terminated", None)
@@ -61,12 +65,67 @@ def is_toy_text(base: gym.Env) -> bool:
     return isinstance(getattr(base, "P", None), dict) and hasattr(base, "s")
 
 
+def is_minatar(base: gym.Env) -> bool:
+    """A MinAtar game behind Gymnasium (``minatar.gym.BaseEnv``: ``game.env`` is the game)."""
+    game = getattr(base, "game", None)
+    return type(base).__module__.startswith("minatar") and hasattr(game, "env")
+
+
+MINATAR_FIXED = ("channels", "action_map", "random")  # set by the game's constructor
+
+
+def minatar_snapshot(game: Any) -> dict[str, np.ndarray]:
+    """A MinAtar game's state: its variables (ints, bools, lists: JSON text as bytes; arrays
+    apart), the wrapper's last action for sticky actions, and the ``RandomState`` that draws
+    spawns and sticky actions (``get_state``: the Mersenne Twister's key, position and the
+    cached Gaussian)."""
+    plain, arrays = {"last_action": int(game.last_action)}, {}
+    for name, value in vars(game.env).items():
+        if name in MINATAR_FIXED:
+            continue
+        if isinstance(value, np.ndarray):
+            arrays["minatar_array_" + name] = value.copy()
+        else:
+            plain[name] = value
+    kind, key, pos, has_gauss, gauss = game.random.get_state()
+    if kind != "MT19937":
+        raise ValueError(f"MinAtar's generator is {kind}, not MT19937: it cannot be snapshotted")
+    text = json.dumps(plain, sort_keys=True, default=numpy_scalar).encode()
+    return {
+        "minatar_state": np.frombuffer(text, dtype=np.uint8).copy(),
+        "minatar_rng_key": np.asarray(key, dtype=np.uint32).copy(),
+        "minatar_rng_rest": np.array([pos, has_gauss, gauss], dtype=np.float64),
+        **arrays,
+    }
+
+
+def numpy_scalar(value: Any) -> Any:
+    """A NumPy scalar of a game's lists as the Python number JSON writes."""
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"a MinAtar game variable of type {type(value).__name__} cannot be saved")
+
+
+def minatar_restore(game: Any, snap: dict[str, np.ndarray]) -> None:
+    """Put a MinAtar game back in the state of ``minatar_snapshot``."""
+    plain = json.loads(bytes(snap["minatar_state"]).decode())
+    game.last_action = plain.pop("last_action")
+    for name, value in plain.items():
+        setattr(game.env, name, value)
+    for key, value in snap.items():
+        if key.startswith("minatar_array_"):
+            setattr(game.env, key.removeprefix("minatar_array_"), value.copy())
+    pos, has_gauss, gauss = snap["minatar_rng_rest"]
+    game.random.set_state(("MT19937", snap["minatar_rng_key"], int(pos), int(has_gauss), gauss))
+
+
 def can_snapshot(env: gym.Env) -> bool:
     """Whether ``snapshot`` holds the whole state of ``env`` (MuJoCo, classic control with a
     ``state`` array, toy text), so that a resumed run continues its episodes exactly."""
     base = env.unwrapped
     mujoco_like = hasattr(base, "data") and hasattr(base, "model")
-    return mujoco_like or getattr(base, "state", None) is not None or is_toy_text(base)
+    known = mujoco_like or is_toy_text(base) or is_minatar(base)
+    return known or getattr(base, "state", None) is not None
 
 
 def restore(env: gym.Env, snap: dict[str, np.ndarray]) -> Any:
@@ -78,7 +137,9 @@ def restore(env: gym.Env, snap: dict[str, np.ndarray]) -> Any:
     if "restart" in snap:
         obs, _ = env.reset()
         return obs
-    if "s" in snap:
+    if "minatar_state" in snap:
+        minatar_restore(base.game, snap)
+    elif "s" in snap:
         base.s = int(snap["s"])
         last = int(snap["lastaction"])
         base.lastaction = None if last < 0 else last

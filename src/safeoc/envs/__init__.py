@@ -72,6 +72,24 @@ def check_env_id(env_id: str) -> None:
         )
 
 
+def register_minatar(env_id: str) -> None:
+    """Register MinAtar's games (``MinAtar/Breakout-v1``, ...) with Gymnasium.
+
+    Args:
+        env_id: the id asked for, named in the error.
+
+    Raises:
+        ValueError: where the ``minatar`` package is not installed (naming the extra).
+    """
+    try:
+        import minatar.gym
+    except ImportError:
+        raise ValueError(
+            f"{env_id} needs the MinAtar package: pip install -e '.[minatar]'"
+        ) from None
+    minatar.gym.register_envs()
+
+
 def make_env(env_id: str, **kwargs: object) -> gym.Env:
     """``gymnasium.make`` whose failures are one-line ``ValueError``s: an unknown id, a
     ``module:Id`` whose module does not import, arguments the environment does not take,
@@ -90,6 +108,8 @@ def make_env(env_id: str, **kwargs: object) -> gym.Env:
             environment does not take ``kwargs``.
     """
     check_env_id(env_id)
+    if env_id.startswith("MinAtar/") and env_id not in gym.registry:
+        register_minatar(env_id)
     try:
         return gym.make(env_id, **kwargs)
     except gym.error.Error as err:
