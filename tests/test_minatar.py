@@ -82,3 +82,106 @@ def test_a_deep_run_on_minatar_resumes_exactly(tmp_path: Path) -> None:
     columns = [c for c in whole.columns if "seconds" not in c and c != "steps_per_second"]
     assert len(whole) == 4
     pd.testing.assert_frame_equal(whole[columns], parts[columns], check_exact=True)
+
+
+def test_the_numpy_copy_of_the_image_trunks_equals_the_network() -> None:
+    # NumpyHeads's convolution (sliding windows and einsum) against torch's Conv2d, float64, on
+    # MinAtar-shaped images, heads included; and against a naive loop over the 3 x 3 windows.
+    import copy
+
+    import torch
+
+    from safeoc.deep.networks import ImageTrunk, NumpyHeads, OptionCriticNet, image_features
+
+    shape = (10, 10, 4)
+    torch.manual_seed(0)
+    net = OptionCriticNet(400, 2, 3, True, image_shape=shape)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    obs = (np.random.default_rng(0).random((5, 400)) < 0.3).astype(np.float64)
+    ours = NumpyHeads(net)(obs)
+    with torch.no_grad():
+        want = copy.deepcopy(net).double().heads(torch.as_tensor(obs))
+    for key, value in want.items():
+        np.testing.assert_allclose(ours[key], value.numpy(), rtol=1e-12, atol=1e-12)
+    trunk: ImageTrunk = net.critic  # type: ignore[assignment]
+    w = trunk.conv.weight.detach().double().numpy()
+    b = trunk.conv.bias.detach().double().numpy()
+    image = obs.reshape(5, *shape)
+    naive = np.zeros((5, 16, 8, 8))
+    for i in range(8):
+        for j in range(8):
+            patch = image[:, i : i + 3, j : j + 3, :]  # (B, 3, 3, C)
+            naive[:, :, i, j] = np.einsum("bdec,ocde->bo", patch, w) + b
+    fc_w = trunk.fc.weight.detach().double().numpy().T
+    fc_b = trunk.fc.bias.detach().double().numpy()
+    np.testing.assert_allclose(
+        image_features(obs, shape, w, b, fc_w, fc_b),
+        np.maximum(np.maximum(naive, 0).reshape(5, -1) @ fc_w + fc_b, 0),
+        rtol=1e-12,
+        atol=1e-12,
+    )
+
+
+def test_the_network_follows_the_observations_shape() -> None:
+    from safeoc.deep.networks import ImageTrunk
+    from safeoc.deep.ppoc import PPOCConfig, SafePPOC
+
+    small = dict(n_steps=64, n_minibatches=4, total_steps=128, compile=False)
+    image = SafePPOC(PPOCConfig(env="MinAtar/Breakout-v1", **small))
+    assert isinstance(image.net.critic, ImageTrunk) and image.image is not None
+    assert image.image.shape == (10, 10, 4) and image.image.high == 1.0
+    assert set(np.unique(image.obs)) <= {0.0, 1.0}  # scaled, not standardised
+    flat = SafePPOC(PPOCConfig(env="MinAtar/Breakout-v1", network="mlp", **small))
+    assert not isinstance(flat.net.critic, ImageTrunk) and flat.image is None
+    with pytest.raises(ValueError, match=r"--network cnn needs image observations"):
+        SafePPOC(PPOCConfig(env="CartPole-v1", network="cnn", **small))
+    with pytest.raises(ValueError, match="network must be auto, mlp or cnn, got 'resnet'"):
+        PPOCConfig(network="resnet")  # type: ignore[arg-type]
+
+
+def test_the_image_trunks_keep_the_stop_gradient_rules() -> None:
+    # As with the 2x64 trunks: mu's loss never reaches the actor's features, beta's never the
+    # critic's, and the variance critic has its own trunk.
+    import torch
+
+    from safeoc.deep.networks import OptionCriticNet
+
+    net = OptionCriticNet(400, 2, 3, True, image_shape=(10, 10, 4))
+    h = net.heads(torch.rand(6, 400))
+    (h["option_logits"].sum() + h["beta"].sum()).backward()
+    assert all(p.grad is None for p in [*net.actor.parameters(), *net.critic.parameters()])
+    assert net.option_head.weight.grad is not None and net.beta_head.weight.grad is not None
+    assert not {id(p) for p in net.variance.parameters()} & {
+        id(p) for p in [*net.critic.parameters(), *net.actor.parameters()]
+    }
+
+
+def test_the_compiled_update_equals_the_eager_one_on_images() -> None:
+    # The fused compiled update through the convolutions against autograd + torch.optim.Adam,
+    # 3 updates from the same seed (tolerances of the 2x64 test).
+    import dataclasses
+
+    import torch
+
+    from safeoc.deep.ppoc import PPOCConfig, SafePPOC
+
+    cfg = PPOCConfig(
+        env="MinAtar/Breakout-v1",
+        n_options=2,
+        psi=0.1,
+        n_steps=64,
+        num_envs=2,
+        n_minibatches=4,
+        n_epochs=2,
+        total_steps=4 * 128,
+        compile=False,
+    )
+    a, b = SafePPOC(dataclasses.replace(cfg, compile=True)), SafePPOC(cfg)
+    for _ in range(3):
+        stats_a, stats_b = a.learn(a.collect()), b.learn(b.collect())
+        for key in ("total", "variance", "policy", "value"):
+            assert stats_a[key] == pytest.approx(stats_b[key], rel=1e-4, abs=1e-6), key
+    for (name, pa), pb in zip(a.net.named_parameters(), b.net.parameters(), strict=True):
+        torch.testing.assert_close(pa, pb, rtol=1e-5, atol=1e-6, msg=name)

@@ -115,9 +115,10 @@ def read_table(path: str | os.PathLike[str]) -> dict[str, Any]:
 
 # Of the config.json files safeoc writes. 2: deep configs hold env_kwargs (version 1 ones held
 # none, so theirs is {}). 3: deep configs hold variance_target, variance_lambda and
-# side_variance_heads (older runs used the paper's td target, no side heads). A config without
-# the key is of version 1.
-CONFIG_VERSION = 3
+# side_variance_heads (older runs used the paper's td target, no side heads). 4: deep configs
+# hold network (older runs read as auto, which gives their MLP on every flat observation). A
+# config without the key is of version 1.
+CONFIG_VERSION = 4
 
 
 def read_config(path: str | os.PathLike[str]) -> dict[str, Any]:

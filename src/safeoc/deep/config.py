@@ -71,6 +71,11 @@ class PPOCConfig:
 
     Each side head has its own trunk and gradient clip; psi acts through ``variance_target``
     only, so the run is otherwise the same (``safeoc check-critic`` compares all heads)."""
+    network: Literal["auto", "mlp", "cnn"] = "auto"
+    """Trunks: auto (cnn for H x W x C image observations, else mlp), mlp or cnn.
+
+    mlp: 2x64 tanh; cnn: MinAtar's network (one 3x3 convolution of 16 channels, then 128 units)
+    on the image, which is scaled to [0, 1] instead of normalised by running statistics."""
     ent_coef: float = 0.0
     """Action entropy bonus."""
     option_ent_coef: float = 0.01
@@ -117,6 +122,8 @@ class PPOCConfig:
         check_int("seed", self.seed, 0)
         if self.n_options > MAX_OPTIONS:
             raise ValueError(f"n_options must be at most {MAX_OPTIONS}, got {self.n_options}")
+        if self.network not in ("auto", "mlp", "cnn"):
+            raise ValueError(f"network must be auto, mlp or cnn, got {self.network!r}")
         if self.variance_target not in ACTING_TARGETS:
             raise ValueError(
                 f"variance_target must be one of {', '.join(ACTING_TARGETS)}, "
@@ -188,6 +195,8 @@ class PPOCConfig:
             data.setdefault("variance_target", "td")
             data.setdefault("variance_lambda", 1.0)
             data.setdefault("side_variance_heads", False)
+        if version <= 3:  # written before the trunks were a setting: auto picks what they used
+            data.setdefault("network", "auto")
         require_fields(data, {f.name for f in fields(cls)}, OPERATIONAL_FIELDS, where)
         try:
             return cls(**data)

@@ -17,7 +17,7 @@ import socket
 import subprocess
 import sys
 from multiprocessing.connection import Connection
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import gymnasium as gym
 import numpy as np
@@ -31,6 +31,7 @@ Step = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 class Environments(Protocol):
     single_observation_space: gym.spaces.Space[Any]
     single_action_space: gym.spaces.Space[Any]
+    image: Image | None
 
     def reset(self, seed: list[int]) -> np.ndarray: ...
     def step(self, actions: np.ndarray) -> Step: ...
@@ -38,6 +39,25 @@ class Environments(Protocol):
     def exact_snapshots(self) -> bool: ...
     def restore(self, snapshots: list[dict[str, np.ndarray]]) -> list[Any]: ...
     def close(self) -> None: ...
+
+
+class Image(NamedTuple):
+    """An image observation before flattening: its shape H x W x C and the largest value of a
+    pixel (1 for MinAtar's booleans, 255 for bytes)."""
+
+    shape: tuple[int, int, int]
+    high: float
+
+
+def image_of(env: gym.Env) -> Image | None:
+    """The image behind a flattened observation (a ``Box`` of three dimensions), or None."""
+    if not isinstance(env, gym.wrappers.FlattenObservation):
+        return None
+    space = env.env.observation_space
+    if not (isinstance(space, gym.spaces.Box) and len(space.shape) == 3):
+        return None
+    high = float(np.max(space.high))
+    return Image(tuple(int(n) for n in space.shape), high if np.isfinite(high) else 1.0)
 
 
 def make_env(env_id: str, env_kwargs: dict[str, Any], **extra: Any) -> gym.Env:
@@ -94,6 +114,7 @@ class EnvBatch:
         self.envs = [make_env(env_id, env_kwargs or {}) for _ in range(n)]
         self.single_observation_space = self.envs[0].observation_space
         self.single_action_space = self.envs[0].action_space
+        self.image = image_of(self.envs[0])
 
     def reset(self, seed: list[int]) -> np.ndarray:
         return np.stack([env.reset(seed=s)[0] for env, s in zip(self.envs, seed, strict=True)])
@@ -162,6 +183,7 @@ class SubprocessEnvBatch:
         self.local = EnvBatch(env_id, 1, env_kwargs)
         self.single_observation_space = self.local.single_observation_space
         self.single_action_space = self.local.single_action_space
+        self.image = self.local.image
         self.pipes: list[Connection] = []
         self.processes: list[subprocess.Popen[bytes]] = []
         code = (

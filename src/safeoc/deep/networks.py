@@ -10,6 +10,10 @@ Layout (the PPOC reference design, with a variance trunk added):
 - actor trunk 2x64 tanh -> per option a Gaussian mean with a state-independent log-std (``Box``
   actions) or logits (``Discrete`` actions); mu(w|s) = softmax(linear) on a stopped gradient of
   the same trunk, so the option policy's loss and entropy never move the intra-option features.
+
+On images (``image_shape``: the flat observation is an H x W x C image, MinAtar's) every trunk
+is ``ImageTrunk`` instead, MinAtar's network: the three trunks stay apart, so the stop-gradient
+rules above and the variance critic's own clip group hold as they are.
 """
 
 from __future__ import annotations
@@ -33,6 +37,35 @@ def trunk(n_in: int, hidden: int) -> nn.Sequential:
     return nn.Sequential(layer(n_in, hidden), nn.Tanh(), layer(hidden, hidden), nn.Tanh())
 
 
+IMAGE_CHANNELS = 16
+IMAGE_FEATURES = 128
+
+
+class ImageTrunk(nn.Module):
+    """MinAtar's network (Young and Tian, 2019) as a trunk: the flat observation viewed as an
+    H x W x C image, one 3 x 3 convolution of 16 channels (stride 1, no padding), ReLU, a linear
+    layer of 128 units, ReLU:
+
+        features(x) = relu(W_fc flatten(relu(conv3x3(x))) + b_fc)
+
+    (weights orthogonal with gain sqrt(2), biases 0, as ``layer``)."""
+
+    def __init__(self, image_shape: tuple[int, int, int]) -> None:
+        super().__init__()
+        height, width, channels = image_shape
+        if height < 3 or width < 3:
+            raise ValueError(f"an image trunk needs images of at least 3 x 3, got {image_shape}")
+        self.image_shape = image_shape
+        self.conv = nn.Conv2d(channels, IMAGE_CHANNELS, kernel_size=3)
+        nn.init.orthogonal_(self.conv.weight, math.sqrt(2.0))
+        nn.init.constant_(self.conv.bias, 0.0)
+        self.fc = layer(IMAGE_CHANNELS * (height - 2) * (width - 2), IMAGE_FEATURES)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        image = obs.reshape(obs.shape[0], *self.image_shape).permute(0, 3, 1, 2)
+        return torch.relu(self.fc(torch.relu(self.conv(image)).flatten(1)))
+
+
 class OptionCriticNet(nn.Module):
     """All heads of Safe-PPOC for ``n_options`` options."""
 
@@ -44,23 +77,31 @@ class OptionCriticNet(nn.Module):
         discrete: bool,
         hidden: int = 64,
         side_targets: tuple[str, ...] = (),
+        image_shape: tuple[int, int, int] | None = None,
     ) -> None:
         super().__init__()
         self.n_options, self.action_dim, self.discrete = n_options, action_dim, discrete
-        self.critic = trunk(obs_dim, hidden)
-        self.q_head = layer(hidden, n_options, std=1.0)
-        self.variance = trunk(obs_dim, hidden)
-        self.sigma_head = layer(hidden, n_options, std=1.0)
-        self.beta_head = layer(hidden, n_options, std=0.01)
-        self.actor = trunk(obs_dim, hidden)
-        self.pi_head = layer(hidden, n_options * action_dim, std=0.01)
-        self.option_head = layer(hidden, n_options, std=0.01)
+        self.image_shape = image_shape
+        if image_shape is not None and math.prod(image_shape) != obs_dim:
+            raise ValueError(f"an image of shape {image_shape} is not {obs_dim} values")
+
+        def make_trunk() -> nn.Module:
+            return ImageTrunk(image_shape) if image_shape else trunk(obs_dim, hidden)
+
+        width = IMAGE_FEATURES if image_shape else hidden
+        self.critic = make_trunk()
+        self.q_head = layer(width, n_options, std=1.0)
+        self.variance = make_trunk()
+        self.sigma_head = layer(width, n_options, std=1.0)
+        self.beta_head = layer(width, n_options, std=0.01)
+        self.actor = make_trunk()
+        self.pi_head = layer(width, n_options * action_dim, std=0.01)
+        self.option_head = layer(width, n_options, std=0.01)
         self.log_std = nn.Parameter(torch.zeros(n_options, action_dim))
         # Created last, so the other layers' initial weights do not depend on them.
         self.side_targets = side_targets
         self.side = nn.ModuleList(
-            nn.Sequential(trunk(obs_dim, hidden), layer(hidden, n_options, std=1.0))
-            for _ in side_targets
+            nn.Sequential(make_trunk(), layer(width, n_options, std=1.0)) for _ in side_targets
         )
 
     def variance_parameters(self) -> list[nn.Parameter]:
@@ -119,13 +160,19 @@ class NumpyHeads:
             return lin.weight.detach().double().numpy().T, lin.bias.detach().double().numpy()
 
         trunks = (net.critic, net.variance, net.actor)  # features [critic | variance | actor]
-        first = [arrays(t[0]) for t in trunks]
-        second = [arrays(t[2]) for t in trunks]
-        self.w1 = np.concatenate([w for w, _ in first], axis=1)
-        self.b1 = np.concatenate([b for _, b in first])
-        self.w2 = np.stack([w for w, _ in second])
-        self.b2 = np.stack([b for _, b in second])[:, None, :]
-        W, A, H = net.n_options, net.action_dim, self.w1.shape[1] // 3
+        self.image_shape = net.image_shape
+        if self.image_shape is not None:
+            self.images = [image_arrays(t) for t in trunks]
+            H = IMAGE_FEATURES
+        else:
+            first = [arrays(t[0]) for t in trunks]
+            second = [arrays(t[2]) for t in trunks]
+            self.w1 = np.concatenate([w for w, _ in first], axis=1)
+            self.b1 = np.concatenate([b for _, b in first])
+            self.w2 = np.stack([w for w, _ in second])
+            self.b2 = np.stack([b for _, b in second])[:, None, :]
+            H = self.w1.shape[1] // 3
+        W, A = net.n_options, net.action_dim
         # Output columns: q | sigma (pre-softplus) | beta (pre-sigmoid) | option logits | pi.
         heads = [(net.q_head, 0), (net.sigma_head, 1), (net.beta_head, 0), (net.option_head, 2)]
         heads.append((net.pi_head, 2))
@@ -144,6 +191,9 @@ class NumpyHeads:
         """(B, 4W + WA) head outputs before their activations, columns q | sigma (before the
         softplus) | beta (before the sigmoid) | option logits | pi."""
         H = self.H
+        if self.image_shape is not None:
+            features = [image_features(obs, self.image_shape, *a) for a in self.images]
+            return np.concatenate(features, axis=1) @ self.w3 + self.b3
         x = np.tanh(obs @ self.w1 + self.b1)  # (B, 3H)
         x = np.tanh(x.reshape(-1, 3, 1, H).swapaxes(0, 1) @ self.w2[:, None] + self.b2[:, None])
         return x[:, :, 0, :].swapaxes(0, 1).reshape(-1, 3 * H) @ self.w3 + self.b3
@@ -157,3 +207,29 @@ class NumpyHeads:
             "option_logits": out[:, 3 * W : 4 * W],
             "pi_out": out[:, 4 * W :].reshape(-1, W, self.A),
         }
+
+
+def image_arrays(t: ImageTrunk) -> tuple[np.ndarray, ...]:
+    """An image trunk's weights in float64: conv (O, C, 3, 3), its bias, fc (in, out), its bias."""
+
+    def f64(x: torch.Tensor) -> np.ndarray:
+        return x.detach().double().numpy()
+
+    return f64(t.conv.weight), f64(t.conv.bias), f64(t.fc.weight).T, f64(t.fc.bias)
+
+
+def image_features(
+    obs: np.ndarray,
+    image_shape: tuple[int, int, int],
+    conv_w: np.ndarray,
+    conv_b: np.ndarray,
+    fc_w: np.ndarray,
+    fc_b: np.ndarray,
+) -> np.ndarray:
+    """``ImageTrunk``'s forward pass in NumPy, (B, H*W*C) -> (B, 128):
+    out[b, o, i, j] = conv_b[o] + sum_{c, di, dj} conv_w[o, c, di, dj] x[b, i + di, j + dj, c],
+    flattened channel-first as torch does, then relu(out @ fc_w + fc_b)."""
+    image = obs.reshape(obs.shape[0], *image_shape)
+    windows = np.lib.stride_tricks.sliding_window_view(image, (3, 3), axis=(1, 2))
+    conv = np.einsum("bijcde,ocde->boij", windows, conv_w) + conv_b[None, :, None, None]
+    return np.maximum(np.maximum(conv, 0.0).reshape(obs.shape[0], -1) @ fc_w + fc_b, 0.0)

@@ -34,7 +34,7 @@ import safeoc
 from safeoc.checkpoint import CheckpointError, generator_from_state, generator_state
 from safeoc.deep.acting import act_compiled, act_reference, softmax
 from safeoc.deep.config import PPOCConfig
-from safeoc.deep.envs import make_envs
+from safeoc.deep.envs import Image, make_envs
 from safeoc.deep.fused import FusedAdamUpdate
 from safeoc.deep.networks import NumpyHeads, OptionCriticNet
 from safeoc.deep.running import RunningMeanStd, scale_rewards, standardise
@@ -94,6 +94,16 @@ class Minibatch(NamedTuple):
         return Minibatch(*(x[index] for x in self))
 
 
+def chosen_image(cfg: PPOCConfig, image: Image | None, space: gym.spaces.Space) -> Image | None:
+    """The image the cnn trunks read (``cfg.network``: auto picks them for images), or None
+    for the mlp trunks; ``--network cnn`` on observations that are no image is refused."""
+    if cfg.network == "cnn" and image is None:
+        raise ValueError(
+            f"--network cnn needs image observations (H x W x C); {cfg.env!r} has {space}"
+        )
+    return image if cfg.network in ("auto", "cnn") else None
+
+
 class SafePPOC:
     """The agent: network, optimiser, normalisers, environments and the training state."""
 
@@ -105,9 +115,15 @@ class SafePPOC:
         act_space = self.envs.single_action_space
         self.discrete = isinstance(act_space, gym.spaces.Discrete)
         action_dim = int(act_space.n) if self.discrete else int(act_space.shape[0])
+        self.image = chosen_image(cfg, self.envs.image, self.envs.single_observation_space)
         torch.manual_seed(cfg.seed)
         self.net = OptionCriticNet(
-            obs_dim, cfg.n_options, action_dim, self.discrete, side_targets=cfg.side_targets
+            obs_dim,
+            cfg.n_options,
+            action_dim,
+            self.discrete,
+            side_targets=cfg.side_targets,
+            image_shape=self.image.shape if self.image else None,
         )
         self.optimizer = torch.optim.Adam(
             self.net.parameters(), lr=cfg.learning_rate, eps=1e-5, fused=True
@@ -146,7 +162,10 @@ class SafePPOC:
 
     def normalise(self, raw: np.ndarray, update: bool) -> np.ndarray:
         """Observations standardised by their running statistics (updated first if
-        ``update``) and clipped to [-obs_clip, obs_clip]."""
+        ``update``) and clipped to [-obs_clip, obs_clip]; images (the cnn trunks) scaled to
+        [0, 1] by their largest pixel value instead."""
+        if self.image is not None:
+            return raw.astype(np.float64) / self.image.high
         if not self.cfg.normalize_obs:
             return raw.astype(np.float64)
         if update:
