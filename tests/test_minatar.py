@@ -91,7 +91,13 @@ def test_the_numpy_copy_of_the_image_trunks_equals_the_network() -> None:
 
     import torch
 
-    from safeoc.deep.networks import ImageTrunk, NumpyHeads, OptionCriticNet, image_features
+    from safeoc.deep.networks import (
+        ImageTrunk,
+        NumpyHeads,
+        OptionCriticNet,
+        image_arrays,
+        image_features,
+    )
 
     shape = (10, 10, 4)
     torch.manual_seed(0)
@@ -117,7 +123,7 @@ def test_the_numpy_copy_of_the_image_trunks_equals_the_network() -> None:
     fc_w = trunk.fc.weight.detach().double().numpy().T
     fc_b = trunk.fc.bias.detach().double().numpy()
     np.testing.assert_allclose(
-        image_features(obs, shape, w, b, fc_w, fc_b),
+        image_features(obs, *image_arrays(trunk)),
         np.maximum(np.maximum(naive, 0).reshape(5, -1) @ fc_w + fc_b, 0),
         rtol=1e-12,
         atol=1e-12,

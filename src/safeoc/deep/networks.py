@@ -162,7 +162,12 @@ class NumpyHeads:
         trunks = (net.critic, net.variance, net.actor)  # features [critic | variance | actor]
         self.image_shape = net.image_shape
         if self.image_shape is not None:
-            self.images = [image_arrays(t) for t in trunks]
+            # The three trunks' convolutions read the same windows: one gather, one product.
+            images = [image_arrays(t) for t in trunks]
+            self.index = images[0][4]
+            self.conv_w = np.concatenate([a[0] for a in images], axis=1)  # (9 C, 3 O)
+            self.conv_b = np.concatenate([a[1] for a in images])
+            self.fcs = [(a[2], a[3]) for a in images]
             H = IMAGE_FEATURES
         else:
             first = [arrays(t[0]) for t in trunks]
@@ -192,7 +197,12 @@ class NumpyHeads:
         softplus) | beta (before the sigmoid) | option logits | pi."""
         H = self.H
         if self.image_shape is not None:
-            features = [image_features(obs, self.image_shape, *a) for a in self.images]
+            conv = np.maximum(obs[:, self.index] @ self.conv_w + self.conv_b, 0.0)
+            parts = np.split(conv, 3, axis=2)  # (B, windows, O) per trunk
+            features = [
+                np.maximum(x.reshape(len(obs), -1) @ w + b, 0.0)
+                for x, (w, b) in zip(parts, self.fcs, strict=True)
+            ]
             return np.concatenate(features, axis=1) @ self.w3 + self.b3
         x = np.tanh(obs @ self.w1 + self.b1)  # (B, 3H)
         x = np.tanh(x.reshape(-1, 3, 1, H).swapaxes(0, 1) @ self.w2[:, None] + self.b2[:, None])
@@ -210,26 +220,54 @@ class NumpyHeads:
 
 
 def image_arrays(t: ImageTrunk) -> tuple[np.ndarray, ...]:
-    """An image trunk's weights in float64: conv (O, C, 3, 3), its bias, fc (in, out), its bias."""
+    """An image trunk's weights in float64 for ``image_features``: the convolution as a
+    (9 C, O) matrix whose rows follow ``window_index``'s columns, its bias, fc (in, out) with
+    its rows in the (window, channel) order of the products, and fc's bias."""
 
     def f64(x: torch.Tensor) -> np.ndarray:
         return x.detach().double().numpy()
 
-    return f64(t.conv.weight), f64(t.conv.bias), f64(t.fc.weight).T, f64(t.fc.bias)
+    conv = f64(t.conv.weight)  # (O, C, 3, 3)
+    out_channels = conv.shape[0]
+    height, width, _ = t.image_shape
+    windows = (height - 2) * (width - 2)
+    # torch flattens (O, i, j); the products below come out (i, j) by O.
+    fc = f64(t.fc.weight).T.reshape(out_channels, windows, -1).transpose(1, 0, 2)
+    return (
+        conv.transpose(2, 3, 1, 0).reshape(-1, out_channels),  # rows (di, dj, c)
+        f64(t.conv.bias),
+        fc.reshape(windows * out_channels, -1),
+        f64(t.fc.bias),
+        window_index(t.image_shape),
+    )
+
+
+def window_index(image_shape: tuple[int, int, int]) -> np.ndarray:
+    """(windows, 9 C) indices into the flat H x W x C observation: row (i, j) lists the values
+    of the 3 x 3 window at (i, j) in (di, dj, c) order."""
+    height, width, channels = image_shape
+    flat = np.arange(height * width * channels).reshape(height, width, channels)
+    rows = [
+        flat[i : i + 3, j : j + 3, :].reshape(-1)
+        for i in range(height - 2)
+        for j in range(width - 2)
+    ]
+    return np.stack(rows)
 
 
 def image_features(
     obs: np.ndarray,
-    image_shape: tuple[int, int, int],
     conv_w: np.ndarray,
     conv_b: np.ndarray,
     fc_w: np.ndarray,
     fc_b: np.ndarray,
+    index: np.ndarray,
 ) -> np.ndarray:
-    """``ImageTrunk``'s forward pass in NumPy, (B, H*W*C) -> (B, 128):
-    out[b, o, i, j] = conv_b[o] + sum_{c, di, dj} conv_w[o, c, di, dj] x[b, i + di, j + dj, c],
-    flattened channel-first as torch does, then relu(out @ fc_w + fc_b)."""
-    image = obs.reshape(obs.shape[0], *image_shape)
-    windows = np.lib.stride_tricks.sliding_window_view(image, (3, 3), axis=(1, 2))
-    conv = np.einsum("bijcde,ocde->boij", windows, conv_w) + conv_b[None, :, None, None]
-    return np.maximum(np.maximum(conv, 0.0).reshape(obs.shape[0], -1) @ fc_w + fc_b, 0.0)
+    """``ImageTrunk``'s forward pass in NumPy, (B, H*W*C) -> (B, 128): every 3 x 3 window
+    gathered (``index``) and multiplied by the convolution's matrix,
+
+        conv[b, (i, j), o] = conv_b[o] + sum_{di, dj, c} w[o, c, di, dj] x[b, i + di, j + dj, c],
+
+    then relu(relu(conv) flattened @ fc_w + fc_b) (``image_arrays`` orders fc's rows alike)."""
+    conv = np.maximum(obs[:, index] @ conv_w + conv_b, 0.0)  # (B, windows, O)
+    return np.maximum(conv.reshape(obs.shape[0], -1) @ fc_w + fc_b, 0.0)

@@ -1,0 +1,132 @@
+"""Safe-PPOC's training speed on MinAtar against Stable-Baselines3 PPO with the same CNN.
+
+Run: ``python benchmarks/minatar_speed.py [--env MinAtar/Breakout-v1] [--updates 10]``. Three
+whole processes, one after the other, each on one thread, each timed from its start (imports
+included) to its end:
+
+- safeoc: ``safeoc train deep --env ENV --psi 0.1 --options 2`` (a 1M-step run: the compiled
+  update; the cnn trunks, chosen by the image observation), stopped after ``--updates``
+  updates of 2048 steps;
+- Stable-Baselines3 PPO with the same rollout and update settings (1 environment, 2048 steps,
+  10 epochs, minibatches of 64) and MinAtar's network as its features extractor (a 3 x 3
+  convolution of 16 channels, then 128 units), one for the policy and one for the value, as
+  safeoc's trunks are apart, for the same number of steps;
+- the raw environment, stepped with random actions for the same number of steps.
+
+Prints the wall time and steps/s of each and the ratios; the last line is JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+BATCH = 2048
+
+
+def sb3_worker(env_id: str, steps: int) -> None:
+    import gymnasium as gym
+    import minatar.gym
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+
+    torch.set_num_threads(1)
+    minatar.gym.register_envs()
+
+    class MinAtarNet(BaseFeaturesExtractor):
+        def __init__(self, space: gym.spaces.Box) -> None:
+            super().__init__(space, features_dim=128)
+            h, w, c = space.shape
+            self.conv = torch.nn.Conv2d(c, 16, 3)
+            self.fc = torch.nn.Linear(16 * (h - 2) * (w - 2), 128)
+
+        def forward(self, obs: torch.Tensor) -> torch.Tensor:
+            x = torch.relu(self.conv(obs.float().permute(0, 3, 1, 2)))
+            return torch.relu(self.fc(x.flatten(1)))
+
+    model = PPO(
+        "MlpPolicy",
+        gym.make(env_id),
+        n_steps=BATCH,
+        batch_size=64,
+        n_epochs=10,
+        learning_rate=3e-4,
+        policy_kwargs={
+            "features_extractor_class": MinAtarNet,
+            "share_features_extractor": False,
+            "net_arch": [],
+        },
+        device="cpu",
+        seed=0,
+        verbose=0,
+    )
+    model.learn(steps)
+
+
+def raw_worker(env_id: str, steps: int) -> None:
+    import gymnasium as gym
+    import minatar.gym
+
+    minatar.gym.register_envs()
+    env = gym.make(env_id)
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    for _ in range(steps):
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            env.reset()
+
+
+def timed(command: list[str]) -> float:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    start = time.perf_counter()
+    subprocess.run(command, check=True, env=env, stdout=subprocess.DEVNULL)
+    return time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--env", default="MinAtar/Breakout-v1")
+    parser.add_argument("--updates", type=int, default=10)
+    parser.add_argument("--worker", choices=["sb3", "raw"], help=argparse.SUPPRESS)
+    parser.add_argument("--steps", type=int, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker == "sb3":
+        sb3_worker(args.env, args.steps)
+        return
+    if args.worker == "raw":
+        raw_worker(args.env, args.steps)
+        return
+    steps = args.updates * BATCH
+    me = [sys.executable, __file__, "--env", args.env, "--steps", str(steps)]
+    with tempfile.TemporaryDirectory() as tmp:
+        command = [sys.executable, "-m", "safeoc.cli", "train", "deep", "--env", args.env]
+        command += ["--psi", "0.1", "--options", "2", "--max-updates", str(args.updates)]
+        ours = timed([*command, "--out", str(Path(tmp) / "run"), "--no-progress"])
+    theirs = timed([*me, "--worker", "sb3"])
+    raw = timed([*me, "--worker", "raw"])
+    result = {
+        "env": args.env,
+        "steps": steps,
+        "safeoc_process_s": round(ours, 2),
+        "sb3_process_s": round(theirs, 2),
+        "raw_env_process_s": round(raw, 2),
+        "ratio_safeoc_over_sb3": round(theirs / ours, 3),
+        "threads": 1,
+    }
+    print(f"safeoc train deep (cnn, compiled): {ours:.1f} s, {steps / ours:,.0f} steps/s")
+    print(f"Stable-Baselines3 PPO, same CNN: {theirs:.1f} s, {steps / theirs:,.0f} steps/s")
+    print(f"raw {args.env} stepping, random actions: {raw:.1f} s, {steps / raw:,.0f} steps/s")
+    print(f"ratio: {theirs / ours:.2f}x Stable-Baselines3")
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
