@@ -559,6 +559,14 @@ def reproduce_critic_study_cmd(
         typer.echo(f"wrote {fig5_out}/critic_calibration.json")
 
 
+def parse_psi_grid(text: str) -> tuple[float, ...]:
+    """``--psi-grid``'s comma-separated numbers."""
+    try:
+        return tuple(float(p) for p in text.split(","))
+    except ValueError:
+        raise UserError(f"--psi-grid must be comma-separated numbers, got {text!r}") from None
+
+
 @reproduce_app.command("mujoco")
 def reproduce_mujoco_cmd(
     out: Annotated[Path, Opt(help="Output folder (runs/, sweep files, figures, report.md).")],
@@ -591,10 +599,7 @@ def reproduce_mujoco_cmd(
         from safeoc.experiments.mujoco import LAST, Fig5Settings, reproduce_mujoco
     except ImportError as err:
         raise UserError(f"needs the 'deep' extra: pip install -e '.[deep]' ({err})") from None
-    try:
-        grid = tuple(float(p) for p in psi_grid.split(","))
-    except ValueError:
-        raise UserError(f"--psi-grid must be comma-separated numbers, got {psi_grid!r}") from None
+    grid = parse_psi_grid(psi_grid)
     settings = Fig5Settings(
         envs=tuple(e.strip() for e in envs.split(",") if e.strip()),
         sweep_env=sweep_env,
@@ -658,10 +663,7 @@ def reproduce_risky_cmd(
         from safeoc.experiments.risky_mujoco import RiskySettings, reproduce_risky
     except ImportError as err:
         raise UserError(f"needs the 'deep' extra: pip install -e '.[deep]' ({err})") from None
-    try:
-        grid = tuple(float(p) for p in psi_grid.split(","))
-    except ValueError:
-        raise UserError(f"--psi-grid must be comma-separated numbers, got {psi_grid!r}") from None
+    grid = parse_psi_grid(psi_grid)
     settings = RiskySettings(
         envs=tuple(e.strip() for e in envs.split(",") if e.strip()),
         sweep_env=sweep_env,

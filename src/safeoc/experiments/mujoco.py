@@ -450,17 +450,9 @@ def summarise(runs: list[Run], settings: Fig5Settings, psi_rule: dict[str, Any])
     return out
 
 
-def new_arm_name(settings: Fig5Settings) -> str:
-    return f"Safe-PPOC ({settings.new_target})"
-
-
-def new_arm_rule(runs: list[Run], settings: Fig5Settings) -> dict[str, Any] | None:
-    """psi* of the new target's arm by ``choose_psi`` once its sweep (stage 3) is finished."""
-    if settings.new_target == settings.variance_target or not any(
-        r.target == settings.new_target and r.psi > 0 for r in runs
-    ):
-        return None
-    rows = [
+def rule_rows(runs: list[Run]) -> list[dict[str, Any]]:
+    """The rows ``choose_psi`` reads, one per finished run."""
+    return [
         {
             "env": r.env,
             "n_options": r.options,
@@ -471,8 +463,20 @@ def new_arm_rule(runs: list[Run], settings: Fig5Settings) -> dict[str, Any] | No
         }
         for r in runs
     ]
+
+
+def new_arm_name(settings: Fig5Settings) -> str:
+    return f"Safe-PPOC ({settings.new_target})"
+
+
+def new_arm_rule(runs: list[Run], settings: Fig5Settings) -> dict[str, Any] | None:
+    """psi* of the new target's arm by ``choose_psi`` once its sweep (stage 3) is finished."""
+    if settings.new_target == settings.variance_target or not any(
+        r.target == settings.new_target and r.psi > 0 for r in runs
+    ):
+        return None
     try:
-        return choose_psi(rows, settings, settings.new_target)
+        return choose_psi(rule_rows(runs), settings, settings.new_target)
     except ValueError:
         return None
 
@@ -780,17 +784,7 @@ def provenance_line(out: Path) -> str:
 def report_mujoco(out: Path, settings: Fig5Settings) -> dict[str, Any]:
     """Summary, figures and report from the finished runs in ``out/runs``."""
     runs = read_runs(out / "runs")
-    rows = [
-        {
-            "env": r.env,
-            "n_options": r.options,
-            "psi": r.psi,
-            "seed": r.seed,
-            "final_return": r.final_return,
-            "variance_target": r.target,
-        }
-        for r in runs
-    ]
+    rows = rule_rows(runs)
     psi_rule = (
         {
             "psi_star": settings.psi,
