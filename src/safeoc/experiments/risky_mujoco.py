@@ -366,13 +366,13 @@ def summarise(runs: list[RiskyRun], settings: RiskySettings) -> dict[str, Any]:
         task: dict[str, Any] = {name: group_stats(group) for name, group in arms.items()}
         task["curves"] = {name: learning_curve(group) for name, group in arms.items()}
         task["claims"] = {}
+        evaluated = {n: [r for r in g if np.isfinite(r.eval_mean)] for n, g in arms.items()}
         for a, b in ARMS_COMPARED:
-            complete = all(len(arms.get(n, [])) == settings.seeds for n in (a, b))
-            if not complete:
-                counts = {n: len(arms.get(n, [])) for n in (a, b)}
-                task["claims"][f"{a} vs {b}"] = {"unfinished": counts}
+            counts = {n: len(evaluated.get(n, [])) for n in (a, b)}
+            if any(count != settings.seeds for count in counts.values()):
+                task["claims"][f"{a} vs {b}"] = {"unfinished": counts}  # evaluated seeds
                 continue
-            c = compare(arms[a], arms[b], seed=k)
+            c = compare(evaluated[a], evaluated[b], seed=k)
             task["claims"][f"{a} vs {b}"] = {**c, "verdicts": verdicts(c)}
         out["tasks"][env] = task
     out["runs_finished"] = len(runs)
@@ -480,7 +480,7 @@ def task_lines(env: str, task: dict[str, Any]) -> list[str]:
     lines.append("")
     for pair, c in task["claims"].items():
         if "unfinished" in c:
-            counts = ", ".join(f"{k} {v} seeds" for k, v in c["unfinished"].items())
+            counts = ", ".join(f"{k} {v} evaluated seeds" for k, v in c["unfinished"].items())
             lines += [f"**{pair}**: unfinished ({counts}).", ""]
             continue
         lines += [
