@@ -1,6 +1,7 @@
 """Safe-PPOC's training speed on MinAtar against Stable-Baselines3 PPO with the same CNN.
 
-Run: ``python benchmarks/minatar_speed.py [--env MinAtar/Breakout-v1] [--updates 10]``. Three
+Run: ``python benchmarks/minatar_speed.py [--env MinAtar/Breakout-v1] [--updates 10]
+[--network cnn|cnn-shared]``. Three
 whole processes, one after the other, each on one thread, each timed from its start (imports
 included) to its end:
 
@@ -10,7 +11,8 @@ included) to its end:
 - Stable-Baselines3 PPO with the same rollout and update settings (1 environment, 2048 steps,
   10 epochs, minibatches of 64) and MinAtar's network as its features extractor (a 3 x 3
   convolution of 16 channels, then 128 units), one for the policy and one for the value, as
-  safeoc's trunks are apart, for the same number of steps;
+  safeoc's cnn trunks are apart (one for both with ``--network cnn-shared``), for the same
+  number of steps;
 - the raw environment, stepped with random actions for the same number of steps.
 
 Prints the wall time and steps/s of each and the ratios; the last line is JSON.
@@ -30,7 +32,7 @@ from pathlib import Path
 BATCH = 2048
 
 
-def sb3_worker(env_id: str, steps: int) -> None:
+def sb3_worker(env_id: str, steps: int, shared: bool) -> None:
     import gymnasium as gym
     import minatar.gym
     import torch
@@ -60,7 +62,7 @@ def sb3_worker(env_id: str, steps: int) -> None:
         learning_rate=3e-4,
         policy_kwargs={
             "features_extractor_class": MinAtarNet,
-            "share_features_extractor": False,
+            "share_features_extractor": shared,
             "net_arch": [],
         },
         device="cpu",
@@ -95,33 +97,39 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="MinAtar/Breakout-v1")
     parser.add_argument("--updates", type=int, default=10)
+    parser.add_argument("--network", choices=["cnn", "cnn-shared"], default="cnn")
     parser.add_argument("--worker", choices=["sb3", "raw"], help=argparse.SUPPRESS)
     parser.add_argument("--steps", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker == "sb3":
-        sb3_worker(args.env, args.steps)
+        sb3_worker(args.env, args.steps, args.network == "cnn-shared")
         return
     if args.worker == "raw":
         raw_worker(args.env, args.steps)
         return
     steps = args.updates * BATCH
     me = [sys.executable, __file__, "--env", args.env, "--steps", str(steps)]
+    me += ["--network", args.network]
     with tempfile.TemporaryDirectory() as tmp:
         command = [sys.executable, "-m", "safeoc.cli", "train", "deep", "--env", args.env]
         command += ["--psi", "0.1", "--options", "2", "--max-updates", str(args.updates)]
+        command += ["--network", args.network]
         ours = timed([*command, "--out", str(Path(tmp) / "run"), "--no-progress"])
     theirs = timed([*me, "--worker", "sb3"])
     raw = timed([*me, "--worker", "raw"])
     result = {
         "env": args.env,
         "steps": steps,
+        "network": args.network,
         "safeoc_process_s": round(ours, 2),
         "sb3_process_s": round(theirs, 2),
         "raw_env_process_s": round(raw, 2),
         "ratio_safeoc_over_sb3": round(theirs / ours, 3),
         "threads": 1,
     }
-    print(f"safeoc train deep (cnn, compiled): {ours:.1f} s, {steps / ours:,.0f} steps/s")
+    print(
+        f"safeoc train deep ({args.network}, compiled): {ours:.1f} s, {steps / ours:,.0f} steps/s"
+    )
     print(f"Stable-Baselines3 PPO, same CNN: {theirs:.1f} s, {steps / theirs:,.0f} steps/s")
     print(f"raw {args.env} stepping, random actions: {raw:.1f} s, {steps / raw:,.0f} steps/s")
     print(f"ratio: {theirs / ours:.2f}x Stable-Baselines3")

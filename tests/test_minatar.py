@@ -84,7 +84,8 @@ def test_a_deep_run_on_minatar_resumes_exactly(tmp_path: Path) -> None:
     pd.testing.assert_frame_equal(whole[columns], parts[columns], check_exact=True)
 
 
-def test_the_numpy_copy_of_the_image_trunks_equals_the_network() -> None:
+@pytest.mark.parametrize("shared", [False, True])
+def test_the_numpy_copy_of_the_image_trunks_equals_the_network(shared: bool) -> None:
     # NumpyHeads's convolution (sliding windows and einsum) against torch's Conv2d, float64, on
     # MinAtar-shaped images, heads included; and against a naive loop over the 3 x 3 windows.
     import copy
@@ -101,7 +102,7 @@ def test_the_numpy_copy_of_the_image_trunks_equals_the_network() -> None:
 
     shape = (10, 10, 4)
     torch.manual_seed(0)
-    net = OptionCriticNet(400, 2, 3, True, image_shape=shape)
+    net = OptionCriticNet(400, 2, 3, True, image_shape=shape, shared=shared)
     with torch.no_grad():
         for p in net.parameters():
             p.add_(0.1 * torch.randn_like(p))
@@ -143,7 +144,7 @@ def test_the_network_follows_the_observations_shape() -> None:
     assert not isinstance(flat.net.critic, ImageTrunk) and flat.image is None
     with pytest.raises(ValueError, match=r"--network cnn needs image observations"):
         SafePPOC(PPOCConfig(env="CartPole-v1", network="cnn", **small))
-    with pytest.raises(ValueError, match="network must be auto, mlp or cnn, got 'resnet'"):
+    with pytest.raises(ValueError, match="network must be auto, mlp, cnn or cnn-shared, got"):
         PPOCConfig(network="resnet")  # type: ignore[arg-type]
 
 
@@ -164,7 +165,32 @@ def test_the_image_trunks_keep_the_stop_gradient_rules() -> None:
     }
 
 
-def test_the_compiled_update_equals_the_eager_one_on_images() -> None:
+def test_a_shared_image_trunk_is_trained_by_the_critic_and_actor_only() -> None:
+    # cnn-shared: one trunk; sigma's loss reaches its head only (a stopped gradient), mu's and
+    # beta's reach theirs only; Q's and pi's reach the trunk. The variance critic's clip group
+    # is its head alone.
+    import torch
+
+    from safeoc.deep.networks import OptionCriticNet
+
+    net = OptionCriticNet(400, 2, 3, True, image_shape=(10, 10, 4), shared=True)
+    assert not list(net.actor.parameters()) and not list(net.variance.parameters())
+    assert {id(p) for p in net.variance_parameters()} == {
+        id(p) for p in net.sigma_head.parameters()
+    }
+    trunk = list(net.critic.parameters())
+
+    def grads(key: str) -> bool:
+        net.zero_grad(set_to_none=True)
+        net.heads(torch.rand(6, 400))[key].sum().backward()
+        return any(p.grad is not None for p in trunk)
+
+    assert not grads("sigma") and not grads("option_logits") and not grads("beta")
+    assert grads("q") and grads("pi_out")
+
+
+@pytest.mark.parametrize("network", ["cnn", "cnn-shared"])
+def test_the_compiled_update_equals_the_eager_one_on_images(network: str) -> None:
     # The fused compiled update through the convolutions against autograd + torch.optim.Adam,
     # 3 updates from the same seed (tolerances of the 2x64 test).
     import dataclasses
@@ -183,6 +209,7 @@ def test_the_compiled_update_equals_the_eager_one_on_images() -> None:
         n_epochs=2,
         total_steps=4 * 128,
         compile=False,
+        network=network,  # type: ignore[arg-type]
     )
     a, b = SafePPOC(dataclasses.replace(cfg, compile=True)), SafePPOC(cfg)
     for _ in range(3):
@@ -191,3 +218,35 @@ def test_the_compiled_update_equals_the_eager_one_on_images() -> None:
             assert stats_a[key] == pytest.approx(stats_b[key], rel=1e-4, abs=1e-6), key
     for (name, pa), pb in zip(a.net.named_parameters(), b.net.parameters(), strict=True):
         torch.testing.assert_close(pa, pb, rtol=1e-5, atol=1e-6, msg=name)
+
+
+def test_at_psi_0_a_shared_trunk_does_not_see_the_variance_target() -> None:
+    # PPOC on the shared trunk: training with td or deviation changes the variance head only.
+    import dataclasses
+
+    import torch
+
+    from safeoc.deep.ppoc import PPOCConfig, SafePPOC
+
+    cfg = PPOCConfig(
+        env="MinAtar/Breakout-v1",
+        psi=0.0,
+        n_steps=64,
+        num_envs=2,
+        n_minibatches=4,
+        n_epochs=2,
+        total_steps=256,
+        compile=False,
+        network="cnn-shared",
+    )
+    a = SafePPOC(dataclasses.replace(cfg, variance_target="td"))
+    b = SafePPOC(dataclasses.replace(cfg, variance_target="deviation"))
+    for _ in range(2):
+        a.learn(a.collect())
+        b.learn(b.collect())
+    differ = {
+        name
+        for name, p in a.net.state_dict().items()
+        if not torch.equal(p, b.net.state_dict()[name])
+    }
+    assert differ == {"sigma_head.weight", "sigma_head.bias"}

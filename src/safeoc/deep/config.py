@@ -71,11 +71,13 @@ class PPOCConfig:
 
     Each side head has its own trunk and gradient clip; psi acts through ``variance_target``
     only, so the run is otherwise the same (``safeoc check-critic`` compares all heads)."""
-    network: Literal["auto", "mlp", "cnn"] = "auto"
-    """Trunks: auto (cnn for H x W x C image observations, else mlp), mlp or cnn.
+    network: Literal["auto", "mlp", "cnn", "cnn-shared"] = "auto"
+    """Trunks: auto (cnn for H x W x C images, else mlp), mlp, cnn or cnn-shared.
 
     mlp: 2x64 tanh; cnn: MinAtar's network (one 3x3 convolution of 16 channels, then 128 units)
-    on the image, which is scaled to [0, 1] instead of normalised by running statistics."""
+    in each of the three trunks; cnn-shared: one such trunk for critic and actor, read by the
+    variance critic through a stopped gradient. Images are scaled to [0, 1] instead of
+    normalised by running statistics."""
     ent_coef: float = 0.0
     """Action entropy bonus."""
     option_ent_coef: float = 0.01
@@ -122,8 +124,8 @@ class PPOCConfig:
         check_int("seed", self.seed, 0)
         if self.n_options > MAX_OPTIONS:
             raise ValueError(f"n_options must be at most {MAX_OPTIONS}, got {self.n_options}")
-        if self.network not in ("auto", "mlp", "cnn"):
-            raise ValueError(f"network must be auto, mlp or cnn, got {self.network!r}")
+        if self.network not in ("auto", "mlp", "cnn", "cnn-shared"):
+            raise ValueError(f"network must be auto, mlp, cnn or cnn-shared, got {self.network!r}")
         if self.variance_target not in ACTING_TARGETS:
             raise ValueError(
                 f"variance_target must be one of {', '.join(ACTING_TARGETS)}, "

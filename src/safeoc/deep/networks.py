@@ -13,7 +13,9 @@ Layout (the PPOC reference design, with a variance trunk added):
 
 On images (``image_shape``: the flat observation is an H x W x C image, MinAtar's) every trunk
 is ``ImageTrunk`` instead, MinAtar's network: the three trunks stay apart, so the stop-gradient
-rules above and the variance critic's own clip group hold as they are.
+rules above and the variance critic's own clip group hold as they are. With ``shared`` one
+``ImageTrunk`` serves the critic and the actor (both losses train it) and the variance critic
+reads it through a stopped gradient (its head alone learns sigma), so psi = 0 stays PPOC.
 """
 
 from __future__ import annotations
@@ -78,12 +80,16 @@ class OptionCriticNet(nn.Module):
         hidden: int = 64,
         side_targets: tuple[str, ...] = (),
         image_shape: tuple[int, int, int] | None = None,
+        shared: bool = False,
     ) -> None:
         super().__init__()
         self.n_options, self.action_dim, self.discrete = n_options, action_dim, discrete
         self.image_shape = image_shape
         if image_shape is not None and math.prod(image_shape) != obs_dim:
             raise ValueError(f"an image of shape {image_shape} is not {obs_dim} values")
+        if shared and image_shape is None:
+            raise ValueError("a shared trunk is for image observations (image_shape)")
+        self.shared = shared
 
         def make_trunk() -> nn.Module:
             return ImageTrunk(image_shape) if image_shape else trunk(obs_dim, hidden)
@@ -91,10 +97,10 @@ class OptionCriticNet(nn.Module):
         width = IMAGE_FEATURES if image_shape else hidden
         self.critic = make_trunk()
         self.q_head = layer(width, n_options, std=1.0)
-        self.variance = make_trunk()
+        self.variance = nn.Sequential() if shared else make_trunk()  # shared: no weights
         self.sigma_head = layer(width, n_options, std=1.0)
         self.beta_head = layer(width, n_options, std=0.01)
-        self.actor = make_trunk()
+        self.actor = nn.Sequential() if shared else make_trunk()  # shared: the critic's
         self.pi_head = layer(width, n_options * action_dim, std=0.01)
         self.option_head = layer(width, n_options, std=0.01)
         self.log_std = nn.Parameter(torch.zeros(n_options, action_dim))
@@ -128,10 +134,12 @@ class OptionCriticNet(nn.Module):
 
     def heads(self, obs: torch.Tensor, with_beta: bool = True) -> dict[str, torch.Tensor]:
         """q (B,W), sigma (B,W), option_logits (B,W), pi_out (B,W,A) and beta (B,W)."""
-        c, a = self.critic(obs), self.actor(obs)
+        c = self.critic(obs)
+        a = c if self.shared else self.actor(obs)
+        v = c.detach() if self.shared else self.variance(obs)
         out = {
             "q": self.q_head(c),
-            "sigma": nn.functional.softplus(self.sigma_head(self.variance(obs))),
+            "sigma": nn.functional.softplus(self.sigma_head(v)),
             "option_logits": self.option_head(a.detach()),
             "pi_out": self.pi_head(a).reshape(-1, self.n_options, self.action_dim),
         }
@@ -162,8 +170,9 @@ class NumpyHeads:
         trunks = (net.critic, net.variance, net.actor)  # features [critic | variance | actor]
         self.image_shape = net.image_shape
         if self.image_shape is not None:
-            # The three trunks' convolutions read the same windows: one gather, one product.
-            images = [image_arrays(t) for t in trunks]
+            # The three trunks' convolutions read the same windows: one gather, one product
+            # (a shared trunk: the same weights three times).
+            images = [image_arrays(net.critic if net.shared else t) for t in trunks]
             self.index = images[0][4]
             self.conv_w = np.concatenate([a[0] for a in images], axis=1)  # (9 C, 3 O)
             self.conv_b = np.concatenate([a[1] for a in images])

@@ -97,11 +97,11 @@ class Minibatch(NamedTuple):
 def chosen_image(cfg: PPOCConfig, image: Image | None, space: gym.spaces.Space) -> Image | None:
     """The image the cnn trunks read (``cfg.network``: auto picks them for images), or None
     for the mlp trunks; ``--network cnn`` on observations that are no image is refused."""
-    if cfg.network == "cnn" and image is None:
+    if cfg.network.startswith("cnn") and image is None:
         raise ValueError(
-            f"--network cnn needs image observations (H x W x C); {cfg.env!r} has {space}"
+            f"--network {cfg.network} needs image observations (H x W x C); {cfg.env!r} has {space}"
         )
-    return image if cfg.network in ("auto", "cnn") else None
+    return image if cfg.network != "mlp" else None
 
 
 class SafePPOC:
@@ -124,6 +124,7 @@ class SafePPOC:
             self.discrete,
             side_targets=cfg.side_targets,
             image_shape=self.image.shape if self.image else None,
+            shared=cfg.network == "cnn-shared",
         )
         self.optimizer = torch.optim.Adam(
             self.net.parameters(), lr=cfg.learning_rate, eps=1e-5, fused=True
