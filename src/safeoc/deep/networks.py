@@ -171,8 +171,8 @@ class NumpyHeads:
         self.image_shape = net.image_shape
         if self.image_shape is not None:
             # The three trunks' convolutions read the same windows: one gather, one product
-            # (a shared trunk: the same weights three times).
-            images = [image_arrays(net.critic if net.shared else t) for t in trunks]
+            # (a shared trunk: one trunk, its features read three times).
+            images = [image_arrays(t) for t in ((net.critic,) if net.shared else trunks)]
             self.index = images[0][4]
             self.conv_w = np.concatenate([a[0] for a in images], axis=1)  # (9 C, 3 O)
             self.conv_b = np.concatenate([a[1] for a in images])
@@ -207,11 +207,13 @@ class NumpyHeads:
         H = self.H
         if self.image_shape is not None:
             conv = np.maximum(obs[:, self.index] @ self.conv_w + self.conv_b, 0.0)
-            parts = np.split(conv, 3, axis=2)  # (B, windows, O) per trunk
+            parts = np.split(conv, len(self.fcs), axis=2)  # (B, windows, O) per trunk
             features = [
                 np.maximum(x.reshape(len(obs), -1) @ w + b, 0.0)
                 for x, (w, b) in zip(parts, self.fcs, strict=True)
             ]
+            if len(features) == 1:  # shared: the critic's, the variance critic's, the actor's
+                features *= 3
             return np.concatenate(features, axis=1) @ self.w3 + self.b3
         x = np.tanh(obs @ self.w1 + self.b1)  # (B, 3H)
         x = np.tanh(x.reshape(-1, 3, 1, H).swapaxes(0, 1) @ self.w2[:, None] + self.b2[:, None])
