@@ -318,13 +318,15 @@ def psi_rule_or_none(runs: list[RiskyRun], settings: RiskySettings) -> dict[str,
         return None
 
 
-def arms_of(runs: list[RiskyRun], env: str, psi_star: dict[str, float] | None) -> dict[str, list]:
-    """The runs of each arm on one task: PPOC, and Safe-PPOC with each target's psi*."""
-    arms: dict[str, list[RiskyRun]] = {"PPOC": [r for r in runs if r.env == env and r.psi == 0]}
+def arms_of(
+    runs: list[RiskyRun], env: str, psi_star: dict[str, float] | None, seeds: int
+) -> dict[str, list]:
+    """The runs of each arm on one task, seeds below ``seeds``: PPOC, and Safe-PPOC with each
+    target's psi*."""
+    runs = [r for r in runs if r.env == env and r.seed < seeds]
+    arms: dict[str, list[RiskyRun]] = {"PPOC": [r for r in runs if r.psi == 0]}
     for target, psi in (psi_star or {}).items():
-        arms[f"Safe-PPOC ({target})"] = [
-            r for r in runs if r.env == env and r.target == target and r.psi == psi
-        ]
+        arms[f"Safe-PPOC ({target})"] = [r for r in runs if r.target == target and r.psi == psi]
     return {k: sorted(v, key=lambda r: r.seed) for k, v in arms.items() if v}
 
 
@@ -362,7 +364,7 @@ def summarise(runs: list[RiskyRun], settings: RiskySettings) -> dict[str, Any]:
             sweep.setdefault(target, {})[str(psi)] = group_stats(chosen)
     out["psi_sweep"] = sweep
     for k, env in enumerate(settings.envs):
-        arms = arms_of(runs, env, psi_star)
+        arms = arms_of(runs, env, psi_star, settings.seeds)
         task: dict[str, Any] = {name: group_stats(group) for name, group in arms.items()}
         task["curves"] = {name: learning_curve(group) for name, group in arms.items()}
         task["claims"] = {}
