@@ -21,6 +21,7 @@ from safeoc.deep.ppoc import PPOCConfig
 from safeoc.deep.training import load_checkpoint, train_deep
 from safeoc.envs import tabular_model
 from safeoc.envs.model import START_RESETS
+from safeoc.io import CONFIG_VERSION
 from safeoc.tabular.exact import OptionPolicy, evaluate
 from safeoc.tabular.train import TabularRunConfig, load_run, make_problem
 
@@ -278,7 +279,7 @@ def test_deep_env_kwargs_and_module_ids(tmp_path: Path, monkeypatch: pytest.Monk
     args += ["--n-steps", "64", "--minibatches", "2", "--env-kwargs", '{"g": 3.7}']
     assert main([*args, "--no-compile", "--no-progress", "--no-tensorboard", "--out", "r"]) == 0
     saved = json.loads((tmp_path / "r" / "config.json").read_text())
-    assert saved["env_kwargs"] == {"g": 3.7} and saved["config_version"] == 3
+    assert saved["env_kwargs"] == {"g": 3.7} and saved["config_version"] == CONFIG_VERSION == 4
     assert make_deep_env("deep_mod:deepmod/Pend-v0", saved["env_kwargs"]).unwrapped.g == 3.7
 
 
