@@ -280,6 +280,14 @@ def test_a_sweep_evaluates_each_finished_run_once(tmp_path: Path) -> None:
     stamp = (folder / "eval" / "evaluation.json").stat().st_mtime_ns
     run_sweep(write(tmp_path, text), out)
     assert (folder / "eval" / "evaluation.json").stat().st_mtime_ns == stamp
+    # Stopped after training but before its evaluation (no result yet): launched again, the run
+    # resumes from its final checkpoint without training more, and is evaluated.
+    rows = (folder / "progress.csv").read_text()
+    (folder / "result.json").unlink()
+    shutil.rmtree(folder / "eval")
+    run_sweep(write(tmp_path, text), out)
+    assert (folder / "eval" / "evaluation.json").is_file() and (folder / "result.json").is_file()
+    assert (folder / "progress.csv").read_text() == rows
     # Without the key nothing is evaluated.
     plain = tmp_path / "plain"
     run_sweep(write(tmp_path, TINY_DEEP_SWEEP, "plain.toml"), plain)

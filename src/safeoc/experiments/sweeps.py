@@ -269,9 +269,13 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
             "seconds": time.perf_counter() - start,
             "folder": folder.name,
         }
+        # Evaluated before the result marks the run finished: a run stopped while it is being
+        # evaluated is resumed (its checkpoint is final) and evaluated again.
+        if spec.eval_episodes:
+            evaluate_finished_run(folder, spec.eval_episodes)
         run.write_result(row)
     if spec.eval_episodes:
-        evaluate_finished_run(folder, spec.eval_episodes)
+        evaluate_finished_run(folder, spec.eval_episodes)  # finished before the key was set
     return row
 
 
