@@ -436,6 +436,11 @@ def psi_lines(summary: dict[str, Any]) -> list[str]:
         f"{s['sweep_seeds'] - 1}) whose mean final return is at least {s['tolerance']:.0%} of "
         "PPOC's on the same seeds.",
         "",
+        *(
+            ["![risk and return of the psi sweeps](risk_return.png)", ""]
+            if summary["psi_sweep"]
+            else []
+        ),
         "| target | psi | runs | mean final return | eval return | per-episode std | CVaR_10% "
         "| penalties / episode |",
         "|---|---|---|---|---|---|---|---|",
