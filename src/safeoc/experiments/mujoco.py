@@ -417,37 +417,34 @@ def summarise(runs: list[Run], settings: Fig5Settings, psi_rule: dict[str, Any])
             task["claims_new"] = verdicts(task["comparison_new"])
         task["curves"] = {name: curve(g) for name, g in groups.items() if g}
         out["tasks"][env] = task
+    out["psi_sweep"] = psi_sweep(runs, settings, settings.variance_target, with_ppoc=True)
+    new_sweep = psi_sweep(runs, settings, settings.new_target, with_ppoc=False)
+    if new_sweep:
+        out["psi_sweep_new"] = new_sweep
+    return out
+
+
+def psi_sweep(
+    runs: list[Run], settings: Fig5Settings, target: str, with_ppoc: bool
+) -> dict[str, Any]:
+    """``group_stats`` per psi of the sweep (seeds below ``sweep_seeds``, at least 2) of the
+    Safe-PPOC runs with ``target``, and PPOC's at psi 0 if ``with_ppoc``."""
     sweep = {}
     for psi in settings.psi_grid:
+        if psi == 0 and not with_ppoc:
+            continue
         g = [
             r
             for r in runs
             if r.env == settings.sweep_env
             and r.options == 2
             and r.psi == psi
-            and (psi == 0 or r.target == settings.variance_target)
+            and (psi == 0 or r.target == target)
             and r.seed < settings.sweep_seeds
         ]
         if len(g) >= 2:
             sweep[str(psi)] = group_stats(g, seed=100)
-    out["psi_sweep"] = sweep
-    new_sweep = {}
-    for psi in settings.psi_grid:
-        g = [
-            r
-            for r in runs
-            if r.env == settings.sweep_env
-            and r.options == 2
-            and r.psi == psi
-            and psi > 0
-            and r.target == settings.new_target
-            and r.seed < settings.sweep_seeds
-        ]
-        if len(g) >= 2:
-            new_sweep[str(psi)] = group_stats(g, seed=100)
-    if new_sweep:
-        out["psi_sweep_new"] = new_sweep
-    return out
+    return sweep
 
 
 def rule_rows(runs: list[Run]) -> list[dict[str, Any]]:
