@@ -117,8 +117,9 @@ def read_table(path: str | os.PathLike[str]) -> dict[str, Any]:
 # none, so theirs is {}). 3: deep configs hold variance_target, variance_lambda and
 # side_variance_heads (older runs used the paper's td target, no side heads). 4: deep configs
 # hold network (older runs read as auto, which gives their MLP on every flat observation). A
-# config without the key is of version 1.
-CONFIG_VERSION = 4
+# config without the key is of version 1. 5: deep configs hold sign_rewards (older runs trained
+# on the rewards themselves).
+CONFIG_VERSION = 5
 
 
 def read_config(path: str | os.PathLike[str]) -> dict[str, Any]:

@@ -96,6 +96,11 @@ class PPOCConfig:
     """Scale rewards by the running std of the discounted return."""
     reward_clip: float = 10.0
     """Clip of the scaled rewards."""
+    sign_rewards: bool | None = None
+    """Train on the sign of each reward (none: on for ALE games); logged returns stay the game's.
+
+    The Atari convention (Mnih et al., 2015): sign(r) in {-1, 0, 1} replaces r before the
+    reward scaling; every logged and evaluated return is still the sum of the game's rewards."""
     threads: int = 1
     """PyTorch threads."""
     checkpoint_every: int = 10
@@ -149,6 +154,10 @@ class PPOCConfig:
             "side_variance_heads",
         ):
             check_bool(name, getattr(self, name))
+        if self.sign_rewards not in (None, True, False):
+            raise ValueError(
+                f"sign_rewards must be true, false or null (auto), got {self.sign_rewards!r}"
+            )
         if self.compile not in (None, True, False):
             raise ValueError(f"compile must be true, false or null (auto), got {self.compile!r}")
         if self.total_steps < self.n_steps * self.num_envs:
@@ -183,6 +192,13 @@ class PPOCConfig:
         return self.total_steps >= COMPILE_FROM_STEPS
 
     @property
+    def signed_rewards(self) -> bool:
+        """Whether training sees sign(r): as set, or by default (None) for ALE games."""
+        if self.sign_rewards is not None:
+            return self.sign_rewards
+        return self.env.startswith("ALE/")
+
+    @property
     def n_updates(self) -> int:
         return max(1, self.total_steps // self.batch_size)
 
@@ -199,6 +215,8 @@ class PPOCConfig:
             data.setdefault("side_variance_heads", False)
         if version <= 3:  # written before the trunks were a setting: auto picks what they used
             data.setdefault("network", "auto")
+        if version <= 4:  # written before rewards could be signed (no ALE game ran then)
+            data.setdefault("sign_rewards", False)
         require_fields(data, {f.name for f in fields(cls)}, OPERATIONAL_FIELDS, where)
         try:
             return cls(**data)

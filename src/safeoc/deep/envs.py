@@ -60,12 +60,57 @@ def image_of(env: gym.Env) -> Image | None:
     return Image(tuple(int(n) for n in space.shape), high if np.isfinite(high) else 1.0)
 
 
+ATARI_FRAME_SKIP = 4
+ATARI_FRAME_STACK = 4
+ATARI_NOOP_MAX = 30
+ATARI_SCREEN = 84
+
+
+def is_atari(env_id: str) -> bool:
+    """Whether ``env_id`` is an Arcade Learning Environment game (``ALE/Name-v5``)."""
+    return env_id.startswith("ALE/")
+
+
+def make_atari(env_id: str, env_kwargs: dict[str, Any], **extra: Any) -> gym.Env:
+    """An ALE game with the standard preprocessing (Machado et al., 2018; Mnih et al., 2015):
+    up to 30 no-op actions at each reset, frame skip 4 (max over the last two frames), 84 x 84
+    grey frames, the last 4 stacked, channel last (84 x 84 x 4 bytes). Sticky actions (0.25
+    in v5) and the game's full episode stay as ``gymnasium.make`` sets them; rewards are left
+    as the game's here (training clips their sign: ``PPOCConfig.sign_rewards``)."""
+    if "frameskip" in env_kwargs:
+        raise ValueError(
+            f"{env_id!r}: env_kwargs frameskip is not accepted: ALE games are preprocessed "
+            f"with a frame skip of {ATARI_FRAME_SKIP}"
+        )
+    env = safeoc_make_env(env_id, frameskip=1, **env_kwargs, **extra)
+    env = gym.wrappers.AtariPreprocessing(
+        env,
+        noop_max=ATARI_NOOP_MAX,
+        frame_skip=ATARI_FRAME_SKIP,
+        screen_size=ATARI_SCREEN,
+        grayscale_obs=True,
+    )
+    env = gym.wrappers.FrameStackObservation(env, ATARI_FRAME_STACK)
+    stacked = env.observation_space
+    space = gym.spaces.Box(0, 255, (*stacked.shape[1:], stacked.shape[0]), np.uint8)
+    return gym.wrappers.TransformObservation(env, channel_last, space)
+
+
+def channel_last(frames: np.ndarray) -> np.ndarray:
+    """Stacked frames (C, H, W) as an H x W x C image."""
+    return np.moveaxis(frames, 0, -1)
+
+
 def make_env(env_id: str, env_kwargs: dict[str, Any], **extra: Any) -> gym.Env:
     """The environment as Safe-PPOC sees it: ``gymnasium.make(env_id, **env_kwargs)`` (a
-    ``module:Id`` imports the module), with observations that are not a flat ``Box`` (a
-    ``Discrete`` one, an image, a ``Dict`` or ``Tuple``) flattened by Gymnasium's
-    ``FlattenObservation``: one-hot codes for the discrete parts, the rest concatenated."""
-    env = safeoc_make_env(env_id, **env_kwargs, **extra)
+    ``module:Id`` imports the module; an ALE game is preprocessed by ``make_atari``), with
+    observations that are not a flat ``Box`` (a ``Discrete`` one, an image, a ``Dict`` or
+    ``Tuple``) flattened by Gymnasium's ``FlattenObservation``: one-hot codes for the
+    discrete parts, the rest concatenated."""
+    if is_atari(env_id):
+        env = make_atari(env_id, env_kwargs, **extra)
+    else:
+        env = safeoc_make_env(env_id, **env_kwargs, **extra)
     space = env.observation_space
     if not (isinstance(space, gym.spaces.Box) and len(space.shape) == 1):
         try:

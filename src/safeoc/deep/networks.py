@@ -11,8 +11,9 @@ Layout (the PPOC reference design, with a variance trunk added):
   actions) or logits (``Discrete`` actions); mu(w|s) = softmax(linear) on a stopped gradient of
   the same trunk, so the option policy's loss and entropy never move the intra-option features.
 
-On images (``image_shape``: the flat observation is an H x W x C image, MinAtar's) every trunk
-is ``ImageTrunk`` instead, MinAtar's network: the three trunks stay apart, so the stop-gradient
+On images (``image_shape``: the flat observation is an H x W x C image) every trunk is an image
+trunk instead (``image_trunk``: MinAtar's network on small images, the Nature CNN on images of
+at least 36 x 36, e.g. Atari's 84 x 84 x 4): the three trunks stay apart, so the stop-gradient
 rules above and the variance critic's own clip group hold as they are. With ``shared`` one
 ``ImageTrunk`` serves the critic and the actor (both losses train it) and the variance critic
 reads it through a stopped gradient (its head alone learns sigma), so psi = 0 stays PPOC.
@@ -20,6 +21,7 @@ reads it through a stopped gradient (its head alone learns sigma), so psi = 0 st
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -62,10 +64,57 @@ class ImageTrunk(nn.Module):
         nn.init.orthogonal_(self.conv.weight, math.sqrt(2.0))
         nn.init.constant_(self.conv.bias, 0.0)
         self.fc = layer(IMAGE_CHANNELS * (height - 2) * (width - 2), IMAGE_FEATURES)
+        self.features = IMAGE_FEATURES
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         image = obs.reshape(obs.shape[0], *self.image_shape).permute(0, 3, 1, 2)
         return torch.relu(self.fc(torch.relu(self.conv(image)).flatten(1)))
+
+
+NATURE_LAYERS = ((32, 8, 4), (64, 4, 2), (64, 3, 1))  # (channels, kernel, stride)
+NATURE_FEATURES = 512
+NATURE_MIN_SIZE = 36  # the smallest square image the three convolutions take
+
+
+class NatureTrunk(nn.Module):
+    """The Nature CNN (Mnih et al., 2015) as a trunk, for Atari's stacked 84 x 84 frames: the
+    flat observation viewed as an H x W x C image, convolutions of 32 8 x 8 (stride 4), 64 4 x 4
+    (stride 2) and 64 3 x 3 (stride 1) filters, each followed by ReLU, then 512 units, ReLU
+    (weights orthogonal with gain sqrt(2), biases 0, as ``layer``)."""
+
+    def __init__(self, image_shape: tuple[int, int, int]) -> None:
+        super().__init__()
+        height, width, channels = image_shape
+        if min(height, width) < NATURE_MIN_SIZE:
+            raise ValueError(
+                f"the Nature CNN needs images of at least {NATURE_MIN_SIZE} x {NATURE_MIN_SIZE}, "
+                f"got {image_shape}"
+            )
+        self.image_shape = image_shape
+        self.features = NATURE_FEATURES
+        convs: list[nn.Module] = []
+        for out_channels, kernel, stride in NATURE_LAYERS:
+            conv = nn.Conv2d(channels, out_channels, kernel_size=kernel, stride=stride)
+            nn.init.orthogonal_(conv.weight, math.sqrt(2.0))
+            nn.init.constant_(conv.bias, 0.0)
+            convs += [conv, nn.ReLU()]
+            channels = out_channels
+            height, width = (height - kernel) // stride + 1, (width - kernel) // stride + 1
+        self.convs = nn.Sequential(*convs)
+        self.out_shape = (height, width, channels)
+        self.fc = layer(height * width * channels, NATURE_FEATURES)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        image = obs.reshape(obs.shape[0], *self.image_shape).permute(0, 3, 1, 2)
+        return torch.relu(self.fc(self.convs(image).flatten(1)))
+
+
+def image_trunk(image_shape: tuple[int, int, int]) -> nn.Module:
+    """The image trunk for images of ``image_shape`` (H x W x C): the Nature CNN where both
+    sides are at least 36 pixels, MinAtar's network on smaller images."""
+    if min(image_shape[:2]) >= NATURE_MIN_SIZE:
+        return NatureTrunk(image_shape)
+    return ImageTrunk(image_shape)
 
 
 class OptionCriticNet(nn.Module):
@@ -92,10 +141,10 @@ class OptionCriticNet(nn.Module):
         self.shared = shared
 
         def make_trunk() -> nn.Module:
-            return ImageTrunk(image_shape) if image_shape else trunk(obs_dim, hidden)
+            return image_trunk(image_shape) if image_shape else trunk(obs_dim, hidden)
 
-        width = IMAGE_FEATURES if image_shape else hidden
         self.critic = make_trunk()
+        width = self.critic.features if image_shape else hidden
         self.q_head = layer(width, n_options, std=1.0)
         self.variance = nn.Sequential() if shared else make_trunk()  # shared: no weights
         self.sigma_head = layer(width, n_options, std=1.0)
@@ -156,7 +205,8 @@ class OptionCriticNet(nn.Module):
 
 class NumpyHeads:
     """A float64 NumPy copy of the forward pass, for fast acting one step at a time (taken once
-    per rollout; the policy does not change inside a rollout).
+    per rollout; the policy does not change inside a rollout). Nature CNN trunks are the
+    exception: a frozen float32 torch copy computes their features (3x faster than NumPy).
 
     The three trunks run as one: their first layers side by side (one matrix product), their
     second layers as one batched product, and every head as one product with a block matrix
@@ -169,7 +219,13 @@ class NumpyHeads:
 
         trunks = (net.critic, net.variance, net.actor)  # features [critic | variance | actor]
         self.image_shape = net.image_shape
-        if self.image_shape is not None:
+        self.nature: list[nn.Module] = []
+        if isinstance(net.critic, NatureTrunk):
+            # Large convolutions run faster in torch than in NumPy: a frozen copy of the trunks.
+            kept = (net.critic,) if net.shared else trunks
+            self.nature = [copy.deepcopy(t).requires_grad_(False) for t in kept]
+            H = NATURE_FEATURES
+        elif self.image_shape is not None:
             # The three trunks' convolutions read the same windows: one gather, one product
             # (a shared trunk: one trunk, its features read three times).
             images = [image_arrays(t) for t in ((net.critic,) if net.shared else trunks)]
@@ -205,6 +261,13 @@ class NumpyHeads:
         """(B, 4W + WA) head outputs before their activations, columns q | sigma (before the
         softplus) | beta (before the sigmoid) | option logits | pi."""
         H = self.H
+        if self.nature:
+            with torch.no_grad():
+                x = torch.as_tensor(obs, dtype=torch.float32)
+                features = [t(x).double().numpy() for t in self.nature]
+            if len(features) == 1:  # shared: the critic's, the variance critic's, the actor's
+                features *= 3
+            return np.concatenate(features, axis=1) @ self.w3 + self.b3
         if self.image_shape is not None:
             conv = np.maximum(obs[:, self.index] @ self.conv_w + self.conv_b, 0.0)
             parts = np.split(conv, len(self.fcs), axis=2)  # (B, windows, O) per trunk

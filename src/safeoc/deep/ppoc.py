@@ -174,7 +174,10 @@ class SafePPOC:
         return standardise(raw, self.obs_rms, self.cfg.obs_clip)
 
     def scale(self, reward: np.ndarray, done: np.ndarray) -> np.ndarray:
-        """Reward divided by the std of the discounted return (psi acts in this scale)."""
+        """Reward (its sign where ``cfg.signed_rewards``) divided by the std of the discounted
+        return (psi acts in this scale)."""
+        if self.cfg.signed_rewards:
+            reward = np.sign(reward)
         if not self.cfg.scale_rewards:
             return reward
         return scale_rewards(

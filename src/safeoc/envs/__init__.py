@@ -90,6 +90,23 @@ def register_minatar(env_id: str) -> None:
     minatar.gym.register_envs()
 
 
+def register_ale(env_id: str) -> None:
+    """Register the Arcade Learning Environment's games (``ALE/Breakout-v5``, ...) with
+    Gymnasium; their ROMs ship with ``ale-py``.
+
+    Args:
+        env_id: the id asked for, named in the error.
+
+    Raises:
+        ValueError: where ``ale-py`` is not installed (naming the extra).
+    """
+    try:
+        import ale_py
+    except ImportError:
+        raise ValueError(f"{env_id} needs ale-py: pip install -e '.[atari]'") from None
+    gym.register_envs(ale_py)
+
+
 def make_env(env_id: str, **kwargs: object) -> gym.Env:
     """``gymnasium.make`` whose failures are one-line ``ValueError``s: an unknown id, a
     ``module:Id`` whose module does not import, arguments the environment does not take,
@@ -110,6 +127,8 @@ def make_env(env_id: str, **kwargs: object) -> gym.Env:
     check_env_id(env_id)
     if env_id.startswith("MinAtar/") and env_id not in gym.registry:
         register_minatar(env_id)
+    if env_id.startswith("ALE/") and env_id not in gym.registry:
+        register_ale(env_id)
     try:
         return gym.make(env_id, **kwargs)
     except gym.error.Error as err:

@@ -117,9 +117,12 @@ def require_restorable(cfg: PPOCConfig) -> None:
 def scaled_rewards(agent: SafePPOC, reward: np.ndarray) -> np.ndarray:
     """The rewards in the units the critics learn: divided by the std of the discounted return
     frozen at the checkpoint (``running.scale_rewards`` without its update) and clipped to
-    +-reward_clip; unchanged when ``scale_rewards`` is off."""
+    +-reward_clip; unchanged when ``scale_rewards`` is off (signed first where
+    ``cfg.signed_rewards``, as in training)."""
     cfg = agent.cfg
     reward = np.asarray(reward, dtype=np.float64)
+    if cfg.signed_rewards:
+        reward = np.sign(reward)
     if not cfg.scale_rewards:
         return reward
     scale = np.sqrt(float(agent.ret_rms.var) + 1e-8)
