@@ -17,9 +17,10 @@ from safeoc.checkpoint import CheckpointError
 from safeoc.cli import main
 from safeoc.deep.acting import act_compiled, act_reference
 from safeoc.deep.envs import SubprocessEnvBatch
-from safeoc.deep.fused import FusedAdamUpdate
+from safeoc.deep.fused import AdamState, FusedAdamUpdate
 from safeoc.deep.networks import NumpyHeads, OptionCriticNet
 from safeoc.deep.ppoc import (
+    TERM_NAMES,
     Minibatch,
     PPOCConfig,
     Rollout,
@@ -459,7 +460,8 @@ def test_evaluate_deep_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
 @pytest.mark.parametrize("target, side", [("td", False), ("deviation", True)])
 def test_compiled_update_equals_the_eager_one(target: str, side: bool) -> None:
     # The fused compiled update (the default for long runs: torch.func gradient, clipping and
-    # Adam in one graph) against the eager one (autograd, clip_grad_norm_, torch.optim.Adam),
+    # Adam in one graph) against the eager one (autograd, the same equations uncompiled; the
+    # next test holds it to clip_grad_norm_ and torch.optim.Adam),
     # from the same seed over three updates, rollouts included: the same logged loss terms, the
     # same weights and the same Adam state (which checkpoints store); floating-point order
     # differs. Measured: weights 1.8e-7 at most (1.0 between two seeds), Adam moments 2e-5 of
@@ -475,7 +477,7 @@ def test_compiled_update_equals_the_eager_one(target: str, side: bool) -> None:
     )
     a = SafePPOC(dataclasses.replace(cfg, compile=True))
     b = SafePPOC(cfg)
-    assert a.fused is not None and b.fused is None
+    assert a.fused.compiled and not b.fused.compiled
     for _ in range(3):  # the learning rate is annealed after update 0
         stats_a, stats_b = a.learn(a.collect()), b.learn(b.collect())
         for key in ("total", "variance", "policy", "value", "termination", "approx_kl"):
@@ -494,6 +496,81 @@ def test_compiled_update_equals_the_eager_one(target: str, side: bool) -> None:
     for (name, pa), pb in zip(a.net.named_parameters(), b.net.parameters(), strict=True):
         torch.testing.assert_close(pa, pb, rtol=1e-5, atol=1e-6, msg=name)
     assert PPOCConfig(total_steps=100_000).compiled and not PPOCConfig(total_steps=99_999).compiled
+
+
+def test_the_eager_update_is_clip_grad_norm_and_torch_adam() -> None:
+    # The eager path (autograd on the flat parameters, clipping and Adam by hand, no torch.optim)
+    # against the reference written with torch's own parts: autograd on the network's
+    # parameters, clip_grad_norm_ per clip group and torch.optim.Adam(fused=True), minibatch by
+    # minibatch over two updates (annealed learning rate, clipping active, side heads on, mu's
+    # head frozen from the start and beta's after the first update, its Adam moments kept:
+    # torch.optim leaves a parameter without a gradient alone).
+    cfg = PPOCConfig(
+        **{**SMALL, "env": "Pendulum-v1", "psi": 0.1, "max_grad_norm": 0.05},
+        total_steps=4 * SMALL["n_steps"] * SMALL["num_envs"],
+        side_variance_heads=True,
+    )
+    agent, reference = SafePPOC(cfg), SafePPOC(cfg)
+    for a in (agent, reference):
+        a.net.option_head.requires_grad_(False)
+    frozen = {id(p) for p in agent.net.option_head.parameters()}
+    initial = copy.deepcopy(agent.net.option_head.state_dict())
+    adam = torch.optim.Adam(reference.net.parameters(), lr=cfg.learning_rate, eps=1e-5, fused=True)
+    groups = reference.net.clip_groups()
+    assert len(groups) == 2 + len(cfg.side_targets) > 2
+
+    def reference_step(mb: Minibatch) -> torch.Tensor:
+        terms = reference.losses(mb)
+        adam.zero_grad()
+        (terms["total"] + terms["variance"]).backward()
+        for group in groups:
+            torch.nn.utils.clip_grad_norm_(group, cfg.max_grad_norm)
+        adam.step()
+        return torch.stack([terms[k].detach() for k in TERM_NAMES])
+
+    for update in range(2):
+        if update == 1:
+            for a in (agent, reference):
+                a.net.beta_head.requires_grad_(False)
+            beta_after_one = copy.deepcopy(agent.net.beta_head.state_dict())
+        ro, ro_ref = agent.collect(), reference.collect()
+        stats = agent.learn(ro)
+        for group in adam.param_groups:
+            group["lr"] = cfg.learning_rate * (1.0 - update / cfg.n_updates)
+        data = reference.batch(ro_ref, reference.advantages(ro_ref))
+        size = cfg.batch_size // cfg.n_minibatches
+        sums = torch.zeros(len(TERM_NAMES))
+        for _ in range(cfg.n_epochs):
+            order = torch.randperm(cfg.batch_size, generator=reference.generator)
+            for start in range(0, cfg.batch_size, size):
+                sums += reference_step(data.rows(order[start : start + size]))
+        reference.update += 1
+        means = sums / (cfg.n_epochs * cfg.n_minibatches)
+        for k, key in enumerate(TERM_NAMES):
+            assert stats[key] == pytest.approx(float(means[k]), rel=1e-4, abs=1e-6), key
+    for (name, p), q in zip(agent.net.named_parameters(), reference.net.parameters(), strict=True):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6, msg=name)
+        mine, theirs = agent.optimizer.state.get(p, {}), adam.state.get(q, {})
+        if id(p) in frozen:
+            assert not mine and not theirs and torch.equal(p, initial[name.split(".")[-1]])
+            continue
+        updates = 2
+        if name.startswith("beta_head"):
+            assert torch.equal(p, beta_after_one[name.split(".")[-1]])
+            updates = 1
+        steps = updates * cfg.n_epochs * cfg.n_minibatches
+        assert float(mine["step"]) == float(theirs["step"]) == steps
+        for key in ("exp_avg", "exp_avg_sq"):
+            gap = float((mine[key] - theirs[key]).abs().max())
+            assert gap <= 1e-4 * float(theirs[key].abs().max()) + 1e-12, (name, key)
+    # The state dicts have torch's form: each side loads the other's.
+    AdamState(reference.net.parameters(), lr=1.0).load_state_dict(adam.state_dict())
+    adam.load_state_dict(agent.optimizer.state_dict())
+    assert agent.optimizer.state_dict()["param_groups"] == adam.state_dict()["param_groups"]
+    with pytest.raises(ValueError, match="the optimizer state has 2 parameters"):
+        AdamState(reference.net.parameters(), lr=1.0).load_state_dict(
+            torch.optim.Adam([torch.nn.Parameter(torch.ones(1)) for _ in range(2)]).state_dict()
+        )
 
 
 class ClipBatch(NamedTuple):

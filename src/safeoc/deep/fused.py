@@ -1,25 +1,27 @@
-"""The minibatch update of Safe-PPOC as one compiled graph.
+"""The minibatch update of Safe-PPOC on one flat parameter vector: eager, or one compiled graph.
 
-One call computes the gradient of the loss (``torch.func.grad``), clips it per parameter group
-and takes the Adam step, on one flat vector that holds every parameter (and two more for Adam's
-moments). The equations are those of the eager update in ``ppoc.SafePPOC`` (autograd,
-``clip_grad_norm_`` per group, ``torch.optim.Adam``):
+One call computes the gradient of the loss, clips it per parameter group and takes the Adam
+step, on one flat vector that holds every parameter (and two more for Adam's moments):
 
     g_k   <- g_k * min(1, c / (||g_k|| + 1e-6))          for each group k (||.|| over the group)
     m     <- beta1 m + (1 - beta1) g,     v <- beta2 v + (1 - beta2) g^2,     t <- t + 1
     theta <- theta - lr / (1 - beta1^t) * m / (sqrt(v) / sqrt(1 - beta2^t) + eps)
 
-Running all of it as one graph removes the autograd engine, the optimizer's Python loop and
-most per-operation dispatch: the update is ~3x faster on one CPU thread than the eager one.
-The flat state is read from the network and the optimizer before each rollout's update and
-written back after it, so checkpoints, acting and the eager path see ordinary parameters and
-``torch.optim.Adam`` state (a run may switch between the paths on resume).
+These are the equations of ``torch.nn.utils.clip_grad_norm_`` per group followed by
+``torch.optim.Adam`` (the tests hold the update to them). Short runs take the gradient by
+autograd and the step eagerly; long runs compile all of it into one graph (``torch.func.grad``)
+after a one-off compilation of some seconds, cached on disk: ~3x faster on one CPU thread,
+without the autograd engine and most per-operation dispatch. Neither uses ``torch.optim``,
+whose first use imports the compiler (~1 s): Adam's moments live in ``AdamState``, in
+``torch.optim.Adam``'s state-dict format. The flat state is read from the network and the
+``AdamState`` before each rollout's update and written back after it, so checkpoints, acting
+and either path see ordinary parameters and Adam state (a run may switch paths on resume).
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -53,12 +55,77 @@ class LossModule(nn.Module):
         return self.losses(mb)
 
 
+class AdamState:
+    """Adam's hyper-parameters and per-parameter moments, without ``torch.optim``: the
+    ``param_groups``, ``state`` and state dict of a one-group ``torch.optim.Adam(params, lr,
+    betas, eps, fused=True)``, so checkpoints written with either load into the other. It is
+    never stepped itself: ``FusedAdamUpdate`` reads and writes its state."""
+
+    def __init__(
+        self,
+        params: Iterable[nn.Parameter],
+        lr: float,
+        betas: tuple[float, float] = (0.9, 0.999),
+        eps: float = 1e-8,
+    ) -> None:
+        self.params = list(params)
+        self.param_groups: list[dict[str, Any]] = [
+            {
+                "lr": lr,
+                "betas": betas,
+                "eps": eps,
+                "weight_decay": 0,
+                "amsgrad": False,
+                "maximize": False,
+                "foreach": None,
+                "capturable": False,
+                "differentiable": False,
+                "fused": True,
+                "decoupled_weight_decay": False,
+                "params": self.params,
+            }
+        ]
+        self.state: dict[nn.Parameter, dict[str, torch.Tensor]] = {}
+
+    def state_dict(self) -> dict[str, Any]:
+        """``torch.optim.Adam.state_dict()``'s form: state by parameter index, the group with
+        its parameters' indices."""
+        index = {id(p): i for i, p in enumerate(self.params)}
+        group = {k: v for k, v in self.param_groups[0].items() if k != "params"}
+        return {
+            "state": {index[id(p)]: dict(moments) for p, moments in self.state.items()},
+            "param_groups": [{**group, "params": list(range(len(self.params)))}],
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Load a ``state_dict`` (of this class or of ``torch.optim.Adam``) for the same
+        parameters; ``ValueError`` when it holds other parameters."""
+        (group,) = state["param_groups"]
+        if len(group["params"]) != len(self.params):
+            raise ValueError(
+                f"the optimizer state has {len(group['params'])} parameters, "
+                f"the network {len(self.params)}"
+            )
+        position = {i: n for n, i in enumerate(group["params"])}
+        moments = {}
+        for i, saved in state["state"].items():
+            if not saved:  # a parameter torch.optim never stepped
+                continue
+            p = self.params[position[int(i)]]
+            if saved["exp_avg"].shape != p.shape:
+                raise ValueError(f"an Adam moment of shape {tuple(saved['exp_avg'].shape)}")
+            moments[p] = {k: v.detach().clone() for k, v in saved.items()}
+        self.state = moments
+        self.param_groups[0].update({k: v for k, v in group.items() if k != "params"})
+
+
 class FusedAdamUpdate:
-    """Gradient, per-group clipping and the Adam step of one minibatch, compiled together.
+    """Gradient, per-group clipping and the Adam step of one minibatch on the flat parameters:
+    by autograd, eagerly, or compiled together (``compiled``).
 
     ``groups`` are the clipping groups (lists of the network's parameters, together all of
-    them); ``optimizer`` is the ``torch.optim.Adam`` whose hyper-parameters and state are used
-    (its state is only read and written, never stepped here).
+    them); ``optimizer`` holds Adam's hyper-parameters and state (``AdamState``, or a
+    ``torch.optim.Adam``: only read and written here, never stepped).
     """
 
     def __init__(
@@ -67,8 +134,9 @@ class FusedAdamUpdate:
         losses: Losses,
         term_names: tuple[str, ...],
         groups: tuple[list[nn.Parameter], ...],
-        optimizer: torch.optim.Adam,
+        optimizer: AdamState | torch.optim.Adam,
         max_grad_norm: float,
+        compiled: bool = True,
     ) -> None:
         self.module = LossModule(net, losses)
         self.term_names = term_names
@@ -89,9 +157,12 @@ class FusedAdamUpdate:
         n = sum(self.sizes)
         self.theta, self.m, self.v = torch.zeros(n), torch.zeros(n), torch.zeros(n)
         self.t = torch.zeros(())
-        # A C++ wrapper around the compiled kernels: ~20% off each update against Python's.
-        self.step = torch.compile(self.fused_step, dynamic=False, options={"cpp_wrapper": True})
-        self.isa_known = trust_probed_vector_isa()
+        self.compiled = compiled
+        self.frozen: torch.Tensor | None = None
+        self.step: Callable[..., torch.Tensor] = self.eager_step
+        self.isa_known = True
+        if compiled:
+            self.step = self.first_compiled_step
 
     def total_loss(
         self, theta: torch.Tensor, mb: Batch
@@ -115,9 +186,55 @@ class FusedAdamUpdate:
         lr: torch.Tensor,
         packed: PackedRows,
     ) -> torch.Tensor:
-        """One minibatch: the equations of the module docstring, in place on theta, m, v, t;
-        returns the loss terms (in ``term_names`` order) before the step."""
+        """One minibatch, the compiled path: the gradient by ``torch.func.grad``, then
+        ``clip_and_step``; returns the loss terms (in ``term_names`` order) before the step."""
         g, terms = grad(self.total_loss, has_aux=True)(theta, self.unpack(packed))
+        self.clip_and_step(g, theta, m, v, t, lr)
+        return terms
+
+    def first_compiled_step(self, *args: Any) -> torch.Tensor:
+        """Compile ``fused_step`` at the first minibatch, not when the agent is built: the
+        compiler's import (~1 s) then falls in the first update, and the first rollout starts
+        that much sooner."""
+        self.isa_known = trust_probed_vector_isa()
+        # A C++ wrapper around the compiled kernels: ~20% off each update against Python's.
+        self.step = torch.compile(self.fused_step, dynamic=False, options={"cpp_wrapper": True})
+        return self.step(*args)
+
+    def eager_step(
+        self,
+        theta: torch.Tensor,
+        m: torch.Tensor,
+        v: torch.Tensor,
+        t: torch.Tensor,
+        lr: torch.Tensor,
+        packed: PackedRows,
+    ) -> torch.Tensor:
+        """One minibatch, the eager path: the gradient by autograd, then ``clip_and_step``."""
+        leaf = theta.detach().requires_grad_()
+        loss, terms = self.total_loss(leaf, self.unpack(packed))
+        (g,) = torch.autograd.grad(loss, leaf)
+        with torch.no_grad():
+            self.clip_and_step(g, theta, m, v, t, lr)
+        return terms
+
+    def clip_and_step(
+        self,
+        g: torch.Tensor,
+        theta: torch.Tensor,
+        m: torch.Tensor,
+        v: torch.Tensor,
+        t: torch.Tensor,
+        lr: torch.Tensor,
+    ) -> None:
+        """The equations of the module docstring after the gradient g, in place on theta, m,
+        v and t. Parameters that do not require a gradient (``frozen``) count in no norm and
+        keep their values, as ``torch.optim`` leaves a parameter without a gradient (their
+        moments here are never written back: ``write``)."""
+        frozen = self.frozen
+        if frozen is not None:
+            g = g.masked_fill(frozen, 0.0)
+            before = theta.clone()
         clipped = []
         for part in torch.split(g, self.group_sizes):
             norm = torch.linalg.vector_norm(part)
@@ -128,7 +245,8 @@ class FusedAdamUpdate:
         v.mul_(self.beta2).addcmul_(g, g, value=1.0 - self.beta2)
         denom = v.sqrt() / torch.sqrt(1.0 - self.beta2**t) + self.eps
         theta.sub_(lr / (1.0 - self.beta1**t) * m / denom)
-        return terms
+        if frozen is not None:
+            theta.copy_(torch.where(frozen, before, theta))
 
     def __call__(self, packed: PackedRows, lr: torch.Tensor) -> torch.Tensor:
         """Update on a minibatch of ``pack``'s rows."""
@@ -159,18 +277,30 @@ class FusedAdamUpdate:
         )
 
     def read(self) -> None:
-        """Load the flat state from the network's parameters and the optimizer's state."""
+        """Load the flat state from the network's parameters and the optimizer's state (zero
+        moments for a parameter without any, as a fresh Adam's), and which entries belong to
+        parameters that do not require a gradient (None when none do)."""
         with torch.no_grad():
             torch.cat([p.reshape(-1) for p in self.params], out=self.theta)
+            self.frozen = None
+            if not all(p.requires_grad for p in self.params):
+                self.frozen = torch.cat(
+                    [torch.full((p.numel(),), not p.requires_grad) for p in self.params]
+                )
             states = [self.optimizer.state.get(p, {}) for p in self.params]
             if all(not s for s in states):
                 self.m.zero_()
                 self.v.zero_()
                 self.t.zero_()
                 return
-            torch.cat([s["exp_avg"].reshape(-1) for s in states], out=self.m)
-            torch.cat([s["exp_avg_sq"].reshape(-1) for s in states], out=self.v)
-            self.t.copy_(torch.as_tensor(states[0]["step"], dtype=torch.float32))
+            zeros = [torch.zeros(p.numel()) for p in self.params]
+            for key, out in (("exp_avg", self.m), ("exp_avg_sq", self.v)):
+                moments = [
+                    s[key].reshape(-1) if s else z for s, z in zip(states, zeros, strict=True)
+                ]
+                torch.cat(moments, out=out)
+            step = next(s["step"] for s in states if s)
+            self.t.copy_(torch.as_tensor(step, dtype=torch.float32))
 
     def write(self) -> None:
         """Store the flat state back into the parameters and the optimizer's state."""
@@ -182,6 +312,8 @@ class FusedAdamUpdate:
                 torch.split(self.v, self.sizes),
                 strict=True,
             ):
+                if not p.requires_grad:
+                    continue  # left alone, as torch.optim leaves it
                 p.copy_(x.view(p.shape))
                 self.optimizer.state[p] = {
                     "step": self.t.clone(),

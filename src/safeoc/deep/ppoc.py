@@ -22,20 +22,18 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
-from functools import partial
 from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
 import torch
-from torch import nn
 
 import safeoc
 from safeoc.checkpoint import CheckpointError, generator_from_state, generator_state
 from safeoc.deep.acting import act_compiled, act_reference, softmax
 from safeoc.deep.config import PPOCConfig
 from safeoc.deep.envs import Image, make_envs
-from safeoc.deep.fused import FusedAdamUpdate
+from safeoc.deep.fused import AdamState, FusedAdamUpdate
 from safeoc.deep.networks import NumpyHeads, OptionCriticNet
 from safeoc.deep.running import RunningMeanStd, scale_rewards, standardise
 from safeoc.returns import arrival_moments, mixture_moments, option_critic_advantages
@@ -126,25 +124,23 @@ class SafePPOC:
             image_shape=self.image.shape if self.image else None,
             shared=cfg.network == "cnn-shared",
         )
-        self.optimizer = torch.optim.Adam(
-            self.net.parameters(), lr=cfg.learning_rate, eps=1e-5, fused=True
-        )
+        self.optimizer = AdamState(self.net.parameters(), lr=cfg.learning_rate, eps=1e-5)
         self.clip_groups = self.net.clip_groups()
         self.loss_fn = self.losses
-        # Long runs update through one compiled graph per minibatch (gradient, clipping and
-        # Adam: the same equations, ~3x faster on CPU after a one-off compilation of some
-        # seconds, cached on disk); the eager path below is its reference.
-        self.fused: FusedAdamUpdate | None = None
+        # Every minibatch: gradient, clipping per group and Adam on the flat parameters; long
+        # runs compile it into one graph (~3x faster on CPU after a one-off compilation of
+        # some seconds, cached on disk), short ones run it eagerly.
         if cfg.compiled:
             silence_profiler_note()
-            self.fused = FusedAdamUpdate(
-                self.net,
-                self.losses,
-                TERM_NAMES,
-                self.clip_groups,
-                self.optimizer,
-                cfg.max_grad_norm,
-            )
+        self.fused = FusedAdamUpdate(
+            self.net,
+            lambda mb: self.loss_fn(mb),
+            TERM_NAMES,
+            self.clip_groups,
+            self.optimizer,
+            cfg.max_grad_norm,
+            compiled=cfg.compiled,
+        )
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
         self.obs_rms = RunningMeanStd((obs_dim,))
@@ -456,18 +452,6 @@ class SafePPOC:
             "clip_fraction": clip_fraction,
         }
 
-    def eager_step(self, mb: Minibatch) -> torch.Tensor:
-        """One minibatch update by autograd: the gradient of total + variance loss, its norm
-        clipped for the variance critic and for the rest apart, an Adam step; returns the
-        loss terms in the order of ``TERM_NAMES``."""
-        terms = self.loss_fn(mb)
-        self.optimizer.zero_grad()
-        (terms["total"] + terms["variance"]).backward()
-        for group in self.clip_groups:
-            nn.utils.clip_grad_norm_(group, self.cfg.max_grad_norm)
-        self.optimizer.step()
-        return torch.stack([terms[k].detach() for k in TERM_NAMES])
-
     def learn(self, ro: Rollout) -> dict[str, float]:
         """``n_epochs`` epochs of minibatch updates on one rollout; returns the loss terms
         averaged over all minibatches and the rollout's diagnostics."""
@@ -478,19 +462,16 @@ class SafePPOC:
         extra = self.advantages(ro)
         data = self.batch(ro, extra)
         size = cfg.batch_size // cfg.n_minibatches
-        step = self.eager_step
-        if self.fused is not None:
-            self.fused.read()
-            data = self.fused.pack(data)
-            step = partial(self.fused, lr=torch.tensor(self.optimizer.param_groups[0]["lr"]))
+        self.fused.read()
+        packed = self.fused.pack(data)
+        lr = torch.tensor(self.optimizer.param_groups[0]["lr"])
         sums = torch.zeros(len(TERM_NAMES))
         for _ in range(cfg.n_epochs):
             order = torch.randperm(cfg.batch_size, generator=self.generator)
-            shuffled = data.rows(order)  # minibatches are then views
+            shuffled = packed.rows(order)  # minibatches are then views
             for start in range(0, cfg.batch_size, size):
-                sums += step(shuffled.rows(slice(start, start + size)))
-        if self.fused is not None:
-            self.fused.write()
+                sums += self.fused(shuffled.rows(slice(start, start + size)), lr)
+        self.fused.write()
         self.update += 1
         count = cfg.n_epochs * cfg.n_minibatches
         stats = dict(zip(TERM_NAMES, (sums / count).tolist(), strict=True))
