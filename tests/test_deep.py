@@ -379,6 +379,7 @@ def test_cartpole_learns() -> None:
         learning_rate=1e-3,
         ent_coef=0.01,
         seed=1,
+        compile=False,
     )
     agent = SafePPOC(cfg)
     while agent.update < cfg.n_updates:
@@ -495,7 +496,7 @@ def test_compiled_update_equals_the_eager_one(target: str, side: bool) -> None:
     b.learn(b.collect())
     for (name, pa), pb in zip(a.net.named_parameters(), b.net.parameters(), strict=True):
         torch.testing.assert_close(pa, pb, rtol=1e-5, atol=1e-6, msg=name)
-    assert PPOCConfig(total_steps=100_000).compiled and not PPOCConfig(total_steps=99_999).compiled
+    assert PPOCConfig(total_steps=40_960).compiled and not PPOCConfig(total_steps=40_959).compiled
 
 
 def test_the_eager_update_is_clip_grad_norm_and_torch_adam() -> None:

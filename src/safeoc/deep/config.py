@@ -11,7 +11,9 @@ from safeoc.checks import check_bool, check_int, check_number
 from safeoc.io import require_fields
 from safeoc.returns import ACTING_TARGETS, VARIANCE_TARGETS
 
-COMPILE_FROM_STEPS = 100_000
+# From 20 default rollouts the compiled update pays for its first compilation (measured in
+# benchmarks/RESULTS.md: a 40,960-step run ~1.5x faster with the compile cache warm).
+COMPILE_FROM_STEPS = 40_960
 MAX_OPTIONS = 1024
 # Settings that change how fast a run goes, not what it computes: a saved config may lack them.
 OPERATIONAL_FIELDS = frozenset({"threads", "checkpoint_every", "compile", "subprocess_envs"})
@@ -106,7 +108,7 @@ class PPOCConfig:
     checkpoint_every: int = 10
     """Updates between checkpoints."""
     compile: bool | None = None
-    """torch.compile the update (none: on for runs of 100,000 steps or more)."""
+    """torch.compile the update (none: on for runs of 40,960 steps or more)."""
     subprocess_envs: bool = False
     """Step each environment in its own process, on its own core."""
 
