@@ -347,3 +347,15 @@ def test_bootstrap_band_of_two_seeds_spans_them() -> None:
     one = curves[:1]
     for edge in bootstrap_band(one, 500, seed=0):
         np.testing.assert_array_equal(edge, one[0])
+
+
+@pytest.mark.parametrize(
+    "path",
+    sorted((Path(__file__).parents[1] / "examples" / "sweeps").glob("*.toml")),
+    ids=lambda p: p.name,
+)
+def test_every_example_sweep_file_loads(path: Path, tmp_path: Path) -> None:
+    # A sweep file committed ahead of its runs (a plan) must be one the runner accepts, every
+    # run's settings a valid config.
+    sweep = load_sweep(path, tmp_path / "out")
+    assert sweep.runs and all(run.folder.startswith(str(tmp_path)) for run in sweep.runs)
