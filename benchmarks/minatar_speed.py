@@ -15,6 +15,10 @@ included) to its end:
   number of steps;
 - the raw environment, stepped with random actions for the same number of steps.
 
+``--plan``: both with the MinAtar plan's settings instead (docs/deep.md: 8 environments x 128
+steps per rollout, 3 epochs, 4 minibatches of 256, action entropy 0.01), ``--updates`` rollouts
+of 1,024 steps.
+
 Prints the wall time and steps/s of each and the ratios; the last line is JSON.
 """
 
@@ -32,7 +36,10 @@ from pathlib import Path
 BATCH = 2048
 
 
-def sb3_worker(env_id: str, steps: int, shared: bool) -> None:
+PLAN = {"num_envs": 8, "n_steps": 128, "n_epochs": 3, "n_minibatches": 4, "ent_coef": 0.01}
+
+
+def sb3_worker(env_id: str, steps: int, shared: bool, plan: bool) -> None:
     import gymnasium as gym
     import minatar.gym
     import torch
@@ -53,12 +60,17 @@ def sb3_worker(env_id: str, steps: int, shared: bool) -> None:
             x = torch.relu(self.conv(obs.float().permute(0, 3, 1, 2)))
             return torch.relu(self.fc(x.flatten(1)))
 
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    n = PLAN["num_envs"] if plan else 1
+    rollout = PLAN["n_steps"] if plan else BATCH
     model = PPO(
         "MlpPolicy",
-        gym.make(env_id),
-        n_steps=BATCH,
-        batch_size=64,
-        n_epochs=10,
+        DummyVecEnv([lambda: gym.make(env_id)] * n),
+        n_steps=rollout,
+        batch_size=n * rollout // PLAN["n_minibatches"] if plan else 64,
+        n_epochs=PLAN["n_epochs"] if plan else 10,
+        ent_coef=PLAN["ent_coef"] if plan else 0.0,
         learning_rate=3e-4,
         policy_kwargs={
             "features_extractor_class": MinAtarNet,
@@ -98,22 +110,27 @@ def main() -> None:
     parser.add_argument("--env", default="MinAtar/Breakout-v1")
     parser.add_argument("--updates", type=int, default=10)
     parser.add_argument("--network", choices=["cnn", "cnn-shared"], default="cnn")
+    parser.add_argument("--plan", action="store_true", help="the MinAtar plan's settings")
     parser.add_argument("--worker", choices=["sb3", "raw"], help=argparse.SUPPRESS)
     parser.add_argument("--steps", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker == "sb3":
-        sb3_worker(args.env, args.steps, args.network == "cnn-shared")
+        sb3_worker(args.env, args.steps, args.network == "cnn-shared", args.plan)
         return
     if args.worker == "raw":
         raw_worker(args.env, args.steps)
         return
-    steps = args.updates * BATCH
+    per_update = PLAN["num_envs"] * PLAN["n_steps"] if args.plan else BATCH
+    steps = args.updates * per_update
     me = [sys.executable, __file__, "--env", args.env, "--steps", str(steps)]
-    me += ["--network", args.network]
+    me += ["--network", args.network] + (["--plan"] if args.plan else [])
     with tempfile.TemporaryDirectory() as tmp:
         command = [sys.executable, "-m", "safeoc.cli", "train", "deep", "--env", args.env]
         command += ["--psi", "0.1", "--options", "2", "--max-updates", str(args.updates)]
         command += ["--network", args.network]
+        if args.plan:
+            command += ["--num-envs", "8", "--n-steps", "128", "--epochs", "3"]
+            command += ["--minibatches", "4", "--ent-coef", "0.01", "--steps", "2000000"]
         ours = timed([*command, "--out", str(Path(tmp) / "run"), "--no-progress"])
     theirs = timed([*me, "--worker", "sb3"])
     raw = timed([*me, "--worker", "raw"])
@@ -121,6 +138,7 @@ def main() -> None:
         "env": args.env,
         "steps": steps,
         "network": args.network,
+        "plan_settings": args.plan,
         "safeoc_process_s": round(ours, 2),
         "sb3_process_s": round(theirs, 2),
         "raw_env_process_s": round(raw, 2),
