@@ -691,6 +691,54 @@ def reproduce_risky_cmd(
     typer.echo(f"wrote {out}/report.md, summary.json and the figures")
 
 
+@reproduce_app.command("minatar")
+def reproduce_minatar_cmd(
+    out: Annotated[Path, Opt(help="Output folder (tuning/, runs/, sweep files, report.md).")],
+    games: Annotated[str, Opt(help="MinAtar games, comma-separated.")] = (
+        "MinAtar/Breakout-v1,MinAtar/Asterix-v1,MinAtar/Seaquest-v1"
+    ),
+    seeds: Annotated[int, Opt(help="Seeds of every arm per game.")] = 5,
+    steps: Annotated[int, Opt(help="Environment steps per run of stages 1 and 2.")] = 2_000_000,
+    tuning_steps: Annotated[int, Opt(help="Environment steps per tuning run.")] = 1_000_000,
+    eval_episodes: Annotated[int, Opt(help="Evaluation episodes per run and mode.")] = 100,
+    backend: Annotated[BackendKind, Opt(help="Where runs train.")] = BackendKind.local,
+    workers: Annotated[int, Opt(help="Local backend: runs in parallel, one thread each.")] = 1,
+    address: Annotated[str | None, Opt(help="Ray backend: HOST:PORT of the cluster.")] = None,
+    report_only: Annotated[
+        bool, Opt(help="Only rebuild the report and figures from the finished runs in OUT.")
+    ] = False,
+) -> None:
+    """PPO, PPOC and Safe-PPOC on MinAtar's games, tuned on PPOC first (docs/deep.md)."""
+    try:
+        from safeoc.experiments.minatar import MinatarSettings, reproduce_minatar
+    except ImportError as err:
+        raise UserError(f"needs the 'deep' extra: pip install -e '.[deep]' ({err})") from None
+    chosen = tuple(g.strip() for g in games.split(",") if g.strip())
+    settings = MinatarSettings(
+        games=chosen,
+        sweep_game=chosen[0] if chosen else "",
+        seeds=seeds,
+        steps=steps,
+        tuning_steps=tuning_steps,
+        eval_episodes=eval_episodes,
+    )
+    with stopped_by_ctrl_c(lambda: SWEEP_STOP):
+        summary = reproduce_minatar(
+            out,
+            settings,
+            backend=backend.value,
+            workers=workers,
+            address=address,
+            report_only=report_only,
+            echo=typer.echo,
+        )
+    typer.echo(f"runs finished: {summary['runs_finished']} of {summary['runs_planned']}")
+    for game, entry in summary["games"].items():
+        for claim, v in entry["claims"].get("verdicts", {"all claims": "unfinished"}).items():
+            typer.echo(f"{game} Safe-PPOC vs PPOC: {claim}: {v}")
+    typer.echo(f"wrote {out}/report.md, summary.json and the figures")
+
+
 @app.command("sweep")
 def sweep_cmd(
     sweep_file: Annotated[Path, typer.Argument(help="Sweep file (TOML); see docs/sweeps.md.")],

@@ -1,0 +1,525 @@
+"""Safe-PPOC on MinAtar's games: PPO, PPOC and Safe-PPOC over seeds, with every rule stated
+before any run (the plan: docs/deep.md, "MinAtar's games").
+
+``safeoc reproduce minatar --out DIR`` is three stages of the project's sweep runner (finished
+runs skipped, unfinished ones resumed, locally or on Ray):
+
+0. tuning, into ``DIR/tuning``: PPOC (psi 0) on ``sweep_game``, learning rate x action entropy
+   bonus (``learning_rates`` x ``ent_coefs``), ``tuning_seeds`` seeds of ``tuning_steps``
+   steps; the pair with the highest mean final return is kept for every later run
+   (``choose_tuning``; a tie goes to the pair nearer Pgx's, 3e-4 and 0.01);
+1. stage 1, into ``DIR/runs``: Safe-PPOC (the default ``deviation`` target) for each psi of
+   ``psi_grid`` and PPOC, on ``sweep_seeds`` seeds of ``sweep_game``;
+2. psi*: the largest psi whose mean final return over those seeds is at least ``tolerance`` x
+   PPOC's (the smallest psi of the grid when none is; ``risky_mujoco.choose_psis``);
+3. stage 2: PPO (1 option), PPOC and Safe-PPOC with psi* on ``seeds`` seeds of every game.
+
+Every run of stages 1 and 2 is evaluated over ``eval_episodes`` episodes per mode when it
+finishes. The settings shared by every run (``BASE``, the tuned pair) are written into each
+stage's sweep file, so a later change of a default changes no run.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from safeoc.experiments.risky_mujoco import (
+    PSI_GRID,
+    RiskyRun,
+    RiskySettings,
+    choose_psis,
+    compare,
+    group_stats,
+    interval,
+    learning_curve,
+    number,
+    read_run,
+    verdict,
+)
+from safeoc.runs import RunFolder, deep_final_return
+
+GAMES = ("MinAtar/Breakout-v1", "MinAtar/Asterix-v1", "MinAtar/Seaquest-v1")
+TARGET = "deviation"
+BASE: dict[str, Any] = {
+    "network": "cnn",
+    "num_envs": 8,
+    "n_steps": 128,
+    "n_epochs": 3,
+    "n_minibatches": 4,
+    "variance_target": TARGET,
+}
+REFERENCE = (3e-4, 0.01)  # Pgx's learning rate and entropy bonus
+STAGE_FILES = ("minatar_tuning.toml", "minatar_stage1.toml", "minatar_stage2.toml")
+RESAMPLES = 10_000
+SAFE, PPOC, PPO = "Safe-PPOC", "PPOC", "PPO"
+
+
+@dataclass(frozen=True)
+class MinatarSettings:
+    """What the MinAtar experiment trains (the defaults are the full experiment)."""
+
+    games: tuple[str, ...] = GAMES
+    sweep_game: str = GAMES[0]
+    psi_grid: tuple[float, ...] = PSI_GRID
+    seeds: int = 5
+    sweep_seeds: int = 3
+    steps: int = 2_000_000
+    tolerance: float = 0.9
+    eval_episodes: int = 100
+    learning_rates: tuple[float, ...] = (1e-4, 3e-4, 1e-3)
+    ent_coefs: tuple[float, ...] = (0.003, 0.01)
+    tuning_seeds: int = 2
+    tuning_steps: int = 1_000_000
+
+    def __post_init__(self) -> None:
+        # The psi rule's own checks (games, grid, seeds, tolerance) apply as they are.
+        self.psi_settings()
+        for name in ("tuning_seeds", "tuning_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        for name in ("learning_rates", "ent_coefs"):
+            values = getattr(self, name)
+            if not values or any(not (isinstance(v, float) and v > 0) for v in values):
+                raise ValueError(f"{name} must hold positive numbers, got {values!r}")
+
+    def psi_settings(self) -> RiskySettings:
+        """The settings ``choose_psis`` reads (one target: the default)."""
+        return RiskySettings(
+            envs=self.games,
+            sweep_env=self.sweep_game,
+            targets=(TARGET,),
+            psi_grid=self.psi_grid,
+            seeds=self.seeds,
+            sweep_seeds=self.sweep_seeds,
+            steps=self.steps,
+            tolerance=self.tolerance,
+            eval_episodes=self.eval_episodes,
+        )
+
+
+# -- the sweep files ---------------------------------------------------------------------------
+
+
+def tuning_text(settings: MinatarSettings) -> str:
+    """Stage 0's sweep file (TOML): PPOC on the sweep game over the tuning grid."""
+    s = settings
+    lines = [
+        "# Safe-PPOC on MinAtar, stage 0: the tuning (written by safeoc reproduce minatar)",
+        'trainer = "deep"',
+        'name = "minatar_tuning"',
+        f"seeds = {list(range(s.tuning_seeds))}",
+        "eval_episodes = 0",
+        "",
+        "[base]",
+        f"env = {json.dumps(s.sweep_game)}",
+        *[f"{k} = {json.dumps(v)}" for k, v in BASE.items() if k != "variance_target"],
+        "n_options = 2",
+        "psi = 0.0",
+        f"total_steps = {s.tuning_steps}",
+        "",
+        "[grid]",
+        f"learning_rate = {list(s.learning_rates)}",
+        f"ent_coef = {list(s.ent_coefs)}",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def entry(env: str, options: int, psi: float, seeds: range) -> dict[str, Any]:
+    return {"env": env, "n_options": options, "psi": float(psi), "seeds": list(seeds)}
+
+
+def stage_runs(settings: MinatarSettings, psi_star: float | None) -> list[dict[str, Any]]:
+    """The ``[[runs]]`` entries of stage 1 (``psi_star`` None) or of stage 2, in start order."""
+    s = settings
+    sweep = range(s.sweep_seeds)
+    runs = [entry(s.sweep_game, 2, 0.0, sweep)]
+    runs += [entry(s.sweep_game, 2, psi, sweep) for psi in s.psi_grid]
+    if psi_star is None:
+        return runs
+    for game in s.games:
+        first = s.sweep_seeds if game == s.sweep_game else 0
+        runs.append(entry(game, 1, 0.0, range(s.seeds)))
+        runs.append(entry(game, 2, 0.0, range(first, s.seeds)))
+        done = first if psi_star in s.psi_grid else 0
+        runs.append(entry(game, 2, psi_star, range(done, s.seeds)))
+    return [r for r in runs if r["seeds"]]
+
+
+def stage_text(
+    settings: MinatarSettings, tuned: tuple[float, float], psi_star: float | None
+) -> str:
+    """The sweep file of stage 1 or 2 (TOML), with the tuned learning rate and entropy bonus."""
+    stage = 1 if psi_star is None else 2
+    lines = [
+        f"# Safe-PPOC on MinAtar, stage {stage} (written by safeoc reproduce minatar)",
+        'trainer = "deep"',
+        'name = "minatar"',
+        f"eval_episodes = {settings.eval_episodes}",
+        "",
+        "[base]",
+        *[f"{k} = {json.dumps(v)}" for k, v in BASE.items()],
+        f"learning_rate = {tuned[0]!r}",
+        f"ent_coef = {tuned[1]!r}",
+        f"total_steps = {settings.steps}",
+    ]
+    for run in stage_runs(settings, psi_star):
+        lines += ["", "[[runs]]"] + [f"{k} = {json.dumps(v)}" for k, v in run.items()]
+    return "\n".join(lines) + "\n"
+
+
+# -- the rules ---------------------------------------------------------------------------------
+
+
+def distance_to_reference(pair: tuple[float, float]) -> float:
+    """How far a (learning rate, entropy bonus) pair is from Pgx's, in decades."""
+    return sum(abs(math.log10(x / r)) for x, r in zip(pair, REFERENCE, strict=True))
+
+
+def choose_tuning(rows: list[dict[str, Any]], settings: MinatarSettings) -> dict[str, Any]:
+    """The tuned pair: the (learning_rate, ent_coef) of the grid with the highest mean final
+    return over the tuning seeds (ties: the pair nearer ``REFERENCE``). ``rows``: one per
+    finished tuning run, with ``learning_rate``, ``ent_coef``, ``seed`` and ``final_return``;
+    ``ValueError`` while a pair misses a seed."""
+    seeds = set(range(settings.tuning_seeds))
+    means: dict[tuple[float, float], float] = {}
+    for lr in settings.learning_rates:
+        for ent in settings.ent_coefs:
+            values = [
+                r["final_return"]
+                for r in rows
+                if r["learning_rate"] == lr and r["ent_coef"] == ent and r["seed"] in seeds
+            ]
+            if len(values) != len(seeds):
+                raise ValueError(
+                    f"the tuning is not finished: lr {lr}, entropy {ent} has {len(values)} of "
+                    f"{len(seeds)} runs"
+                )
+            means[lr, ent] = float(np.mean(values))
+    best = max(means, key=lambda pair: (means[pair], -distance_to_reference(pair)))
+    return {
+        "learning_rate": best[0],
+        "ent_coef": best[1],
+        "mean_final_return": {f"{lr} {ent}": m for (lr, ent), m in means.items()},
+    }
+
+
+def tuning_rows(folder: Path) -> list[dict[str, Any]]:
+    """The finished tuning runs in ``folder`` as the rows ``choose_tuning`` reads."""
+    rows = []
+    for path in sorted(folder.iterdir()) if folder.is_dir() else []:
+        run = RunFolder(path)
+        if not path.is_dir() or not run.is_finished():
+            continue
+        cfg = run.read_settings()
+        rows.append(
+            {
+                "learning_rate": float(cfg["learning_rate"]),
+                "ent_coef": float(cfg["ent_coef"]),
+                "seed": int(cfg["seed"]),
+                "final_return": deep_final_return(run.read_progress()["episodic_return"]),
+            }
+        )
+    return rows
+
+
+# -- reading runs and the summary --------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MinatarRun(RiskyRun):
+    """A finished run of stage 1 or 2 (``RiskyRun``'s fields and the number of options)."""
+
+    n_options: int = 2
+
+    @property
+    def arm(self) -> str:
+        if self.n_options == 1:
+            return PPO
+        return PPOC if self.psi == 0 else SAFE
+
+
+def read_runs(runs_dir: Path) -> list[MinatarRun]:
+    out = []
+    for path in sorted(runs_dir.iterdir()) if runs_dir.is_dir() else []:
+        run = read_run(path) if path.is_dir() else None
+        if run is not None:
+            options = int(RunFolder(path).read_settings()["n_options"])
+            out.append(MinatarRun(**{**run.__dict__, "n_options": options}))
+    return out
+
+
+def psi_rows(runs: list[MinatarRun]) -> list[dict[str, Any]]:
+    """The rows ``choose_psis`` reads: the runs with 2 options (PPO's psi is 0 too)."""
+    return [
+        {
+            "env": r.env,
+            "psi": r.psi,
+            "variance_target": r.target,
+            "seed": r.seed,
+            "final_return": r.final_return,
+        }
+        for r in runs
+        if r.n_options == 2
+    ]
+
+
+def psi_star_or_none(runs: list[MinatarRun], settings: MinatarSettings) -> dict[str, Any] | None:
+    try:
+        return choose_psis(psi_rows(runs), settings.psi_settings())
+    except ValueError:
+        return None
+
+
+def claims_of(safe: list[MinatarRun], ppoc: list[MinatarRun], seed: int) -> dict[str, Any]:
+    """Safe-PPOC against PPOC on one game: the comparison and the verdicts of the stated claims
+    (higher CVaR_10%, lower per-episode std, at a mean return ratio of at least 0.9)."""
+    c = compare(safe, ppoc, seed)
+    c.pop("penalty_difference")
+    c.pop("penalty_difference_ci95")
+    ratio = c["return_ratio"]
+    c["verdicts"] = {
+        "higher CVaR_10%": verdict(c["cvar_difference_ci95"], None, 0.0, ratio),
+        "lower per-episode std": verdict(c["std_ratio_ci95"], 1.0, None, ratio),
+    }
+    return c
+
+
+def arm_stats(group: list[MinatarRun]) -> dict[str, Any]:
+    """``group_stats`` without penalty events (MinAtar has none), with the spread over seeds of
+    the final return and of the evaluation's mean return (sample std)."""
+    g = group_stats(group)
+    g.pop("penalties")
+    for key in ("final_return", "eval_mean"):
+        values = g[key]["per_seed"]
+        g[key]["seed_std"] = float(np.std(values, ddof=1)) if len(values) > 1 else float("nan")
+    return g
+
+
+def tuning_or_none(rows: list[dict[str, Any]], settings: MinatarSettings) -> dict[str, Any] | None:
+    try:
+        return choose_tuning(rows, settings)
+    except ValueError:
+        return None
+
+
+def summarise(
+    runs: list[MinatarRun], tuned_rows: list[dict[str, Any]], settings: MinatarSettings
+) -> dict[str, Any]:
+    """Everything the report shows, from the finished runs (stages 1-2 and the tuning)."""
+    tuning = tuning_or_none(tuned_rows, settings)
+    rule = psi_star_or_none(runs, settings)
+    psi_star = rule["targets"][TARGET]["psi_star"] if rule else None
+    out: dict[str, Any] = {
+        "settings": asdict(settings),
+        "tuning": tuning,
+        "psi_rule": rule,
+        "psi_sweep": {},
+        "games": {},
+    }
+    sweep_runs = [
+        r
+        for r in runs
+        if r.env == settings.sweep_game and r.n_options == 2 and r.seed < settings.sweep_seeds
+    ]
+    for psi in (0.0, *settings.psi_grid):
+        chosen = [r for r in sweep_runs if r.psi == psi]
+        if chosen:
+            key = PPOC if psi == 0 else TARGET
+            out["psi_sweep"].setdefault(key, {})[str(psi)] = arm_stats(chosen)
+    for k, game in enumerate(settings.games):
+        mine = [r for r in runs if r.env == game and r.seed < settings.seeds]
+        arms = {
+            PPO: [r for r in mine if r.arm == PPO],
+            PPOC: [r for r in mine if r.arm == PPOC],
+            SAFE: [r for r in mine if r.arm == SAFE and r.psi == psi_star],
+        }
+        arms = {name: sorted(g, key=lambda r: r.seed) for name, g in arms.items() if g}
+        entry: dict[str, Any] = {"arms": {n: arm_stats(g) for n, g in arms.items()}}
+        entry["curves"] = {n: learning_curve(g) for n, g in arms.items()}
+        evaluated = {n: [r for r in g if np.isfinite(r.eval_mean)] for n, g in arms.items()}
+        counts = {n: len(evaluated.get(n, [])) for n in (SAFE, PPOC)}
+        if all(count == settings.seeds for count in counts.values()):
+            entry["claims"] = claims_of(evaluated[SAFE], evaluated[PPOC], seed=k)
+        else:
+            entry["claims"] = {"unfinished": counts}
+        out["games"][game] = entry
+    planned = settings.tuning_seeds * len(settings.learning_rates) * len(settings.ent_coefs)
+    planned += sum(len(r["seeds"]) for r in stage_runs(settings, psi_star))
+    out["runs_finished"] = len(runs) + len(tuned_rows)
+    out["runs_planned"] = planned
+    return out
+
+
+# -- the report --------------------------------------------------------------------------------
+
+
+def render_report(summary: dict[str, Any]) -> str:
+    """report.md from the summary."""
+    s = summary["settings"]
+    lines = [
+        "# Safe-PPOC on MinAtar",
+        "",
+        f"PPO (1 option), PPOC (psi 0) and Safe-PPOC (the `{TARGET}` variance target) on "
+        f"{', '.join(s['games'])}: {s['seeds']} seeds of {s['steps']:,} steps per arm, MinAtar's "
+        "network in each trunk, each final policy evaluated over "
+        f"{s['eval_episodes']} stochastic episodes. The rules (the tuning, psi* and the claims) "
+        'were written in docs/deep.md ("MinAtar\'s games") and '
+        "`examples/sweeps/minatar_tuning.toml` before any run; `safeoc reproduce minatar --out "
+        "results/minatar --report-only` rebuilds this report from the committed runs.",
+        "",
+        f"**Runs finished: {summary['runs_finished']} of {summary['runs_planned']}**"
+        + ("." if summary["psi_rule"] else " (stage 2 not planned yet)."),
+        "",
+        "## The tuning (PPOC, psi 0)",
+        "",
+    ]
+    tuning = summary["tuning"]
+    if tuning is None:
+        lines += ["Unfinished: the learning rate and entropy bonus are not chosen yet.", ""]
+    else:
+        lines += ["| learning rate, entropy bonus | mean final return |", "|---|---|"]
+        lines += [f"| {k} | {number(v)} |" for k, v in tuning["mean_final_return"].items()]
+        lines += [
+            "",
+            f"Chosen: learning rate **{tuning['learning_rate']}**, entropy bonus "
+            f"**{tuning['ent_coef']}**.",
+            "",
+        ]
+    lines += psi_lines(summary)
+    for game, entry in summary["games"].items():
+        lines += game_lines(game, entry)
+    return "\n".join(lines)
+
+
+def stats_row(name: str, g: dict[str, Any]) -> str:
+    return (
+        f"| {name} | {g['psi']} | {len(g['seeds'])} | {number(g['final_return']['mean'])} | "
+        f"{number(g['final_return']['seed_std'])} | {number(g['eval_mean']['mean'])} | "
+        f"{number(g['eval_std']['mean'])} | {number(g['eval_cvar']['mean'])} |"
+    )
+
+
+TABLE_HEAD = [
+    "| arm | psi | seeds | final return | its std over seeds | eval return | per-episode std "
+    "| CVaR_10% |",
+    "|---|---|---|---|---|---|---|---|",
+]
+
+
+def psi_lines(summary: dict[str, Any]) -> list[str]:
+    s, rule = summary["settings"], summary["psi_rule"]
+    lines = [
+        f"## psi* ({s['sweep_game']}, seeds 0-{s['sweep_seeds'] - 1})",
+        "",
+        f"The largest psi whose mean final return is at least {s['tolerance']:.0%} of PPOC's on "
+        "the same seeds.",
+        "",
+    ]
+    if summary["psi_sweep"]:
+        lines += ["![risk and return of the psi sweep](risk_return.png)", "", *TABLE_HEAD]
+        for key, by_psi in summary["psi_sweep"].items():
+            for _, g in sorted(by_psi.items(), key=lambda kv: float(kv[0])):
+                lines.append(stats_row(SAFE if key == TARGET else key, g))
+        lines.append("")
+    if rule is None:
+        return [*lines, "The sweep is unfinished: psi* is not chosen yet.", ""]
+    t = rule["targets"][TARGET]
+    note = " (no psi reaches the bar: the smallest of the grid)" if t["no_psi_within_bar"] else ""
+    return [
+        *lines,
+        f"The bar: {number(rule['bar'])} (PPOC {number(rule['ppoc_mean_final_return'])}); "
+        f"**psi* = {t['psi_star']}**{note}.",
+        "",
+    ]
+
+
+def game_lines(game: str, entry: dict[str, Any]) -> list[str]:
+    lines = [f"## {game}", ""]
+    if not entry["arms"]:
+        return [*lines, "No run of this game has finished yet.", ""]
+    lines += [f"![{game}]({figure_name(game)})", "", *TABLE_HEAD]
+    lines += [stats_row(name, g) for name, g in entry["arms"].items()]
+    lines.append("")
+    c = entry["claims"]
+    if "unfinished" in c:
+        counts = ", ".join(f"{k} {v} evaluated seeds" for k, v in c["unfinished"].items())
+        return [*lines, f"**{SAFE} vs {PPOC}**: unfinished ({counts}).", ""]
+    return [
+        *lines,
+        f"**{SAFE} vs {PPOC}**: CVaR_10% difference {number(c['cvar_difference'])} "
+        f"{interval(c['cvar_difference_ci95'], 1)}; per-episode std ratio "
+        f"{number(c['std_ratio'], 3)} {interval(c['std_ratio_ci95'], 3)}; mean return ratio "
+        f"{number(c['return_ratio'], 3)} {interval(c['return_ratio_ci95'], 3)}.",
+        "",
+        "| claim | verdict |",
+        "|---|---|",
+        *[f"| {claim} | {v} |" for claim, v in c["verdicts"].items()],
+        "",
+    ]
+
+
+def figure_name(game: str) -> str:
+    return "curves_" + game.split("/")[-1].lower().replace("-", "_") + ".png"
+
+
+def report_minatar(out: Path, settings: MinatarSettings) -> dict[str, Any]:
+    """Summary, figures and report from the finished runs in ``out/runs`` and ``out/tuning``."""
+    from safeoc.io import write_json, write_text
+    from safeoc.plotting.risky import save_curves, save_risk_return
+
+    summary = summarise(read_runs(out / "runs"), tuning_rows(out / "tuning"), settings)
+    for game, entry in summary["games"].items():
+        if entry["curves"]:
+            save_curves(out / figure_name(game), game, entry["curves"])
+    if summary["psi_sweep"]:
+        save_risk_return(out / "risk_return.png", summary["psi_sweep"], settings.sweep_game)
+    write_json(out / "summary.json", summary)
+    write_text(out / "report.md", render_report(summary))
+    return summary
+
+
+def reproduce_minatar(
+    out: str | Path,
+    settings: MinatarSettings,
+    backend: str = "local",
+    workers: int = 1,
+    address: str | None = None,
+    report_only: bool = False,
+    echo: Any = print,
+) -> dict[str, Any]:
+    """The tuning, stage 1, the psi rule, stage 2 and the report (see the module docstring)."""
+    from safeoc.experiments.sweeps import SweepError, run_sweep
+    from safeoc.io import made_folder, write_text
+
+    folder = Path(out)
+    if report_only:
+        if not (folder / "runs").is_dir() and not (folder / "tuning").is_dir():
+            raise ValueError(f"{folder} holds no runs to report on")
+        return report_minatar(folder, settings)
+
+    def stage(index: int, text: str, runs_dir: Path) -> None:
+        write_text(folder / STAGE_FILES[index], text)
+        outcome = run_sweep(
+            folder / STAGE_FILES[index], runs_dir, backend, workers, address, echo=echo
+        )
+        if outcome.failures:
+            raise SweepError(f"{len(outcome.failures)} runs failed; launch the command again")
+
+    with made_folder(folder):
+        pass
+    stage(0, tuning_text(settings), folder / "tuning")
+    tuning = choose_tuning(tuning_rows(folder / "tuning"), settings)
+    tuned = (tuning["learning_rate"], tuning["ent_coef"])
+    echo(f"tuned: learning rate {tuned[0]}, entropy bonus {tuned[1]}")
+    stage(1, stage_text(settings, tuned, None), folder / "runs")
+    rule = choose_psis(psi_rows(read_runs(folder / "runs")), settings.psi_settings())
+    psi_star = float(rule["targets"][TARGET]["psi_star"])
+    echo(f"psi* = {psi_star}")
+    stage(2, stage_text(settings, tuned, psi_star), folder / "runs")
+    return report_minatar(folder, settings)
