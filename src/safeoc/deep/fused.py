@@ -10,7 +10,7 @@ step, on one flat vector that holds every parameter (and two more for Adam's mom
 These are the equations of ``torch.nn.utils.clip_grad_norm_`` per group followed by
 ``torch.optim.Adam`` (the tests hold the update to them). Short runs take the gradient by
 autograd and the step eagerly; long runs compile all of it into one graph (``torch.func.grad``)
-after a one-off compilation of some seconds, cached on disk: ~3x faster on one CPU thread,
+after a one-off compilation of some seconds, cached on disk: 3-5x faster on one CPU thread,
 without the autograd engine and most per-operation dispatch. Neither uses ``torch.optim``,
 whose first use imports the compiler (~1 s): Adam's moments live in ``AdamState``, in
 ``torch.optim.Adam``'s state-dict format. The flat state is read from the network and the

@@ -128,7 +128,7 @@ class SafePPOC:
         self.clip_groups = self.net.clip_groups()
         self.loss_fn = self.losses
         # Every minibatch: gradient, clipping per group and Adam on the flat parameters; long
-        # runs compile it into one graph (~3x faster on CPU after a one-off compilation of
+        # runs compile it into one graph (3-5x faster on CPU after a one-off compilation of
         # some seconds, cached on disk), short ones run it eagerly.
         if cfg.compiled:
             silence_profiler_note()
