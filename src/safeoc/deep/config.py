@@ -217,8 +217,8 @@ class PPOCConfig:
             data.setdefault("side_variance_heads", False)
         if version <= 3:  # written before the trunks were a setting: auto picks what they used
             data.setdefault("network", "auto")
-        if version <= 4:  # written before rewards could be signed (no ALE game ran then)
-            data.setdefault("sign_rewards", False)
+        if version <= 4:  # written before rewards could be signed: auto, which is off for
+            data.setdefault("sign_rewards", None)  # every environment those versions could run
         require_fields(data, {f.name for f in fields(cls)}, OPERATIONAL_FIELDS, where)
         try:
             return cls(**data)
