@@ -697,8 +697,11 @@ def reproduce_minatar_cmd(
     games: Annotated[str, Opt(help="MinAtar games, comma-separated.")] = (
         "MinAtar/Breakout-v1,MinAtar/Asterix-v1,MinAtar/Seaquest-v1"
     ),
+    psi_grid: Annotated[str, Opt(help="psi values of the sweep (> 0).")] = "0.05,0.1,0.2,0.5,1.0",
     seeds: Annotated[int, Opt(help="Seeds of every arm per game.")] = 5,
+    sweep_seeds: Annotated[int, Opt(help="Seeds per psi of the sweep.")] = 3,
     steps: Annotated[int, Opt(help="Environment steps per run of stages 1 and 2.")] = 2_000_000,
+    tuning_seeds: Annotated[int, Opt(help="Seeds per pair of the tuning.")] = 2,
     tuning_steps: Annotated[int, Opt(help="Environment steps per tuning run.")] = 1_000_000,
     eval_episodes: Annotated[int, Opt(help="Evaluation episodes per run and mode.")] = 100,
     backend: Annotated[BackendKind, Opt(help="Where runs train.")] = BackendKind.local,
@@ -717,8 +720,11 @@ def reproduce_minatar_cmd(
     settings = MinatarSettings(
         games=chosen,
         sweep_game=chosen[0] if chosen else "",
+        psi_grid=parse_psi_grid(psi_grid),
         seeds=seeds,
+        sweep_seeds=sweep_seeds,
         steps=steps,
+        tuning_seeds=tuning_seeds,
         tuning_steps=tuning_steps,
         eval_episodes=eval_episodes,
     )
