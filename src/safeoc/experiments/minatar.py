@@ -494,8 +494,8 @@ def reproduce_minatar(
     echo: Any = print,
 ) -> dict[str, Any]:
     """The tuning, stage 1, the psi rule, stage 2 and the report (see the module docstring)."""
-    from safeoc.experiments.sweeps import SweepError, run_sweep
-    from safeoc.io import made_folder, write_text
+    from safeoc.experiments.sweeps import run_stage
+    from safeoc.io import made_folder
 
     folder = Path(out)
     if report_only:
@@ -504,12 +504,7 @@ def reproduce_minatar(
         return report_minatar(folder, settings)
 
     def stage(index: int, text: str, runs_dir: Path) -> None:
-        write_text(folder / STAGE_FILES[index], text)
-        outcome = run_sweep(
-            folder / STAGE_FILES[index], runs_dir, backend, workers, address, echo=echo
-        )
-        if outcome.failures:
-            raise SweepError(f"{len(outcome.failures)} runs failed; launch the command again")
+        run_stage(folder / STAGE_FILES[index], text, runs_dir, backend, workers, address, echo)
 
     with made_folder(folder):
         pass

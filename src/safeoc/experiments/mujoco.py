@@ -835,7 +835,7 @@ def reproduce_mujoco(
     echo: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """The two sweeps, the evaluation and the report (see the module docstring)."""
-    from safeoc.experiments.sweeps import SweepError, load_results, run_sweep
+    from safeoc.experiments.sweeps import load_results, run_stage
 
     folder = Path(out)
     runs_dir = folder / "runs"
@@ -845,11 +845,8 @@ def reproduce_mujoco(
         return report_mujoco(folder, settings)
 
     def stage(number: int, text: str) -> None:
-        name = f"fig5_stage{number}.toml"
-        write_text(folder / name, text)
-        outcome = run_sweep(folder / name, runs_dir, backend, workers, address, echo=echo)
-        if outcome.failures:
-            raise SweepError(f"{len(outcome.failures)} runs failed; launch the command again")
+        path = folder / f"fig5_stage{number}.toml"
+        run_stage(path, text, runs_dir, backend, workers, address, echo)
 
     def rule(target: str | None = None) -> float:
         frame, _ = load_results(runs_dir)

@@ -558,8 +558,8 @@ def reproduce_risky(
     echo: Any = print,
 ) -> dict[str, Any]:
     """Stage 1, the psi rule, stage 2 and the report (see the module docstring)."""
-    from safeoc.experiments.sweeps import SweepError, run_sweep
-    from safeoc.io import made_folder, write_text
+    from safeoc.experiments.sweeps import run_stage
+    from safeoc.io import made_folder
 
     folder = Path(out)
     runs_dir = folder / "runs"
@@ -569,11 +569,8 @@ def reproduce_risky(
         return report_risky(folder, settings)
 
     def stage(psi_star: dict[str, float] | None) -> None:
-        name = STAGE_FILES[0 if psi_star is None else 1]
-        write_text(folder / name, sweep_text(settings, psi_star))
-        outcome = run_sweep(folder / name, runs_dir, backend, workers, address, echo=echo)
-        if outcome.failures:
-            raise SweepError(f"{len(outcome.failures)} runs failed; launch the command again")
+        path = folder / STAGE_FILES[0 if psi_star is None else 1]
+        run_stage(path, sweep_text(settings, psi_star), runs_dir, backend, workers, address, echo)
 
     with made_folder(folder):
         pass

@@ -467,6 +467,41 @@ def run_sweep(
     return SweepOutcome(rows=all_rows, failures=failures, skipped=len(sweep.runs) - len(todo))
 
 
+def run_stage(
+    path: Path,
+    text: str,
+    out: Path,
+    backend: str = "local",
+    workers: int = 1,
+    address: str | None = None,
+    echo: Callable[[str], None] = print,
+) -> SweepOutcome:
+    """One stage of an experiment preset: write its sweep file ``text`` to ``path``, run it into
+    ``out`` (``run_sweep``) and stop with a ``SweepError`` when a run failed, so the next stage
+    never starts on an unfinished one.
+
+    Args:
+        path: where the stage's sweep file is written.
+        text: the sweep file (TOML).
+        out: the sweep folder of its runs.
+        backend: local or ray.
+        workers: local processes.
+        address: the Ray cluster's HOST:PORT.
+        echo: where progress lines go.
+
+    Returns:
+        The sweep's outcome.
+
+    Raises:
+        SweepError: when a run failed (launching the command again resumes it).
+    """
+    write_text(path, text)
+    outcome = run_sweep(path, out, backend, workers, address, echo=echo)
+    if outcome.failures:
+        raise SweepError(f"{len(outcome.failures)} runs failed; launch the command again")
+    return outcome
+
+
 # -- aggregation and plots ---------------------------------------------------------------------
 
 
