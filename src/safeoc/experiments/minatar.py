@@ -35,12 +35,15 @@ from safeoc.experiments.risky_mujoco import (
     RiskySettings,
     choose_psis,
     compare,
+    figure_name,
     group_stats,
     interval,
     learning_curve,
     number,
     read_run,
+    result_rows,
     verdict,
+    write_report_files,
 )
 from safeoc.runs import RunFolder, deep_final_return
 
@@ -256,17 +259,7 @@ def read_runs(runs_dir: Path) -> list[MinatarRun]:
 
 def psi_rows(runs: list[MinatarRun]) -> list[dict[str, Any]]:
     """The rows ``choose_psis`` reads: the runs with 2 options (PPO's psi is 0 too)."""
-    return [
-        {
-            "env": r.env,
-            "psi": r.psi,
-            "variance_target": r.target,
-            "seed": r.seed,
-            "final_return": r.final_return,
-        }
-        for r in runs
-        if r.n_options == 2
-    ]
+    return result_rows([r for r in runs if r.n_options == 2])
 
 
 def psi_star_or_none(runs: list[MinatarRun], settings: MinatarSettings) -> dict[str, Any] | None:
@@ -464,23 +457,11 @@ def game_lines(game: str, entry: dict[str, Any]) -> list[str]:
     ]
 
 
-def figure_name(game: str) -> str:
-    return "curves_" + game.split("/")[-1].lower().replace("-", "_") + ".png"
-
-
 def report_minatar(out: Path, settings: MinatarSettings) -> dict[str, Any]:
     """Summary, figures and report from the finished runs in ``out/runs`` and ``out/tuning``."""
-    from safeoc.io import write_json, write_text
-    from safeoc.plotting.risky import save_curves, save_risk_return
-
     summary = summarise(read_runs(out / "runs"), tuning_rows(out / "tuning"), settings)
-    for game, entry in summary["games"].items():
-        if entry["curves"]:
-            save_curves(out / figure_name(game), game, entry["curves"])
-    if summary["psi_sweep"]:
-        save_risk_return(out / "risk_return.png", summary["psi_sweep"], settings.sweep_game)
-    write_json(out / "summary.json", summary)
-    write_text(out / "report.md", render_report(summary))
+    curves = {game: entry["curves"] for game, entry in summary["games"].items()}
+    write_report_files(out, summary, curves, settings.sweep_game, render_report(summary))
     return summary
 
 

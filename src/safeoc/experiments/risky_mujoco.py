@@ -532,19 +532,32 @@ def figure_name(env: str) -> str:
     return "curves_" + env.split("/")[-1].lower().replace("-", "_") + ".png"
 
 
-def report_risky(out: Path, settings: RiskySettings) -> dict[str, Any]:
-    """Summary, figures and report from the finished runs in ``out/runs``."""
+def write_report_files(
+    out: Path,
+    summary: dict[str, Any],
+    curves: dict[str, dict[str, Any]],
+    sweep_env: str,
+    report: str,
+) -> None:
+    """A preset's files: a curves figure per task that has runs (``curves``: task -> arm ->
+    curve), the psi sweep's risk-return figure, summary.json and report.md."""
     from safeoc.io import write_json, write_text
     from safeoc.plotting.risky import save_curves, save_risk_return
 
-    summary = summarise(read_runs(out / "runs"), settings)
-    for env, task in summary["tasks"].items():
-        if task["curves"]:
-            save_curves(out / figure_name(env), env, task["curves"])
+    for env, arms in curves.items():
+        if arms:
+            save_curves(out / figure_name(env), env, arms)
     if summary["psi_sweep"]:
-        save_risk_return(out / "risk_return.png", summary["psi_sweep"], settings.sweep_env)
+        save_risk_return(out / "risk_return.png", summary["psi_sweep"], sweep_env)
     write_json(out / "summary.json", summary)
-    write_text(out / "report.md", render_report(summary))
+    write_text(out / "report.md", report)
+
+
+def report_risky(out: Path, settings: RiskySettings) -> dict[str, Any]:
+    """Summary, figures and report from the finished runs in ``out/runs``."""
+    summary = summarise(read_runs(out / "runs"), settings)
+    curves = {env: task["curves"] for env, task in summary["tasks"].items()}
+    write_report_files(out, summary, curves, settings.sweep_env, render_report(summary))
     return summary
 
 
