@@ -65,6 +65,30 @@ def test_a_missing_minatar_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> N
         make_env("MinAtar/Breakout-v1")
 
 
+def test_minatar_is_made_without_its_plotting_stack_which_loads_to_render() -> None:
+    # minatar imports seaborn (pandas, scipy) and pyplot to draw; they load when a game is drawn.
+    code = (
+        "import sys\n"
+        "from safeoc.envs import make_env\n"
+        "env = make_env('MinAtar/Breakout-v1', render_mode='rgb_array')\n"
+        "env.reset(seed=0)\n"
+        "before = [m for m in ('seaborn', 'pandas', 'scipy.stats') if m in sys.modules\n"
+        "          and type(sys.modules[m]).__name__ != 'DeferredModule']\n"
+        "frame = env.render()\n"
+        "import seaborn\n"
+        "print(before, frame.shape, 'pandas' in sys.modules, seaborn.color_palette('husl', 2)[0])"
+    )
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-W", "ignore", "-c", code], capture_output=True, text=True, check=True
+    ).stdout
+    before, rest = out.split("] ")
+    assert before == "["
+    assert rest.startswith("(10, 10, 3) True (0.9677")
+
+
 def test_a_deep_run_on_minatar_resumes_exactly(tmp_path: Path) -> None:
     # Safe-PPOC on Breakout's image flattened (a Box of 10 x 10 x 4 booleans): stopped after one
     # update and resumed, the run logs what the uninterrupted one logs, bit for bit.
@@ -85,14 +109,15 @@ def test_a_deep_run_on_minatar_resumes_exactly(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("shared", [False, True])
-def test_the_numpy_copy_of_the_image_trunks_equals_the_network(shared: bool) -> None:
-    # NumpyHeads's convolution (sliding windows and einsum) against torch's Conv2d, float64, on
-    # MinAtar-shaped images, heads included; and against a naive loop over the 3 x 3 windows.
-    import copy
-
+@pytest.mark.parametrize("rows", [5, 70])
+def test_the_acting_copy_of_the_image_trunks_equals_the_network(shared: bool, rows: int) -> None:
+    # NumpyHeads on MinAtar-shaped images against the network's own forward pass (float32, as
+    # the copy's trunks), heads included: NumPy products for a few images, the frozen torch copy
+    # from TORCH_FROM_ROWS; and image_features (float64) against a naive loop over the windows.
     import torch
 
     from safeoc.deep.networks import (
+        TORCH_FROM_ROWS,
         ImageTrunk,
         NumpyHeads,
         OptionCriticNet,
@@ -100,23 +125,28 @@ def test_the_numpy_copy_of_the_image_trunks_equals_the_network(shared: bool) -> 
         image_features,
     )
 
+    assert (rows < TORCH_FROM_ROWS) == (rows == 5)
     shape = (10, 10, 4)
     torch.manual_seed(0)
     net = OptionCriticNet(400, 2, 3, True, image_shape=shape, shared=shared)
     with torch.no_grad():
         for p in net.parameters():
             p.add_(0.1 * torch.randn_like(p))
-    obs = (np.random.default_rng(0).random((5, 400)) < 0.3).astype(np.float64)
-    ours = NumpyHeads(net)(obs)
+    obs = (np.random.default_rng(0).random((rows, 400)) < 0.3).astype(np.float64)
+    heads = NumpyHeads(net)
+    ours = heads(obs)
     with torch.no_grad():
-        want = copy.deepcopy(net).double().heads(torch.as_tensor(obs))
+        want = net.heads(torch.as_tensor(obs, dtype=torch.float32))
+        for p in net.parameters():
+            p.add_(1.0)  # the copy is frozen: training the network does not move it
     for key, value in want.items():
-        np.testing.assert_allclose(ours[key], value.numpy(), rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(ours[key], value.double().numpy(), rtol=1e-5, atol=1e-5)
+        np.testing.assert_array_equal(heads(obs)[key], ours[key])
     trunk: ImageTrunk = net.critic  # type: ignore[assignment]
     w = trunk.conv.weight.detach().double().numpy()
     b = trunk.conv.bias.detach().double().numpy()
-    image = obs.reshape(5, *shape)
-    naive = np.zeros((5, 16, 8, 8))
+    image = obs.reshape(rows, *shape)
+    naive = np.zeros((rows, 16, 8, 8))
     for i in range(8):
         for j in range(8):
             patch = image[:, i : i + 3, j : j + 3, :]  # (B, 3, 3, C)
@@ -125,7 +155,7 @@ def test_the_numpy_copy_of_the_image_trunks_equals_the_network(shared: bool) -> 
     fc_b = trunk.fc.bias.detach().double().numpy()
     np.testing.assert_allclose(
         image_features(obs, *image_arrays(trunk)),
-        np.maximum(np.maximum(naive, 0).reshape(5, -1) @ fc_w + fc_b, 0),
+        np.maximum(np.maximum(naive, 0).reshape(rows, -1) @ fc_w + fc_b, 0),
         rtol=1e-12,
         atol=1e-12,
     )

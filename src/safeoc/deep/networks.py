@@ -203,10 +203,16 @@ class OptionCriticNet(nn.Module):
         return torch.sigmoid(self.beta_head(features))
 
 
+TORCH_FROM_ROWS = 64  # from this many images, torch's convolutions beat the gathered products
+
+
 class NumpyHeads:
     """A float64 NumPy copy of the forward pass, for fast acting one step at a time (taken once
-    per rollout; the policy does not change inside a rollout). Nature CNN trunks are the
-    exception: a frozen float32 torch copy computes their features (3x faster than NumPy).
+    per rollout; the policy does not change inside a rollout). Image trunks compute their
+    features in float32, as the network does: MinAtar's network with float32 NumPy products for
+    a few images (``image_features``, 1.7x faster than float64), a frozen float32 torch copy of
+    the trunks for many (from ``TORCH_FROM_ROWS`` images, e.g. a rollout's arrival states) and
+    for the Nature CNN (3x faster than NumPy); the heads stay float64.
 
     The three trunks run as one: their first layers side by side (one matrix product), their
     second layers as one batched product, and every head as one product with a block matrix
@@ -219,21 +225,14 @@ class NumpyHeads:
 
         trunks = (net.critic, net.variance, net.actor)  # features [critic | variance | actor]
         self.image_shape = net.image_shape
-        self.nature: list[nn.Module] = []
-        if isinstance(net.critic, NatureTrunk):
-            # Large convolutions run faster in torch than in NumPy: a frozen copy of the trunks.
+        self.frozen: list[nn.Module] = []  # image trunks (one where shared), float32 torch
+        self.small: tuple[np.ndarray, ...] = ()  # MinAtar's trunks for ``image_features``
+        if self.image_shape is not None:
             kept = (net.critic,) if net.shared else trunks
-            self.nature = [copy.deepcopy(t).requires_grad_(False) for t in kept]
-            H = NATURE_FEATURES
-        elif self.image_shape is not None:
-            # The three trunks' convolutions read the same windows: one gather, one product
-            # (a shared trunk: one trunk, its features read three times).
-            images = [image_arrays(t) for t in ((net.critic,) if net.shared else trunks)]
-            self.index = images[0][4]
-            self.conv_w = np.concatenate([a[0] for a in images], axis=1)  # (9 C, 3 O)
-            self.conv_b = np.concatenate([a[1] for a in images])
-            self.fcs = [(a[2], a[3]) for a in images]
-            H = IMAGE_FEATURES
+            self.frozen = [copy.deepcopy(t).float().requires_grad_(False) for t in kept]
+            H = self.frozen[0].features
+            if isinstance(net.critic, ImageTrunk):
+                self.small = stacked_image_arrays(kept, np.float32)
         else:
             first = [arrays(t[0]) for t in trunks]
             second = [arrays(t[2]) for t in trunks]
@@ -261,26 +260,22 @@ class NumpyHeads:
         """(B, 4W + WA) head outputs before their activations, columns q | sigma (before the
         softplus) | beta (before the sigmoid) | option logits | pi."""
         H = self.H
-        if self.nature:
-            with torch.no_grad():
-                x = torch.as_tensor(obs, dtype=torch.float32)
-                features = [t(x).double().numpy() for t in self.nature]
-            if len(features) == 1:  # shared: the critic's, the variance critic's, the actor's
-                features *= 3
-            return np.concatenate(features, axis=1) @ self.w3 + self.b3
         if self.image_shape is not None:
-            conv = np.maximum(obs[:, self.index] @ self.conv_w + self.conv_b, 0.0)
-            parts = np.split(conv, len(self.fcs), axis=2)  # (B, windows, O) per trunk
-            features = [
-                np.maximum(x.reshape(len(obs), -1) @ w + b, 0.0)
-                for x, (w, b) in zip(parts, self.fcs, strict=True)
-            ]
-            if len(features) == 1:  # shared: the critic's, the variance critic's, the actor's
-                features *= 3
-            return np.concatenate(features, axis=1) @ self.w3 + self.b3
+            features = self.image_features(obs).astype(np.float64)
+            if len(self.frozen) == 1:  # shared: the critic's, the variance critic's, the actor's
+                features = np.tile(features, 3)
+            return features @ self.w3 + self.b3
         x = np.tanh(obs @ self.w1 + self.b1)  # (B, 3H)
         x = np.tanh(x.reshape(-1, 3, 1, H).swapaxes(0, 1) @ self.w2[:, None] + self.b2[:, None])
         return x[:, :, 0, :].swapaxes(0, 1).reshape(-1, 3 * H) @ self.w3 + self.b3
+
+    def image_features(self, obs: np.ndarray) -> np.ndarray:
+        """The image trunks' features side by side, (B, K * H) float32 for K trunks."""
+        if self.small and len(obs) < TORCH_FROM_ROWS:
+            return image_features(obs.astype(np.float32), *self.small)
+        with torch.no_grad():
+            x = torch.as_tensor(obs, dtype=torch.float32)
+            return torch.cat([t(x) for t in self.frozen], dim=1).numpy()
 
     def __call__(self, obs: np.ndarray) -> dict[str, np.ndarray]:
         W, out = self.W, self.raw(obs)
@@ -293,26 +288,39 @@ class NumpyHeads:
         }
 
 
-def image_arrays(t: ImageTrunk) -> tuple[np.ndarray, ...]:
-    """An image trunk's weights in float64 for ``image_features``: the convolution as a
-    (9 C, O) matrix whose rows follow ``window_index``'s columns, its bias, fc (in, out) with
-    its rows in the (window, channel) order of the products, and fc's bias."""
+def image_arrays(t: ImageTrunk, dtype: type = np.float64) -> tuple[np.ndarray, ...]:
+    """An image trunk's weights for ``image_features``: the convolution as a (9 C, O) matrix
+    whose rows follow ``window_index``'s columns, its bias, fc (1, in, out) with its rows in the
+    (window, channel) order of the products, fc's bias (1, 1, out), and the window index."""
 
-    def f64(x: torch.Tensor) -> np.ndarray:
-        return x.detach().double().numpy()
+    def cast(x: torch.Tensor) -> np.ndarray:
+        return x.detach().double().numpy().astype(dtype)
 
-    conv = f64(t.conv.weight)  # (O, C, 3, 3)
+    conv = cast(t.conv.weight)  # (O, C, 3, 3)
     out_channels = conv.shape[0]
     height, width, _ = t.image_shape
     windows = (height - 2) * (width - 2)
     # torch flattens (O, i, j); the products below come out (i, j) by O.
-    fc = f64(t.fc.weight).T.reshape(out_channels, windows, -1).transpose(1, 0, 2)
+    fc = cast(t.fc.weight).T.reshape(out_channels, windows, -1).transpose(1, 0, 2)
     return (
         conv.transpose(2, 3, 1, 0).reshape(-1, out_channels),  # rows (di, dj, c)
-        f64(t.conv.bias),
-        fc.reshape(windows * out_channels, -1),
-        f64(t.fc.bias),
+        cast(t.conv.bias),
+        fc.reshape(1, windows * out_channels, -1),
+        cast(t.fc.bias)[None, None, :],
         window_index(t.image_shape),
+    )
+
+
+def stacked_image_arrays(trunks: tuple[nn.Module, ...], dtype: type) -> tuple[np.ndarray, ...]:
+    """``image_arrays`` of K image trunks stacked for one ``image_features`` call: the
+    convolutions side by side (9 C, K O), the fc layers (K, in, out)."""
+    parts = [image_arrays(t, dtype) for t in trunks]  # type: ignore[arg-type]
+    return (
+        np.concatenate([a[0] for a in parts], axis=1),
+        np.concatenate([a[1] for a in parts]),
+        np.concatenate([a[2] for a in parts]),
+        np.concatenate([a[3] for a in parts]),
+        parts[0][4],
     )
 
 
@@ -337,11 +345,17 @@ def image_features(
     fc_b: np.ndarray,
     index: np.ndarray,
 ) -> np.ndarray:
-    """``ImageTrunk``'s forward pass in NumPy, (B, H*W*C) -> (B, 128): every 3 x 3 window
-    gathered (``index``) and multiplied by the convolution's matrix,
+    """K ``ImageTrunk`` forward passes in NumPy (``stacked_image_arrays``), (B, H*W*C) ->
+    (B, K * 128), in the arrays' precision: every 3 x 3 window gathered (``index``) once and
+    multiplied by the K convolutions' matrix,
 
         conv[b, (i, j), o] = conv_b[o] + sum_{di, dj, c} w[o, c, di, dj] x[b, i + di, j + dj, c],
 
-    then relu(relu(conv) flattened @ fc_w + fc_b) (``image_arrays`` orders fc's rows alike)."""
-    conv = np.maximum(obs[:, index] @ conv_w + conv_b, 0.0)  # (B, windows, O)
-    return np.maximum(conv.reshape(obs.shape[0], -1) @ fc_w + fc_b, 0.0)
+    then per trunk k relu(relu(conv_k) flattened @ fc_w[k] + fc_b[k]) (``image_arrays`` orders
+    fc's rows alike)."""
+    n, windows = obs.shape[0], index.shape[0]
+    k = fc_w.shape[0]
+    conv = np.maximum(obs[:, index].reshape(n * windows, -1) @ conv_w + conv_b, 0.0)
+    per_trunk = conv.reshape(n, windows, k, -1).transpose(2, 0, 1, 3).reshape(k, n, -1)
+    features = np.maximum(per_trunk @ fc_w + fc_b, 0.0)  # (K, B, 128)
+    return features.transpose(1, 0, 2).reshape(n, -1)

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import importlib
+import importlib.util
+import sys
+import types
+
 import gymnasium as gym
 
 from safeoc.envs.fourrooms import (
@@ -81,13 +86,51 @@ def register_minatar(env_id: str) -> None:
     Raises:
         ValueError: where the ``minatar`` package is not installed (naming the extra).
     """
+    missing = ValueError(f"{env_id} needs the MinAtar package: pip install -e '.[minatar]'")
+    if importlib.util.find_spec("minatar") is None:
+        raise missing
+    for name in MINATAR_PLOTTING:
+        import_lazily(name)
     try:
         import minatar.gym
     except ImportError:
-        raise ValueError(
-            f"{env_id} needs the MinAtar package: pip install -e '.[minatar]'"
-        ) from None
+        raise missing from None
     minatar.gym.register_envs()
+
+
+MINATAR_PLOTTING = ("seaborn", "matplotlib.pyplot")
+"""What ``minatar`` imports to draw its games (~3.5 s: seaborn brings pandas and scipy), read
+only when a game is rendered."""
+
+
+def import_lazily(name: str) -> None:
+    """Put a ``DeferredModule`` for module ``name`` into ``sys.modules``; nothing happens where
+    ``name`` is imported already or not installed."""
+    if name in sys.modules:
+        return
+    spec = importlib.util.find_spec(name)
+    if spec is not None:
+        sys.modules[name] = DeferredModule(name, spec)
+
+
+class DeferredModule(types.ModuleType):
+    """A stand-in for module ``name`` that imports it at the first access to an attribute the
+    stand-in lacks and from then on hands every such access on to it (the real module replaces
+    the stand-in in ``sys.modules``). Unlike ``importlib.util.LazyLoader``'s modules, an
+    ``import name`` statement does not load it (the statement reads ``__spec__``, which the
+    stand-in has)."""
+
+    def __init__(self, name: str, spec: importlib.machinery.ModuleSpec) -> None:
+        super().__init__(name)
+        self.__spec__ = spec
+
+    def __getattr__(self, attr: str) -> object:
+        real = self.__dict__.get("_real")
+        if real is None:
+            if sys.modules.get(self.__name__) is self:
+                del sys.modules[self.__name__]
+            real = self.__dict__["_real"] = importlib.import_module(self.__name__)
+        return getattr(real, attr)
 
 
 def register_ale(env_id: str) -> None:
