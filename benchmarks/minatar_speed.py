@@ -19,6 +19,12 @@ included) to its end:
 steps per rollout, 3 epochs, 4 minibatches of 256, action entropy 0.01), ``--updates`` rollouts
 of 1,024 steps.
 
+``--marginal``: safeoc and Stable-Baselines3 each run twice more, for ``--updates`` and three
+times as many updates, alternating; the marginal rate (the extra steps over the extra seconds)
+leaves out what a run pays once (imports, environments, the first update's compilation), so
+it is the rate of a long run such as the plan's 2M steps, and the ratio of marginal rates is
+the ratio a long run approaches.
+
 Prints the wall time and steps/s of each and the ratios; the last line is JSON.
 """
 
@@ -105,12 +111,23 @@ def timed(command: list[str]) -> float:
     return time.perf_counter() - start
 
 
+def safeoc_command(env_id: str, updates: int, network: str, plan: bool) -> list[str]:
+    command = [sys.executable, "-m", "safeoc.cli", "train", "deep", "--env", env_id]
+    command += ["--psi", "0.1", "--options", "2", "--max-updates", str(updates)]
+    command += ["--network", network, "--no-progress"]
+    if plan:
+        command += ["--num-envs", "8", "--n-steps", "128", "--epochs", "3"]
+        command += ["--minibatches", "4", "--ent-coef", "0.01", "--steps", "2000000"]
+    return command
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="MinAtar/Breakout-v1")
     parser.add_argument("--updates", type=int, default=10)
     parser.add_argument("--network", choices=["cnn", "cnn-shared"], default="cnn")
     parser.add_argument("--plan", action="store_true", help="the MinAtar plan's settings")
+    parser.add_argument("--marginal", action="store_true", help="also the marginal rates")
     parser.add_argument("--worker", choices=["sb3", "raw"], help=argparse.SUPPRESS)
     parser.add_argument("--steps", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -121,19 +138,20 @@ def main() -> None:
         raw_worker(args.env, args.steps)
         return
     per_update = PLAN["num_envs"] * PLAN["n_steps"] if args.plan else BATCH
+
+    def run_both(updates: int) -> tuple[float, float]:
+        steps = updates * per_update
+        me = [sys.executable, __file__, "--env", args.env, "--steps", str(steps)]
+        me += ["--network", args.network] + (["--plan"] if args.plan else [])
+        with tempfile.TemporaryDirectory() as tmp:
+            command = safeoc_command(args.env, updates, args.network, args.plan)
+            ours = timed([*command, "--out", str(Path(tmp) / "run")])
+        return ours, timed([*me, "--worker", "sb3"])
+
     steps = args.updates * per_update
-    me = [sys.executable, __file__, "--env", args.env, "--steps", str(steps)]
-    me += ["--network", args.network] + (["--plan"] if args.plan else [])
-    with tempfile.TemporaryDirectory() as tmp:
-        command = [sys.executable, "-m", "safeoc.cli", "train", "deep", "--env", args.env]
-        command += ["--psi", "0.1", "--options", "2", "--max-updates", str(args.updates)]
-        command += ["--network", args.network]
-        if args.plan:
-            command += ["--num-envs", "8", "--n-steps", "128", "--epochs", "3"]
-            command += ["--minibatches", "4", "--ent-coef", "0.01", "--steps", "2000000"]
-        ours = timed([*command, "--out", str(Path(tmp) / "run"), "--no-progress"])
-    theirs = timed([*me, "--worker", "sb3"])
-    raw = timed([*me, "--worker", "raw"])
+    ours, theirs = run_both(args.updates)
+    me = [sys.executable, __file__, "--env", args.env, "--steps", str(steps), "--worker", "raw"]
+    raw = timed(me)
     result = {
         "env": args.env,
         "steps": steps,
@@ -151,6 +169,24 @@ def main() -> None:
     print(f"Stable-Baselines3 PPO, same CNN: {theirs:.1f} s, {steps / theirs:,.0f} steps/s")
     print(f"raw {args.env} stepping, random actions: {raw:.1f} s, {steps / raw:,.0f} steps/s")
     print(f"ratio: {theirs / ours:.2f}x Stable-Baselines3")
+    if args.marginal:
+        ours_long, theirs_long = run_both(3 * args.updates)
+        extra = 2 * steps
+        rates = {"safeoc": extra / (ours_long - ours), "sb3": extra / (theirs_long - theirs)}
+        print(
+            f"{3 * steps:,} steps: safeoc {ours_long:.1f} s, Stable-Baselines3 {theirs_long:.1f} s"
+        )
+        print(
+            f"marginal: safeoc {rates['safeoc']:,.0f} steps/s, Stable-Baselines3 "
+            f"{rates['sb3']:,.0f} steps/s, ratio {rates['safeoc'] / rates['sb3']:.2f}x"
+        )
+        result |= {
+            "safeoc_long_process_s": round(ours_long, 2),
+            "sb3_long_process_s": round(theirs_long, 2),
+            "safeoc_marginal_steps_per_s": round(rates["safeoc"]),
+            "sb3_marginal_steps_per_s": round(rates["sb3"]),
+            "marginal_ratio": round(rates["safeoc"] / rates["sb3"], 3),
+        }
     print(json.dumps(result))
 
 
