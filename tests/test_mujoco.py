@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -15,6 +16,7 @@ from safeoc import cli
 from safeoc.cli import main
 from safeoc.deep.config import PPOCConfig
 from safeoc.experiments import mujoco
+from safeoc.experiments.arm_check import OWN_CHECKPOINT, check_arm, first_difference
 from safeoc.experiments.mujoco import (
     LAST,
     Fig5Settings,
@@ -326,11 +328,25 @@ def test_reproduce_mujoco_with_the_new_arm_runs_four_stages(tmp_path: Path) -> N
         steps=512,
         eval_episodes=2,
         new_arm=True,
+        check_states=2,
+        check_rollouts=3,
         extra={"n_steps": 128, "n_minibatches": 4, "n_epochs": 1},
     )
     lines: list[str] = []
     summary = reproduce_mujoco(tmp_path / "fig5", settings, echo=lines.append)
     assert "psi* of deviation = 0.5" in lines
+    # The oracle checked seed 0 of each arm, at its own final checkpoint.
+    checks = summary["arm_checks"]
+    assert [(c["target"], c["psi"], c["step"]) for c in checks] == [
+        ("td", 0.5, 512),
+        ("deviation", 0.5, 512),
+    ]
+    assert all("seed=0" in c["run"] and c["checkpoint"] == OWN_CHECKPOINT for c in checks)
+    filed = json.loads(
+        (tmp_path / "fig5" / "arm_checks" / checks[0]["run"] / "critic_check.json").read_text()
+    )
+    assert filed["settings"]["states"] == 2 and filed["settings"]["rollouts"] == 3
+    assert checks[0]["acting"] == filed["summary"]["variance"]["td"]
     task = summary["tasks"]["CartPole-v1"]
     assert task["Safe-PPOC"]["seeds"] == task["Safe-PPOC (deviation)"]["seeds"] == [0, 1, 2]
     assert task["claims_new"] == verdicts(task["comparison_new"])
@@ -340,3 +356,50 @@ def test_reproduce_mujoco_with_the_new_arm_runs_four_stages(tmp_path: Path) -> N
     report = (tmp_path / "fig5" / "report.md").read_text()
     assert "| claim, Safe-PPOC (deviation) | verdict |" in report
     assert "Safe-PPOC with the deviation target scales" in report
+    assert "## Each Safe-PPOC arm's variance critic against Monte Carlo (seed 0)" in report
+    assert f"| CartPole-v1 | td | 0.5 | 512 | {mujoco_cell(checks[0]['acting'])} |" in report
+    # Launched again, nothing is trained or checked twice.
+    again: list[str] = []
+    reproduce_mujoco(tmp_path / "fig5", settings, echo=again.append)
+    assert not any(line.startswith(("check-critic", "checked")) for line in again)
+
+
+def mujoco_cell(e: dict[str, object]) -> str:
+    low, high = e["ratio_iqr"]  # type: ignore[misc]
+    ok = " ok" if e["calibrated"] else ""
+    return f"{e['median_ratio']:.2f} [{low:.2f}, {high:.2f}], {100 * e['within_factor_2']:.0f}%{ok}"  # type: ignore[operator]
+
+
+def test_a_run_without_its_checkpoint_is_retrained_and_its_log_compared(tmp_path: Path) -> None:
+    # The committed run keeps only its small files: the check trains it again from its config
+    # and says whether the log is the run's own; a log that differs is reported with its update.
+    from safeoc.deep.training import TRAINER
+    from safeoc.experiments.sweeps import train_deep_run
+    from safeoc.runs import RunFolder
+
+    cfg = PPOCConfig(env="CartPole-v1", total_steps=384, n_steps=128, n_minibatches=4)
+    run = tmp_path / "runs" / "cartpole"
+    train_deep_run(run, cfg)
+    RunFolder(run).checkpoint_file(TRAINER).unlink()
+    scratch = tmp_path / "retrained"
+    found = check_arm(run, tmp_path, scratch, states=2, rollouts=2)
+    assert found["checkpoint"] == "a retrained copy, its log equal to the run's bit for bit"
+    assert found["global_step"] == 384
+    assert first_difference(run, scratch / "cartpole") is None
+    progress = run / "progress.csv"
+    rows = progress.read_text().splitlines()
+    header = rows[0].split(",")
+    cells = rows[2].split(",")
+    column = header.index("value")
+    cells[column] = repr(float(cells[column]) * (1 + 1e-12))
+    progress.write_text("\n".join([*rows[:2], ",".join(cells), *rows[3:]]) + "\n")
+    assert first_difference(run, scratch / "cartpole") == 2
+    cells = rows[2].split(",")  # the clock's columns are not compared
+    cells[header.index("update_seconds")] = "12345.0"
+    progress.write_text("\n".join([*rows[:2], ",".join(cells), *rows[3:]]) + "\n")
+    assert first_difference(run, scratch / "cartpole") is None
+    shutil.rmtree(tmp_path / "arm_checks")
+    (scratch / "cartpole" / "progress.csv").write_text("\n".join(rows[:3]) + "\n")
+    RunFolder(scratch / "cartpole").checkpoint_file(TRAINER).unlink()
+    found = check_arm(run, tmp_path, scratch, states=2, rollouts=2)
+    assert found["checkpoint"] == "a retrained copy, its log equal to the run's bit for bit"

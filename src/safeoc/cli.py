@@ -587,6 +587,10 @@ def reproduce_mujoco_cmd(
         bool,
         Opt(help="Also Safe-PPOC with the default variance target (stages 3-4; Fig. 5: td)."),
     ] = False,
+    check_states: Annotated[
+        int, Opt(help="With --new-arm: states of the oracle's check of each arm's seed 0.")
+    ] = 30,
+    check_rollouts: Annotated[int, Opt(help="With --new-arm: roll-outs per state checked.")] = 50,
     backend: Annotated[BackendKind, Opt(help="Where runs train.")] = BackendKind.local,
     workers: Annotated[int, Opt(help="Local backend: runs in parallel, one thread each.")] = 1,
     address: Annotated[str | None, Opt(help="Ray backend: HOST:PORT of the cluster.")] = None,
@@ -611,6 +615,8 @@ def reproduce_mujoco_cmd(
         psi=psi,
         eval_episodes=eval_episodes,
         new_arm=new_arm,
+        check_states=check_states,
+        check_rollouts=check_rollouts,
     )
     with stopped_by_ctrl_c(lambda: SWEEP_STOP):
         summary = reproduce_mujoco(

@@ -17,6 +17,11 @@ on Ray) into ``DIR/runs``, then an evaluation and a report:
    ``result.json``, ``progress.csv`` and ``eval/evaluation.json``: ``--report-only`` rebuilds
    them from the committed run files.
 
+With ``new_arm``, stages 3 and 4 add Safe-PPOC with the new variance target (its psi sweep,
+then its own psi* on every task), and the Monte Carlo oracle checks seed 0 of each Safe-PPOC arm
+on each task (``experiments/arm_check.py``: ``DIR/arm_checks``, quoted by the report; a run
+whose checkpoint is gone is trained again into ``DIR/retrained`` first).
+
 ``DIR/provenance.json`` names the code that trained the runs (the git commit of the source
 tree, written when the command starts runs; the report quotes it).
 """
@@ -33,6 +38,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+from safeoc.experiments.arm_check import check_arms, read_arm_checks
 from safeoc.experiments.stats import (
     bootstrap_interval,
     iqm,
@@ -71,13 +77,18 @@ class Fig5Settings:
     variance_target: str = "td"
     # The variance target of the second Safe-PPOC arm (stages 3 and 4): the trainer's default.
     new_target: str = "deviation"
-    new_arm: bool = False  # train that arm too (stages 3 and 4)
+    new_arm: bool = False  # train that arm too (stages 3 and 4), then check both arms' critics
+    check_states: int = 30  # the oracle on seed 0 of each arm: states x roll-outs per state
+    check_rollouts: int = 50
     extra: dict[str, Any] = field(default_factory=dict)  # other PPOCConfig fields, all runs
 
     def __post_init__(self) -> None:
         for name in ("seeds", "sweep_seeds", "ppo_seeds", "steps", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        for name in ("check_states", "check_rollouts"):
+            if getattr(self, name) < 2:
+                raise ValueError(f"{name} must be >= 2, got {getattr(self, name)!r}")
         if not self.envs or self.sweep_env not in self.envs:
             raise ValueError(f"the sweep task {self.sweep_env!r} must be one of {self.envs}")
         if 0.0 not in self.psi_grid or any(p < 0 for p in self.psi_grid):
@@ -578,6 +589,7 @@ def render_report(summary: dict[str, Any]) -> str:
             ]
         lines.append("")
     lines += calibration_lines(summary.get("critic_calibration"))
+    lines += arm_check_lines(summary.get("arm_checks", []))
     if summary["psi_sweep"]:
         lines += [
             f"## The psi sweep on {s['sweep_env']}",
@@ -794,6 +806,7 @@ def report_mujoco(out: Path, settings: Fig5Settings) -> dict[str, Any]:
     )
     psi_rule["main_runs_psi"] = main_runs_psi(runs, settings)
     summary = summarise(runs, settings, psi_rule)
+    summary["arm_checks"] = arm_check_rows(out, runs, settings)
     summary["provenance"] = provenance_line(out)
     if (out / CALIBRATION_FILE).is_file():
         summary["critic_calibration"] = read_json(out / CALIBRATION_FILE)
@@ -868,4 +881,104 @@ def reproduce_mujoco(
         echo(f"psi* of {settings.new_target} = {new_psi}")
         stage(4, sweep_text(settings, psi_star, new_arm=True, new_psi_star=new_psi))
     evaluate_missing(runs_dir, settings.eval_episodes, echo)
+    if settings.new_arm:
+        checked = arm_check_runs(read_runs(runs_dir), settings, psi_star, new_psi)
+        check_arms(
+            [runs_dir / name for name in checked],
+            folder,
+            folder / RETRAINED_DIR,
+            settings.check_states,
+            settings.check_rollouts,
+            workers,
+            echo,
+        )
     return report_mujoco(folder, settings)
+
+
+RETRAINED_DIR = "retrained"  # runs trained again for their checkpoint (not committed)
+
+
+def arm_check_runs(
+    runs: list[Run], settings: Fig5Settings, psi_star: float, new_psi: float
+) -> list[str]:
+    """The run checked by the oracle for each Safe-PPOC arm on each task: seed 0 of the paper's
+    target at ``psi_star`` and of the new target at ``new_psi``."""
+    arms = ((settings.variance_target, psi_star), (settings.new_target, new_psi))
+    return [
+        r.name
+        for env in settings.envs
+        for target, psi in arms
+        for r in runs
+        if (r.env, r.options, r.psi, r.target, r.seed) == (env, 2, psi, target, 0)
+    ]
+
+
+def arm_check_rows(out: Path, runs: list[Run], settings: Fig5Settings) -> list[dict[str, Any]]:
+    """The filed checks of ``OUT/arm_checks`` (``arm_check``), one row per run, by task, the
+    paper's target first: its task, target and psi, the step checked, which checkpoint, the
+    acting head's and the constant predictor's calibration, and Q's squared error over the
+    variance."""
+    by_name = {r.name: r for r in runs}
+    rows = []
+    for check in read_arm_checks(out):
+        run = by_name.get(check["run"])
+        if run is None:
+            continue
+        variance = check["summary"]["variance"]
+        rows.append(
+            {
+                "run": run.name,
+                "env": run.env,
+                "target": run.target,
+                "psi": run.psi,
+                "step": check["global_step"],
+                "checkpoint": check["checkpoint"],
+                "acting": variance[run.target],
+                "constant": variance["constant"],
+                "floor": check["summary"]["q_squared_error_over_variance_median"],
+                "states": check["settings"]["states"],
+                "rollouts": check["settings"]["rollouts"],
+            }
+        )
+    order = {env: k for k, env in enumerate(settings.envs)}
+    rows.sort(
+        key=lambda r: (order.get(r["env"], len(order)), r["target"] != settings.variance_target)
+    )
+    return rows
+
+
+def arm_check_lines(rows: list[dict[str, Any]]) -> list[str]:
+    """The section on each arm's variance critic against the Monte Carlo oracle."""
+    if not rows:
+        return []
+
+    def cell(e: dict[str, Any]) -> str:
+        low, high = e["ratio_iqr"]
+        return (
+            f"{e['median_ratio']:.2f} [{low:.2f}, {high:.2f}], {100 * e['within_factor_2']:.0f}%"
+            + (" ok" if e["calibrated"] else "")
+        )
+
+    lines = [
+        "## Each Safe-PPOC arm's variance critic against Monte Carlo (seed 0)",
+        "",
+        f"`safeoc check-critic` on the final checkpoint of seed 0 of each arm "
+        f"({rows[0]['states']} states x {rows[0]['rollouts']} roll-outs from restored states; "
+        "`arm_checks/RUN/critic_check.json` and `calibration.png`): median sigma / Monte Carlo "
+        "variance of the head psi acts through [interquartile range], the share of states "
+        "within a factor 2 (ok: median in [0.67, 1.5] and at least 70% within a factor 2), the "
+        "constant predictor (the mean MC variance everywhere) beside it, and the median of "
+        "(Q - MC mean)^2 / MC variance. A checkpoint no longer kept was made again by training "
+        "the run again from its config.json; the column says so, and whether the retrained "
+        "log equals the run's.",
+        "",
+        "| task | target | psi | step | the acting head | constant | (Q - MC mean)^2 / MC "
+        "variance | checkpoint |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['env']} | {r['target']} | {r['psi']} | {r['step']:,} | {cell(r['acting'])} | "
+            f"{cell(r['constant'])} | {r['floor']:.2f} | {r['checkpoint']} |"
+        )
+    return [*lines, ""]

@@ -1,0 +1,122 @@
+"""The Monte Carlo oracle (``safeoc check-critic``) on chosen runs of an experiment.
+
+An experiment's reports quote the calibration of each Safe-PPOC arm's variance critic on one
+seed: ``check_arms`` checks each run given at its final checkpoint and files the check under
+``OUT/arm_checks/RUN/`` (``critic_check.json`` and ``calibration.png``, as ``check-critic``
+writes them, and ``source.json``, which says which checkpoint was checked). Run folders keep
+only their small files once committed; where a run's checkpoint is gone, the run is trained
+again from its ``config.json`` into a scratch folder, as the sweep runner trains it, and the
+retrained log is compared with the run's: equal means the checkpoint checked is the run's own
+(training is deterministic on one machine), and a difference is reported, never hidden.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from safeoc.io import read_json, write_json
+from safeoc.runs import RunFolder
+
+CHECKS_DIR = "arm_checks"
+SOURCE_FILE = "source.json"  # written last: a check without it is done again
+CHECK_SEED = 0  # the oracle's own seed (states drawn, roll-outs)
+OWN_CHECKPOINT = "the run's own final checkpoint"
+
+
+def logged_columns(progress: pd.DataFrame) -> list[str]:
+    """The columns of a progress log that training determines (not the clock's)."""
+    return [c for c in progress.columns if "seconds" not in c and c != "steps_per_second"]
+
+
+def first_difference(run: Path, copy: Path) -> int | None:
+    """The first update (1-based row of ``progress.csv``) at which the two runs' logs differ
+    in any value training determines, or None where they are equal bit for bit."""
+    a, b = (RunFolder(p).read_progress() for p in (run, copy))
+    columns = logged_columns(a)
+    if columns != logged_columns(b):
+        return 1
+    for row in range(min(len(a), len(b))):
+        left, right = a.iloc[row][columns], b.iloc[row][columns]
+        if not ((left == right) | (left.isna() & right.isna())).all():
+            return row + 1
+    return None if len(a) == len(b) else min(len(a), len(b)) + 1
+
+
+def retrain(run: Path, copy: Path) -> Path:
+    """Train ``run`` again from its ``config.json`` into ``copy`` (resumed where an earlier
+    call left a checkpoint there), as the sweep runner trains a run."""
+    from safeoc.deep.config import PPOCConfig
+    from safeoc.experiments.sweeps import train_deep_run
+
+    cfg = RunFolder(run).load_config(PPOCConfig)
+    copy.parent.mkdir(parents=True, exist_ok=True)
+    train_deep_run(copy, cfg)
+    return copy
+
+
+def checkpoint_source(run: Path, scratch: Path) -> tuple[Path, str]:
+    """The folder whose final checkpoint stands for ``run``'s, and how it came to be."""
+    from safeoc.deep.training import TRAINER
+
+    if RunFolder(run).has_checkpoint(TRAINER):
+        return run, OWN_CHECKPOINT
+    copy = retrain(run, scratch / run.name)
+    update = first_difference(run, copy)
+    if update is None:
+        return copy, "a retrained copy, its log equal to the run's bit for bit"
+    return copy, f"a retrained copy, whose log differs from the run's from update {update}"
+
+
+def check_arm(run: Path, out: Path, scratch: Path, states: int, rollouts: int) -> dict[str, Any]:
+    """``check-critic`` on ``run``'s final checkpoint (``checkpoint_source``), filed in
+    ``out/arm_checks/RUN``."""
+    from safeoc.experiments.critic_check import check_critic
+
+    where = out / CHECKS_DIR / run.name
+    folder, source = checkpoint_source(run, scratch)
+    check_critic(folder, states=states, rollouts=rollouts, seed=CHECK_SEED, out=where)
+    write_json(where / SOURCE_FILE, {"run": run.name, "checkpoint": source})
+    return read_arm_check(where)
+
+
+def read_arm_check(where: Path) -> dict[str, Any]:
+    """A filed check: its run, which checkpoint, and the oracle's result."""
+    return {**read_json(where / "critic_check.json"), **read_json(where / SOURCE_FILE)}
+
+
+def read_arm_checks(out: Path) -> list[dict[str, Any]]:
+    """Every check filed under ``out/arm_checks``, by run name."""
+    folder = out / CHECKS_DIR
+    if not folder.is_dir():
+        return []
+    found = sorted(p for p in folder.iterdir() if (p / SOURCE_FILE).is_file())
+    return [read_arm_check(p) for p in found]
+
+
+def check_arms(
+    runs: list[Path],
+    out: Path,
+    scratch: Path,
+    states: int = 30,
+    rollouts: int = 50,
+    workers: int = 1,
+    echo: Callable[[str], None] = print,
+) -> list[dict[str, Any]]:
+    """``check_arm`` on each of ``runs`` not checked yet, ``workers`` at a time (one thread
+    each); the filed checks of all of them."""
+    from safeoc.experiments.sweeps import single_thread
+
+    todo = [r for r in runs if not (out / CHECKS_DIR / r.name / SOURCE_FILE).is_file()]
+    for run in todo:
+        echo(f"check-critic {run.name} ({states} states x {rollouts} roll-outs)")
+    if todo:
+        with ProcessPoolExecutor(max_workers=workers, initializer=single_thread) as pool:
+            futures = [pool.submit(check_arm, r, out, scratch, states, rollouts) for r in todo]
+            for run, future in zip(todo, futures, strict=True):
+                echo(f"checked {run.name}: {future.result()['checkpoint']}")
+    return [read_arm_check(out / CHECKS_DIR / r.name) for r in runs]
