@@ -393,7 +393,13 @@ def test_a_run_without_its_checkpoint_is_retrained_and_its_log_compared(tmp_path
     column = header.index("value")
     cells[column] = repr(float(cells[column]) * (1 + 1e-12))
     progress.write_text("\n".join([*rows[:2], ",".join(cells), *rows[3:]]) + "\n")
-    assert first_difference(run, scratch / "cartpole") == 2
+    update, gap = first_difference(run, scratch / "cartpole")  # type: ignore[misc]
+    assert update == 2 and gap == pytest.approx(1e-12, rel=0.01)
+    found = check_arm(run, tmp_path, scratch, states=2, rollouts=2)  # the copy is not retrained
+    assert found["checkpoint"] == (
+        "a retrained copy, whose log differs from the run's from update 2 (by up to 1e-12 of a "
+        "value there)"
+    )
     cells = rows[2].split(",")  # the clock's columns are not compared
     cells[header.index("update_seconds")] = "12345.0"
     progress.write_text("\n".join([*rows[:2], ",".join(cells), *rows[3:]]) + "\n")

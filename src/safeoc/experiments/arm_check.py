@@ -12,11 +12,13 @@ retrained log is compared with the run's: equal means the checkpoint checked is 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 
 from safeoc.io import read_json, write_json
@@ -33,18 +35,23 @@ def logged_columns(progress: pd.DataFrame) -> list[str]:
     return [c for c in progress.columns if "seconds" not in c and c != "steps_per_second"]
 
 
-def first_difference(run: Path, copy: Path) -> int | None:
-    """The first update (1-based row of ``progress.csv``) at which the two runs' logs differ
-    in any value training determines, or None where they are equal bit for bit."""
+def first_difference(run: Path, copy: Path) -> tuple[int, float] | None:
+    """Where the two runs' logs first differ in a value training determines: the update
+    (1-based row of ``progress.csv``) and the largest relative difference in that row (inf
+    where a column or a row is missing); None where they are equal bit for bit."""
     a, b = (RunFolder(p).read_progress() for p in (run, copy))
     columns = logged_columns(a)
     if columns != logged_columns(b):
-        return 1
+        return 1, math.inf
     for row in range(min(len(a), len(b))):
-        left, right = a.iloc[row][columns], b.iloc[row][columns]
-        if not ((left == right) | (left.isna() & right.isna())).all():
-            return row + 1
-    return None if len(a) == len(b) else min(len(a), len(b)) + 1
+        left = a.iloc[row][columns].to_numpy(float)
+        right = b.iloc[row][columns].to_numpy(float)
+        same = (left == right) | (np.isnan(left) & np.isnan(right))
+        if not same.all():
+            scale = np.maximum(np.abs(left), np.abs(right))[~same]
+            gap = np.abs(left - right)[~same] / np.where(scale > 0, scale, 1.0)
+            return row + 1, float(np.nan_to_num(gap, nan=math.inf).max())
+    return None if len(a) == len(b) else (min(len(a), len(b)) + 1, math.inf)
 
 
 def retrain(run: Path, copy: Path) -> Path:
@@ -66,10 +73,14 @@ def checkpoint_source(run: Path, scratch: Path) -> tuple[Path, str]:
     if RunFolder(run).has_checkpoint(TRAINER):
         return run, OWN_CHECKPOINT
     copy = retrain(run, scratch / run.name)
-    update = first_difference(run, copy)
-    if update is None:
+    found = first_difference(run, copy)
+    if found is None:
         return copy, "a retrained copy, its log equal to the run's bit for bit"
-    return copy, f"a retrained copy, whose log differs from the run's from update {update}"
+    update, gap = found
+    return copy, (
+        f"a retrained copy, whose log differs from the run's from update {update} (by up to "
+        f"{gap:.1g} of a value there)"
+    )
 
 
 def check_arm(run: Path, out: Path, scratch: Path, states: int, rollouts: int) -> dict[str, Any]:
