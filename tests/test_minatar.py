@@ -72,6 +72,7 @@ def test_minatar_is_made_without_its_plotting_stack_which_loads_to_render() -> N
         "from safeoc.envs import make_env\n"
         "env = make_env('MinAtar/Breakout-v1', render_mode='rgb_array')\n"
         "env.reset(seed=0)\n"
+        "import inspect; inspect.getmodule(make_env)  # reads every module's __file__\n"
         "before = [m for m in ('seaborn', 'pandas', 'scipy.stats') if m in sys.modules\n"
         "          and type(sys.modules[m]).__name__ != 'DeferredModule']\n"
         "frame = env.render()\n"

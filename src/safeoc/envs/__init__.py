@@ -116,13 +116,15 @@ def import_lazily(name: str) -> None:
 class DeferredModule(types.ModuleType):
     """A stand-in for module ``name`` that imports it at the first access to an attribute the
     stand-in lacks and from then on hands every such access on to it (the real module replaces
-    the stand-in in ``sys.modules``). Unlike ``importlib.util.LazyLoader``'s modules, an
-    ``import name`` statement does not load it (the statement reads ``__spec__``, which the
-    stand-in has)."""
+    the stand-in in ``sys.modules``). Unlike ``importlib.util.LazyLoader``'s modules, neither
+    an ``import name`` statement (it reads ``__spec__``) nor ``inspect.getmodule``, which the
+    compiler calls and which reads every module's ``__file__``, loads it: the stand-in has
+    both."""
 
     def __init__(self, name: str, spec: importlib.machinery.ModuleSpec) -> None:
         super().__init__(name)
         self.__spec__ = spec
+        self.__file__ = spec.origin
 
     def __getattr__(self, attr: str) -> object:
         real = self.__dict__.get("_real")
