@@ -91,6 +91,25 @@ def test_minatar_is_made_without_its_plotting_stack_which_loads_to_render() -> N
     assert rest.startswith("(10, 10, 3) True (0.9677")
 
 
+def test_a_minatar_run_does_not_depend_on_numpys_blas_threads(tmp_path: Path) -> None:
+    # The acting copy's float32 products round otherwise on two BLAS threads than on one; the
+    # trainer keeps NumPy's BLAS on one thread, so the log is the same whatever the machine's.
+    import os
+    import subprocess
+    import sys
+
+    from safeoc.experiments.arm_check import first_difference
+
+    args = ["train", "deep", "--env", "MinAtar/Breakout-v1", "--psi", "0.1", "--options", "2"]
+    args += ["--num-envs", "8", "--n-steps", "64", "--steps", "512", "--no-progress"]
+    for threads in ("1", "2"):
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": threads, "OMP_NUM_THREADS": threads}
+        out = str(tmp_path / threads)
+        command = [sys.executable, "-m", "safeoc.cli", *args, "--no-tensorboard", "--out", out]
+        subprocess.run(command, check=True, env=env, capture_output=True)
+    assert first_difference(tmp_path / "1", tmp_path / "2") is None
+
+
 def test_a_deep_run_on_minatar_resumes_exactly(tmp_path: Path) -> None:
     # Safe-PPOC on Breakout's image flattened (a Box of 10 x 10 x 4 booleans): stopped after one
     # update and resumed, the run logs what the uninterrupted one logs, bit for bit.

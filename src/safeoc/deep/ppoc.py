@@ -27,6 +27,7 @@ from typing import Any, NamedTuple
 import gymnasium as gym
 import numpy as np
 import torch
+from threadpoolctl import threadpool_limits
 
 import safeoc
 from safeoc.checkpoint import CheckpointError, generator_from_state, generator_state
@@ -108,6 +109,9 @@ class SafePPOC:
     def __init__(self, cfg: PPOCConfig) -> None:
         self.cfg = cfg
         torch.set_num_threads(cfg.threads)
+        # NumPy's products (acting, arrival states) on one thread: small products run fastest
+        # so, and their rounding then does not depend on the machine's cores.
+        threadpool_limits(1, user_api="blas")
         self.envs = make_envs(cfg.env, cfg.num_envs, cfg.subprocess_envs, cfg.env_kwargs)
         obs_dim = self.envs.single_observation_space.shape[0]
         act_space = self.envs.single_action_space
