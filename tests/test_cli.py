@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import matplotlib.image as mpimg
 import pytest
@@ -181,3 +182,29 @@ def test_a_missing_optional_dependency_is_one_line_naming_its_extra(
     err = capsys.readouterr().err
     assert err.startswith("error: ") and err.count("\n") == 1
     assert "torch" in err and "pip install -e '.[deep]'" in err
+
+
+def test_every_command_listing_says_what_it_does() -> None:
+    """A command's line in ``--help`` is its docstring's first sentence, cut by click at the
+    first ". ": it must not end at an abbreviation (e.g. "Fig.") or be empty."""
+    import typer
+    import typer.main
+
+    from safeoc.cli import app
+
+    def commands(group: Any, ctx: typer.Context) -> list[tuple[str, Any]]:
+        found = []
+        for name in group.list_commands(ctx):
+            command = group.get_command(ctx, name)
+            found.append((name, command))
+            if hasattr(command, "list_commands"):
+                found += [(f"{name} {n}", c) for n, c in commands(command, ctx)]
+        return found
+
+    root = typer.main.get_command(app)
+    listed = commands(root, typer.Context(root))
+    assert len(listed) > 15
+    for name, command in listed:
+        line = command.get_short_help_str(limit=200)
+        assert line.strip(), name
+        assert not line.endswith(("Fig.", "e.g.", "i.e.", "Eq.", "vs.")), (name, line)

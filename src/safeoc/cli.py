@@ -598,7 +598,7 @@ def reproduce_mujoco_cmd(
         bool, Opt(help="Only rebuild the report and figures from the finished runs in OUT/runs.")
     ] = False,
 ) -> None:
-    """The paper's Fig. 5: a psi sweep, PPO, PPOC and Safe-PPOC over seeds, a report."""
+    """Figure 5 of the paper: a psi sweep, PPO, PPOC and Safe-PPOC over seeds, a report."""
     try:
         from safeoc.experiments.mujoco import LAST, Fig5Settings, reproduce_mujoco
     except ImportError as err:
