@@ -85,9 +85,11 @@ def test_every_committed_run_is_a_run_of_the_stage2_file_with_its_settings(
 
     runs_dir = ROOT / "results" / "mujoco" / "runs"
     sweep = load_sweep(ROOT / "examples" / "sweeps" / "fig5_stage2.toml", runs_dir)
-    assert sorted(Path(r.folder).name for r in sweep.runs) == sorted(
-        d.name for d in runs_dir.iterdir()
-    )
+    stage2 = {Path(r.folder).name for r in sweep.runs}
+    committed = {d.name for d in runs_dir.iterdir() if d.is_dir()}
+    assert stage2 <= committed
+    # Any other run is of the second Safe-PPOC arm (stages 3-4).
+    assert all("variance_target=deviation" in name for name in committed - stage2)
     for spec in sweep.runs:
         assert spec.config["variance_target"] == "td"
         check_run_config(Path(spec.folder), PPOCConfig(**spec.config))
@@ -113,6 +115,10 @@ def test_psi_rule_takes_the_largest_psi_within_the_bar() -> None:
         rows_with({0.0: [100, 100], 0.1: [50, 50], 0.2: [1, 1], 0.5: [0, 0]}), settings
     )
     assert rule["psi_star"] == 0.1 and rule["no_psi_within_bar"]
+    rule = choose_psi(  # "at least 90%": a mean exactly at the bar is within it
+        rows_with({0.0: [100, 100], 0.1: [95, 95], 0.2: [90, 90], 0.5: [50, 50]}), settings
+    )
+    assert rule["bar"] == 90.0 and rule["psi_star"] == 0.2
     with pytest.raises(ValueError, match=r"psi 0\.5 has 1 of 2 runs"):
         choose_psi(rows_with({0.0: [1, 1], 0.1: [1, 1], 0.2: [1, 1], 0.5: [1]}), settings)
 
@@ -292,12 +298,16 @@ def test_stage3_adds_the_new_targets_sweep_and_keeps_every_committed_run(tmp_pat
     generated.write_text(sweep_text(Fig5Settings(), 1.0, new_arm=True))
     committed = names(ROOT / "examples" / "sweeps" / "fig5_stage3.toml", runs_dir)
     assert committed == names(generated, runs_dir)
-    added = set(committed) - {d.name for d in runs_dir.iterdir()}
+    stage2 = names(ROOT / "examples" / "sweeps" / "fig5_stage2.toml", runs_dir)
+    assert set(stage2) <= {d.name for d in runs_dir.iterdir() if d.is_dir()}
+    added = set(committed) - set(stage2)
     assert len(added) == 7 * 5 and all("variance_target=deviation" in n for n in added)
     # Stage 4 with a psi of the grid: seeds 5-9 of Hopper-v5 and 0-9 of the other two tasks.
     stage4 = tmp_path / "stage4.toml"
     stage4.write_text(sweep_text(Fig5Settings(), 1.0, new_arm=True, new_psi_star=0.2))
-    assert len(set(names(stage4, runs_dir)) - set(committed)) == 5 + 10 + 10
+    added4 = set(names(stage4, runs_dir)) - set(committed)
+    assert len(added4) == 5 + 10 + 10
+    assert all("variance_target=deviation" in n and "psi=0.2_" in n for n in added4)
     with pytest.raises(ValueError, match="after stage 2"):
         sweep_text(Fig5Settings(), None, new_arm=True)
 
@@ -409,3 +419,32 @@ def test_a_run_without_its_checkpoint_is_retrained_and_its_log_compared(tmp_path
     RunFolder(scratch / "cartpole").checkpoint_file(TRAINER).unlink()
     found = check_arm(run, tmp_path, scratch, states=2, rollouts=2)
     assert found["checkpoint"] == "a retrained copy, its log equal to the run's bit for bit"
+
+
+def test_a_log_of_an_older_trainer_is_compared_on_the_columns_both_logs_have(
+    tmp_path: Path,
+) -> None:
+    # A committed run trained before some diagnostics were logged lacks their columns: the
+    # retrained copy's log is compared on the shared ones, and the report names the others.
+    import pandas as pd
+
+    from safeoc.experiments.arm_check import comparison_text
+    from safeoc.experiments.sweeps import train_deep_run
+
+    cfg = PPOCConfig(env="CartPole-v1", total_steps=256, n_steps=128, n_minibatches=4)
+    run, copy = tmp_path / "run", tmp_path / "copy"
+    train_deep_run(run, cfg)
+    shutil.copytree(run, copy)
+    old = pd.read_csv(run / "progress.csv")
+    old.drop(columns=["side_variance_raw", "sigma_mean"]).to_csv(run / "progress.csv", index=False)
+    assert first_difference(run, copy) is None
+    assert comparison_text(run, copy) == (
+        "a retrained copy, its log equal to the run's bit for bit in the columns both logs have "
+        "(not in both: side_variance_raw, sigma_mean)"
+    )
+    changed = old.drop(columns=["side_variance_raw"])
+    changed.loc[1, "value"] *= 1 + 1e-9  # a shared column still counts
+    changed.to_csv(run / "progress.csv", index=False)
+    update, gap = first_difference(run, copy)  # type: ignore[misc]
+    assert update == 2 and gap == pytest.approx(1e-9, rel=0.01)
+    assert comparison_text(run, copy).endswith("(not in both: side_variance_raw)")

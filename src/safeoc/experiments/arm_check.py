@@ -35,14 +35,20 @@ def logged_columns(progress: pd.DataFrame) -> list[str]:
     return [c for c in progress.columns if "seconds" not in c and c != "steps_per_second"]
 
 
+def unshared_columns(run: Path, copy: Path) -> list[str]:
+    """The columns training determines that only one of the two logs has (a run trained by
+    an older commit logs fewer diagnostics than today's trainer)."""
+    a, b = (set(logged_columns(RunFolder(p).read_progress())) for p in (run, copy))
+    return sorted(a ^ b)
+
+
 def first_difference(run: Path, copy: Path) -> tuple[int, float] | None:
-    """Where the two runs' logs first differ in a value training determines: the update
-    (1-based row of ``progress.csv``) and the largest relative difference in that row (inf
-    where a column or a row is missing); None where they are equal bit for bit."""
+    """Where the two runs' logs first differ in a value training determines, over the columns
+    both logs have: the update (1-based row of ``progress.csv``) and the largest relative
+    difference in that row (inf where a row is missing); None where they are equal bit for
+    bit."""
     a, b = (RunFolder(p).read_progress() for p in (run, copy))
-    columns = logged_columns(a)
-    if columns != logged_columns(b):
-        return 1, math.inf
+    columns = [c for c in logged_columns(a) if c in set(logged_columns(b))]
     for row in range(min(len(a), len(b))):
         left = a.iloc[row][columns].to_numpy(float)
         right = b.iloc[row][columns].to_numpy(float)
@@ -52,6 +58,23 @@ def first_difference(run: Path, copy: Path) -> tuple[int, float] | None:
             gap = np.abs(left - right)[~same] / np.where(scale > 0, scale, 1.0)
             return row + 1, float(np.nan_to_num(gap, nan=math.inf).max())
     return None if len(a) == len(b) else (min(len(a), len(b)) + 1, math.inf)
+
+
+def comparison_text(run: Path, copy: Path) -> str:
+    """How the retrained copy's log compares with the run's, in words."""
+    found = first_difference(run, copy)
+    if found is None:
+        text = "a retrained copy, its log equal to the run's bit for bit"
+    else:
+        update, gap = found
+        text = (
+            f"a retrained copy, whose log differs from the run's from update {update} (by up "
+            f"to {gap:.1g} of a value there)"
+        )
+    unshared = unshared_columns(run, copy)
+    if unshared:
+        text += f" in the columns both logs have (not in both: {', '.join(unshared)})"
+    return text
 
 
 def retrain(run: Path, copy: Path) -> Path:
@@ -73,14 +96,7 @@ def checkpoint_source(run: Path, scratch: Path) -> tuple[Path, str]:
     if RunFolder(run).has_checkpoint(TRAINER):
         return run, OWN_CHECKPOINT
     copy = retrain(run, scratch / run.name)
-    found = first_difference(run, copy)
-    if found is None:
-        return copy, "a retrained copy, its log equal to the run's bit for bit"
-    update, gap = found
-    return copy, (
-        f"a retrained copy, whose log differs from the run's from update {update} (by up to "
-        f"{gap:.1g} of a value there)"
-    )
+    return copy, comparison_text(run, copy)
 
 
 def check_arm(run: Path, out: Path, scratch: Path, states: int, rollouts: int) -> dict[str, Any]:
