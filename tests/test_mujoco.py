@@ -201,7 +201,11 @@ def test_report_is_rebuilt_from_run_folders(
     args += ["--sweep-seeds", "4", "--ppo-seeds", "3", "--report-only"]
     assert main(args) == 0
     assert "psi* = 0.5" in capsys.readouterr().out
-    summary = json.loads((tmp_path / "fig5" / "summary.json").read_text())
+    written = (tmp_path / "fig5" / "summary.json").read_bytes()
+    # What a launch would train and check is not what the runs show: the same summary.
+    assert main([*args, "--new-arm", "--check-states", "7"]) == 0
+    assert (tmp_path / "fig5" / "summary.json").read_bytes() == written
+    summary = json.loads(written)
     assert summary["psi_rule"]["psi_star"] == 0.5
     task = summary["tasks"]["Walker2d-v5"]
     final = {k: np.array([r[-50:].mean() for r in v]) for k, v in series.items()}
@@ -233,7 +237,10 @@ def test_report_is_rebuilt_from_run_folders(
     )
     assert main(args) == 0
     report = (tmp_path / "fig5" / "report.md").read_text()
-    assert "Trained by safeoc commit `abc123`, resumed by `def456`." in report
+    assert (
+        "Trained by safeoc commit `abc123`; launched again (resuming runs or adding new ones) "
+        "by `def456`." in report
+    )
     # Nothing to report on is one line.
     assert main(["reproduce", "mujoco", "--out", str(tmp_path / "none"), "--report-only"]) == 2
     assert "holds no runs" in capsys.readouterr().err
@@ -288,7 +295,8 @@ def test_provenance_keeps_the_first_commit_and_lists_later_ones(
     assert saved["commit"] == "aaa"
     assert [r["commit"] for r in saved["resumed_by"]] == ["bbb", "ccc"]
     assert mujoco.provenance_line(tmp_path) == (
-        "Trained by safeoc commit `aaa`, resumed by `bbb`, `ccc`."
+        "Trained by safeoc commit `aaa`; launched again (resuming runs or adding new ones) by "
+        "`bbb`, `ccc`."
     )
 
 
@@ -325,13 +333,26 @@ def test_the_psi_rule_reads_each_targets_own_sweep() -> None:
         choose_psi(rows, s, "dve")
 
 
-def test_reproduce_mujoco_with_the_new_arm_runs_four_stages(tmp_path: Path) -> None:
+def test_reproduce_mujoco_with_the_new_arm_runs_four_stages(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     # Stages 3-4 add Safe-PPOC with the default target beside the paper's, psi* by its own
-    # sweep; the report sets both arms against the same PPOC runs.
+    # sweep; the report sets both arms against the same PPOC runs. The rule's outcome is fixed
+    # per target here (td 0.5, deviation 0.25), so that the arms differ and every place that
+    # must take the new arm's psi* (stage 4, the oracle's checks, the report) shows which one
+    # it took.
+    real_rule = mujoco.choose_psi
+    asked: list[str | None] = []
+
+    def fixed_rule(rows: list[dict[str, object]], s: Fig5Settings, target: str | None = None):
+        asked.append(target)
+        return {**real_rule(rows, s, target), "psi_star": 0.25 if target == "deviation" else 0.5}
+
+    monkeypatch.setattr(mujoco, "choose_psi", fixed_rule)
     settings = Fig5Settings(
         envs=("CartPole-v1",),
         sweep_env="CartPole-v1",
-        psi_grid=(0.0, 0.5),
+        psi_grid=(0.0, 0.25, 0.5),
         seeds=3,
         sweep_seeds=2,
         ppo_seeds=2,
@@ -344,12 +365,30 @@ def test_reproduce_mujoco_with_the_new_arm_runs_four_stages(tmp_path: Path) -> N
     )
     lines: list[str] = []
     summary = reproduce_mujoco(tmp_path / "fig5", settings, echo=lines.append)
-    assert "psi* of deviation = 0.5" in lines
-    # The oracle checked seed 0 of each arm, at its own final checkpoint.
+    assert "psi* = 0.5" in lines and "psi* of deviation = 0.25" in lines
+    assert asked[:2] == [None, "deviation"]
+    finals: dict[tuple[str, float, int], float] = {}
+    for folder in (tmp_path / "fig5" / "runs").iterdir():
+        if (
+            folder.is_dir()
+            and int(json.loads((folder / "config.json").read_text())["n_options"]) == 2
+        ):
+            cfg = json.loads((folder / "config.json").read_text())
+            target = "ppoc" if cfg["psi"] == 0 else cfg["variance_target"]
+            result = json.loads((folder / "result.json").read_text())
+            finals[(target, cfg["psi"], cfg["seed"])] = result["final_return"]
+    assert sorted(k for k in finals if k[0] == "deviation") == [
+        ("deviation", 0.25, 0),
+        ("deviation", 0.25, 1),
+        ("deviation", 0.25, 2),  # stage 4: seed 2 at the new arm's own psi*
+        ("deviation", 0.5, 0),
+        ("deviation", 0.5, 1),
+    ]
+    # The oracle checked seed 0 of each arm at that arm's psi, at its own final checkpoint.
     checks = summary["arm_checks"]
     assert [(c["target"], c["psi"], c["step"]) for c in checks] == [
         ("td", 0.5, 512),
-        ("deviation", 0.5, 512),
+        ("deviation", 0.25, 512),
     ]
     assert all("seed=0" in c["run"] and c["checkpoint"] == OWN_CHECKPOINT for c in checks)
     filed = json.loads(
@@ -358,11 +397,23 @@ def test_reproduce_mujoco_with_the_new_arm_runs_four_stages(tmp_path: Path) -> N
     assert filed["settings"]["states"] == 2 and filed["settings"]["rollouts"] == 3
     assert checks[0]["acting"] == filed["summary"]["variance"]["td"]
     task = summary["tasks"]["CartPole-v1"]
-    assert task["Safe-PPOC"]["seeds"] == task["Safe-PPOC (deviation)"]["seeds"] == [0, 1, 2]
+    new = task["Safe-PPOC (deviation)"]
+    assert task["Safe-PPOC"]["seeds"] == new["seeds"] == [0, 1, 2] and new["psi"] == 0.25
+    # Both arms against the same PPOC runs: the new arm's ratio of mean final returns.
+    ppoc = [finals[("ppoc", 0.0, k)] for k in range(3)]
+    deviation = [finals[("deviation", 0.25, k)] for k in range(3)]
+    assert task["comparison_new"]["return_ratio"] == pytest.approx(
+        np.mean(deviation) / np.mean(ppoc)
+    )
+    td = [finals[("td", 0.5, k)] for k in range(3)]
+    assert task["comparison"]["return_ratio"] == pytest.approx(np.mean(td) / np.mean(ppoc))
     assert task["claims_new"] == verdicts(task["comparison_new"])
-    assert summary["psi_rule_new"]["psi_star"] == 0.5
-    runs = list((tmp_path / "fig5" / "runs").glob("*variance_target=deviation*"))
-    assert len(runs) == 3  # two sweep seeds, then seed 2 in stage 4
+    # The new arm's sweep table holds its own runs only.
+    for psi in (0.25, 0.5):
+        assert summary["psi_sweep_new"][str(psi)]["per_seed_final_return"] == [
+            finals[("deviation", psi, k)] for k in range(2)
+        ]
+    assert summary["psi_rule_new"]["psi_star"] == 0.25
     report = (tmp_path / "fig5" / "report.md").read_text()
     assert "| claim, Safe-PPOC (deviation) | verdict |" in report
     assert "Safe-PPOC with the deviation target scales" in report
@@ -448,3 +499,28 @@ def test_a_log_of_an_older_trainer_is_compared_on_the_columns_both_logs_have(
     update, gap = first_difference(run, copy)  # type: ignore[misc]
     assert update == 2 and gap == pytest.approx(1e-9, rel=0.01)
     assert comparison_text(run, copy).endswith("(not in both: side_variance_raw)")
+
+
+def test_an_arm_check_with_undefined_values_is_a_row_of_na() -> None:
+    # A check whose estimator had no valid state files null (JSON's NaN) for its ratios.
+    from safeoc.experiments.mujoco import arm_check_lines
+
+    empty = {"median_ratio": None, "ratio_iqr": [None, None], "within_factor_2": None}
+    good = {"median_ratio": 1.234, "ratio_iqr": [0.5, 2.0], "within_factor_2": 0.75}
+    row = {
+        "env": "Hopper-v5",
+        "target": "td",
+        "psi": 1.0,
+        "step": 1_000_000,
+        "acting": {**empty, "calibrated": False},
+        "constant": {**good, "calibrated": True},
+        "floor": float("nan"),
+        "checkpoint": "here",
+        "states": 30,
+        "rollouts": 50,
+    }
+    line = arm_check_lines([row])[-2]
+    assert line == (
+        "| Hopper-v5 | td | 1.0 | 1,000,000 | n/a [n/a, n/a], n/a% | 1.23 [0.50, 2.00], 75% ok | "
+        "n/a | here |"
+    )

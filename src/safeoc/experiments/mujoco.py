@@ -29,6 +29,7 @@ tree, written when the command starts runs; the report quotes it).
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -383,13 +384,23 @@ def main_runs_psi(runs: list[Run], settings: Fig5Settings) -> float | None:
     return found.pop() if len(found) == 1 else None
 
 
+# Settings that say what a launch trains and checks, not what the finished runs show: left out
+# of summary.json, so that --report-only writes the same file with or without them.
+LAUNCH_ONLY = ("new_arm", "check_states", "check_rollouts")
+
+
+def reported_settings(settings: Fig5Settings) -> dict[str, Any]:
+    return {k: v for k, v in asdict(settings).items() if k not in LAUNCH_ONLY}
+
+
 def summarise(runs: list[Run], settings: Fig5Settings, psi_rule: dict[str, Any]) -> dict[str, Any]:
     """Everything the report shows, from the finished runs: Safe-PPOC is psi_rule's
     ``main_runs_psi`` where stage 2 has run, its ``psi_star`` otherwise."""
     psi_star = psi_rule.get("main_runs_psi") or psi_rule["psi_star"]
     new_rule = new_arm_rule(runs, settings)
     new_psi = new_rule["psi_star"] if new_rule else None
-    out: dict[str, Any] = {"settings": asdict(settings), "psi_rule": psi_rule, "tasks": {}}
+    out: dict[str, Any] = {"settings": reported_settings(settings), "psi_rule": psi_rule}
+    out["tasks"] = {}
     if new_rule:
         out["psi_rule_new"] = new_rule
     for k, env in enumerate(settings.envs):
@@ -766,7 +777,8 @@ def code_commit() -> str | None:
 
 def record_provenance(out: Path) -> None:
     """Write ``provenance.json`` (the training code's commit) unless the folder has one; a
-    later commit that resumes the runs is added under ``resumed_by``."""
+    later commit launching the experiment again (to resume its runs or add new ones) is added
+    under ``resumed_by``."""
     import safeoc
 
     path = out / PROVENANCE_FILE
@@ -787,7 +799,10 @@ def provenance_line(out: Path) -> str:
     saved = read_json(path)
     line = f"Trained by safeoc commit `{saved.get('commit') or 'unknown'}`"
     later = [r.get("commit") or "unknown" for r in saved.get("resumed_by", [])]
-    return line + (f", resumed by {', '.join(f'`{c}`' for c in later)}." if later else ".")
+    if not later:
+        return line + "."
+    again = ", ".join(f"`{c}`" for c in later)
+    return f"{line}; launched again (resuming runs or adding new ones) by {again}."
 
 
 def report_mujoco(out: Path, settings: Fig5Settings) -> dict[str, Any]:
@@ -952,11 +967,15 @@ def arm_check_lines(rows: list[dict[str, Any]]) -> list[str]:
     if not rows:
         return []
 
+    def fixed(x: float | None, digits: int = 2) -> str:
+        """A value of the filed check; JSON keeps an undefined one (no valid state) as null."""
+        return "n/a" if x is None or not math.isfinite(x) else f"{x:.{digits}f}"
+
     def cell(e: dict[str, Any]) -> str:
         low, high = e["ratio_iqr"]
-        return (
-            f"{e['median_ratio']:.2f} [{low:.2f}, {high:.2f}], {100 * e['within_factor_2']:.0f}%"
-            + (" ok" if e["calibrated"] else "")
+        within = None if e["within_factor_2"] is None else 100 * e["within_factor_2"]
+        return f"{fixed(e['median_ratio'])} [{fixed(low)}, {fixed(high)}], {fixed(within, 0)}%" + (
+            " ok" if e["calibrated"] else ""
         )
 
     lines = [
@@ -979,6 +998,6 @@ def arm_check_lines(rows: list[dict[str, Any]]) -> list[str]:
     for r in rows:
         lines.append(
             f"| {r['env']} | {r['target']} | {r['psi']} | {r['step']:,} | {cell(r['acting'])} | "
-            f"{cell(r['constant'])} | {r['floor']:.2f} | {r['checkpoint']} |"
+            f"{cell(r['constant'])} | {fixed(r['floor'])} | {r['checkpoint']} |"
         )
     return [*lines, ""]
