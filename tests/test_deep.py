@@ -446,12 +446,15 @@ def test_cli_train_deep(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
 def test_evaluate_deep_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "run"
     assert main([*TINY_DEEP_RUN, "--out", str(out), "--no-progress", "--no-tensorboard"]) == 0
-    assert main(["evaluate", str(out), "--episodes", "2"]) == 0
+    assert main(["evaluate", str(out), "--episodes", "20"]) == 0
     printed = capsys.readouterr().out
     assert "deterministic" in printed and "stochastic" in printed
     result = json.loads((out / "eval" / "evaluation.json").read_text())
     for mode in ("deterministic", "stochastic"):
-        assert len(result[mode]["returns"]) == 2 and result[mode]["mean_return"] > 0
+        returns = np.array(result[mode]["returns"])
+        assert len(returns) == 20 and result[mode]["mean_return"] == pytest.approx(returns.mean())
+        assert result[mode]["std_return"] == pytest.approx(returns.std(ddof=1))
+        assert result[mode]["cvar_10"] == pytest.approx(np.sort(returns)[:2].mean())  # worst 2
         steps = sum(n for _, n in result[mode]["first_episode_option_segments"])
         assert steps == result[mode]["returns"][0]  # CartPole pays 1 per step
     assert main(["evaluate", str(out), "--exact"]) == 2

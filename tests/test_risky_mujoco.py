@@ -115,9 +115,17 @@ def test_bad_settings_are_refused(kw: dict[str, object], message: str) -> None:
 
 
 def write_run(
-    runs: Path, psi: float, target: str, seed: int, level: float, spread: float, cvar: float
+    runs: Path,
+    psi: float,
+    target: str,
+    seed: int,
+    level: float,
+    spread: float,
+    cvar: float,
+    eval_level: float | None = None,
 ) -> None:
-    """A finished run as the sweep leaves it (no checkpoint): config, result, progress, eval."""
+    """A finished run as the sweep leaves it (no checkpoint): config, result, progress, eval
+    (its mean return ``eval_level``, by default the training returns' ``level``)."""
     folder = runs / f"psi={psi}_target={target}_seed={seed}"
     folder.mkdir(parents=True)
     config = {"env": "safeoc/RiskyHopper-v0", "psi": psi, "variance_target": target, "seed": seed}
@@ -128,7 +136,7 @@ def write_run(
     (folder / "progress.csv").write_text("\n".join(rows) + "\n")
     (folder / "eval").mkdir()
     stochastic = {
-        "mean_return": level,
+        "mean_return": level if eval_level is None else eval_level,
         "std_return": spread,
         "cvar_10": cvar,
         "penalty_events": {"per_episode": spread / 100},
@@ -186,9 +194,76 @@ def test_the_report_decides_the_claims_by_the_stated_rules(tmp_path: Path) -> No
         ((5.0, 9.0), None, 0.0, 1.0, "holds"),
         ((-9.0, -5.0), None, 0.0, 1.0, "is contradicted"),
         ((float("nan"), float("nan")), 1.0, None, 1.0, "inconclusive"),
+        # "wholly on the claimed side": a CI that reaches the bound is not
+        ((0.5, 1.0), 1.0, None, 0.95, "inconclusive"),
+        ((0.0, 5.0), None, 0.0, 0.95, "inconclusive"),
+        ((1.0, 1.5), 1.0, None, 0.95, "inconclusive"),
+        # "a ratio of mean returns >= 0.9": the bar itself is within it
+        ((0.5, 0.9), 1.0, None, 0.9, "holds"),
     ],
 )
 def test_a_claims_verdict(
     ci: tuple[float, float], below: float | None, above: float | None, ratio: float, expected: str
 ) -> None:
     assert verdict(ci, below, above, ratio) == expected
+
+
+def test_the_claims_read_the_evaluation_and_wait_for_every_planned_seed(tmp_path: Path) -> None:
+    # Training returns put Safe-PPOC (deviation, psi* 1.0 by seeds 0-1) at 0.78 of PPOC over
+    # the four seeds, its final policies' evaluation at 0.95: the bar reads the evaluation. A
+    # run of a seed outside the experiment (seed 4 of 4) changes nothing; a planned seed
+    # without its evaluation leaves the claims unfinished.
+    runs = tmp_path / "risky" / "runs"
+    for seed in range(4):
+        write_run(runs, 0.0, "deviation", seed, 1000 + seed, 100 + seed, 700 + seed)
+        write_run(runs, 0.5, "td", seed, 1000 - seed, 100 - seed, 700 - seed)
+        level = 950 + seed if seed < 2 else 600 + seed
+        write_run(runs, 1.0, "deviation", seed, level, 50 + seed, 800 + seed, 950 + seed)
+        if seed < 2:
+            write_run(runs, 1.0, "td", seed, 500, 10, 300)
+            write_run(runs, 0.5, "deviation", seed, 990, 90, 710)
+    write_run(runs, 1.0, "deviation", 4, 0.0, 5000.0, -5000.0, 0.0)  # not planned
+    small = RiskySettings(
+        envs=("safeoc/RiskyHopper-v0",), psi_grid=(0.5, 1.0), seeds=4, sweep_seeds=2, steps=4096
+    )
+    summary = reproduce_risky(tmp_path / "risky", small, report_only=True)
+    assert summary["runs_finished"] == summary["runs_planned"] == 16
+    safe = summary["tasks"]["safeoc/RiskyHopper-v0"]["Safe-PPOC (deviation)"]
+    assert safe["psi"] == 1.0 and safe["final_return"]["mean"] < 0.8 * 1002
+    claims = summary["tasks"]["safeoc/RiskyHopper-v0"]["claims"]["Safe-PPOC (deviation) vs PPOC"]
+    assert claims["return_ratio"] == pytest.approx(951.5 / 1001.5)
+    assert claims["std_ratio"] == pytest.approx(51.5 / 101.5)
+    assert set(claims["verdicts"].values()) == {"holds"}
+    (runs / "psi=1.0_target=deviation_seed=3" / "eval" / "evaluation.json").unlink()
+    summary = reproduce_risky(tmp_path / "risky", small, report_only=True)
+    claims = summary["tasks"]["safeoc/RiskyHopper-v0"]["claims"]["Safe-PPOC (deviation) vs PPOC"]
+    assert claims == {"unfinished": {"Safe-PPOC (deviation)": 3, "PPOC": 4}}
+
+
+def test_the_bootstrap_count_is_the_rules(tmp_path: Path) -> None:
+    import re
+
+    from safeoc.experiments import risky_mujoco
+
+    header = (ROOT / "examples" / "sweeps" / "risky_stage1.toml").read_text()
+    stated = re.search(r"([\d,]+) resamples", header)
+    assert stated is not None
+    assert int(stated.group(1).replace(",", "")) == risky_mujoco.RESAMPLES
+
+
+def test_a_learning_curve_is_the_mean_and_sample_std_over_seeds() -> None:
+    import numpy as np
+
+    from safeoc.experiments.risky_mujoco import RiskyRun, learning_curve
+
+    def run(seed: int, returns: list[float]) -> RiskyRun:
+        steps = np.arange(1.0, len(returns) + 1)
+        nan = float("nan")
+        return RiskyRun(
+            "r", "e", 0.0, "td", seed, steps, np.array(returns), nan, nan, nan, nan, nan
+        )
+
+    curve = learning_curve([run(0, [1.0, 2.0, 5.0]), run(1, [3.0, 6.0]), run(2, [5.0, 7.0])])
+    assert curve["steps"] == [1.0, 2.0]
+    assert curve["mean"] == pytest.approx([3.0, 5.0])
+    assert curve["std"] == pytest.approx([2.0, np.std([2.0, 6.0, 7.0], ddof=1)])

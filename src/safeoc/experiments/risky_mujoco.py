@@ -196,7 +196,7 @@ def read_run(folder: Path) -> RiskyRun | None:
         name=folder.name,
         env=cfg["env"],
         psi=float(cfg["psi"]),
-        target=str(cfg.get("variance_target", "td")),
+        target=str(cfg.get("variance_target", "td")),  # configs older than the setting: td
         seed=int(cfg["seed"]),
         steps=progress["global_step"].to_numpy(float),
         returns=progress["episodic_return"].to_numpy(float),
@@ -280,7 +280,10 @@ def verdict(
     claimed_above: float | None,
     return_ratio: float,
 ) -> str:
-    """A claim's verdict by the rules of the stage-1 sweep file (see ``CLAIM_RULES``)."""
+    """A claim's verdict by the rules in the header of ``examples/sweeps/risky_stage1.toml``:
+    "holds" when the CI lies wholly on the claimed side of the bound and the ratio of mean
+    returns is at least ``RETURN_BAR``, "holds at a return cost" when only the CI does, "is
+    contradicted" when it lies wholly on the other side, "inconclusive" otherwise."""
     low, high = ci
     if np.isnan(low):
         return "inconclusive"
@@ -331,13 +334,16 @@ def arms_of(
 
 
 def learning_curve(runs: list[RiskyRun]) -> dict[str, list[float]]:
-    """Mean and std over seeds of the logged return on the shortest run's steps."""
+    """Mean and sample std (ddof 1) over seeds of the logged return on the shortest run's
+    steps (std 0 where fewer than two seeds, or a seed has no return logged yet)."""
+    from safeoc.experiments.stats import sample_std
+
     n = min(len(r.returns) for r in runs)
     curves = np.stack([r.returns[:n] for r in runs])
     return {
         "steps": runs[0].steps[:n].tolist(),
         "mean": np.nanmean(curves, axis=0).tolist(),
-        "std": (np.nanstd(curves, axis=0) if len(runs) > 1 else np.zeros(n)).tolist(),
+        "std": np.nan_to_num(sample_std(curves, 0)).tolist(),
     }
 
 
@@ -377,8 +383,9 @@ def summarise(runs: list[RiskyRun], settings: RiskySettings) -> dict[str, Any]:
             c = compare(evaluated[a], evaluated[b], seed=k)
             task["claims"][f"{a} vs {b}"] = {**c, "verdicts": verdicts(c)}
         out["tasks"][env] = task
-    out["runs_finished"] = len(runs)
-    out["runs_planned"] = len(stage_runs_flat(settings, psi_star))
+    planned = set(stage_runs_flat(settings, psi_star))
+    out["runs_finished"] = len(planned & {(r.env, r.psi, r.target, r.seed) for r in runs})
+    out["runs_planned"] = len(planned)
     return out
 
 
