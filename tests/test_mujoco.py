@@ -6,6 +6,7 @@ import csv
 import json
 import shutil
 import subprocess
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -423,6 +424,14 @@ def test_reproduce_mujoco_with_the_new_arm_runs_four_stages(
     again: list[str] = []
     reproduce_mujoco(tmp_path / "fig5", settings, echo=again.append)
     assert not any(line.startswith(("check-critic", "checked")) for line in again)
+    # With other check settings, each arm is checked again with them.
+    again.clear()
+    more = replace(settings, check_rollouts=4)
+    summary = reproduce_mujoco(tmp_path / "fig5", more, echo=again.append)
+    assert sum(line.startswith("checked") for line in again) == 2
+    for check in summary["arm_checks"]:
+        where = tmp_path / "fig5" / "arm_checks" / check["run"] / "critic_check.json"
+        assert json.loads(where.read_text())["settings"]["rollouts"] == 4
 
 
 def mujoco_cell(e: dict[str, object]) -> str:

@@ -105,6 +105,7 @@ def check_arm(run: Path, out: Path, scratch: Path, states: int, rollouts: int) -
     from safeoc.experiments.critic_check import check_critic
 
     where = out / CHECKS_DIR / run.name
+    (where / SOURCE_FILE).unlink(missing_ok=True)  # an earlier check's, until this one is filed
     folder, source = checkpoint_source(run, scratch)
     check_critic(folder, states=states, rollouts=rollouts, seed=CHECK_SEED, out=where)
     write_json(where / SOURCE_FILE, {"run": run.name, "checkpoint": source})
@@ -125,6 +126,14 @@ def read_arm_checks(out: Path) -> list[dict[str, Any]]:
     return [read_arm_check(p) for p in found]
 
 
+def filed_with(where: Path, states: int, rollouts: int) -> bool:
+    """Whether ``where`` holds a finished check at ``states`` x ``rollouts``."""
+    if not (where / SOURCE_FILE).is_file():
+        return False
+    filed = read_json(where / "critic_check.json")["settings"]
+    return (filed["states"], filed["rollouts"]) == (states, rollouts)
+
+
 def check_arms(
     runs: list[Path],
     out: Path,
@@ -134,11 +143,12 @@ def check_arms(
     workers: int = 1,
     echo: Callable[[str], None] = print,
 ) -> list[dict[str, Any]]:
-    """``check_arm`` on each of ``runs`` not checked yet, ``workers`` at a time (one thread
-    each); the filed checks of all of them."""
+    """``check_arm`` on each of ``runs`` not checked yet at ``states`` x ``rollouts`` (a
+    check filed with other settings is done again), ``workers`` at a time (one thread each);
+    the filed checks of all of them."""
     from safeoc.experiments.sweeps import single_thread
 
-    todo = [r for r in runs if not (out / CHECKS_DIR / r.name / SOURCE_FILE).is_file()]
+    todo = [r for r in runs if not filed_with(out / CHECKS_DIR / r.name, states, rollouts)]
     for run in todo:
         echo(f"check-critic {run.name} ({states} states x {rollouts} roll-outs)")
     if todo:
