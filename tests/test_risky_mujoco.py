@@ -267,3 +267,21 @@ def test_a_learning_curve_is_the_mean_and_sample_std_over_seeds() -> None:
     assert curve["steps"] == [1.0, 2.0]
     assert curve["mean"] == pytest.approx([3.0, 5.0])
     assert curve["std"] == pytest.approx([2.0, np.std([2.0, 6.0, 7.0], ddof=1)])
+
+
+def test_two_runs_of_one_seed_stop_the_report_with_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import shutil
+
+    from safeoc.cli import main
+
+    runs = tmp_path / "risky" / "runs"
+    write_run(runs, 0.0, "deviation", 0, 1000, 100, 700)
+    shutil.copytree(runs / "psi=0.0_target=deviation_seed=0", runs / "other_steps")
+    args = ["reproduce", "risky-mujoco", "--out", str(tmp_path / "risky"), "--report-only"]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "holds two runs of safeoc/RiskyHopper-v0 psi 0.0" in err
+    assert "other_steps and psi=0.0_target=deviation_seed=0" in err
+    assert not (tmp_path / "risky" / "report.md").exists()

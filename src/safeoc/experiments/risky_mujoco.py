@@ -209,10 +209,23 @@ def read_run(folder: Path) -> RiskyRun | None:
 
 
 def read_runs(runs_dir: Path) -> list[RiskyRun]:
+    """The finished runs of ``runs_dir``; two of one task, psi, target and seed (folders that
+    differ in another setting) stop it with a ``ValueError`` naming both, since either could be
+    the experiment's."""
     if not runs_dir.is_dir():
         return []
     found = [read_run(p) for p in sorted(runs_dir.iterdir()) if p.is_dir()]
-    return [r for r in found if r is not None]
+    runs = [r for r in found if r is not None]
+    seen: dict[tuple, str] = {}
+    for r in runs:
+        key = (r.env, r.psi, r.target, r.seed)
+        if key in seen:
+            raise ValueError(
+                f"{runs_dir} holds two runs of {r.env} psi {r.psi} {r.target} seed {r.seed}: "
+                f"{seen[key]} and {r.name} (move the one that is not the experiment's)"
+            )
+        seen[key] = r.name
+    return runs
 
 
 def result_rows(runs: list[RiskyRun]) -> list[dict[str, Any]]:
