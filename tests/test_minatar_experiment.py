@@ -169,3 +169,17 @@ def test_report_only_without_runs_is_one_line(
     assert main(["reproduce", "minatar", "--out", str(tmp_path / "none"), "--report-only"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "holds no runs to report on" in err[0]
+
+
+def test_two_runs_of_one_setting_are_refused_but_ppo_beside_ppoc_is_not(tmp_path: Path) -> None:
+    import shutil
+
+    from safeoc.experiments.minatar import read_runs
+
+    runs = tmp_path / "runs"
+    write_run(runs, "MinAtar/Breakout-v1", 1, 0.0, 0, 30.0, 12.0)
+    write_run(runs, "MinAtar/Breakout-v1", 2, 0.0, 0, 40.0, 10.0)
+    assert sorted(r.n_options for r in read_runs(runs)) == [1, 2]
+    shutil.copytree(runs / "Breakout-v1_o2_psi=0.0_seed=0", runs / "again")
+    with pytest.raises(ValueError, match=r"two runs of MinAtar/Breakout-v1 options 2 psi 0\.0"):
+        read_runs(runs)

@@ -533,3 +533,22 @@ def test_an_arm_check_with_undefined_values_is_a_row_of_na() -> None:
         "| Hopper-v5 | td | 1.0 | 1,000,000 | n/a [n/a, n/a], n/a% | 1.23 [0.50, 2.00], 75% ok | "
         "n/a | here |"
     )
+
+
+def test_two_runs_of_one_setting_stop_the_fig5_report_but_ppo_and_ppoc_do_not(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # PPO and PPOC share psi 0 and a seed; they are told apart by their options. A second
+    # folder of the same PPOC run (another setting, e.g. steps) is refused by name.
+    rng = np.random.default_rng(0)
+    runs = tmp_path / "fig5" / "runs"
+    for options in (1, 2):
+        write_run(runs / f"o{options}", "Walker2d-v5", options, 0.0, 0, 1000.0, rng)
+    assert len(mujoco.read_runs(runs)) == 2
+    shutil.copytree(runs / "o2", runs / "o2_again")
+    with pytest.raises(ValueError, match=r"two runs of Walker2d-v5 options 2 psi 0\.0 td seed 0"):
+        mujoco.read_runs(runs)
+    args = ["reproduce", "mujoco", "--out", str(tmp_path / "fig5"), "--report-only"]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "o2 and o2_again" in err

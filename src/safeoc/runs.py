@@ -74,6 +74,21 @@ if TYPE_CHECKING:
 C = TypeVar("C")
 
 
+def refuse_two_runs_of_one_setting(runs_dir: Path, keyed: list[tuple[tuple, str]]) -> None:
+    """Stop with a ``ValueError`` naming both folders where two finished runs of an
+    experiment's folder share the settings that tell its runs apart (``keyed``: those settings
+    and the folder's name, per run): they differ in another setting, and either could be the
+    experiment's, so a report must not count both."""
+    seen: dict[tuple, str] = {}
+    for key, name in keyed:
+        if key in seen:
+            raise ValueError(
+                f"{runs_dir} holds two runs of {' '.join(map(str, key))}: {seen[key]} and "
+                f"{name} (move the one that is not the experiment's)"
+            )
+        seen[key] = name
+
+
 @dataclass(frozen=True)
 class RunFolder:
     """The files of one run (see the module docstring); ``trainer`` is known once the config

@@ -45,7 +45,7 @@ from safeoc.experiments.risky_mujoco import (
     verdict,
     write_report_files,
 )
-from safeoc.runs import RunFolder, deep_final_return
+from safeoc.runs import RunFolder, deep_final_return, refuse_two_runs_of_one_setting
 
 GAMES = ("MinAtar/Breakout-v1", "MinAtar/Asterix-v1", "MinAtar/Seaquest-v1")
 TARGET = "deviation"
@@ -254,6 +254,11 @@ def read_runs(runs_dir: Path) -> list[MinatarRun]:
         if run is not None:
             options = int(RunFolder(path).read_settings()["n_options"])
             out.append(MinatarRun(**{**run.__dict__, "n_options": options}))
+    keyed = [
+        ((r.env, "options", r.n_options, "psi", r.psi, r.target, "seed", r.seed), r.name)
+        for r in out
+    ]
+    refuse_two_runs_of_one_setting(runs_dir, keyed)
     return out
 
 

@@ -50,7 +50,12 @@ from safeoc.experiments.stats import (
     std_ratio,
 )
 from safeoc.io import made_folder, read_json, write_json, write_text
-from safeoc.runs import FINAL_UPDATES, RunFolder, deep_final_return
+from safeoc.runs import (
+    FINAL_UPDATES,
+    RunFolder,
+    deep_final_return,
+    refuse_two_runs_of_one_setting,
+)
 
 ENVS = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")
 PSI_GRID = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
@@ -279,8 +284,16 @@ def read_run(folder: Path) -> Run | None:
 
 
 def read_runs(runs_dir: Path) -> list[Run]:
+    """The finished runs of ``runs_dir``, one per task, options, psi, target and seed
+    (``refuse_two_runs_of_one_setting``)."""
     found = [read_run(p) for p in sorted(runs_dir.iterdir()) if p.is_dir()]
-    return [r for r in found if r is not None]
+    runs = [r for r in found if r is not None]
+    keyed = [
+        ((r.env, "options", r.options, "psi", r.psi, r.target, "seed", r.seed), r.name)
+        for r in runs
+    ]
+    refuse_two_runs_of_one_setting(runs_dir, keyed)
+    return runs
 
 
 # -- statistics --------------------------------------------------------------------------------

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from safeoc.returns import ACTING_TARGETS
-from safeoc.runs import RunFolder, deep_final_return
+from safeoc.runs import RunFolder, deep_final_return, refuse_two_runs_of_one_setting
 
 ENVS = ("safeoc/RiskyHopper-v0", "safeoc/RiskyHalfCheetah-v0")
 TARGETS = ("td", "deviation")  # the paper's target and the default (the critic study's choice)
@@ -209,22 +209,14 @@ def read_run(folder: Path) -> RiskyRun | None:
 
 
 def read_runs(runs_dir: Path) -> list[RiskyRun]:
-    """The finished runs of ``runs_dir``; two of one task, psi, target and seed (folders that
-    differ in another setting) stop it with a ``ValueError`` naming both, since either could be
-    the experiment's."""
+    """The finished runs of ``runs_dir``, one per task, psi, target and seed
+    (``refuse_two_runs_of_one_setting``)."""
     if not runs_dir.is_dir():
         return []
     found = [read_run(p) for p in sorted(runs_dir.iterdir()) if p.is_dir()]
     runs = [r for r in found if r is not None]
-    seen: dict[tuple, str] = {}
-    for r in runs:
-        key = (r.env, r.psi, r.target, r.seed)
-        if key in seen:
-            raise ValueError(
-                f"{runs_dir} holds two runs of {r.env} psi {r.psi} {r.target} seed {r.seed}: "
-                f"{seen[key]} and {r.name} (move the one that is not the experiment's)"
-            )
-        seen[key] = r.name
+    keyed = [((r.env, "psi", r.psi, r.target, "seed", r.seed), r.name) for r in runs]
+    refuse_two_runs_of_one_setting(runs_dir, keyed)
     return runs
 
 
