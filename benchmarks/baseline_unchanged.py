@@ -1,15 +1,18 @@
-"""Is the PPOC/PPO baseline path of this tree the same, bit for bit, as an older commit's?
+"""Are the Fig. 5 paths of this tree the same, bit for bit, as an older commit's?
 
 Run: ``python benchmarks/baseline_unchanged.py COMMIT [--env Hopper-v5] [--updates 3]``. Trains
-PPOC (psi 0, 2 options) and PPO (1 option), seed 0, the default 1M-step configuration (so the
-compiled update) for ``--updates`` updates, once with this tree and once with a git worktree of
-COMMIT, each in its own process on one thread, and compares every column the two
+PPOC (psi 0, 2 options), PPO (1 option) and Safe-PPOC with the paper's variance target at psi 1
+(the psi of Fig. 5's committed Safe-PPOC runs), seed 0, the default 1M-step configuration (so
+the compiled update) for ``--updates`` updates, once with this tree and once with a git
+worktree of COMMIT, each in its own process on one thread, and compares every column the two
 ``progress.csv`` files share (timings left out) for exact equality. The paper's variance target
 is passed where the tree knows the setting, since PPOC's logged variance critic follows it.
 
 Reusing runs trained at COMMIT as the baseline of a new arm is sound when this prints "same"
-for both; the committed runs themselves may still differ in the last digits where they were
-trained on another machine (another CPU's floating-point kernels).
+for PPOC and PPO; "same" for Safe-PPOC says that a Safe-PPOC run retrained here (the arm
+checks of ``reproduce mujoco --new-arm``) is what COMMIT trains here. The committed runs
+themselves may still differ in the last digits where they were trained on another machine
+(another CPU's floating-point kernels).
 """
 
 from __future__ import annotations
@@ -27,8 +30,10 @@ ROOT = Path(__file__).resolve().parents[1]
 TIMINGS = {"steps_per_second", "rollout_seconds", "update_seconds"}
 
 
-def train(src: Path, out: Path, env: str, options: int, updates: int, target: bool) -> pd.DataFrame:
-    command = [sys.executable, "-m", "safeoc.cli", "train", "deep", "--env", env, "--psi", "0"]
+def train(
+    src: Path, out: Path, env: str, options: int, psi: float, updates: int, target: bool
+) -> pd.DataFrame:
+    command = [sys.executable, "-m", "safeoc.cli", "train", "deep", "--env", env, "--psi", str(psi)]
     command += ["--options", str(options), "--seed", "0", "--max-updates", str(updates)]
     command += ["--out", str(out), "--no-progress", "--no-tensorboard"]
     command += ["--variance-target", "td"] if target else []
@@ -51,17 +56,19 @@ def main() -> None:
         try:
             sources = (old / "src" / "safeoc" / "deep").glob("*.py")
             knows_target = any("variance_target" in f.read_text() for f in sources)
-            for options, name in ((2, "PPOC"), (1, "PPO")):
-                a = train(
-                    ROOT / "src", Path(tmp) / f"new{options}", args.env, options, args.updates, True
-                )
-                b = train(
-                    old / "src",
-                    Path(tmp) / f"old{options}",
-                    args.env,
-                    options,
-                    args.updates,
-                    knows_target,
+            cases = ((2, 0.0, "PPOC"), (1, 0.0, "PPO"), (2, 1.0, "Safe-PPOC (td, psi 1)"))
+            for options, psi, name in cases:
+                a, b = (
+                    train(
+                        src,
+                        Path(tmp) / f"{tag}{options}_{psi}",
+                        args.env,
+                        options,
+                        psi,
+                        args.updates,
+                        tag == "new" or knows_target,
+                    )
+                    for tag, src in (("new", ROOT / "src"), ("old", old / "src"))
                 )
                 shared = [c for c in a.columns if c in b.columns and c not in TIMINGS]
                 differ = [c for c in shared if not a[c].equals(b[c])]
