@@ -177,6 +177,7 @@ def test_the_report_decides_the_claims_by_the_stated_rules(tmp_path: Path) -> No
     report = (tmp_path / "risky" / "report.md").read_text()
     assert "**Runs finished: 16 of 16**" in report and "- deviation: **psi* = 1.0**" in report
     assert "at 0.95 of PPOC's mean return" in report and "](risk_return.png)" in report
+    assert "Seeds 0-1 of each Safe-PPOC arm on this task are runs of the psi sweep" in report
     # --report-only rebuilds the same files byte for byte.
     files = ("report.md", "summary.json", "risk_return.png", "curves_riskyhopper_v0.png")
     before = {f: (tmp_path / "risky" / f).read_bytes() for f in files}

@@ -437,6 +437,8 @@ def render_report(summary: dict[str, Any]) -> str:
     lines += psi_lines(summary)
     for env, task in summary["tasks"].items():
         lines += task_lines(env, task)
+        if env == summary["settings"]["sweep_env"] and task["curves"]:
+            lines += [sweep_seeds_note(summary["settings"]["sweep_seeds"]), ""]
     lines += ["## What the variance penalty buys", "", plain_paragraph(summary), ""]
     return "\n".join(lines)
 
@@ -475,6 +477,15 @@ def psi_lines(summary: dict[str, Any]) -> list[str]:
         )
         lines.append(f"- {target}: **psi* = {t['psi_star']}**{note}")
     return [*lines, ""]
+
+
+def sweep_seeds_note(sweep_seeds: int) -> str:
+    """The caveat of the sweep task's claims (the rule reuses the sweep's seeds)."""
+    return (
+        f"Seeds 0-{sweep_seeds - 1} of each Safe-PPOC arm on this task are runs of the psi "
+        "sweep, the seeds on which psi* was chosen, which favours Safe-PPOC here slightly; the "
+        "other task's claims rest on seeds no choice was made on."
+    )
 
 
 def task_lines(env: str, task: dict[str, Any]) -> list[str]:
