@@ -75,10 +75,10 @@ C = TypeVar("C")
 
 
 def refuse_two_runs_of_one_setting(runs_dir: Path, keyed: list[tuple[tuple, str]]) -> None:
-    """Stop with a ``ValueError`` naming both folders where two finished runs of an
-    experiment's folder share the settings that tell its runs apart (``keyed``: those settings
-    and the folder's name, per run): they differ in another setting, and either could be the
-    experiment's, so a report must not count both."""
+    """Stop with a ``ValueError`` naming both folders where two finished runs of the
+    experiment's folder ``runs_dir`` share the settings that tell its runs apart (``keyed``:
+    those settings and the folder's name, per run): they differ in another setting, and either
+    could be the experiment's, so a report must not count both."""
     seen: dict[tuple, str] = {}
     for key, name in keyed:
         if key in seen:

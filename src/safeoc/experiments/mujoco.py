@@ -403,6 +403,7 @@ LAUNCH_ONLY = ("new_arm", "check_states", "check_rollouts")
 
 
 def reported_settings(settings: Fig5Settings) -> dict[str, Any]:
+    """The ``settings`` summary.json records: all but ``LAUNCH_ONLY``."""
     return {k: v for k, v in asdict(settings).items() if k not in LAUNCH_ONLY}
 
 
