@@ -29,7 +29,6 @@ tree, written when the command starts runs; the report quotes it).
 from __future__ import annotations
 
 import json
-import math
 import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -981,16 +980,14 @@ def arm_check_lines(rows: list[dict[str, Any]]) -> list[str]:
     if not rows:
         return []
 
-    def fixed(x: float | None, digits: int = 2) -> str:
-        """A value of the filed check; JSON keeps an undefined one (no valid state) as null."""
-        return "n/a" if x is None or not math.isfinite(x) else f"{x:.{digits}f}"
+    # A filed check keeps an undefined value (no valid state) as JSON's null: "n/a".
+    from safeoc.experiments.risky_mujoco import number as fixed
 
     def cell(e: dict[str, Any]) -> str:
         low, high = e["ratio_iqr"]
         within = None if e["within_factor_2"] is None else 100 * e["within_factor_2"]
-        return f"{fixed(e['median_ratio'])} [{fixed(low)}, {fixed(high)}], {fixed(within, 0)}%" + (
-            " ok" if e["calibrated"] else ""
-        )
+        ratios = f"{fixed(e['median_ratio'], 2)} [{fixed(low, 2)}, {fixed(high, 2)}]"
+        return f"{ratios}, {fixed(within, 0)}%" + (" ok" if e["calibrated"] else "")
 
     lines = [
         "## Each Safe-PPOC arm's variance critic against Monte Carlo (seed 0)",
@@ -1012,6 +1009,6 @@ def arm_check_lines(rows: list[dict[str, Any]]) -> list[str]:
     for r in rows:
         lines.append(
             f"| {r['env']} | {r['target']} | {r['psi']} | {r['step']:,} | {cell(r['acting'])} | "
-            f"{cell(r['constant'])} | {fixed(r['floor'])} | {r['checkpoint']} |"
+            f"{cell(r['constant'])} | {fixed(r['floor'], 2)} | {r['checkpoint']} |"
         )
     return [*lines, ""]
