@@ -483,8 +483,8 @@ def sweep_seeds_note(sweep_seeds: int) -> str:
     """The caveat of the sweep task's claims (the rule reuses the sweep's seeds)."""
     return (
         f"Seeds 0-{sweep_seeds - 1} of each Safe-PPOC arm on this task are runs of the psi "
-        "sweep, the seeds on which psi* was chosen, which favours Safe-PPOC here slightly; the "
-        "other task's claims rest on seeds no choice was made on."
+        "sweep, the seeds on which psi* was chosen, which favours Safe-PPOC here; the other "
+        "tasks' claims rest on seeds no choice was made on."
     )
 
 
