@@ -23,6 +23,7 @@ from safeoc.experiments.mujoco import (
     Fig5Settings,
     choose_psi,
     main_runs_psi,
+    plain_paragraph,
     read_runs,
     reproduce_mujoco,
     sweep_text,
@@ -144,6 +145,57 @@ def test_claim_verdicts_follow_the_stated_rules() -> None:
         "eval_std_ratio_ci95": (0.5, 1.1),
     }
     assert set(verdicts(unclear).values()) == {"inconclusive"}
+
+
+def test_the_closing_paragraph_says_each_arms_ratios_and_counts_the_reproduced_claims() -> None:
+    def arm(psi: float, spread: float, seeds: float, ret: float, claims: list[str]) -> dict:
+        names = ("lower variation across seeds", "comparable return", "lower per-episode spread")
+        c = {"eval_std_ratio": spread, "std_ratio": seeds, "return_ratio": ret}
+        return {"psi": psi, "comparison": c, "claims": dict(zip(names, claims, strict=True))}
+
+    yes, no = "reproduced", "not reproduced"
+    a = arm(1.0, 0.69, 2.14, 0.94, [no, yes, yes])
+    b = arm(0.2, 1.004, 0.5, 1.3, [yes, yes, "inconclusive"])  # counted as not reproduced
+    c = arm(1.0, 0.38, 1.0, 0.49, [no, no, yes])
+    tasks = {
+        "Hopper-v5": {"Safe-PPOC": a, "comparison": a["comparison"], "claims": a["claims"]},
+        "Walker2d-v5": {
+            "Safe-PPOC": c,
+            "comparison": c["comparison"],
+            "claims": c["claims"],
+            "Safe-PPOC (deviation)": b,
+            "comparison_new": b["comparison"],
+            "claims_new": b["claims"],
+        },
+        "HalfCheetah-v5": {},
+    }
+    settings = {"variance_target": "td", "new_target": "deviation"}
+    text = plain_paragraph({"settings": settings, "tasks": tasks})
+    assert text.startswith(
+        "On Hopper-v5, Safe-PPOC with the paper's target (`td`, psi 1.0) makes the per-episode "
+        "spread of the final policy's return 31% smaller than PPOC's (lower per-episode spread: "
+        "reproduced) and the spread of final returns across seeds 2.1 times as large as PPOC's "
+        "(lower variation across seeds, the paper's claim: not reproduced), for a mean final "
+        "return 6% smaller than PPOC's (comparable return: reproduced). On Walker2d-v5, "
+        "Safe-PPOC with the paper's target (`td`, psi 1.0) makes the per-episode spread of the "
+        "final policy's return 62% smaller than PPOC's"
+    )
+    assert (
+        "On Walker2d-v5, Safe-PPOC with the default target (`deviation`, psi 0.2) makes the "
+        "per-episode spread of the final policy's return about the same as PPOC's (lower "
+        "per-episode spread: inconclusive) and the spread of final returns across seeds 50% "
+        "smaller than PPOC's (lower variation across seeds, the paper's claim: reproduced), for "
+        "a mean final return 30% larger than PPOC's (comparable return: reproduced)." in text
+    )
+    assert text.endswith(
+        "Reproduced: with the paper's target, of 2 tasks, lower variation across seeds on 0, "
+        "comparable return on 1, lower per-episode spread on 2; with the default target, of 1 "
+        "task, lower variation across seeds on 1, comparable return on 1, lower per-episode "
+        "spread on 0."
+    )
+    assert plain_paragraph({"settings": settings, "tasks": {"Hopper-v5": {}}}).startswith(
+        "Not decided yet"
+    )
 
 
 def write_run(

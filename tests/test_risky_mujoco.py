@@ -11,10 +11,12 @@ from safeoc.experiments.risky_mujoco import (
     PPOC_TARGET,
     RiskySettings,
     choose_psis,
+    relative_size,
     reproduce_risky,
     stage_runs,
     sweep_text,
     verdict,
+    verdict_count,
 )
 from safeoc.experiments.sweeps import load_sweep
 
@@ -176,7 +178,25 @@ def test_the_report_decides_the_claims_by_the_stated_rules(tmp_path: Path) -> No
     assert set(claims["Safe-PPOC (deviation) vs Safe-PPOC (td)"]["verdicts"].values()) == {"holds"}
     report = (tmp_path / "risky" / "report.md").read_text()
     assert "**Runs finished: 16 of 16**" in report and "- deviation: **psi* = 1.0**" in report
-    assert "at 0.95 of PPOC's mean return" in report and "](risk_return.png)" in report
+    assert "](risk_return.png)" in report
+    # The closing paragraph, from the means worked out by hand above: CVaR 701.5 -> 801.5, std
+    # 101.5 -> 51.5, evaluation return 1001.5 -> 951.5; against td (psi 0.5) 951.5 / 998.5.
+    paragraph = report.split("## What the variance penalty buys\n\n")[1]
+    assert paragraph.startswith(
+        "On safeoc/RiskyHopper-v0, the variance penalty (the default target, psi 1.0) moves the "
+        "mean return of the worst 10% of episodes from 701.5 to 801.5, the per-episode std from "
+        "101.5 to 51.5 (49% smaller) and the penalty events per episode from "
+    )
+    assert "for a mean return that goes from 1001.5 to 951.5 (5% smaller)." in paragraph
+    assert (
+        "the claim of higher CVaR_10% holds, the claim of lower per-episode std holds and the "
+        "claim of fewer penalty events holds." in paragraph
+    )
+    assert "Against the paper's target (psi 0.5), at 0.95 of its mean return, the" in paragraph
+    assert paragraph.rstrip().endswith(
+        "Over the tasks decided, against PPOC: 3 claims, of which 3 hold; against the paper's "
+        "target: 3 claims, of which 3 hold."
+    )
     assert "Seeds 0-1 of each Safe-PPOC arm on this task are runs of the psi sweep" in report
     # --report-only rebuilds the same files byte for byte.
     files = ("report.md", "summary.json", "risk_return.png", "curves_riskyhopper_v0.png")
@@ -286,3 +306,33 @@ def test_two_runs_of_one_seed_stop_the_report_with_one_line(
     assert "\n" not in err and "holds two runs of safeoc/RiskyHopper-v0 psi 0.0" in err
     assert "other_steps and psi=0.0_target=deviation_seed=0" in err
     assert not (tmp_path / "risky" / "report.md").exists()
+
+
+@pytest.mark.parametrize(
+    ("ratio", "words"),
+    [
+        (0.69, "31% smaller"),
+        (1.14, "14% larger"),
+        (1.004, "about the same"),
+        (0.996, "about the same"),
+        (1.99, "99% larger"),
+        (2.0, "2.0 times as large"),
+        (2.14, "2.1 times as large"),
+        (float("nan"), "n/a"),
+    ],
+)
+def test_a_ratio_in_words(ratio: float, words: str) -> None:
+    assert relative_size(ratio) == words
+
+
+def test_the_verdicts_are_counted_over_the_tasks_in_words() -> None:
+    pair = "Safe-PPOC (deviation) vs PPOC"
+    tasks = {
+        "A": {"claims": {pair: {"verdicts": {"x": "holds", "y": "inconclusive", "z": "holds"}}}},
+        "B": {"claims": {pair: {"verdicts": {"x": "is contradicted", "y": "holds"}}}},
+        "C": {"claims": {pair: {"unfinished": {}}}},
+    }
+    assert verdict_count({"tasks": tasks}, pair) == (
+        "5 claims, of which 3 hold, 1 is contradicted and 1 is inconclusive"
+    )
+    assert verdict_count({"tasks": tasks}, "other") == "no claim decided yet"

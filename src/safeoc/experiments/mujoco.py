@@ -667,22 +667,56 @@ def new_sweep_lines(summary: dict[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
+def arm_sentence(
+    env: str, arm: str, target: str, psi: float, c: dict[str, Any], claims: dict[str, str]
+) -> str:
+    """One Safe-PPOC arm against PPOC on one task, in words, each number with its verdict."""
+    from safeoc.experiments.risky_mujoco import relative_size
+
+    def size(ratio: float) -> str:
+        return relative_size(ratio, of="PPOC's")
+
+    return (
+        f"On {env}, Safe-PPOC with {arm} (`{target}`, psi {psi}) makes the per-episode spread "
+        f"of the final policy's return {size(c['eval_std_ratio'])} (lower per-episode spread: "
+        f"{claims['lower per-episode spread']}) and the spread of final returns across seeds "
+        f"{size(c['std_ratio'])} (lower variation across seeds, the paper's claim: "
+        f"{claims['lower variation across seeds']}), for a mean final return "
+        f"{size(c['return_ratio'])} (comparable return: {claims['comparable return']})."
+    )
+
+
 def plain_paragraph(summary: dict[str, Any]) -> str:
-    """The closing paragraph, in words, from each Safe-PPOC arm's comparison with PPOC."""
+    """The closing paragraph, in words: each Safe-PPOC arm against PPOC on each task, then per
+    arm how many of the tasks it was compared on reproduce each claim."""
     s = summary["settings"]
-    parts = []
-    for env, task in summary["tasks"].items():
-        for key, arm in (("comparison", s["variance_target"]), ("comparison_new", s["new_target"])):
-            c = task.get(key)
-            if c is None:
-                continue
+    arms = (
+        ("comparison", "claims", "Safe-PPOC", "the paper's target", s["variance_target"]),
+        (
+            "comparison_new",
+            "claims_new",
+            f"Safe-PPOC ({s['new_target']})",
+            "the default target",
+            s["new_target"],
+        ),
+    )
+    parts, tallies = [], []
+    for key, claims_key, name, arm, target in arms:
+        decided = {e: t for e, t in summary["tasks"].items() if key in t}
+        for env, task in decided.items():
             parts.append(
-                f"On {env}, Safe-PPOC with the {arm} target scales the per-episode spread of the "
-                f"final policy's return by {c['eval_std_ratio']:.2f} and the spread across seeds "
-                f"by {c['std_ratio']:.2f}, at {c['return_ratio']:.2f} of PPOC's mean final return."
+                arm_sentence(env, arm, target, task[name]["psi"], task[key], task[claims_key])
             )
+        if decided:
+            counts = [
+                f"{claim} on {sum(t[claims_key][claim] == 'reproduced' for t in decided.values())}"
+                for claim in next(iter(decided.values()))[claims_key]
+            ]
+            n = len(decided)
+            tallies.append(f"with {arm}, of {n} task{'s' * (n > 1)}, " + ", ".join(counts))
     if not parts:
         return "Not decided yet: no task has finished runs of both Safe-PPOC and PPOC."
+    parts.append("Reproduced: " + "; ".join(tallies) + ".")
     return " ".join(parts)
 
 

@@ -529,25 +529,111 @@ def task_lines(env: str, task: dict[str, Any]) -> list[str]:
     return lines
 
 
-def plain_paragraph(summary: dict[str, Any]) -> str:
-    """The closing paragraph, in words, from the claims that are decided."""
-    parts = []
-    for env, task in summary["tasks"].items():
-        c = task["claims"].get("Safe-PPOC (deviation) vs PPOC", {})
-        if "verdicts" not in c:
-            continue
-        parts.append(
-            f"On {env}, Safe-PPOC with the default target changes the mean of the worst 10% of "
-            f"episodes by {number(c['cvar_difference'])}, scales the per-episode spread by "
-            f"{number(c['std_ratio'], 2)} and changes penalty events per episode by "
-            f"{number(c['penalty_difference'], 2)}, at {number(c['return_ratio'], 2)} of PPOC's "
-            "mean return."
+def relative_size(ratio: float, of: str | None = None) -> str:
+    """A ratio a / b of two positive quantities in words: "31% smaller", "14% larger", "about
+    the same" (within 0.5%), "2.1 times as large" (from 2); with ``of`` (b's name) "31% smaller
+    than PPOC's", "about the same as PPOC's"."""
+    if ratio is None or not np.isfinite(ratio):
+        return "n/a"
+    change = round(100 * (ratio - 1))
+    if ratio >= 2:
+        words, link = f"{ratio:.1f} times as large", "as"
+    elif change == 0:
+        words, link = "about the same", "as"
+    else:
+        words, link = f"{abs(change)}% {'larger' if change > 0 else 'smaller'}", "than"
+    return words if of is None else f"{words} {link} {of}"
+
+
+VERDICT_WORDS = {
+    "holds": "holds",
+    "holds at a return cost": "holds, but at a mean return below 90% of the other arm's",
+    "is contradicted": "is contradicted (the opposite lies beyond the noise across seeds)",
+    "inconclusive": "is inconclusive (within the noise across seeds)",
+}
+
+
+def listing(items: list[str]) -> str:
+    """Items as a list in words: "a", "a and b", "a, b and c"."""
+    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
+
+
+def verdict_words(verdicts: dict[str, str]) -> str:
+    """The claims' verdicts as one clause: "the claim of higher CVaR_10% holds, ... and ..."."""
+    return listing([f"the claim of {claim} {VERDICT_WORDS[v]}" for claim, v in verdicts.items()])
+
+
+def task_paragraph(env: str, task: dict[str, Any]) -> str | None:
+    """What the default target's penalty changes on one task against PPOC, with the claims'
+    verdicts and the comparison with the paper's target (None before the claims are decided)."""
+    new, ppoc, td = "Safe-PPOC (deviation)", "PPOC", "Safe-PPOC (td)"
+    c = task["claims"].get(f"{new} vs {ppoc}", {})
+    if "verdicts" not in c:
+        return None
+    a, b = task[new], task[ppoc]
+
+    def move(key: str, digits: int = 1) -> str:
+        return f"from {number(b[key]['mean'], digits)} to {number(a[key]['mean'], digits)}"
+
+    text = (
+        f"On {env}, the variance penalty (the default target, psi {a['psi']}) moves the mean "
+        f"return of the worst 10% of episodes {move('eval_cvar')}, the per-episode std "
+        f"{move('eval_std')} ({relative_size(c['std_ratio'])}) and the penalty events per "
+        f"episode {move('penalties', 2)}, for a mean return that goes {move('eval_mean')} "
+        f"({relative_size(c['return_ratio'])}). By the rules fixed in advance, "
+        f"{verdict_words(c['verdicts'])}."
+    )
+    d = task["claims"].get(f"{new} vs {td}", {})
+    if "verdicts" in d:
+        text += (
+            f" Against the paper's target (psi {task[td]['psi']}), at "
+            f"{number(d['return_ratio'], 2)} of its mean return, {verdict_words(d['verdicts'])}."
         )
+    return text
+
+
+# A verdict's verb for one claim and for several ("2 hold", "1 is inconclusive").
+VERDICT_VERBS = {
+    "holds": ("holds", "hold"),
+    "holds at a return cost": ("holds at a return cost", "hold at a return cost"),
+    "is contradicted": ("is contradicted", "are contradicted"),
+    "inconclusive": ("is inconclusive", "are inconclusive"),
+}
+
+
+def verdict_count(summary: dict[str, Any], pair: str) -> str:
+    """How many of the decided claims of ``pair``, over all tasks, got each verdict: "6 claims,
+    of which 4 hold, 1 is contradicted and 1 is inconclusive"."""
+    found = [
+        v
+        for task in summary["tasks"].values()
+        for v in task["claims"].get(pair, {}).get("verdicts", {}).values()
+    ]
+    if not found:
+        return "no claim decided yet"
+    counts = [f"{n} {VERDICT_VERBS[v][n > 1]}" for v in VERDICT_VERBS if (n := found.count(v)) > 0]
+    return f"{len(found)} claims, of which {listing(counts)}"
+
+
+def plain_paragraph(summary: dict[str, Any]) -> str:
+    """The closing paragraph, in words, from the claims that are decided: per task what the
+    default target's penalty changes against PPOC and at what cost in mean return, then the
+    verdicts counted over the tasks."""
+    parts = [
+        text
+        for env, task in summary["tasks"].items()
+        if (text := task_paragraph(env, task)) is not None
+    ]
     if not parts:
         return (
             "Not decided yet: the claims need every seed of both arms. This paragraph is "
             "written from the claim tables once they are filled in."
         )
+    (pair_ppoc, pair_td) = (f"{a} vs {b}" for a, b in ARMS_COMPARED)
+    parts.append(
+        f"Over the tasks decided, against PPOC: {verdict_count(summary, pair_ppoc)}; against "
+        f"the paper's target: {verdict_count(summary, pair_td)}."
+    )
     return " ".join(parts)
 
 
