@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from safeoc.cli import main
@@ -183,3 +184,286 @@ def test_two_runs_of_one_setting_are_refused_but_ppo_beside_ppoc_is_not(tmp_path
     shutil.copytree(runs / "Breakout-v1_o2_psi=0.0_seed=0", runs / "again")
     with pytest.raises(ValueError, match=r"two runs of MinAtar/Breakout-v1 options 2 psi 0\.0"):
         read_runs(runs)
+
+
+@pytest.mark.parametrize(
+    ("kw", "message"),
+    [
+        ({"games": ("MinAtar/Astrix-v1",), "sweep_game": "MinAtar/Astrix-v1"}, "not a MinAtar"),
+        ({"games": ("MinAtar/Breakout-v1",) * 2}, "games must be distinct"),
+        ({"psi_grid": (0.5, 0.5)}, "psi_grid must not hold a psi twice"),
+    ],
+)
+def test_bad_games_and_grids_are_refused(kw: dict[str, object], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        MinatarSettings(**kw)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    ("args", "stage_file", "message"),
+    [
+        (["--steps", "100"], "minatar_stage1.toml", "total_steps"),
+        (["--eval-episodes", "200000"], "minatar_stage1.toml", "eval_episodes"),
+        (["--psi-grid", "0.5,2e6"], "minatar_stage1.toml", "psi"),
+        (["--tuning-steps", "100"], "minatar_tuning.toml", "total_steps"),
+    ],
+)
+def test_a_setting_no_run_accepts_stops_the_command_before_any_run(
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+    args: list[str],
+    stage_file: str,
+    message: str,
+) -> None:
+    import safeoc.experiments.sweeps as sweeps
+
+    def no_training(*args: object, **kwargs: object) -> None:
+        raise AssertionError("a run was started")
+
+    monkeypatch.setattr(sweeps, "run_sweep", no_training)
+    out = tmp_path / "m"
+    assert main(["reproduce", "minatar", "--out", str(out), *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: {stage_file}: ") and message in err[0]
+    assert not out.exists()
+
+
+def test_the_commands_defaults_are_the_planned_experiment(monkeypatch: pytest.MonkeyPatch) -> None:
+    import safeoc.experiments.minatar as minatar
+
+    seen: list[MinatarSettings] = []
+
+    def capture(out: object, settings: MinatarSettings, **kwargs: object) -> dict:
+        seen.append(settings)
+        return {"runs_finished": 0, "runs_planned": 0, "games": {}}
+
+    monkeypatch.setattr(minatar, "reproduce_minatar", capture)
+    assert main(["reproduce", "minatar", "--out", "/nonexistent"]) == 0
+    assert seen == [MinatarSettings()]
+
+
+PIPELINE = MinatarSettings(
+    games=("MinAtar/Breakout-v1", "MinAtar/Asterix-v1"),
+    psi_grid=(0.2, 0.5, 1.0),
+    seeds=3,
+    sweep_seeds=2,
+    steps=4096,
+    eval_episodes=7,
+    learning_rates=(1e-4, 1e-3),
+    ent_coefs=(0.003, 0.01),
+    tuning_seeds=2,
+    tuning_steps=2048,
+)
+# Made-up final returns: the tuning's best pair is (1e-3, 0.003); psi 0.5 is the largest psi
+# within 90% of PPOC (an interior psi*); PPO is far below PPOC, so that its runs, were they read
+# as PPOC's, would lower the bar and make psi* 1.0.
+TUNING_LEVEL = {(1e-4, 0.003): 10, (1e-4, 0.01): 12, (1e-3, 0.003): 25, (1e-3, 0.01): 20}
+STAGE_LEVEL = {0.0: 100.0, 0.2: 97.0, 0.5: 92.0, 1.0: 60.0}
+
+
+def fake_training(calls: list[tuple[str, list]], budget: list[int]):
+    """A stand-in for the sweep runner: writes each unfinished run of the sweep file as a
+    finished one (its return from its settings), and stops like Ctrl-C when ``budget`` runs
+    are spent."""
+    from safeoc.experiments.sweeps import SweepOutcome, load_sweep
+    from safeoc.runs import RunFolder
+
+    def run_sweep(path: Path, out: Path, *args: object, **kwargs: object) -> SweepOutcome:
+        sweep = load_sweep(path, out)
+        calls.append((Path(path).name, list(sweep.runs)))
+        for spec in sweep.runs:
+            run = RunFolder(Path(spec.folder))
+            if run.is_finished():
+                continue
+            if budget[0] == 0:
+                raise KeyboardInterrupt
+            budget[0] -= 1
+            cfg = dict(spec.config)
+            if cfg["total_steps"] == PIPELINE.tuning_steps:
+                level = TUNING_LEVEL[cfg["learning_rate"], cfg["ent_coef"]]
+            else:
+                level = 10.0 if cfg["n_options"] == 1 else STAGE_LEVEL[cfg["psi"]]
+            level += cfg["seed"]
+            run.path.mkdir(parents=True)
+            (run.path / "config.json").write_text(json.dumps(cfg))
+            rows = ["update,global_step,episodic_return"]
+            rows += [f"{k + 1},{1024 * (k + 1)},{level}" for k in range(60)]
+            (run.path / "progress.csv").write_text("\n".join(rows) + "\n")
+            if spec.eval_episodes:
+                spread = 10.0 / (1 + 10 * cfg["psi"]) + cfg["seed"]
+                cvar = level - 2 * spread
+                stochastic = {"mean_return": level, "std_return": spread, "cvar_10": cvar}
+                (run.path / "eval").mkdir()
+                (run.path / "eval" / "evaluation.json").write_text(
+                    json.dumps({"stochastic": stochastic})
+                )
+            (run.path / "result.json").write_text(json.dumps({"final_return": level}))
+        return SweepOutcome([], [], 0)
+
+    return run_sweep
+
+
+def test_the_stages_follow_the_rules_through_an_interruption(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import safeoc.experiments.sweeps as sweeps
+
+    calls: list[tuple[str, list]] = []
+    budget = [8 + 8 + 2]  # the tuning, stage 1 and two of stage 2's runs (PPO on Breakout)
+    monkeypatch.setattr(sweeps, "run_sweep", fake_training(calls, budget))
+    out = tmp_path / "m"
+    with pytest.raises(KeyboardInterrupt):
+        reproduce_minatar(out, PIPELINE, echo=lambda line: None)
+    budget[0] = -1  # no limit
+    summary = reproduce_minatar(out, PIPELINE, echo=lambda line: None)
+    assert [name for name, _ in calls] == [
+        "minatar_tuning.toml",
+        "minatar_stage1.toml",
+        "minatar_stage2.toml",
+        "minatar_tuning.toml",
+        "minatar_stage1.toml",
+        "minatar_stage2.toml",
+    ]
+    tuning, stage1, stage2 = (specs for _, specs in calls[3:])
+    assert len(tuning) == 8 and {s.eval_episodes for s in tuning} == {0}
+    assert {(s.config["n_options"], s.config["psi"]) for s in tuning} == {(2, 0.0)}
+    # The tuned pair (1e-3, 0.003) and the evaluation reach every run of stages 1 and 2.
+    for specs in (stage1, stage2):
+        assert {(s.config["learning_rate"], s.config["ent_coef"]) for s in specs} == {(1e-3, 0.003)}
+        assert {s.eval_episodes for s in specs} == {7}
+        assert {s.config["total_steps"] for s in specs} == {4096}
+    assert len(stage1) == 8 and len(stage2) == 8 + 14
+    # psi* = 0.5 with PPO's runs on disk at the relaunch: PPO does not enter PPOC's mean.
+    assert summary["psi_rule"]["targets"]["deviation"]["psi_star"] == 0.5
+    assert {s.config["psi"] for s in stage2[8:] if s.config["n_options"] == 2} == {0.0, 0.5}
+    assert summary["tuning"]["learning_rate"] == 1e-3 and summary["tuning"]["ent_coef"] == 0.003
+    assert (summary["runs_finished"], summary["runs_planned"]) == (30, 30)
+    for game in PIPELINE.games:
+        arms = summary["games"][game]["arms"]
+        assert {n: (a["psi"], a["seeds"]) for n, a in arms.items()} == {
+            "PPO": (0.0, [0, 1, 2]),
+            "PPOC": (0.0, [0, 1, 2]),
+            "Safe-PPOC": (0.5, [0, 1, 2]),
+        }
+        claims = summary["games"][game]["claims"]
+        assert claims["return_ratio"] == pytest.approx(93.0 / 101.0)
+        assert claims["verdicts"] == {
+            "higher CVaR_10%": "holds",
+            "lower per-episode std": "holds",
+        }
+    report = (out / "report.md").read_text()
+    assert "Seeds 0-1 of PPOC and Safe-PPOC on this game are runs of the psi sweep" in report
+    assert report.count("Seeds 0-1 of PPOC and Safe-PPOC") == 1  # the sweep game only
+
+
+def test_the_report_counts_only_planned_evaluated_seeds(tmp_path: Path) -> None:
+    # SMALL: psi* 1.0 from seeds 0-1 of Breakout; seeds 0-2 per arm. A seed outside the plan
+    # (seed 3) enters no table, count or figure; a planned seed without its evaluation leaves
+    # the claims unfinished.
+    out = tmp_path / "minatar"
+    write_run(out / "tuning", "MinAtar/Breakout-v1", 2, 0.0, 0, 40.0, 10.0)
+    for game in SMALL.games:
+        for seed in range(3):
+            write_run(out / "runs", game, 2, 0.0, seed, 40.0 + seed, 10.0 + seed)
+            write_run(out / "runs", game, 2, 1.0, seed, 38.0 + seed, 5.0 + seed)
+            write_run(out / "runs", game, 1, 0.0, seed, 30.0 + seed, 12.0)
+            if game == SMALL.sweep_game and seed < 2:
+                write_run(out / "runs", game, 2, 0.5, seed, 40.0, 10.0)
+        write_run(out / "runs", game, 2, 1.0, 3, 0.0, 500.0)  # not planned
+    write_run(out / "runs", SMALL.sweep_game, 2, 0.5, 2, -100.0, 500.0)  # not the sweep's seed
+    evaluation = out / "runs" / "Breakout-v1_o2_psi=0.0_seed=2" / "eval" / "evaluation.json"
+    stochastic = json.loads(evaluation.read_text())["stochastic"] | {"mean_return": 50.0}
+    evaluation.write_text(json.dumps({"stochastic": stochastic}))  # PPOC's evaluations 40, 41, 50
+    summary = reproduce_minatar(out, SMALL, report_only=True)
+    assert (summary["runs_finished"], summary["runs_planned"]) == (21, 21)
+    sweep = summary["psi_sweep"]["deviation"]["0.5"]
+    # write_run logs level + (k % 3) over 60 updates: the last 50 average level + 1.02.
+    assert sweep["seeds"] == [0, 1] and sweep["final_return"]["mean"] == pytest.approx(41.02)
+    breakout = summary["games"]["MinAtar/Breakout-v1"]
+    assert breakout["arms"]["Safe-PPOC"]["seeds"] == [0, 1, 2]
+    assert breakout["arms"]["PPOC"]["eval_mean"]["seed_std"] == pytest.approx(
+        float(np.std([40.0, 41.0, 50.0], ddof=1))
+    )
+    assert breakout["arms"]["PPOC"]["final_return"]["seed_std"] == pytest.approx(1.0)
+    assert breakout["claims"]["return_ratio"] == pytest.approx(39.0 / (131.0 / 3))
+    folder = out / "runs" / "Asterix-v1_o2_psi=1.0_seed=2"
+    (folder / "eval" / "evaluation.json").unlink()
+    summary = reproduce_minatar(out, SMALL, report_only=True)
+    assert summary["games"]["MinAtar/Asterix-v1"]["claims"] == {
+        "unfinished": {"Safe-PPOC": 2, "PPOC": 3}
+    }
+    assert "verdicts" in summary["games"]["MinAtar/Breakout-v1"]["claims"]
+    (out / "runs" / "Breakout-v1_o2_psi=0.0_seed=1" / "eval" / "evaluation.json").unlink()
+    summary = reproduce_minatar(out, SMALL, report_only=True)
+    assert summary["games"]["MinAtar/Breakout-v1"]["claims"] == {
+        "unfinished": {"Safe-PPOC": 3, "PPOC": 2}
+    }
+
+
+def test_the_tuning_rule_reads_each_pair_once_on_the_tuning_seeds(tmp_path: Path) -> None:
+    from safeoc.experiments.minatar import tuning_rows
+
+    s = MinatarSettings(learning_rates=(3e-4, 1e-3), ent_coefs=(0.003, 0.01))
+    rows = [
+        tuning_row(lr, ent, seed, 10.0)
+        for lr in s.learning_rates
+        for ent in s.ent_coefs
+        for seed in range(2)
+    ]
+    rows.remove(tuning_row(3e-4, 0.01, 0, 10.0))
+    rows.append(tuning_row(3e-4, 0.01, 2, 50.0))  # seed 2 is not a tuning seed
+    with pytest.raises(ValueError, match=r"lr 0\.0003, entropy 0\.01 has seeds \[1\] of \[0, 1\]"):
+        choose_tuning(rows, s)
+    rows.append(tuning_row(3e-4, 0.01, 1, 10.0))  # seed 1 twice, seed 0 still missing
+    with pytest.raises(ValueError, match=r"entropy 0\.01 has seeds \[1, 1\] of \[0, 1\]"):
+        choose_tuning(rows, s)
+    # (3e-4, 0.003) and (1e-3, 0.01) are equally near Pgx's pair: the smaller learning rate.
+    tied = [
+        tuning_row(lr, ent, seed, 10.0)
+        for lr, ent in ((3e-4, 0.003), (1e-3, 0.01))
+        for seed in (0, 1)
+    ]
+    tied += [
+        tuning_row(lr, ent, seed, 0.0)
+        for lr, ent in ((3e-4, 0.01), (1e-3, 0.003))
+        for seed in (0, 1)
+    ]
+    chosen = choose_tuning(tied, s)
+    assert (chosen["learning_rate"], chosen["ent_coef"]) == (3e-4, 0.003)
+    # The folder: an unfinished run is no row, and two runs of one pair and seed stop it.
+    folder = tmp_path / "tuning"
+    write_run(folder, "MinAtar/Breakout-v1", 2, 0.0, 0, 40.0, 10.0)
+    write_run(folder, "MinAtar/Breakout-v1", 2, 0.0, 1, 40.0, 10.0)
+    (folder / "Breakout-v1_o2_psi=0.0_seed=1" / "result.json").unlink()
+    (row,) = tuning_rows(folder)
+    # write_run logs 40 + (k % 3) over 60 updates: the final return averages the last 50.
+    assert (row["seed"], row["final_return"]) == (0, pytest.approx(41.02))
+    import shutil
+
+    shutil.copytree(folder / "Breakout-v1_o2_psi=0.0_seed=0", folder / "again")
+    with pytest.raises(ValueError, match=r"two runs of lr 0\.001 entropy 0\.01 seed 0"):
+        tuning_rows(folder)
+
+
+def test_the_defaults_are_the_written_plan() -> None:
+    # docs/deep.md ("MinAtar's games") and examples/sweeps/minatar_tuning.toml.
+    s = MinatarSettings()
+    assert s.games == ("MinAtar/Breakout-v1", "MinAtar/Asterix-v1", "MinAtar/Seaquest-v1")
+    assert (s.sweep_game, s.psi_grid) == ("MinAtar/Breakout-v1", (0.05, 0.1, 0.2, 0.5, 1.0))
+    assert (s.seeds, s.sweep_seeds, s.steps, s.tolerance, s.eval_episodes) == (
+        5,
+        3,
+        2_000_000,
+        0.9,
+        100,
+    )
+    assert (s.learning_rates, s.ent_coefs) == ((1e-4, 3e-4, 1e-3), (0.003, 0.01))
+    assert (s.tuning_seeds, s.tuning_steps) == (2, 1_000_000)
+
+
+def test_each_arm_of_the_curves_has_its_own_colour() -> None:
+    from safeoc.plotting.risky import COLOURS
+
+    arms = ("PPO", "PPOC", "Safe-PPOC", "Safe-PPOC (td)")
+    assert len({COLOURS[arm] for arm in arms}) == len(arms)

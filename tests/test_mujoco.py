@@ -469,7 +469,7 @@ def test_reproduce_mujoco_with_the_new_arm_runs_four_stages(
     assert summary["psi_rule_new"]["psi_star"] == 0.25
     report = (tmp_path / "fig5" / "report.md").read_text()
     assert "| claim, Safe-PPOC (deviation) | verdict |" in report
-    assert "Safe-PPOC with the deviation target scales" in report
+    assert "Safe-PPOC with the default target (`deviation`, psi 0.25) makes" in report
     assert "## Each Safe-PPOC arm's variance critic against Monte Carlo (seed 0)" in report
     assert f"| CartPole-v1 | td | 0.5 | 512 | {mujoco_cell(checks[0]['acting'])} |" in report
     # Launched again, nothing is trained or checked twice.

@@ -700,9 +700,10 @@ def reproduce_risky_cmd(
 @reproduce_app.command("minatar")
 def reproduce_minatar_cmd(
     out: Annotated[Path, Opt(help="Output folder (tuning/, runs/, sweep files, report.md).")],
-    games: Annotated[str, Opt(help="MinAtar games, comma-separated.")] = (
-        "MinAtar/Breakout-v1,MinAtar/Asterix-v1,MinAtar/Seaquest-v1"
-    ),
+    games: Annotated[
+        str,
+        Opt(help="MinAtar games, comma-separated; the first is the tuning's and psi sweep's."),
+    ] = ("MinAtar/Breakout-v1,MinAtar/Asterix-v1,MinAtar/Seaquest-v1"),
     psi_grid: Annotated[str, Opt(help="psi values of the sweep (> 0).")] = "0.05,0.1,0.2,0.5,1.0",
     seeds: Annotated[int, Opt(help="Seeds of every arm per game.")] = 5,
     sweep_seeds: Annotated[int, Opt(help="Seeds per psi of the sweep.")] = 3,

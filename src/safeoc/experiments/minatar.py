@@ -7,7 +7,8 @@ runs skipped, unfinished ones resumed, locally or on Ray):
 0. tuning, into ``DIR/tuning``: PPOC (psi 0) on ``sweep_game``, learning rate x action entropy
    bonus (``learning_rates`` x ``ent_coefs``), ``tuning_seeds`` seeds of ``tuning_steps``
    steps; the pair with the highest mean final return is kept for every later run
-   (``choose_tuning``; a tie goes to the pair nearer Pgx's, 3e-4 and 0.01);
+   (``choose_tuning``; a tie goes to the pair nearer Pgx's, 3e-4 and 0.01, in decades, then to
+   the smaller learning rate, then to the smaller entropy bonus);
 1. stage 1, into ``DIR/runs``: Safe-PPOC (the default ``deviation`` target) for each psi of
    ``psi_grid`` and PPOC, on ``sweep_seeds`` seeds of ``sweep_game``;
 2. psi*: the largest psi whose mean final return over those seeds is at least ``tolerance`` x
@@ -15,14 +16,18 @@ runs skipped, unfinished ones resumed, locally or on Ray):
 3. stage 2: PPO (1 option), PPOC and Safe-PPOC with psi* on ``seeds`` seeds of every game.
 
 Every run of stages 1 and 2 is evaluated over ``eval_episodes`` episodes per mode when it
-finishes. The settings shared by every run (``BASE``, the tuned pair) are written into each
-stage's sweep file, so a later change of a default changes no run.
+finishes (the tuning runs are not evaluated). The settings shared by every run (``BASE``: the
+rollout, the update, the losses' weights, the reward scaling and the variance target; and the
+tuned pair) are written into each stage's sweep file, so a later change of one of those
+defaults changes no run. Before stage 0 trains anything, every stage's sweep file is built and
+checked (stage 2 with each psi of the grid as psi*), so a bad setting stops the command at once.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -48,6 +53,12 @@ from safeoc.experiments.risky_mujoco import (
 from safeoc.runs import RunFolder, deep_final_return, refuse_two_runs_of_one_setting
 
 GAMES = ("MinAtar/Breakout-v1", "MinAtar/Asterix-v1", "MinAtar/Seaquest-v1")
+# The ids MinAtar registers: v0 with the full action set, v1 with each game's minimal one.
+KNOWN_GAMES = tuple(
+    f"MinAtar/{game}-{version}"
+    for game in ("Asterix", "Breakout", "Freeway", "Seaquest", "SpaceInvaders")
+    for version in ("v0", "v1")
+)
 TARGET = "deviation"
 BASE: dict[str, Any] = {
     "network": "cnn",
@@ -55,11 +66,23 @@ BASE: dict[str, Any] = {
     "n_steps": 128,
     "n_epochs": 3,
     "n_minibatches": 4,
+    "gamma": 0.99,
+    "gae_lambda": 0.95,
+    "clip": 0.2,
+    "vf_coef": 0.5,
+    "sigma_coef": 0.5,
+    "option_ent_coef": 0.01,
+    "deliberation_cost": 0.0,
+    "max_grad_norm": 0.5,
+    "anneal_lr": True,
+    "norm_adv": True,
+    "scale_rewards": True,
+    "reward_clip": 10.0,
     "variance_target": TARGET,
+    "variance_lambda": 1.0,
 }
 REFERENCE = (3e-4, 0.01)  # Pgx's learning rate and entropy bonus
 STAGE_FILES = ("minatar_tuning.toml", "minatar_stage1.toml", "minatar_stage2.toml")
-RESAMPLES = 10_000
 SAFE, PPOC, PPO = "Safe-PPOC", "PPOC", "PPO"
 
 
@@ -81,6 +104,14 @@ class MinatarSettings:
     tuning_steps: int = 1_000_000
 
     def __post_init__(self) -> None:
+        unknown = [g for g in self.games if g not in KNOWN_GAMES]
+        if unknown:
+            raise ValueError(
+                f"{unknown[0]!r} is not a MinAtar game: MinAtar/NAME-v1 (or -v0, the full action "
+                "set) with NAME one of Asterix, Breakout, Freeway, Seaquest, SpaceInvaders"
+            )
+        if len(set(self.games)) != len(self.games):
+            raise ValueError(f"games must be distinct, got {self.games}")
         # The psi rule's own checks (games, grid, seeds, tolerance) apply as they are.
         self.psi_settings()
         for name in ("tuning_seeds", "tuning_steps"):
@@ -121,7 +152,7 @@ def tuning_text(settings: MinatarSettings) -> str:
         "",
         "[base]",
         f"env = {json.dumps(s.sweep_game)}",
-        *[f"{k} = {json.dumps(v)}" for k, v in BASE.items() if k != "variance_target"],
+        *[f"{k} = {json.dumps(v)}" for k, v in BASE.items()],
         "n_options = 2",
         "psi = 0.0",
         f"total_steps = {s.tuning_steps}",
@@ -176,6 +207,27 @@ def stage_text(
     return "\n".join(lines) + "\n"
 
 
+def check_stage_files(settings: MinatarSettings) -> None:
+    """Build and check (``load_sweep``) every sweep file the experiment can write: stage 0,
+    stage 1 and stage 2 with each psi of the grid as psi* (the tuned pair's values do not change
+    what is checked: the grid's first), so that a setting no run accepts stops the command
+    before stage 0 trains anything, not hours later. Raises the sweep's ``SweepError``."""
+    from safeoc.experiments.sweeps import SweepError, load_sweep
+
+    pair = (settings.learning_rates[0], settings.ent_coefs[0])
+    texts = [(STAGE_FILES[0], tuning_text(settings))]
+    texts += [(STAGE_FILES[1], stage_text(settings, pair, None))]
+    texts += [(STAGE_FILES[2], stage_text(settings, pair, psi)) for psi in settings.psi_grid]
+    with tempfile.TemporaryDirectory() as scratch:
+        for name, text in texts:
+            path = Path(scratch) / name
+            path.write_text(text)
+            try:
+                load_sweep(path, Path(scratch) / "runs")
+            except SweepError as err:
+                raise SweepError(str(err).replace(str(path), name)) from None
+
+
 # -- the rules ---------------------------------------------------------------------------------
 
 
@@ -186,25 +238,30 @@ def distance_to_reference(pair: tuple[float, float]) -> float:
 
 def choose_tuning(rows: list[dict[str, Any]], settings: MinatarSettings) -> dict[str, Any]:
     """The tuned pair: the (learning_rate, ent_coef) of the grid with the highest mean final
-    return over the tuning seeds (ties: the pair nearer ``REFERENCE``). ``rows``: one per
-    finished tuning run, with ``learning_rate``, ``ent_coef``, ``seed`` and ``final_return``;
-    ``ValueError`` while a pair misses a seed."""
-    seeds = set(range(settings.tuning_seeds))
+    return over the tuning seeds; a tie goes to the pair nearer ``REFERENCE``
+    (``distance_to_reference``), then to the smaller learning rate, then to the smaller entropy
+    bonus. ``rows``: one per finished tuning run, with ``learning_rate``, ``ent_coef``, ``seed``
+    and ``final_return``; ``ValueError`` while a pair misses a seed or has one twice."""
+    seeds = list(range(settings.tuning_seeds))
     means: dict[tuple[float, float], float] = {}
     for lr in settings.learning_rates:
         for ent in settings.ent_coefs:
-            values = [
-                r["final_return"]
+            found = [
+                r
                 for r in rows
                 if r["learning_rate"] == lr and r["ent_coef"] == ent and r["seed"] in seeds
             ]
-            if len(values) != len(seeds):
+            found_seeds = sorted(r["seed"] for r in found)
+            if found_seeds != seeds:
                 raise ValueError(
-                    f"the tuning is not finished: lr {lr}, entropy {ent} has {len(values)} of "
-                    f"{len(seeds)} runs"
+                    f"the tuning is not finished: lr {lr}, entropy {ent} has seeds "
+                    f"{found_seeds} of {seeds}"
                 )
-            means[lr, ent] = float(np.mean(values))
-    best = max(means, key=lambda pair: (means[pair], -distance_to_reference(pair)))
+            means[lr, ent] = float(np.mean([r["final_return"] for r in found]))
+    best = max(
+        means,
+        key=lambda pair: (means[pair], -distance_to_reference(pair), -pair[0], -pair[1]),
+    )
     return {
         "learning_rate": best[0],
         "ent_coef": best[1],
@@ -213,21 +270,29 @@ def choose_tuning(rows: list[dict[str, Any]], settings: MinatarSettings) -> dict
 
 
 def tuning_rows(folder: Path) -> list[dict[str, Any]]:
-    """The finished tuning runs in ``folder`` as the rows ``choose_tuning`` reads."""
-    rows = []
+    """The finished tuning runs in ``folder`` as the rows ``choose_tuning`` reads (a
+    ``ValueError`` naming both folders where two share a learning rate, entropy bonus and
+    seed)."""
+    rows, keyed = [], []
     for path in sorted(folder.iterdir()) if folder.is_dir() else []:
         run = RunFolder(path)
         if not path.is_dir() or not run.is_finished():
             continue
         cfg = run.read_settings()
-        rows.append(
-            {
-                "learning_rate": float(cfg["learning_rate"]),
-                "ent_coef": float(cfg["ent_coef"]),
-                "seed": int(cfg["seed"]),
-                "final_return": deep_final_return(run.read_progress()["episodic_return"]),
-            }
+        row = {
+            "learning_rate": float(cfg["learning_rate"]),
+            "ent_coef": float(cfg["ent_coef"]),
+            "seed": int(cfg["seed"]),
+            "final_return": deep_final_return(run.read_progress()["episodic_return"]),
+        }
+        rows.append(row)
+        keyed.append(
+            (
+                ("lr", row["learning_rate"], "entropy", row["ent_coef"], "seed", row["seed"]),
+                path.name,
+            )
         )
+    refuse_two_runs_of_one_setting(folder, keyed)
     return rows
 
 
@@ -347,10 +412,21 @@ def summarise(
         else:
             entry["claims"] = {"unfinished": counts}
         out["games"][game] = entry
-    planned = settings.tuning_seeds * len(settings.learning_rates) * len(settings.ent_coefs)
-    planned += sum(len(r["seeds"]) for r in stage_runs(settings, psi_star))
-    out["runs_finished"] = len(runs) + len(tuned_rows)
-    out["runs_planned"] = planned
+    planned_tuning = {
+        (lr, ent, seed)
+        for lr in settings.learning_rates
+        for ent in settings.ent_coefs
+        for seed in range(settings.tuning_seeds)
+    }
+    planned = {
+        (r["env"], r["n_options"], r["psi"], seed)
+        for r in stage_runs(settings, psi_star)
+        for seed in r["seeds"]
+    }
+    tuned = {(r["learning_rate"], r["ent_coef"], r["seed"]) for r in tuned_rows}
+    finished = {(r.env, r.n_options, r.psi, r.seed) for r in runs}
+    out["runs_finished"] = len(planned_tuning & tuned) + len(planned & finished)
+    out["runs_planned"] = len(planned_tuning) + len(planned)
     return out
 
 
@@ -392,7 +468,20 @@ def render_report(summary: dict[str, Any]) -> str:
     lines += psi_lines(summary)
     for game, entry in summary["games"].items():
         lines += game_lines(game, entry)
+        if game == s["sweep_game"] and entry["arms"]:
+            lines += [sweep_game_note(s["sweep_seeds"], s["tuning_seeds"]), ""]
     return "\n".join(lines)
+
+
+def sweep_game_note(sweep_seeds: int, tuning_seeds: int) -> str:
+    """The caveat of the sweep game's claims (the psi rule reuses the sweep's seeds)."""
+    return (
+        f"Seeds 0-{sweep_seeds - 1} of PPOC and Safe-PPOC on this game are runs of the psi "
+        "sweep, the seeds on which psi* was chosen, which favours Safe-PPOC here; the learning "
+        f"rate and entropy bonus of every arm were tuned on PPOC over seeds 0-{tuning_seeds - 1} "
+        "of this game (runs of their own, not reused). The other games' claims rest on seeds no "
+        "choice was made on."
+    )
 
 
 def stats_row(name: str, g: dict[str, Any]) -> str:
@@ -492,6 +581,7 @@ def reproduce_minatar(
     def stage(index: int, text: str, runs_dir: Path) -> None:
         run_stage(folder / STAGE_FILES[index], text, runs_dir, backend, workers, address, echo)
 
+    check_stage_files(settings)
     with made_folder(folder):
         pass
     stage(0, tuning_text(settings), folder / "tuning")

@@ -70,6 +70,8 @@ class RiskySettings:
             raise ValueError(f"targets must be some of {ACTING_TARGETS}, got {self.targets}")
         if not self.psi_grid or any(not p > 0 for p in self.psi_grid):
             raise ValueError(f"psi_grid must hold psi > 0 only (PPOC runs anyway): {self.psi_grid}")
+        if len(set(self.psi_grid)) != len(self.psi_grid):
+            raise ValueError(f"psi_grid must not hold a psi twice: {self.psi_grid}")
         if not 0 < self.tolerance <= 1:
             raise ValueError(f"tolerance must be in (0, 1], got {self.tolerance!r}")
 

@@ -10,7 +10,13 @@ import numpy as np
 
 from safeoc.plotting import save_png
 
-COLOURS = {"PPOC": "black", "Safe-PPOC (td)": "tab:blue", "Safe-PPOC (deviation)": "tab:red"}
+COLOURS = {
+    "PPO": "tab:green",
+    "PPOC": "black",
+    "Safe-PPOC": "tab:red",
+    "Safe-PPOC (td)": "tab:blue",
+    "Safe-PPOC (deviation)": "tab:red",
+}
 TARGET_COLOURS = {"td": "tab:blue", "deviation": "tab:red"}
 
 
@@ -19,7 +25,7 @@ def save_curves(path: Path, env: str, curves: dict[str, dict[str, list[float]]])
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
     for name, c in curves.items():
         steps, mean, std = (np.array(c[k]) for k in ("steps", "mean", "std"))
-        colour = COLOURS.get(name, "tab:green")
+        colour = COLOURS.get(name, "tab:purple")
         ax.plot(steps, mean, color=colour, lw=1.2, label=name)
         ax.fill_between(steps, mean - std, mean + std, color=colour, alpha=0.2, lw=0)
     ax.set_xlabel("environment steps")
