@@ -17,6 +17,7 @@ from safeoc.experiments.risky_mujoco import (
     sweep_text,
     verdict,
     verdict_count,
+    verdict_words,
 )
 from safeoc.experiments.sweeps import load_sweep
 
@@ -189,8 +190,8 @@ def test_the_report_decides_the_claims_by_the_stated_rules(tmp_path: Path) -> No
     )
     assert "for a mean return that goes from 1001.5 to 951.5 (5% smaller)." in paragraph
     assert (
-        "the claim of higher CVaR_10% holds, the claim of lower per-episode std holds and the "
-        "claim of fewer penalty events holds." in paragraph
+        "By the rules fixed in advance, the claims of higher CVaR_10%, lower per-episode std and "
+        "fewer penalty events hold. Against" in paragraph
     )
     assert "Against the paper's target (psi 0.5), at 0.95 of its mean return, the" in paragraph
     assert paragraph.rstrip().endswith(
@@ -336,3 +337,49 @@ def test_the_verdicts_are_counted_over_the_tasks_in_words() -> None:
         "5 claims, of which 3 hold, 1 is contradicted and 1 is inconclusive"
     )
     assert verdict_count({"tasks": tasks}, "other") == "no claim decided yet"
+
+
+def test_the_verdicts_in_words_group_the_claims_of_one_verdict() -> None:
+    verdicts = {
+        "higher CVaR_10%": "inconclusive",
+        "lower per-episode std": "holds at a return cost",
+        "fewer penalty events": "holds at a return cost",
+    }
+    assert verdict_words(verdicts, "PPOC's") == (
+        "the claims of lower per-episode std and fewer penalty events hold at a return cost (the "
+        "mean return is below 90% of PPOC's) and the claim of higher CVaR_10% is inconclusive "
+        "(within the noise across seeds)"
+    )
+    assert verdict_words({"x": "is contradicted", "y": "holds"}, "PPOC's") == (
+        "the claim of y holds and the claim of x is contradicted (the opposite lies beyond the "
+        "noise across seeds)"
+    )
+
+
+def test_a_tasks_paragraph_names_the_arm_each_return_cost_is_against() -> None:
+    from safeoc.experiments.risky_mujoco import task_paragraph
+
+    def arm(psi: float, cvar: float, std: float, penalties: float, ret: float) -> dict:
+        values = {"eval_cvar": cvar, "eval_std": std, "penalties": penalties, "eval_mean": ret}
+        return {"psi": psi} | {k: {"mean": v} for k, v in values.items()}
+
+    cost = {"higher CVaR_10%": "holds at a return cost"}
+    task = {
+        "PPOC": arm(0.0, 100.0, 50.0, 0.5, 1000.0),
+        "Safe-PPOC (td)": arm(0.05, 110.0, 40.0, 0.4, 900.0),
+        "Safe-PPOC (deviation)": arm(0.1, 120.0, 30.0, 0.3, 800.0),
+        "claims": {
+            "Safe-PPOC (deviation) vs PPOC": {"std_ratio": 0.6, "return_ratio": 0.8}
+            | {"verdicts": cost},
+            "Safe-PPOC (deviation) vs Safe-PPOC (td)": {"return_ratio": 0.89, "verdicts": cost},
+        },
+    }
+    assert task_paragraph("T", task) == (
+        "On T, the variance penalty (the default target, psi 0.1) moves the mean return of the "
+        "worst 10% of episodes from 100.0 to 120.0, the per-episode std from 50.0 to 30.0 (40% "
+        "smaller) and the penalty events per episode from 0.50 to 0.30, for a mean return that "
+        "goes from 1000.0 to 800.0 (20% smaller). By the rules fixed in advance, the claim of "
+        "higher CVaR_10% holds at a return cost (the mean return is below 90% of PPOC's). "
+        "Against the paper's target (psi 0.05), at 0.89 of its mean return, the claim of higher "
+        "CVaR_10% holds at a return cost (the mean return is below 90% of that arm's)."
+    )

@@ -547,11 +547,19 @@ def relative_size(ratio: float, of: str | None = None) -> str:
     return words if of is None else f"{words} {link} {of}"
 
 
-VERDICT_WORDS = {
-    "holds": "holds",
-    "holds at a return cost": "holds, but at a mean return below 90% of the other arm's",
-    "is contradicted": "is contradicted (the opposite lies beyond the noise across seeds)",
-    "inconclusive": "is inconclusive (within the noise across seeds)",
+# What each verdict means, said after it ("{other}": the arm compared with).
+VERDICT_NOTES = {
+    "holds": "",
+    "holds at a return cost": " (the mean return is below 90% of {other})",
+    "is contradicted": " (the opposite lies beyond the noise across seeds)",
+    "inconclusive": " (within the noise across seeds)",
+}
+# A verdict's verb for one claim and for several ("2 hold", "1 is inconclusive").
+VERDICT_VERBS = {
+    "holds": ("holds", "hold"),
+    "holds at a return cost": ("holds at a return cost", "hold at a return cost"),
+    "is contradicted": ("is contradicted", "are contradicted"),
+    "inconclusive": ("is inconclusive", "are inconclusive"),
 }
 
 
@@ -560,9 +568,18 @@ def listing(items: list[str]) -> str:
     return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
 
 
-def verdict_words(verdicts: dict[str, str]) -> str:
-    """The claims' verdicts as one clause: "the claim of higher CVaR_10% holds, ... and ..."."""
-    return listing([f"the claim of {claim} {VERDICT_WORDS[v]}" for claim, v in verdicts.items()])
+def verdict_words(verdicts: dict[str, str], other: str) -> str:
+    """The claims' verdicts as one clause, claims of one verdict together: "the claims of lower
+    per-episode std and fewer penalty events hold and the claim of higher CVaR_10% is
+    inconclusive (...)"; ``other`` names the arm compared with ("PPOC's")."""
+    parts = []
+    for v, (one, several) in VERDICT_VERBS.items():
+        claims = [claim for claim, verdict in verdicts.items() if verdict == v]
+        if claims:
+            subject = f"the claim{'s' * (len(claims) > 1)} of {listing(claims)}"
+            verb = several if len(claims) > 1 else one
+            parts.append(f"{subject} {verb}{VERDICT_NOTES[v].format(other=other)}")
+    return listing(parts)
 
 
 def task_paragraph(env: str, task: dict[str, Any]) -> str | None:
@@ -573,6 +590,7 @@ def task_paragraph(env: str, task: dict[str, Any]) -> str | None:
     if "verdicts" not in c:
         return None
     a, b = task[new], task[ppoc]
+    ppoc_s, that_s = "PPOC's", "that arm's"
 
     def move(key: str, digits: int = 1) -> str:
         return f"from {number(b[key]['mean'], digits)} to {number(a[key]['mean'], digits)}"
@@ -583,24 +601,16 @@ def task_paragraph(env: str, task: dict[str, Any]) -> str | None:
         f"{move('eval_std')} ({relative_size(c['std_ratio'])}) and the penalty events per "
         f"episode {move('penalties', 2)}, for a mean return that goes {move('eval_mean')} "
         f"({relative_size(c['return_ratio'])}). By the rules fixed in advance, "
-        f"{verdict_words(c['verdicts'])}."
+        f"{verdict_words(c['verdicts'], ppoc_s)}."
     )
     d = task["claims"].get(f"{new} vs {td}", {})
     if "verdicts" in d:
         text += (
             f" Against the paper's target (psi {task[td]['psi']}), at "
-            f"{number(d['return_ratio'], 2)} of its mean return, {verdict_words(d['verdicts'])}."
+            f"{number(d['return_ratio'], 2)} of its mean return, "
+            f"{verdict_words(d['verdicts'], that_s)}."
         )
     return text
-
-
-# A verdict's verb for one claim and for several ("2 hold", "1 is inconclusive").
-VERDICT_VERBS = {
-    "holds": ("holds", "hold"),
-    "holds at a return cost": ("holds at a return cost", "hold at a return cost"),
-    "is contradicted": ("is contradicted", "are contradicted"),
-    "inconclusive": ("is inconclusive", "are inconclusive"),
-}
 
 
 def verdict_count(summary: dict[str, Any], pair: str) -> str:
