@@ -196,7 +196,9 @@ def test_the_report_decides_the_claims_by_the_stated_rules(tmp_path: Path) -> No
     assert "Against the paper's target (psi 0.5), at 0.95 of its mean return, the" in paragraph
     assert paragraph.rstrip().endswith(
         "Over the tasks decided, against PPOC: 3 claims, of which 3 hold; against the paper's "
-        "target: 3 claims, of which 3 hold."
+        "target: 3 claims, of which 3 hold. In short: on safeoc/RiskyHopper-v0 the penalty buys "
+        "higher CVaR_10%, lower per-episode std and fewer penalty events, at the cost of 5% of "
+        "PPOC's mean return."
     )
     assert "Seeds 0-1 of each Safe-PPOC arm on this task are runs of the psi sweep" in report
     # --report-only rebuilds the same files byte for byte.
@@ -382,4 +384,22 @@ def test_a_tasks_paragraph_names_the_arm_each_return_cost_is_against() -> None:
         "higher CVaR_10% holds at a return cost (the mean return is below 90% of PPOC's). "
         "Against the paper's target (psi 0.05), at 0.89 of its mean return, the claim of higher "
         "CVaR_10% holds at a return cost (the mean return is below 90% of that arm's)."
+    )
+
+
+def test_in_short_says_what_the_penalty_buys_makes_worse_and_costs() -> None:
+    from safeoc.experiments.risky_mujoco import in_short
+
+    def claims(ratio: float, **verdicts: str) -> dict:
+        return {"return_ratio": ratio, "verdicts": verdicts}
+
+    assert in_short("T", claims(1.011, a="inconclusive", b="inconclusive"), 10) == (
+        "on T the penalty buys nothing beyond the noise across 10 seeds, with a mean return 1% "
+        "larger than PPOC's"
+    )
+    assert in_short("T", claims(0.82, a="holds at a return cost", b="is contradicted"), 5) == (
+        "on T the penalty buys a and the opposite of b, at the cost of 18% of PPOC's mean return"
+    )
+    assert in_short("T", claims(0.998, a="holds"), 5) == (
+        "on T the penalty buys a, with a mean return about the same as PPOC's"
     )

@@ -547,6 +547,7 @@ def relative_size(ratio: float, of: str | None = None) -> str:
     return words if of is None else f"{words} {link} {of}"
 
 
+PPOC_S = "PPOC's"
 # What each verdict means, said after it ("{other}": the arm compared with).
 VERDICT_NOTES = {
     "holds": "",
@@ -590,7 +591,7 @@ def task_paragraph(env: str, task: dict[str, Any]) -> str | None:
     if "verdicts" not in c:
         return None
     a, b = task[new], task[ppoc]
-    ppoc_s, that_s = "PPOC's", "that arm's"
+    that_s = "that arm's"
 
     def move(key: str, digits: int = 1) -> str:
         return f"from {number(b[key]['mean'], digits)} to {number(a[key]['mean'], digits)}"
@@ -601,7 +602,7 @@ def task_paragraph(env: str, task: dict[str, Any]) -> str | None:
         f"{move('eval_std')} ({relative_size(c['std_ratio'])}) and the penalty events per "
         f"episode {move('penalties', 2)}, for a mean return that goes {move('eval_mean')} "
         f"({relative_size(c['return_ratio'])}). By the rules fixed in advance, "
-        f"{verdict_words(c['verdicts'], ppoc_s)}."
+        f"{verdict_words(c['verdicts'], PPOC_S)}."
     )
     d = task["claims"].get(f"{new} vs {td}", {})
     if "verdicts" in d:
@@ -627,6 +628,25 @@ def verdict_count(summary: dict[str, Any], pair: str) -> str:
     return f"{len(found)} claims, of which {listing(counts)}"
 
 
+def in_short(env: str, c: dict[str, Any], seeds: int) -> str:
+    """One task in a clause, from the default target's claims against PPOC: what the penalty
+    buys beyond the noise across seeds (the claims that hold, with or without a return cost),
+    the opposite of which claims it buys (those contradicted) and its cost in mean return."""
+    bought = [k for k, v in c["verdicts"].items() if v in ("holds", "holds at a return cost")]
+    worse = [k for k, v in c["verdicts"].items() if v == "is contradicted"]
+    ratio = c["return_ratio"]
+    loss = round(100 * (1 - ratio))  # percent of PPOC's mean return
+    if loss > 0:
+        cost = f"at the cost of {loss}% of PPOC's mean return"
+    else:
+        cost = f"with a mean return {relative_size(ratio, of=PPOC_S)}"
+    text = f"on {env} the penalty buys "
+    text += listing(bought) if bought else f"nothing beyond the noise across {seeds} seeds"
+    if worse:
+        text += f" and the opposite of {listing(worse)}"
+    return f"{text}, {cost}"
+
+
 def plain_paragraph(summary: dict[str, Any]) -> str:
     """The closing paragraph, in words, from the claims that are decided: per task what the
     default target's penalty changes against PPOC and at what cost in mean return, then the
@@ -646,6 +666,13 @@ def plain_paragraph(summary: dict[str, Any]) -> str:
         f"Over the tasks decided, against PPOC: {verdict_count(summary, pair_ppoc)}; against "
         f"the paper's target: {verdict_count(summary, pair_td)}."
     )
+    seeds = summary["settings"]["seeds"]
+    short = [
+        in_short(env, task["claims"][pair_ppoc], seeds)
+        for env, task in summary["tasks"].items()
+        if "verdicts" in task["claims"].get(pair_ppoc, {})
+    ]
+    parts.append("In short: " + "; ".join(short) + ".")
     return " ".join(parts)
 
 
