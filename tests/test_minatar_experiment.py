@@ -114,10 +114,9 @@ def write_run(
     (folder / "eval" / "evaluation.json").write_text(json.dumps({"stochastic": stochastic}))
 
 
-def test_the_report_applies_the_stated_rules(tmp_path: Path) -> None:
-    # PPOC ~40 with spread 10; Safe-PPOC at psi 1.0 keeps 95% of the return with half the
-    # spread (psi* = 1.0, its claims hold), at 0.5 it is PPOC's; PPO is reported beside them.
-    out = tmp_path / "minatar"
+def write_small_experiment(out: Path) -> None:
+    """SMALL's runs, finished: PPOC ~40 with spread 10, Safe-PPOC at psi 1.0 95% of its return
+    with half the spread, at psi 0.5 (seeds 0-1 of Breakout) PPOC's, PPO ~30; one tuning run."""
     write_run(out / "tuning", "MinAtar/Breakout-v1", 2, 0.0, 0, 40.0, 10.0)
     for game in SMALL.games:
         for seed in range(3):
@@ -126,6 +125,13 @@ def test_the_report_applies_the_stated_rules(tmp_path: Path) -> None:
             write_run(out / "runs", game, 1, 0.0, seed, 30.0 + seed, 12.0)
             if game == SMALL.sweep_game and seed < 2:
                 write_run(out / "runs", game, 2, 0.5, seed, 40.0, 10.0)
+
+
+def test_the_report_applies_the_stated_rules(tmp_path: Path) -> None:
+    # PPOC ~40 with spread 10; Safe-PPOC at psi 1.0 keeps 95% of the return with half the
+    # spread (psi* = 1.0, its claims hold), at 0.5 it is PPOC's; PPO is reported beside them.
+    out = tmp_path / "minatar"
+    write_small_experiment(out)
     summary = reproduce_minatar(out, SMALL, report_only=True)
     assert summary["tuning"]["learning_rate"] == 1e-3
     assert summary["psi_rule"]["targets"]["deviation"]["psi_star"] == 1.0
@@ -362,14 +368,8 @@ def test_the_report_counts_only_planned_evaluated_seeds(tmp_path: Path) -> None:
     # (seed 3) enters no table, count or figure; a planned seed without its evaluation leaves
     # the claims unfinished.
     out = tmp_path / "minatar"
-    write_run(out / "tuning", "MinAtar/Breakout-v1", 2, 0.0, 0, 40.0, 10.0)
+    write_small_experiment(out)
     for game in SMALL.games:
-        for seed in range(3):
-            write_run(out / "runs", game, 2, 0.0, seed, 40.0 + seed, 10.0 + seed)
-            write_run(out / "runs", game, 2, 1.0, seed, 38.0 + seed, 5.0 + seed)
-            write_run(out / "runs", game, 1, 0.0, seed, 30.0 + seed, 12.0)
-            if game == SMALL.sweep_game and seed < 2:
-                write_run(out / "runs", game, 2, 0.5, seed, 40.0, 10.0)
         write_run(out / "runs", game, 2, 1.0, 3, 0.0, 500.0)  # not planned
     write_run(out / "runs", SMALL.sweep_game, 2, 0.5, 2, -100.0, 500.0)  # not the sweep's seed
     evaluation = out / "runs" / "Breakout-v1_o2_psi=0.0_seed=2" / "eval" / "evaluation.json"
