@@ -604,3 +604,36 @@ def test_two_runs_of_one_setting_stop_the_fig5_report_but_ppo_and_ppoc_do_not(
     assert main(args) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "o2 and o2_again" in err
+
+
+def test_the_commit_is_marked_only_when_the_package_has_uncommitted_changes(
+    tmp_path: Path,
+) -> None:
+    import shutil
+    import subprocess
+
+    from safeoc.experiments.mujoco import code_commit
+
+    if shutil.which("git") is None:
+        pytest.skip("needs git")
+
+    def git(*args: str) -> str:
+        done = subprocess.run(["git", *args], cwd=tmp_path, capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr
+        return done.stdout.strip()
+
+    package = tmp_path / "src" / "safeoc"
+    package.mkdir(parents=True)
+    (package / "agent.py").write_text("x = 1\n")
+    (tmp_path / "report.md").write_text("old\n")
+    git("init", "-q")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "first")
+    head = git("rev-parse", "HEAD")
+    assert code_commit(package) == head
+    (tmp_path / "report.md").write_text("new\n")  # a result, outside the package
+    (package / "new.py").write_text("y = 2\n")  # untracked
+    assert code_commit(package) == head
+    (package / "agent.py").write_text("x = 2\n")
+    assert code_commit(package) == f"{head} (with uncommitted changes)"
+    assert code_commit(tmp_path / "elsewhere") is None

@@ -799,26 +799,28 @@ def main_runs_psi_lines(rule: dict[str, Any]) -> list[str]:
 PROVENANCE_FILE = "provenance.json"
 
 
-def git_output(*args: str) -> str | None:
-    """A git command's output in the source tree safeoc runs from, or None outside git."""
+PACKAGE = Path(__file__).resolve().parents[1]  # the safeoc package's source folder
+
+
+def git_output(*args: str, where: Path = PACKAGE) -> str | None:
+    """A git command's output, run in ``where``, or None outside git."""
     import subprocess
 
     try:
-        done = subprocess.run(
-            ["git", *args], cwd=Path(__file__).parent, capture_output=True, text=True, timeout=10
-        )
+        done = subprocess.run(["git", *args], cwd=where, capture_output=True, text=True, timeout=10)
     except (OSError, subprocess.SubprocessError):
         return None
     return done.stdout.strip() if done.returncode == 0 else None
 
 
-def code_commit() -> str | None:
-    """The git commit of the source tree safeoc runs from (marked when the tracked files have
-    uncommitted changes), or None outside a git checkout."""
-    commit = git_output("rev-parse", "HEAD")
+def code_commit(package: Path = PACKAGE) -> str | None:
+    """The git commit of the source tree safeoc runs from, marked when the tracked files of
+    ``package`` (the code that trains) have uncommitted changes; results, docs and the other
+    files of the checkout do not count. None outside a git checkout."""
+    commit = git_output("rev-parse", "HEAD", where=package)
     if not commit:
         return None
-    dirty = git_output("status", "--porcelain", "--untracked-files=no")
+    dirty = git_output("status", "--porcelain", "--untracked-files=no", "--", ".", where=package)
     return commit + (" (with uncommitted changes)" if dirty else "")
 
 
