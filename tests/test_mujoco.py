@@ -61,7 +61,7 @@ def test_the_committed_stage2_file_is_the_commands_stage2_with_the_rules_psi(
     runs = read_runs(ROOT / "results" / "mujoco" / "runs")
     rows = [
         {"env": r.env, "n_options": r.options, "psi": r.psi, "seed": r.seed}
-        | {"final_return": r.final_return}
+        | {"variance_target": r.target, "final_return": r.final_return}
         for r in runs
     ]
     psi_star = choose_psi(rows, Fig5Settings())["psi_star"]
