@@ -299,6 +299,39 @@ def test_report_is_rebuilt_from_run_folders(
     assert "holds no runs" in capsys.readouterr().err
 
 
+def test_the_risk_return_figure_draws_both_arms_sweeps(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from safeoc.plotting import fig5
+
+    figures: list[object] = []
+    monkeypatch.setattr(fig5, "save_png", lambda fig, path: figures.append(fig) or Path(path))
+
+    def point(mean: float, across: float, episode: float) -> dict[str, float]:
+        return {
+            "final_return_mean": mean,
+            "std_across_seeds": across,
+            "eval_episode_std_mean": episode,
+        }
+
+    td = {"0.0": point(100, 10, 50), "0.5": point(90, 8, 30)}
+    deviation = {"0.1": point(95, 12, 40), "1.0": point(70, 20, 5)}
+    fig5.save_psi_sweep(tmp_path / "r.png", td, "Hopper-v5", deviation, "deviation")
+    across, episode = figures[0].axes  # type: ignore[attr-defined]
+    for ax, key in ((across, "std_across_seeds"), (episode, "eval_episode_std_mean")):
+        drawn = {line.get_label(): line for line in ax.get_lines()}
+        assert set(drawn) == {"td (psi 0: PPOC)", "deviation"}
+        for label, sweep in (("td (psi 0: PPOC)", td), ("deviation", deviation)):
+            x, y = drawn[label].get_data()
+            assert list(x) == [sweep[p][key] for p in sweep]
+            assert list(y) == [sweep[p]["final_return_mean"] for p in sweep]
+    assert drawn["deviation"].get_color() == fig5.COLOURS["Safe-PPOC (deviation)"]
+    # Without the second arm the figure is the paper's target's sweep alone, unlabelled.
+    fig5.save_psi_sweep(tmp_path / "r.png", td, "Hopper-v5")
+    assert len(figures[1].axes[0].get_lines()) == 1  # type: ignore[attr-defined]
+    assert figures[1].axes[0].get_legend() is None  # type: ignore[attr-defined]
+
+
 def test_reproduce_mujoco_small_runs_both_stages_and_skips_finished_runs(tmp_path: Path) -> None:
     settings = Fig5Settings(
         envs=("CartPole-v1",),

@@ -644,6 +644,8 @@ def new_sweep_lines(summary: dict[str, Any]) -> list[str]:
     lines = [
         f"## The psi sweep of Safe-PPOC ({s['new_target']}) on {s['sweep_env']}",
         "",
+        "Its points are beside the paper's target's in the risk-return figure above.",
+        "",
         "| psi | seeds | final return: mean [95% CI] | std across seeds | per-episode std at "
         "evaluation |",
         "|---|---|---|---|---|",
@@ -880,7 +882,13 @@ def report_mujoco(out: Path, settings: Fig5Settings) -> dict[str, Any]:
         if task["curves"]:
             save_task_figure(out / figure_name(env), env, task, LAST)
     if summary["psi_sweep"]:
-        save_psi_sweep(out / "risk_return.png", summary["psi_sweep"], settings.sweep_env)
+        save_psi_sweep(
+            out / "risk_return.png",
+            summary["psi_sweep"],
+            settings.sweep_env,
+            summary.get("psi_sweep_new"),
+            settings.new_target,
+        )
     write_json(out / "summary.json", summary)
     write_text(out / "report.md", render_report(summary))
     return summary

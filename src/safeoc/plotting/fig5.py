@@ -47,22 +47,37 @@ def save_task_figure(path: Path, env: str, task: dict[str, Any], last: int) -> P
     return save_png(fig, path)
 
 
-def save_psi_sweep(path: Path, sweep: dict[str, Any], env: str) -> Path:
+def save_psi_sweep(
+    path: Path,
+    sweep: dict[str, Any],
+    env: str,
+    new_sweep: dict[str, Any] | None = None,
+    new_target: str = "deviation",
+) -> Path:
     """Per psi of the sweep: mean final return against the across-seed std and against the
-    final policies' per-episode std at evaluation."""
+    final policies' per-episode std at evaluation; with ``new_sweep`` (the Safe-PPOC arm with
+    ``new_target``, psi > 0 only) its points beside them, so both arms read off one figure."""
     fig, axes = plt.subplots(1, 2, figsize=(8.4, 3.6), dpi=100, sharey=True)
-    psis = sorted(sweep, key=float)
-    y = [sweep[p]["final_return_mean"] for p in psis]
+    arms = [(sweep, COLOURS["Safe-PPOC"], "td (psi 0: PPOC)")]
+    if new_sweep:
+        arms.append((new_sweep, COLOURS.get(f"Safe-PPOC ({new_target})", "tab:orange"), new_target))
     for ax, key, label in (
         (axes[0], "std_across_seeds", "std of the final return across seeds"),
         (axes[1], "eval_episode_std_mean", "per-episode return std at evaluation"),
     ):
-        x = [sweep[p][key] for p in psis]
-        ax.plot(x, y, "o-", color="tab:red", lw=0.8)
-        for xi, yi, p in zip(x, y, psis, strict=True):
-            ax.annotate(f"psi {p}", (xi, yi), fontsize=7, xytext=(3, 3), textcoords="offset points")
+        for points, colour, name in arms:
+            psis = sorted(points, key=float)
+            x = [points[p][key] for p in psis]
+            y = [points[p]["final_return_mean"] for p in psis]
+            ax.plot(x, y, "o-", color=colour, lw=0.8, label=name)
+            for xi, yi, p in zip(x, y, psis, strict=True):
+                ax.annotate(
+                    f"psi {p}", (xi, yi), fontsize=7, xytext=(3, 3), textcoords="offset points"
+                )
         ax.set_xlabel(label)
     axes[0].set_ylabel("mean final return")
-    fig.suptitle(f"{env}: the psi sweep", fontsize=9)
+    if new_sweep:
+        axes[0].legend(frameon=False, fontsize=8, title="variance target", title_fontsize=8)
+    fig.suptitle(f"{env}: the psi sweep" + ("s" if new_sweep else ""), fontsize=9)
     fig.tight_layout()
     return save_png(fig, path)
