@@ -206,10 +206,14 @@ def write_run(
     seed: int,
     level: float,
     rng: np.random.Generator,
+    target: str | None = None,
 ) -> np.ndarray:
-    """A finished run as the sweep and the evaluation leave it (no checkpoint)."""
+    """A finished run as the sweep and the evaluation leave it (no checkpoint); ``target``:
+    its variance target (None: a config of before the setting, read as td)."""
     folder.mkdir(parents=True)
     config = {"env": env, "n_options": options, "psi": psi, "seed": seed, "total_steps": 122_880}
+    if target is not None:
+        config["variance_target"] = target
     (folder / "config.json").write_text(json.dumps(config))
     returns = level + rng.normal(0, 20, size=60)
     with (folder / "progress.csv").open("w", newline="") as f:
@@ -297,6 +301,36 @@ def test_report_is_rebuilt_from_run_folders(
     # Nothing to report on is one line.
     assert main(["reproduce", "mujoco", "--out", str(tmp_path / "none"), "--report-only"]) == 2
     assert "holds no runs" in capsys.readouterr().err
+
+
+def test_the_command_prints_the_new_arms_returns_and_claims(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    rng = np.random.default_rng(1)
+    runs = tmp_path / "fig5" / "runs"
+    levels = {
+        (2, 0.0, None): [700, 1300, 1000, 1100],
+        (2, 0.5, "td"): [990, 1010, 1020, 1000],
+        (2, 0.5, "deviation"): [400, 420, 410, 430],
+        (1, 0.0, None): [850, 900, 950],
+    }
+    finals = {}
+    for (options, psi, target), values in levels.items():
+        for seed, level in enumerate(values):
+            folder = runs / f"o{options}_psi{psi}_{target}_s{seed}"
+            returns = write_run(folder, "Walker2d-v5", options, psi, seed, level, rng, target)
+            finals.setdefault(target, []).append(returns[-LAST:].mean())
+    args = ["reproduce", "mujoco", "--out", str(tmp_path / "fig5"), "--envs", "Walker2d-v5"]
+    args += ["--sweep-env", "Walker2d-v5", "--psi-grid", "0,0.5", "--seeds", "4"]
+    args += ["--sweep-seeds", "4", "--ppo-seeds", "3", "--report-only"]
+    assert main(args) == 0
+    out = capsys.readouterr().out.splitlines()
+    # The bar is 90% of PPOC's mean; the deviation runs are far below it: the fallback psi.
+    assert "psi* of deviation = 0.5" in out
+    line = next(x for x in out if x.startswith("Walker2d-v5 Safe-PPOC (deviation) final"))
+    assert f"{np.mean(finals['deviation']):.1f} (std across 4 seeds" in line
+    assert "Walker2d-v5 comparable return, Safe-PPOC (deviation): not reproduced" in out
+    assert "Walker2d-v5 comparable return: reproduced" in out
 
 
 def test_the_risk_return_figure_draws_both_arms_sweeps(

@@ -629,8 +629,11 @@ def reproduce_mujoco_cmd(
             echo=typer.echo,
         )
     typer.echo(f"psi* = {summary['psi_rule']['psi_star']}")
+    new_name = f"Safe-PPOC ({settings.new_target})"
+    if "psi_rule_new" in summary:
+        typer.echo(f"psi* of {settings.new_target} = {summary['psi_rule_new']['psi_star']}")
     for env, task in summary["tasks"].items():
-        for name in ("PPO", "PPOC", "Safe-PPOC"):
+        for name in ("PPO", "PPOC", "Safe-PPOC", new_name):
             if name in task:
                 g = task[name]
                 typer.echo(
@@ -640,6 +643,8 @@ def reproduce_mujoco_cmd(
                 )
         for claim, verdict in task.get("claims", {}).items():
             typer.echo(f"{env} {claim}: {verdict}")
+        for claim, verdict in task.get("claims_new", {}).items():
+            typer.echo(f"{env} {claim}, {new_name}: {verdict}")
     typer.echo(f"wrote {out}/report.md, summary.json and the figures")
 
 
