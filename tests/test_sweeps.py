@@ -17,7 +17,7 @@ import pandas as pd
 import pytest
 
 from safeoc.cli import main
-from safeoc.experiments.sweeps import SweepError, load_sweep, run_sweep
+from safeoc.experiments.sweeps import SweepError, load_sweep, progress_clock, run_sweep
 
 TINY = """
 trainer = "tabular"
@@ -115,6 +115,18 @@ def test_local_sweep_results_and_skip(
     assert main(["sweep", str(local_sweep / "sweep.toml"), "--out", str(local_sweep)]) == 0
     assert "4 already finished, 0 to run" in capsys.readouterr().out
     assert before == {p: p.stat().st_mtime for p in local_sweep.glob("*/result.json")}
+
+
+def test_each_finished_run_says_the_time_so_far_and_the_time_left(tmp_path: Path) -> None:
+    # The time left is the mean pace so far times the runs left: elapsed / n x (total - n).
+    assert progress_clock(1, 4, 30.0) == "(30 s so far, about 1.5 min left)"
+    assert progress_clock(2, 6, 5400.0) == "(1.5 h so far, about 3.0 h left)"
+    assert progress_clock(3, 3, 150.0) == "(2.5 min so far)"
+    lines: list[str] = []
+    run_sweep(write(tmp_path, TINY), tmp_path / "out", echo=lines.append)
+    done = [x for x in lines if "] done " in x]
+    assert [x.split()[0] for x in done] == ["[1/4]", "[2/4]", "[3/4]", "[4/4]"]
+    assert all(" so far, about " in x for x in done[:3]) and done[3].endswith(" so far)")
 
 
 def test_aggregate_and_plots(local_sweep: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -364,18 +364,34 @@ class SweepOutcome:
 def run_local(
     runs: list[RunSpec], workers: int, echo: Callable[[str], None]
 ) -> tuple[list[dict[str, Any]], list[tuple[str, str]]]:
-    rows, failures = [], []
+    rows, failures, started = [], [], time.monotonic()
     with ProcessPoolExecutor(max_workers=workers, initializer=single_thread) as pool:
         futures = {pool.submit(run_one, spec): spec for spec in runs}
         for n, future in enumerate(as_completed(futures), start=1):
             spec = futures[future]
+            clock = progress_clock(n, len(runs), time.monotonic() - started)
             try:
                 rows.append(future.result())
-                echo(f"[{n}/{len(runs)}] done {Path(spec.folder).name}")
+                echo(f"[{n}/{len(runs)}] done {Path(spec.folder).name} {clock}")
             except Exception as err:  # a failed run is reported, the others go on
                 failures.append((Path(spec.folder).name, f"{type(err).__name__}: {err}"))
                 echo(f"[{n}/{len(runs)}] FAILED {Path(spec.folder).name}: {err}")
     return rows, failures
+
+
+def progress_clock(n: int, total: int, elapsed_s: float) -> str:
+    """How long a sweep has run after ``n`` of ``total`` runs, and the time left at the mean
+    pace so far, elapsed / n x (total - n)."""
+    left = elapsed_s / n * (total - n)
+    text = f"({duration_text(elapsed_s)} so far"
+    return text + (f", about {duration_text(left)} left)" if n < total else ")")
+
+
+def duration_text(seconds: float) -> str:
+    """A duration as ``42 s``, ``7.5 min`` or ``2.3 h``."""
+    if seconds < 60:
+        return f"{seconds:.0f} s"
+    return f"{seconds / 60:.1f} min" if seconds < 3600 else f"{seconds / 3600:.1f} h"
 
 
 def run_ray(
@@ -393,14 +409,15 @@ def run_ray(
     try:
         task = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=True)(run_one)
         pending = {task.remote(spec): spec for spec in runs}
-        rows, failures, n = [], [], 0
+        rows, failures, n, started = [], [], 0, time.monotonic()
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)
             spec = pending.pop(done[0])
             n += 1
+            clock = progress_clock(n, len(runs), time.monotonic() - started)
             try:
                 rows.append(ray.get(done[0]))
-                echo(f"[{n}/{len(runs)}] done {Path(spec.folder).name}")
+                echo(f"[{n}/{len(runs)}] done {Path(spec.folder).name} {clock}")
             except Exception as err:  # raised after the retries are spent
                 failures.append((Path(spec.folder).name, f"{type(err).__name__}: {err}"))
                 echo(f"[{n}/{len(runs)}] FAILED {Path(spec.folder).name}: {err}")
