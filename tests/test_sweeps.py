@@ -280,6 +280,27 @@ def test_deep_trainer_sweep(tmp_path: Path) -> None:
     assert set(frame["n_options"]) == {1, 2} and (frame["steps"] == 256).all()
 
 
+def test_status_says_which_runs_are_finished_under_way_or_not_started(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    text = TINY_DEEP_SWEEP + "[grid]\nn_options = [1, 2, 3, 4]\n"
+    path, out = write(tmp_path, text), tmp_path / "deep"
+    finished, halfway, no_log, _ = (Path(r.folder) for r in load_sweep(path, out).runs)
+    for folder in (finished, halfway, no_log):
+        folder.mkdir(parents=True)
+    (finished / "result.json").write_text("{}")
+    (halfway / "progress.csv").write_text("update,global_step\n1,64\n2,128\n")
+    (no_log / "checkpoint.pt").write_text("")  # stopped before its first log line
+    assert main(["sweep", str(path), "--out", str(out), "--status"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines == [
+        "sweep sweep: 4 runs: 1 finished, 2 under way, 1 not started",
+        f"  under way {halfway.name}: step 128 of 256 (50%)",
+        f"  under way {no_log.name}",
+    ]
+    assert not (out / "sweep.toml").exists()  # nothing written, nothing trained
+
+
 def test_a_sweep_evaluates_each_finished_run_once(tmp_path: Path) -> None:
     text = "eval_episodes = 3\n" + TINY_DEEP_SWEEP
     out = tmp_path / "deep"

@@ -765,10 +765,18 @@ def sweep_cmd(
     workers: Annotated[int, Opt(help="Local processes (one thread each).")] = 1,
     address: Annotated[str | None, Opt(help="Ray cluster address HOST:PORT.")] = None,
     retries: Annotated[int, Opt(help="Ray: retries of a failed or lost run.")] = 3,
+    status: Annotated[
+        bool,
+        Opt(help="Only say which runs are finished, under way (how far) or not started."),
+    ] = False,
 ) -> None:
     """Run a grid of settings x seeds; finished runs are skipped, so it can be relaunched."""
-    from safeoc.experiments.sweeps import run_sweep
+    from safeoc.experiments.sweeps import run_sweep, status_lines, sweep_status
 
+    if status:
+        for line in status_lines(*sweep_status(sweep_file, out)):
+            typer.echo(line)
+        return
     with stopped_by_ctrl_c(lambda: SWEEP_STOP):
         outcome = run_sweep(
             sweep_file, out, backend.value, workers, address, retries, echo=typer.echo

@@ -426,6 +426,62 @@ def run_ray(
         ray.shutdown()
 
 
+@dataclass(frozen=True)
+class RunState:
+    """Where one run of a sweep stands: ``finished`` (``result.json``), ``under way`` (a folder
+    with a log or a checkpoint, not finished) or ``not started``; a deep run under way also
+    gives its last logged step and its total."""
+
+    name: str
+    state: str
+    step: int | None = None
+    total: int | None = None
+
+
+def run_state(spec: RunSpec) -> RunState:
+    """``RunState`` of one run, from its folder alone (nothing is trained or locked)."""
+    run, name = RunFolder(spec.folder), Path(spec.folder).name
+    if run.is_finished():
+        return RunState(name, "finished")
+    started = run.progress_file.is_file() or run.has_checkpoint(spec.trainer)
+    if not started:
+        return RunState(name, "not started")
+    step = None
+    if spec.trainer == "deep" and run.progress_file.is_file():
+        try:
+            steps = run.read_progress()["global_step"]
+            step = int(steps.iloc[-1]) if len(steps) else None
+        except (OSError, ValueError, KeyError, IndexError):  # a log being written, or empty
+            step = None
+    total = spec.config.get("total_steps") if spec.trainer == "deep" else None
+    return RunState(name, "under way", step, None if total is None else int(total))
+
+
+def sweep_status(
+    sweep_file: str | os.PathLike[str], out: str | os.PathLike[str] | None = None
+) -> tuple[str, list[RunState]]:
+    """The sweep's name and the ``RunState`` of each of its runs, in the file's order."""
+    sweep = load_sweep(sweep_file, out)
+    return sweep.name, [run_state(spec) for spec in sweep.runs]
+
+
+def status_lines(name: str, states: list[RunState]) -> list[str]:
+    """``sweep_status`` in words: the counts, then each run under way with its progress."""
+    count = {k: sum(r.state == k for r in states) for k in ("finished", "under way", "not started")}
+    lines = [
+        f"sweep {name}: {len(states)} runs: {count['finished']} finished, "
+        f"{count['under way']} under way, {count['not started']} not started"
+    ]
+    for r in states:
+        if r.state != "under way":
+            continue
+        where = ""
+        if r.step is not None and r.total:
+            where = f": step {r.step:,} of {r.total:,} ({r.step / r.total:.0%})"
+        lines.append(f"  under way {r.name}{where}")
+    return lines
+
+
 def run_sweep(
     sweep_file: str | os.PathLike[str],
     out: str | os.PathLike[str] | None = None,
