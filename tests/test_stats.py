@@ -34,3 +34,20 @@ def test_bootstrap_interval_is_the_percentile_bootstrap_resampling_each_arm_apar
     # Monte Carlo error of the endpoints at these resample counts: ~2% of the width.
     assert got == pytest.approx((low, high), abs=0.06 * width)
     assert np.isnan(bootstrap_interval((x[:1], y), mean_ratio, 100, seed=0)).all()
+
+
+def test_the_ratios_and_spreads_against_hand_computed_values() -> None:
+    from safeoc.experiments.stats import iqm, iqm_stat, sample_std, std_ratio
+
+    # Samples of unequal sizes, so a wrong ddof does not cancel in the ratio of spreads:
+    # x = (1, 3): sample variance 2; y = (0, 3, 6): sample variance 9.
+    x, y = np.array([1.0, 3.0]), np.array([0.0, 3.0, 6.0])
+    assert std_ratio(x, y) == pytest.approx(np.sqrt(2.0) / 3.0)
+    assert mean_ratio(x, y) == pytest.approx(2.0 / 3.0)
+    assert sample_std(y) == pytest.approx(3.0)
+    assert np.isnan(sample_std(np.array([5.0])))
+    assert np.isnan(sample_std(np.ones((1, 3)), axis=0)).all()
+    # The interquartile mean of 8 values: the mean of the middle four, (3 + 4 + 100 + 200) / 4.
+    values = np.array([400.0, 1.0, 300.0, 2.0, 200.0, 3.0, 100.0, 4.0])
+    assert iqm(values) == pytest.approx(76.75)
+    assert iqm_stat(np.stack([values, values + 1.0]), axis=-1) == pytest.approx([76.75, 77.75])
