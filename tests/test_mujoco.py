@@ -348,22 +348,28 @@ def test_the_risk_return_figure_draws_both_arms_sweeps(
             "eval_episode_std_mean": episode,
         }
 
-    td = {"0.0": point(100, 10, 50), "0.5": point(90, 8, 30)}
+    td = {"0.0": point(100, 10, 50), "0.5": point(90, 8, 30), "1.0": point(80, 9, 20)}
     deviation = {"0.1": point(95, 12, 40), "1.0": point(70, 20, 5)}
     fig5.save_psi_sweep(tmp_path / "r.png", td, "Hopper-v5", deviation, "deviation")
     across, episode = figures[0].axes  # type: ignore[attr-defined]
     for ax, key in ((across, "std_across_seeds"), (episode, "eval_episode_std_mean")):
         drawn = {line.get_label(): line for line in ax.get_lines()}
-        assert set(drawn) == {"td (psi 0: PPOC)", "deviation"}
-        for label, sweep in (("td (psi 0: PPOC)", td), ("deviation", deviation)):
+        assert set(drawn) == {"PPOC (psi 0)", "Safe-PPOC (td)", "Safe-PPOC (deviation)"}
+        # PPOC is its own point; each arm's line holds its psi > 0 only, in psi order.
+        arms = (
+            ("PPOC (psi 0)", {"0.0": td["0.0"]}),
+            ("Safe-PPOC (td)", {k: td[k] for k in ("0.5", "1.0")}),
+            ("Safe-PPOC (deviation)", deviation),
+        )
+        for label, points in arms:
             x, y = drawn[label].get_data()
-            assert list(x) == [sweep[p][key] for p in sweep]
-            assert list(y) == [sweep[p]["final_return_mean"] for p in sweep]
-    assert drawn["deviation"].get_color() == fig5.COLOURS["Safe-PPOC (deviation)"]
-    # Without the second arm the figure is the paper's target's sweep alone, unlabelled.
+            assert list(x) == [points[p][key] for p in points]
+            assert list(y) == [points[p]["final_return_mean"] for p in points]
+    assert drawn["Safe-PPOC (deviation)"].get_color() == fig5.COLOURS["Safe-PPOC (deviation)"]
+    # Without the second arm: PPOC and the paper's target's sweep alone.
     fig5.save_psi_sweep(tmp_path / "r.png", td, "Hopper-v5")
-    assert len(figures[1].axes[0].get_lines()) == 1  # type: ignore[attr-defined]
-    assert figures[1].axes[0].get_legend() is None  # type: ignore[attr-defined]
+    labels = [line.get_label() for line in figures[1].axes[0].get_lines()]  # type: ignore[attr-defined]
+    assert labels == ["PPOC (psi 0)", "Safe-PPOC (td)"]
 
 
 def test_reproduce_mujoco_small_runs_both_stages_and_skips_finished_runs(tmp_path: Path) -> None:

@@ -54,30 +54,31 @@ def save_psi_sweep(
     new_sweep: dict[str, Any] | None = None,
     new_target: str = "deviation",
 ) -> Path:
-    """Per psi of the sweep: mean final return against the across-seed std and against the
-    final policies' per-episode std at evaluation; with ``new_sweep`` (the Safe-PPOC arm with
-    ``new_target``, psi > 0 only) its points beside them, so both arms read off one figure."""
+    """Per psi > 0 of the sweep: mean final return against the across-seed std and against the
+    final policies' per-episode std at evaluation, PPOC (psi 0) as a black square; with
+    ``new_sweep`` (the Safe-PPOC arm with ``new_target``) its points beside them, so both arms
+    read off one figure."""
     fig, axes = plt.subplots(1, 2, figsize=(8.4, 3.6), dpi=100, sharey=True)
-    arms = [(sweep, COLOURS["Safe-PPOC"], "td (psi 0: PPOC)")]
+    arms = [(sweep, COLOURS["Safe-PPOC"], "td")]
     if new_sweep:
         arms.append((new_sweep, COLOURS.get(f"Safe-PPOC ({new_target})", "tab:orange"), new_target))
     for ax, key, label in (
         (axes[0], "std_across_seeds", "std of the final return across seeds"),
         (axes[1], "eval_episode_std_mean", "per-episode return std at evaluation"),
     ):
+        if "0.0" in sweep:
+            ppoc = sweep["0.0"]
+            ax.plot(ppoc[key], ppoc["final_return_mean"], "s", color="black", label="PPOC (psi 0)")
         for points, colour, name in arms:
-            psis = sorted(points, key=float)
+            psis = sorted((p for p in points if float(p) > 0), key=float)
             x = [points[p][key] for p in psis]
             y = [points[p]["final_return_mean"] for p in psis]
-            ax.plot(x, y, "o-", color=colour, lw=0.8, label=name)
+            ax.plot(x, y, "o-", color=colour, lw=0.8, label=f"Safe-PPOC ({name})")
             for xi, yi, p in zip(x, y, psis, strict=True):
-                ax.annotate(
-                    f"psi {p}", (xi, yi), fontsize=7, xytext=(3, 3), textcoords="offset points"
-                )
+                ax.annotate(f"{p}", (xi, yi), fontsize=7, xytext=(3, 3), textcoords="offset points")
         ax.set_xlabel(label)
     axes[0].set_ylabel("mean final return")
-    if new_sweep:
-        axes[0].legend(frameon=False, fontsize=8, title="variance target", title_fontsize=8)
+    axes[0].legend(frameon=False, fontsize=8, title="labels: psi", title_fontsize=8)
     fig.suptitle(f"{env}: the psi sweep" + ("s" if new_sweep else ""), fontsize=9)
     fig.tight_layout()
     return save_png(fig, path)
