@@ -888,6 +888,7 @@ def report_mujoco(out: Path, settings: Fig5Settings) -> dict[str, Any]:
             settings.sweep_env,
             summary.get("psi_sweep_new"),
             settings.new_target,
+            settings.variance_target,
         )
     write_json(out / "summary.json", summary)
     write_text(out / "report.md", render_report(summary))

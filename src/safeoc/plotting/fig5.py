@@ -53,13 +53,14 @@ def save_psi_sweep(
     env: str,
     new_sweep: dict[str, Any] | None = None,
     new_target: str = "deviation",
+    target: str = "td",
 ) -> Path:
-    """Per psi > 0 of the sweep: mean final return against the across-seed std and against the
-    final policies' per-episode std at evaluation, PPOC (psi 0) as a black square; with
-    ``new_sweep`` (the Safe-PPOC arm with ``new_target``) its points beside them, so both arms
-    read off one figure."""
+    """Per psi > 0 of the sweep (Safe-PPOC with ``target``): mean final return against the
+    across-seed std and against the final policies' per-episode std at evaluation, PPOC (psi 0)
+    as a black square; with ``new_sweep`` (the Safe-PPOC arm with ``new_target``) its points
+    beside them, so both arms read off one figure."""
     fig, axes = plt.subplots(1, 2, figsize=(8.4, 3.6), dpi=100, sharey=True)
-    arms = [(sweep, COLOURS["Safe-PPOC"], "td")]
+    arms = [(sweep, COLOURS["Safe-PPOC"], target)]
     if new_sweep:
         arms.append((new_sweep, COLOURS.get(f"Safe-PPOC ({new_target})", "tab:orange"), new_target))
     for ax, key, label in (
