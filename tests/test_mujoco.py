@@ -333,6 +333,44 @@ def test_the_command_prints_the_new_arms_returns_and_claims(
     assert "Walker2d-v5 comparable return: reproduced" in out
 
 
+def test_an_arm_with_seeds_still_to_run_gets_no_claims(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # The new arm's sweep (seeds 0-1) is done and its psi* chosen, its seeds 2-3 are not run
+    # yet: its rows are shown, its claims wait for every planned seed.
+    rng = np.random.default_rng(2)
+    runs = tmp_path / "fig5" / "runs"
+    levels = {
+        (2, 0.0, None): [700, 1300, 1000, 1100],
+        (2, 0.5, "td"): [990, 1010, 1020, 1000],
+        (2, 0.5, "deviation"): [1000, 1020],
+        (1, 0.0, None): [850, 900],
+    }
+    for (options, psi, target), values in levels.items():
+        for seed, level in enumerate(values):
+            folder = runs / f"o{options}_psi{psi}_{target}_s{seed}"
+            write_run(folder, "Walker2d-v5", options, psi, seed, level, rng, target)
+    args = ["reproduce", "mujoco", "--out", str(tmp_path / "fig5"), "--envs", "Walker2d-v5"]
+    args += ["--sweep-env", "Walker2d-v5", "--psi-grid", "0,0.5", "--seeds", "4"]
+    args += ["--sweep-seeds", "2", "--ppo-seeds", "2", "--report-only"]
+    assert main(args) == 0
+    assert "Safe-PPOC (deviation): " not in capsys.readouterr().out  # no claim line printed
+    task = json.loads((tmp_path / "fig5" / "summary.json").read_text())["tasks"]["Walker2d-v5"]
+    assert task["unfinished"] == {"Safe-PPOC (deviation)": 2}
+    assert "claims_new" not in task and "comparison_new" not in task
+    assert task["Safe-PPOC (deviation)"]["seeds"] == [0, 1] and "claims" in task
+    report = (tmp_path / "fig5" / "report.md").read_text()
+    assert "Safe-PPOC (deviation): 2 of 4 seeds finished; its claims are decided" in report
+    assert "| claim, Safe-PPOC (deviation) |" not in report
+    assert "with the default target" not in report  # nor in the closing paragraph
+    # With a PPOC seed missing, neither arm is compared with PPOC.
+    shutil.rmtree(runs / "o2_psi0.0_None_s3")
+    assert main(args) == 0
+    task = json.loads((tmp_path / "fig5" / "summary.json").read_text())["tasks"]["Walker2d-v5"]
+    assert task["unfinished"] == {"PPOC": 3, "Safe-PPOC (deviation)": 2}
+    assert "claims" not in task and "claims_new" not in task
+
+
 def test_the_risk_return_figure_draws_both_arms_sweeps(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -444,12 +444,19 @@ def summarise(runs: list[Run], settings: Fig5Settings, psi_rule: dict[str, Any])
         task: dict[str, Any] = {
             name: group_stats(g, seed=k) for name, g in groups.items() if len(g) >= 2
         }
-        if "PPOC" in task and "Safe-PPOC" in task:
-            task["comparison"] = compare(groups["Safe-PPOC"], groups["PPOC"], seed=k)
-            task["claims"] = verdicts(task["comparison"])
-        if "PPOC" in task and new_arm_name(settings) in task:
-            task["comparison_new"] = compare(groups[new_arm_name(settings)], groups["PPOC"], k)
-            task["claims_new"] = verdicts(task["comparison_new"])
+        # Claims are decided on every planned seed of both arms, never on the runs so far.
+        planned = list(range(settings.seeds))
+        unfinished = {
+            name: len(groups[name])
+            for name in ("PPOC", "Safe-PPOC", new_arm_name(settings))
+            if name in groups and sorted(r.seed for r in groups[name]) != planned
+        }
+        if unfinished:
+            task["unfinished"] = unfinished
+        for arm, key in (("Safe-PPOC", ""), (new_arm_name(settings), "_new")):
+            if arm in task and "PPOC" in task and not {arm, "PPOC"} & set(unfinished):
+                task[f"comparison{key}"] = compare(groups[arm], groups["PPOC"], seed=k)
+                task[f"claims{key}"] = verdicts(task[f"comparison{key}"])
         task["curves"] = {name: curve(g) for name, g in groups.items() if g}
         out["tasks"][env] = task
     out["psi_sweep"] = psi_sweep(runs, settings, settings.variance_target, with_ppoc=True)
@@ -585,6 +592,13 @@ def render_report(summary: dict[str, Any]) -> str:
                 f"{g['within_run_std_last_updates']:.1f} | {g['eval_episode_std_mean']:.1f} | "
                 f"{g['psi_adv_ratio_last_updates']:.3g} |"
             )
+        for name, count in task.get("unfinished", {}).items():
+            if name in task:
+                lines += [
+                    "",
+                    f"{name}: {count} of {s['seeds']} seeds finished; its claims are decided "
+                    "once every seed is.",
+                ]
         if "comparison" in task:
             c = task["comparison"]
             lines += [
