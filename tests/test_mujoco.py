@@ -303,27 +303,40 @@ def test_report_is_rebuilt_from_run_folders(
     assert "holds no runs" in capsys.readouterr().err
 
 
+def write_arms(
+    runs: Path, levels: dict[tuple[int, float, str | None], list[float]], seed: int
+) -> dict[str | None, list[float]]:
+    """Walker2d-v5 run folders, one per (options, psi, target) and seed at the given levels;
+    the final returns (mean of the last ``LAST`` logged) by target."""
+    rng, finals = np.random.default_rng(seed), {}
+    for (options, psi, target), values in levels.items():
+        for k, level in enumerate(values):
+            folder = runs / f"o{options}_psi{psi}_{target}_s{k}"
+            returns = write_run(folder, "Walker2d-v5", options, psi, k, level, rng, target)
+            finals.setdefault(target, []).append(float(returns[-LAST:].mean()))
+    return finals
+
+
+def walker_report_args(out: Path, sweep_seeds: int, ppo_seeds: int) -> list[str]:
+    """``reproduce mujoco --report-only`` on Walker2d-v5 alone, 4 seeds, psi grid {0, 0.5}."""
+    return [
+        *("reproduce", "mujoco", "--out", str(out), "--envs", "Walker2d-v5"),
+        *("--sweep-env", "Walker2d-v5", "--psi-grid", "0,0.5", "--seeds", "4"),
+        *("--sweep-seeds", str(sweep_seeds), "--ppo-seeds", str(ppo_seeds), "--report-only"),
+    ]
+
+
 def test_the_command_prints_the_new_arms_returns_and_claims(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    rng = np.random.default_rng(1)
-    runs = tmp_path / "fig5" / "runs"
     levels = {
         (2, 0.0, None): [700, 1300, 1000, 1100],
         (2, 0.5, "td"): [990, 1010, 1020, 1000],
         (2, 0.5, "deviation"): [400, 420, 410, 430],
         (1, 0.0, None): [850, 900, 950],
     }
-    finals = {}
-    for (options, psi, target), values in levels.items():
-        for seed, level in enumerate(values):
-            folder = runs / f"o{options}_psi{psi}_{target}_s{seed}"
-            returns = write_run(folder, "Walker2d-v5", options, psi, seed, level, rng, target)
-            finals.setdefault(target, []).append(returns[-LAST:].mean())
-    args = ["reproduce", "mujoco", "--out", str(tmp_path / "fig5"), "--envs", "Walker2d-v5"]
-    args += ["--sweep-env", "Walker2d-v5", "--psi-grid", "0,0.5", "--seeds", "4"]
-    args += ["--sweep-seeds", "4", "--ppo-seeds", "3", "--report-only"]
-    assert main(args) == 0
+    finals = write_arms(tmp_path / "fig5" / "runs", levels, seed=1)
+    assert main(walker_report_args(tmp_path / "fig5", sweep_seeds=4, ppo_seeds=3)) == 0
     out = capsys.readouterr().out.splitlines()
     # The bar is 90% of PPOC's mean; the deviation runs are far below it: the fallback psi.
     assert "psi* of deviation = 0.5" in out
@@ -338,7 +351,6 @@ def test_an_arm_with_seeds_still_to_run_gets_no_claims(
 ) -> None:
     # The new arm's sweep (seeds 0-1) is done and its psi* chosen, its seeds 2-3 are not run
     # yet: its rows are shown, its claims wait for every planned seed.
-    rng = np.random.default_rng(2)
     runs = tmp_path / "fig5" / "runs"
     levels = {
         (2, 0.0, None): [700, 1300, 1000, 1100],
@@ -346,13 +358,8 @@ def test_an_arm_with_seeds_still_to_run_gets_no_claims(
         (2, 0.5, "deviation"): [1000, 1020],
         (1, 0.0, None): [850, 900],
     }
-    for (options, psi, target), values in levels.items():
-        for seed, level in enumerate(values):
-            folder = runs / f"o{options}_psi{psi}_{target}_s{seed}"
-            write_run(folder, "Walker2d-v5", options, psi, seed, level, rng, target)
-    args = ["reproduce", "mujoco", "--out", str(tmp_path / "fig5"), "--envs", "Walker2d-v5"]
-    args += ["--sweep-env", "Walker2d-v5", "--psi-grid", "0,0.5", "--seeds", "4"]
-    args += ["--sweep-seeds", "2", "--ppo-seeds", "2", "--report-only"]
+    write_arms(runs, levels, seed=2)
+    args = walker_report_args(tmp_path / "fig5", sweep_seeds=2, ppo_seeds=2)
     assert main(args) == 0
     assert "Safe-PPOC (deviation): " not in capsys.readouterr().out  # no claim line printed
     task = json.loads((tmp_path / "fig5" / "summary.json").read_text())["tasks"]["Walker2d-v5"]
