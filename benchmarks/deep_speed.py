@@ -15,7 +15,12 @@ included) to its end:
 speed of two targets run by run.
 
 ``--short``: safeoc runs a default run of exactly ``--updates`` x 2048 steps instead (40,960 at
-the default 20: below the compile threshold, so the eager update), the run a user tries first.
+the default 20: the compile threshold, so the compiled update), the run a user tries first.
+
+``--compiler aot`` passes ``--compiler aot`` to safeoc (the update compiled ahead of time into a
+cached package, instead of ``torch.compile`` in every process). ``--cold`` gives safeoc's process
+a fresh, empty compile cache (``TORCHINDUCTOR_CACHE_DIR`` in a temporary folder): the first run
+on a new machine.
 
 Prints the wall time and steps/s of each, safeoc's steady rate (updates after the first, from
 its log) and its first update (which holds any compilation), the share of safeoc's time in
@@ -85,9 +90,9 @@ def raw_worker(env: str, steps: int) -> None:
             e.reset()
 
 
-def timed(command: list[str]) -> float:
-    """Wall seconds of a whole process, one thread."""
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+def timed(command: list[str], extra: dict[str, str] | None = None) -> float:
+    """Wall seconds of a whole process, one thread (``extra``: more environment variables)."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", **(extra or {})}
     start = time.perf_counter()
     subprocess.run(command, check=True, env=env, stdout=subprocess.DEVNULL)
     return time.perf_counter() - start
@@ -98,13 +103,15 @@ def main() -> None:
     parser.add_argument("--env", default="Hopper-v5")
     parser.add_argument("--updates", type=int, default=20)
     parser.add_argument(
-        "--short", action="store_true", help="a default run of --updates x 2048 steps (eager)"
+        "--short", action="store_true", help="a default run of --updates x 2048 steps"
     )
     parser.add_argument(
         "--variance-target",
         choices=["td", "deviation", "dve"],
         help="pass this variance target to safeoc (default: the trainer's default)",
     )
+    parser.add_argument("--compiler", choices=["torch", "aot"], help="pass this to safeoc")
+    parser.add_argument("--cold", action="store_true", help="safeoc with an empty compile cache")
     parser.add_argument("--worker", choices=["sb3", "raw"], help=argparse.SUPPRESS)
     parser.add_argument("--steps", type=int, help=argparse.SUPPRESS)
     parser.add_argument("--timing", help=argparse.SUPPRESS)
@@ -124,7 +131,14 @@ def main() -> None:
         options += ["--steps", str(steps)] if args.short else ["--max-updates", str(args.updates)]
         if args.variance_target:
             options += ["--variance-target", args.variance_target]
-        ours = timed([*command, *options, "--out", str(run), "--no-progress", "--no-tensorboard"])
+        if args.compiler:
+            options += ["--compiler", args.compiler]
+        cache = {"TORCHINDUCTOR_CACHE_DIR": str(Path(tmp) / "cache")} if args.cold else {}
+        ours = timed(
+            [*command, *options, "--out", str(run), "--no-progress", "--no-tensorboard"], cache
+        )
+        if cache:  # a build the run left unfinished would run beside the next timings
+            subprocess.run(["pkill", "-f", f"safeoc.deep.aot {cache['TORCHINDUCTOR_CACHE_DIR']}"])
         with (run / "progress.csv").open(newline="") as f:
             rows = list(csv.DictReader(f))
         timing = Path(tmp) / "sb3.json"
@@ -139,8 +153,10 @@ def main() -> None:
     result = {
         "env": args.env,
         "steps": steps,
-        "mode": "short (eager)" if args.short else "1M-step run stopped (compiled)",
+        "mode": "short" if args.short else "1M-step run stopped",
         "variance_target": args.variance_target or "default",
+        "compiler": args.compiler or "default",
+        "compile_cache": "cold" if args.cold else "warm",
         "safeoc_fixed_s": round(ours_fixed, 2),
         "sb3_fixed_s": round(theirs - sb3_learn, 2),
         "safeoc_process_s": round(ours, 2),

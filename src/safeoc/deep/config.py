@@ -16,7 +16,10 @@ from safeoc.returns import ACTING_TARGETS, VARIANCE_TARGETS
 COMPILE_FROM_STEPS = 40_960
 MAX_OPTIONS = 1024
 # Settings that change how fast a run goes, not what it computes: a saved config may lack them.
-OPERATIONAL_FIELDS = frozenset({"threads", "checkpoint_every", "compile", "subprocess_envs"})
+OPERATIONAL_FIELDS = frozenset(
+    {"threads", "checkpoint_every", "compile", "compiler", "subprocess_envs"}
+)
+COMPILERS = ("torch", "aot")
 
 
 @dataclass(frozen=True)
@@ -109,6 +112,13 @@ class PPOCConfig:
     """Updates between checkpoints."""
     compile: bool | None = None
     """torch.compile the update (none: on for runs of 40,960 steps or more)."""
+    compiler: Literal["torch", "aot"] = "torch"
+    """How a compiled update is built: torch (torch.compile in each process) or aot.
+
+    aot: the update's graph is compiled once ahead of time into a package cached on disk
+    (beside Inductor's cache) and loaded by later runs in milliseconds, without tracing it again
+    (torch.compile spends ~3-6 s on that in every process); a run that finds no package builds
+    it in a child process and updates eagerly until it is there."""
     subprocess_envs: bool = False
     """Step each environment in its own process, on its own core."""
 
@@ -162,6 +172,10 @@ class PPOCConfig:
             )
         if self.compile not in (None, True, False):
             raise ValueError(f"compile must be true, false or null (auto), got {self.compile!r}")
+        if self.compiler not in COMPILERS:
+            raise ValueError(
+                f"compiler must be one of {', '.join(COMPILERS)}, got {self.compiler!r}"
+            )
         if self.total_steps < self.n_steps * self.num_envs:
             raise ValueError(
                 f"total_steps {self.total_steps} is below one rollout of "

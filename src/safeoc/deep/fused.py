@@ -21,6 +21,7 @@ and either path see ordinary parameters and Adam state (a run may switch paths o
 from __future__ import annotations
 
 import json
+import warnings
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -28,6 +29,8 @@ from typing import Any, NamedTuple
 import torch
 from torch import nn
 from torch.func import functional_call, grad
+
+from safeoc.deep.aot import AheadOfTime, LoadedStep, building_marker
 
 Batch = Any  # a NamedTuple of tensors with one row per sample (``ppoc.Minibatch``)
 Losses = Callable[[Batch], dict[str, torch.Tensor]]
@@ -137,6 +140,7 @@ class FusedAdamUpdate:
         optimizer: AdamState | torch.optim.Adam,
         max_grad_norm: float,
         compiled: bool = True,
+        ahead: AheadOfTime | None = None,
     ) -> None:
         self.module = LossModule(net, losses)
         self.term_names = term_names
@@ -161,8 +165,11 @@ class FusedAdamUpdate:
         self.frozen: torch.Tensor | None = None
         self.step: Callable[..., torch.Tensor] = self.eager_step
         self.isa_known = True
+        self.ahead = ahead
+        self.pending: Path | None = None  # a package being built, used once it is there
+        self.kind = "eager"  # which path the last update took: eager, torch or aot
         if compiled:
-            self.step = self.first_compiled_step
+            self.step = self.first_aot_step if ahead else self.first_compiled_step
 
     def total_loss(
         self, theta: torch.Tensor, mb: Batch
@@ -199,7 +206,54 @@ class FusedAdamUpdate:
         self.isa_known = trust_probed_vector_isa()
         # A C++ wrapper around the compiled kernels: ~20% off each update against Python's.
         self.step = torch.compile(self.fused_step, dynamic=False, options={"cpp_wrapper": True})
+        self.kind = "torch"
         return self.step(*args)
+
+    def first_aot_step(self, *args: Any) -> torch.Tensor:
+        """At the first minibatch of a run compiled ahead of time: load the package of this
+        update's graph, or start building it in the background and go on eagerly until it is
+        there (``read`` switches at the start of an update). Frozen parameters (a mask baked
+        into the graph) take ``torch.compile`` instead."""
+        assert self.ahead is not None
+        if self.frozen is not None:
+            return self.first_compiled_step(*args)
+        path = self.package_path_for(self.ahead, args[5].table)
+        if path.is_file():
+            self.step, self.kind = LoadedStep(path), "aot"
+        else:
+            self.ahead.start_build(path)
+            self.step, self.pending = self.eager_step, path
+        return self.step(*args)
+
+    def switch_when_built(self, path: Path) -> None:
+        """At the start of an update: take the package once it is there; stay eager for good
+        (with a warning naming the build's log) if this process's build of it failed."""
+        if path.is_file():
+            self.step, self.kind, self.pending = LoadedStep(path), "aot", None
+        elif self.ahead is not None and self.ahead.failed():
+            self.pending = None
+            building_marker(path).unlink(missing_ok=True)  # a later run may try again
+            log = path.with_suffix(".log")
+            warnings.warn(
+                f"the ahead-of-time build of the update failed (see {log}); it stays eager",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+
+    def graph_shapes(self, table: torch.Tensor) -> dict[str, Any]:
+        """Everything of this update besides the run's settings that its graph depends on."""
+        return {
+            "table": list(table.shape),
+            "columns": self.columns,
+            "batch": self.batch_type.__name__,
+            "params": list(zip(self.names, self.sizes, strict=True)),
+            "groups": self.group_sizes,
+            "terms": self.term_names,
+            "adam": [self.beta1, self.beta2, self.eps, self.max_grad_norm],
+        }
+
+    def package_path_for(self, ahead: AheadOfTime, table: torch.Tensor) -> Path:
+        return ahead.package_path(self.graph_shapes(table))
 
     def eager_step(
         self,
@@ -280,6 +334,8 @@ class FusedAdamUpdate:
         """Load the flat state from the network's parameters and the optimizer's state (zero
         moments for a parameter without any, as a fresh Adam's), and which entries belong to
         parameters that do not require a gradient (None when none do)."""
+        if self.pending is not None:
+            self.switch_when_built(self.pending)
         with torch.no_grad():
             torch.cat([p.reshape(-1) for p in self.params], out=self.theta)
             self.frozen = None

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any, NamedTuple
 
 import gymnasium as gym
@@ -32,6 +32,7 @@ from threadpoolctl import threadpool_limits
 import safeoc
 from safeoc.checkpoint import CheckpointError, generator_from_state, generator_state
 from safeoc.deep.acting import act_compiled, act_reference, softmax
+from safeoc.deep.aot import AheadOfTime
 from safeoc.deep.config import PPOCConfig
 from safeoc.deep.envs import Image, make_envs
 from safeoc.deep.fused import AdamState, FusedAdamUpdate
@@ -144,6 +145,7 @@ class SafePPOC:
             self.optimizer,
             cfg.max_grad_norm,
             compiled=cfg.compiled,
+            ahead=AheadOfTime(asdict(cfg)) if cfg.compiled and cfg.compiler == "aot" else None,
         )
         self.generator = torch.Generator().manual_seed(cfg.seed)
         self.rng = np.random.default_rng(cfg.seed)
@@ -480,6 +482,8 @@ class SafePPOC:
         count = cfg.n_epochs * cfg.n_minibatches
         stats = dict(zip(TERM_NAMES, (sums / count).tolist(), strict=True))
         stats |= rollout_diagnostics(ro, extra, cfg.psi)
+        if self.fused.ahead is not None:  # which updates ran the package (the first may not)
+            stats["aot_update"] = float(self.fused.kind == "aot")
         for w in range(cfg.n_options):
             stats[f"option_{w}_share"] = float((ro.options == w).mean())
         for k, name in enumerate(cfg.side_targets):

@@ -1,0 +1,226 @@
+"""The compiled minibatch update ahead of time: one shared library per graph, cached on disk.
+
+``torch.compile`` traces the update again in every process (Dynamo, ~3 s, after importing
+the compiler, ~1.4 s) before its cached kernels load. Here the update's graph is captured once
+(``make_fx`` of ``FusedAdamUpdate.fused_step`` as a function of flat tensors), compiled by
+AOTInductor into a package and stored under a key of everything the graph depends on; a later
+process loads the package through PyTorch's C++ loader in some milliseconds, without importing
+the compiler at all. A package that is not there yet is built by a child process
+(``python -m safeoc.deep.aot``) while the run goes on with the eager update; the run switches to
+the package at the first update after it is ready (``AheadOfTime.ready``).
+
+The package computes what ``fused_step`` computes: the same equations, compiled by the same
+Inductor; the tests hold it to the eager update within the compiled path's tolerance.
+"""
+
+from __future__ import annotations
+
+import getpass
+import hashlib
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+
+PACKAGE_SUFFIX = ".pt2"
+SOURCE_ROOT = Path(__file__).resolve().parents[1]  # the safeoc package
+
+
+def cache_root() -> Path:
+    """Where packages live: ``safeoc_aot`` in Inductor's cache folder (``TORCHINDUCTOR_CACHE_DIR``,
+    else ``torchinductor_<user>`` in the temporary folder, as Inductor chooses it), so that one
+    setting moves or clears both caches."""
+    root = os.environ.get("TORCHINDUCTOR_CACHE_DIR")
+    if not root:
+        try:
+            user = getpass.getuser()
+        except (KeyError, OSError):
+            user = f"uid_{os.getuid()}"
+        user = re.sub(r"[\\/:*?\"<>|]", "_", user)
+        root = os.path.join(tempfile.gettempdir(), f"torchinductor_{user}")
+    return Path(root) / "safeoc_aot"
+
+
+def source_digest() -> str:
+    """sha256 of every Python file of safeoc: any change of the code may change the graph."""
+    digest = hashlib.sha256()
+    for path in sorted(SOURCE_ROOT.rglob("*.py")):
+        digest.update(path.relative_to(SOURCE_ROOT).as_posix().encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def graph_key(settings: dict[str, Any], shapes: dict[str, Any]) -> str:
+    """The cache key of one update graph: the run's settings that reach the graph, the shapes of
+    its inputs, the torch version and the source of safeoc."""
+    facts = {
+        "settings": settings,
+        "shapes": shapes,
+        "torch": torch.__version__,
+        "source": source_digest(),
+    }
+    return hashlib.sha256(json.dumps(facts, sort_keys=True, default=str).encode()).hexdigest()[:32]
+
+
+def functional_step(step: Callable[..., torch.Tensor]) -> Callable[..., tuple[torch.Tensor, ...]]:
+    """``step(theta, m, v, t, lr, packed)``, which updates its first four inputs in place, as a
+    function of the same tensors (the table for ``packed``) that returns them updated."""
+    from safeoc.deep.fused import PackedRows
+
+    def pure(theta, m, v, t, lr, table):
+        theta, m, v, t = theta.clone(), m.clone(), v.clone(), t.clone()
+        terms = step(theta, m, v, t, lr, PackedRows(table))
+        return theta, m, v, t, terms
+
+    return pure
+
+
+def build_package(
+    step: Callable[..., torch.Tensor], args: tuple[torch.Tensor, ...], path: Path
+) -> None:
+    """Capture ``step`` at the example ``args`` (theta, m, v, t, lr, table), compile it with
+    AOTInductor and write the package to ``path`` (atomically: a reader sees all or nothing)."""
+    from torch.fx.experimental.proxy_tensor import make_fx
+
+    graph = make_fx(functional_step(step))(*(a.clone() for a in args))
+    program = torch.export.export(graph, tuple(a.clone() for a in args), strict=False)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(f"{path.stem}.{os.getpid()}.partial{PACKAGE_SUFFIX}")
+    try:
+        torch._inductor.aoti_compile_and_package(program, package_path=str(partial))
+        os.replace(partial, path)
+    finally:
+        partial.unlink(missing_ok=True)
+
+
+class LoadedStep:
+    """A package's update as ``step(theta, m, v, t, lr, packed)``: in place, as ``fused_step``."""
+
+    def __init__(self, path: Path) -> None:
+        self.loader = torch._C._aoti.AOTIModelPackageLoader(str(path), "model", False, 1, -1)
+
+    def __call__(
+        self,
+        theta: torch.Tensor,
+        m: torch.Tensor,
+        v: torch.Tensor,
+        t: torch.Tensor,
+        lr: torch.Tensor,
+        packed: Any,
+    ) -> torch.Tensor:
+        outs = self.loader.boxed_run([theta, m, v, t, lr, packed.table])
+        for into, out in zip((theta, m, v, t), outs, strict=False):
+            into.copy_(out)
+        return outs[4]
+
+
+BUILD_STALE_S = 900.0  # a build marker older than this is taken to be a dead build's
+
+
+class AheadOfTime:
+    """Where the packages of one run's update live and how to build one: from the run's config
+    (``PPOCConfig.as_dict()``) in a child process, ``python -m safeoc.deep.aot``."""
+
+    def __init__(self, config: dict[str, Any]) -> None:
+        self.config = config
+        self.build: subprocess.Popen[bytes] | None = None
+
+    def package_path(self, shapes: dict[str, Any]) -> Path:
+        return cache_root() / f"{graph_key(graph_settings(self.config), shapes)}{PACKAGE_SUFFIX}"
+
+    def start_build(self, path: Path) -> None:
+        """Build ``path`` in a child process, unless a fresh marker says another process builds
+        it already. The child runs at the run's priority: an eager update is ~4x slower than the
+        package's, so the sooner it is built the sooner the run goes fast."""
+        marker = building_marker(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            if time_since_modified(marker) < BUILD_STALE_S:
+                return
+            marker.unlink(missing_ok=True)
+            return self.start_build(path)
+        os.close(fd)
+        spec = path.with_suffix(".json")
+        spec.write_text(json.dumps(self.config))
+        with open(path.with_suffix(".log"), "wb") as log:
+            self.build = subprocess.Popen(
+                [sys.executable, "-m", "safeoc.deep.aot", str(spec), str(path)],
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env={**os.environ, "OMP_NUM_THREADS": "1"},
+            )
+
+    def failed(self) -> bool:
+        """Whether this process's child build ended without writing its package."""
+        return self.build is not None and self.build.poll() not in (None, 0)
+
+
+def graph_settings(config: dict[str, Any]) -> dict[str, Any]:
+    """The settings of a run that can reach its update graph: all but its seed, its length and
+    the operational ones (threads, checkpoints, which compiler)."""
+    from safeoc.deep.config import OPERATIONAL_FIELDS
+
+    return {
+        k: v for k, v in config.items() if k not in {"seed", "total_steps", *OPERATIONAL_FIELDS}
+    }
+
+
+def building_marker(path: Path) -> Path:
+    return path.with_suffix(".building")
+
+
+def time_since_modified(path: Path) -> float:
+    import time
+
+    try:
+        return time.time() - path.stat().st_mtime
+    except OSError:
+        return float("inf")
+
+
+def build_for_config(config: dict[str, Any], path: Path) -> None:
+    """Build the package at ``path`` of the update of a run with ``config``: an agent of that
+    config, one rollout, and its first minibatch as the example inputs."""
+    from safeoc.deep.config import PPOCConfig
+    from safeoc.deep.ppoc import SafePPOC
+
+    cfg = PPOCConfig.from_dict({**config, "compile": False, "threads": 1})
+    agent = SafePPOC(cfg)
+    ro = agent.collect()
+    fused = agent.fused
+    fused.read()
+    packed = fused.pack(agent.batch(ro, agent.advantages(ro)))
+    table = packed.rows(slice(0, cfg.batch_size // cfg.n_minibatches)).table
+    lr = torch.tensor(float(cfg.learning_rate))
+    args = (fused.theta, fused.m, fused.v, fused.t, lr, table)
+    built = fused.package_path_for(AheadOfTime(config), table)
+    if built != path:
+        raise SystemExit(f"the config builds {built.name}, not {path.name}")
+    build_package(agent.fused.fused_step, args, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m safeoc.deep.aot CONFIG.json PACKAGE``: build one package (a child of a run)."""
+    spec, target = (argv if argv is not None else sys.argv[1:])[:2]
+    path = Path(target)
+    torch.set_num_threads(1)
+    try:
+        build_for_config(json.loads(Path(spec).read_text()), path)
+    finally:
+        building_marker(path).unlink(missing_ok=True)
+        Path(spec).unlink(missing_ok=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

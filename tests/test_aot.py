@@ -1,0 +1,143 @@
+"""The update compiled ahead of time (``compiler="aot"``): its package's cache key, its build
+in a child process while the run updates eagerly, the switch, and its numbers against the
+eager update's."""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from pathlib import Path
+
+import pytest
+import torch
+
+from safeoc.deep.aot import AheadOfTime, building_marker, graph_settings
+from safeoc.deep.config import PPOCConfig
+from safeoc.deep.ppoc import SafePPOC
+
+SMALL = dict(n_steps=64, num_envs=2, n_minibatches=4, n_epochs=2)
+
+
+def small_config(**changes: object) -> PPOCConfig:
+    # 5 rollouts, so that the annealed learning rate moves in the updates compared below.
+    base = {**SMALL, "env": "Pendulum-v1", "psi": 0.1, "max_grad_norm": 0.05}
+    return PPOCConfig(**{**base, **changes}, total_steps=5 * 64 * 2)
+
+
+def package_of(cfg: PPOCConfig) -> Path:
+    agent = SafePPOC(dataclasses.replace(cfg, compile=False))
+    ro = agent.collect()
+    agent.fused.read()
+    packed = agent.fused.pack(agent.batch(ro, agent.advantages(ro)))
+    table = packed.rows(slice(0, cfg.batch_size // cfg.n_minibatches)).table
+    return agent.fused.package_path_for(AheadOfTime(dataclasses.asdict(cfg)), table)
+
+
+def test_the_package_key_follows_the_graph_not_the_seed_or_the_length(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
+    cfg = small_config(compiler="aot")
+    path = package_of(cfg)
+    assert path.parent == tmp_path / "safeoc_aot"
+    same = (
+        dataclasses.replace(cfg, seed=3),
+        dataclasses.replace(cfg, total_steps=cfg.total_steps * 2),
+        dataclasses.replace(cfg, threads=2, checkpoint_every=3, compiler="torch"),
+    )
+    for other in same:
+        assert package_of(other) == path
+    changed = (
+        dataclasses.replace(cfg, psi=0.2),  # a constant of the loss
+        dataclasses.replace(cfg, n_options=3),  # the shapes
+        dataclasses.replace(cfg, n_minibatches=2),  # the minibatch's rows
+        dataclasses.replace(cfg, max_grad_norm=0.5),  # the clip
+        dataclasses.replace(cfg, variance_target="td"),
+    )
+    paths = {package_of(other) for other in changed}
+    assert path not in paths and len(paths) == len(changed)
+    assert "seed" not in graph_settings(dataclasses.asdict(cfg))
+
+
+def assert_close_runs(a: SafePPOC, b: SafePPOC) -> None:
+    for (name, pa), pb in zip(a.net.named_parameters(), b.net.parameters(), strict=True):
+        torch.testing.assert_close(pa, pb, rtol=1e-5, atol=1e-6, msg=name)
+        sa, sb = a.optimizer.state[pa], b.optimizer.state[pb]
+        assert float(sa["step"]) == float(sb["step"])
+        for key in ("exp_avg", "exp_avg_sq"):  # relative to the largest entry, as compiled
+            assert float((sa[key] - sb[key]).abs().max()) <= 1e-4 * float(sb[key].abs().max())
+
+
+def learn_alike(a: SafePPOC, b: SafePPOC) -> dict[str, float]:
+    stats_a, stats_b = a.learn(a.collect()), b.learn(b.collect())
+    for key in ("total", "variance", "policy", "value", "termination", "approx_kl"):
+        assert stats_a[key] == pytest.approx(stats_b[key], rel=1e-4, abs=1e-6), key
+    return stats_a
+
+
+def test_a_run_builds_its_package_in_the_background_and_switches_to_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # A first run finds no package: it starts the child build and updates eagerly; once the
+    # package is there it switches at the start of an update. Its numbers stay the eager run's
+    # to the tolerances of the torch.compile test (tests/test_deep.py), learning rate annealed.
+    # A second run finds the package and runs it from its first update.
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
+    cfg = small_config()
+    eager = SafePPOC(cfg)
+    first = SafePPOC(dataclasses.replace(cfg, compile=True, compiler="aot"))
+    assert learn_alike(first, eager)["aot_update"] == 0.0
+    assert first.fused.kind == "eager" and first.fused.pending is not None
+    build = first.fused.ahead.build
+    assert build is not None and build.wait(timeout=600) == 0, first.fused.pending.with_suffix(
+        ".log"
+    ).read_text()
+    package = first.fused.pending
+    assert package.is_file() and not building_marker(package).exists()
+    assert {p.name for p in package.parent.iterdir()} == {package.name, f"{package.stem}.log"}
+    for _ in range(2):
+        assert learn_alike(first, eager)["aot_update"] == 1.0
+    assert first.fused.kind == "aot" and first.fused.pending is None
+    assert first.optimizer.param_groups[0]["lr"] == pytest.approx(cfg.learning_rate * 3 / 5)
+    assert_close_runs(first, eager)
+
+    again, eager = SafePPOC(first.cfg), SafePPOC(cfg)
+    for _ in range(3):
+        assert learn_alike(again, eager)["aot_update"] == 1.0
+    assert again.fused.ahead.build is None  # nothing built again
+    assert_close_runs(again, eager)
+
+
+def test_a_build_under_way_elsewhere_is_not_started_twice(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
+    cfg = small_config(compile=True, compiler="aot")
+    marker = building_marker(package_of(cfg))
+    marker.parent.mkdir(parents=True)
+    marker.touch()  # another process's fresh marker
+    agent = SafePPOC(cfg)
+    agent.learn(agent.collect())
+    assert agent.fused.kind == "eager" and agent.fused.ahead.build is None
+
+
+def test_the_compiler_setting_is_checked() -> None:
+    with pytest.raises(ValueError, match="compiler must be one of torch, aot, got 'jit'"):
+        PPOCConfig(compiler="jit")
+
+
+def test_a_failed_build_leaves_the_run_eager_with_a_warning(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr("safeoc.deep.aot.sys.executable", "false")  # a child that fails
+    agent = SafePPOC(small_config(compile=True, compiler="aot"))
+    agent.learn(agent.collect())
+    assert agent.fused.ahead.build.wait(timeout=60) != 0
+    with pytest.warns(RuntimeWarning, match=r"build of the update failed \(see .*\.log\)"):
+        agent.learn(agent.collect())
+    assert agent.fused.kind == "eager" and agent.fused.pending is None
+    assert not building_marker(package_of(agent.cfg)).exists()  # a later run tries again
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        agent.learn(agent.collect())  # warned once
