@@ -5,15 +5,18 @@ eager update's."""
 from __future__ import annotations
 
 import dataclasses
+import threading
 import warnings
 from pathlib import Path
 
+import pandas as pd
 import pytest
 import torch
 
-from safeoc.deep.aot import AheadOfTime, building_marker, graph_settings
+from safeoc.deep.aot import AheadOfTime, building_marker, ensure_package, graph_settings
 from safeoc.deep.config import PPOCConfig
 from safeoc.deep.ppoc import SafePPOC
+from safeoc.experiments.sweeps import run_sweep
 
 SMALL = dict(n_steps=64, num_envs=2, n_minibatches=4, n_epochs=2)
 
@@ -141,3 +144,45 @@ def test_a_failed_build_leaves_the_run_eager_with_a_warning(
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         agent.learn(agent.collect())  # warned once
+
+
+def test_a_sweep_builds_the_package_before_its_runs_so_every_update_runs_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Two workers, two seeds of one graph: one builds the package in its process, the other
+    # waits for it; neither run updates eagerly, so their numbers do not depend on timing.
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "cache"))
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text(
+        'trainer = "deep"\nseeds = [0, 1]\n[base]\nenv = "CartPole-v1"\ntotal_steps = 512\n'
+        'n_steps = 128\nn_minibatches = 4\ncompile = true\ncompiler = "aot"\n'
+    )
+    outcome = run_sweep(sweep, tmp_path / "out", workers=2)
+    assert not outcome.failures and len(outcome.rows) == 2
+    for folder in (tmp_path / "out").iterdir():
+        if folder.is_dir():
+            assert (pd.read_csv(folder / "progress.csv")["aot_update"] == 1.0).all(), folder
+    (package,) = (tmp_path / "cache" / "safeoc_aot").iterdir()  # built once, no child's log
+    assert package.suffix == ".pt2"
+
+
+def test_a_package_being_built_elsewhere_is_waited_for(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
+    config = dataclasses.asdict(small_config(compile=True, compiler="aot"))
+    path = package_of(small_config(compile=True, compiler="aot"))
+    path.parent.mkdir(parents=True)
+    building_marker(path).touch()  # another process builds it ...
+    threading.Timer(0.5, path.touch).start()  # ... and is done in half a second
+
+    def build_here(*args: object) -> None:
+        raise AssertionError("built again")
+
+    monkeypatch.setattr("safeoc.deep.aot.build_package", build_here)
+    assert ensure_package(config, poll_s=0.05) == path
+    building_marker(path).unlink()
+    path.unlink()
+    monkeypatch.setattr("safeoc.deep.aot.build_package", lambda step, args, p: p.touch())
+    assert ensure_package(config) == path and path.is_file()  # none there: built here
+    assert not building_marker(path).exists()

@@ -50,6 +50,8 @@ def write(tmp_path: Path, text: str, name: str = "sweep.toml") -> Path:
         ('trainer = "tabular"\ncolour = "red"', "unknown keys ['colour']"),
         ('trainer = "tabular"\n[base]\ntrials = 0', "is invalid: trials must be an int >= 1"),
         ('trainer = "deep"\n[grid]\nn_options = [0]', "n_options must be an int >= 1"),
+        ('trainer = "deep"\n[base]\ncompile = "yes"', "compile must be true, false or null"),
+        ('trainer = "deep"\n[base]\ncompiler = "jit"', "compiler must be one of torch, aot"),
         ('trainer = "tabular"\n[grid\npsi = 1', "is not valid TOML"),
         ('trainer = "tabular"\n[[runs]]\nseeds = [1, 1]', "[[runs]] #1: seeds must be"),
         ('trainer = "tabular"\n[[runs]]\nseeds = -1', "seeds must be a non-empty list"),

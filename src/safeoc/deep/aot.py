@@ -23,6 +23,7 @@ import re
 import subprocess
 import sys
 import tempfile
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -180,33 +181,65 @@ def building_marker(path: Path) -> Path:
 
 
 def time_since_modified(path: Path) -> float:
-    import time
-
     try:
         return time.time() - path.stat().st_mtime
     except OSError:
         return float("inf")
 
 
-def build_for_config(config: dict[str, Any], path: Path) -> None:
-    """Build the package at ``path`` of the update of a run with ``config``: an agent of that
-    config, one rollout, and its first minibatch as the example inputs."""
+def example_for_config(
+    config: dict[str, Any],
+) -> tuple[Callable[..., torch.Tensor], tuple[torch.Tensor, ...], Path]:
+    """The update of a run with ``config``, example inputs of it (an agent of that config, one
+    rollout, its first minibatch) and the path of its package."""
     from safeoc.deep.config import PPOCConfig
     from safeoc.deep.ppoc import SafePPOC
 
     cfg = PPOCConfig.from_dict({**config, "compile": False, "threads": 1})
     agent = SafePPOC(cfg)
-    ro = agent.collect()
+    try:
+        ro = agent.collect()
+    finally:
+        agent.envs.close()
     fused = agent.fused
     fused.read()
     packed = fused.pack(agent.batch(ro, agent.advantages(ro)))
     table = packed.rows(slice(0, cfg.batch_size // cfg.n_minibatches)).table
     lr = torch.tensor(float(cfg.learning_rate))
     args = (fused.theta, fused.m, fused.v, fused.t, lr, table)
-    built = fused.package_path_for(AheadOfTime(config), table)
+    return fused.fused_step, args, fused.package_path_for(AheadOfTime(config), table)
+
+
+def build_for_config(config: dict[str, Any], path: Path) -> None:
+    """Build the package at ``path`` of the update of a run with ``config``."""
+    step, args, built = example_for_config(config)
     if built != path:
         raise SystemExit(f"the config builds {built.name}, not {path.name}")
-    build_package(agent.fused.fused_step, args, path)
+    build_package(step, args, path)
+
+
+def ensure_package(config: dict[str, Any], poll_s: float = 1.0) -> Path:
+    """The package of the update of a run with ``config``, built here first if it is not in
+    the cache, or waited for while another process builds it (a fresh marker): a run started
+    after this call runs the package from its first update, so its numbers do not depend on
+    how fast a background build was (what sweeps need)."""
+    step, args, path = example_for_config(config)
+    marker = building_marker(path)
+    while not path.is_file():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.close(os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+        except FileExistsError:
+            if time_since_modified(marker) >= BUILD_STALE_S:
+                marker.unlink(missing_ok=True)
+            else:
+                time.sleep(poll_s)
+            continue
+        try:
+            build_package(step, args, path)
+        finally:
+            marker.unlink(missing_ok=True)
+    return path
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -38,7 +38,7 @@ import sys
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -98,6 +98,8 @@ def field_types(trainer: str) -> dict[str, type]:
 
 
 def check_value(name: str, value: Any, expected: type, where: str) -> None:
+    if expected is type(None):  # an "auto" setting (None or a bool): the config checks it
+        return
     ok = (isinstance(value, expected) and not (expected is int and isinstance(value, bool))) or (
         expected is float and isinstance(value, int) and not isinstance(value, bool)
     )
@@ -330,6 +332,10 @@ def train_deep_run(folder: Path, cfg: Any) -> dict[str, float]:
 
     run = RunFolder(folder)
     resume = run.has_checkpoint(TRAINER)
+    if cfg.compiled and cfg.compiler == "aot":  # every update of the run runs the package
+        from safeoc.deep.aot import ensure_package
+
+        ensure_package(asdict(cfg))
     train_deep(
         folder,
         None if resume else cfg,
