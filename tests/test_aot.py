@@ -109,6 +109,12 @@ def test_a_run_builds_its_package_in_the_background_and_switches_to_it(
         assert learn_alike(again, eager)["aot_update"] == 1.0
     assert again.fused.ahead.build is None  # nothing built again
     assert_close_runs(again, eager)
+    # Parameters frozen later (the package has no mask for them) take torch.compile.
+    frozen = next(p for p in again.net.parameters() if p.ndim == 2)
+    frozen.requires_grad_(False)
+    before = frozen.detach().clone()
+    again.learn(again.collect())
+    assert again.fused.kind == "torch" and torch.equal(frozen, before)
 
 
 def test_a_build_under_way_elsewhere_is_not_started_twice(

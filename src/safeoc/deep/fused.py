@@ -343,6 +343,8 @@ class FusedAdamUpdate:
                 self.frozen = torch.cat(
                     [torch.full((p.numel(),), not p.requires_grad) for p in self.params]
                 )
+                if self.kind == "aot" or self.pending is not None:  # a graph without the mask
+                    self.step, self.pending = self.first_compiled_step, None
             states = [self.optimizer.state.get(p, {}) for p in self.params]
             if all(not s for s in states):
                 self.m.zero_()
