@@ -6,7 +6,8 @@ PPOC (psi 0, 2 options), PPO (1 option) and Safe-PPOC with the paper's variance 
 the compiled update) for ``--updates`` updates, once with this tree and once with a git
 worktree of COMMIT, each in its own process on one thread, and compares every column the two
 ``progress.csv`` files share (timings left out) for exact equality. The paper's variance target
-is passed where the tree knows the setting, since PPOC's logged variance critic follows it.
+is passed where the tree knows the setting, since PPOC's logged variance critic follows it, and
+so is ``--compiler torch`` (the path of the committed runs, whatever the default compiler).
 
 Reusing runs trained at COMMIT as the baseline of a new arm is sound when this prints "same"
 for PPOC and PPO; "same" for Safe-PPOC says that a Safe-PPOC run retrained here (the arm
@@ -31,12 +32,20 @@ TIMINGS = {"steps_per_second", "rollout_seconds", "update_seconds"}
 
 
 def train(
-    src: Path, out: Path, env: str, options: int, psi: float, updates: int, target: bool
+    src: Path,
+    out: Path,
+    env: str,
+    options: int,
+    psi: float,
+    updates: int,
+    target: bool,
+    compiler: bool,
 ) -> pd.DataFrame:
     command = [sys.executable, "-m", "safeoc.cli", "train", "deep", "--env", env, "--psi", str(psi)]
     command += ["--options", str(options), "--seed", "0", "--max-updates", str(updates)]
     command += ["--out", str(out), "--no-progress", "--no-tensorboard"]
     command += ["--variance-target", "td"] if target else []
+    command += ["--compiler", "torch"] if compiler else []
     environ = {**os.environ, "PYTHONPATH": str(src), "OMP_NUM_THREADS": "1"}
     subprocess.run(command, check=True, env=environ, stdout=subprocess.DEVNULL, cwd=out.parent)
     return pd.read_csv(out / "progress.csv")
@@ -55,7 +64,9 @@ def main() -> None:
         )
         try:
             sources = (old / "src" / "safeoc" / "deep").glob("*.py")
-            knows_target = any("variance_target" in f.read_text() for f in sources)
+            texts = [f.read_text() for f in sources]
+            knows_target = any("variance_target" in text for text in texts)
+            knows_compiler = any("compiler: Literal" in text for text in texts)
             cases = ((2, 0.0, "PPOC"), (1, 0.0, "PPO"), (2, 1.0, "Safe-PPOC (td, psi 1)"))
             for options, psi, name in cases:
                 a, b = (
@@ -67,6 +78,7 @@ def main() -> None:
                         psi,
                         args.updates,
                         tag == "new" or knows_target,
+                        tag == "new" or knows_compiler,
                     )
                     for tag, src in (("new", ROOT / "src"), ("old", old / "src"))
                 )
