@@ -59,6 +59,8 @@ def test_the_package_key_follows_the_graph_not_the_seed_or_the_length(
     )
     paths = {package_of(other) for other in changed}
     assert path not in paths and len(paths) == len(changed)
+    monkeypatch.setattr("torch.backends.cpu.get_cpu_capability", lambda: "another CPU's ISA")
+    assert package_of(cfg) != path
     assert "seed" not in graph_settings(dataclasses.asdict(cfg))
 
 

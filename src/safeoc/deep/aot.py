@@ -19,6 +19,7 @@ import getpass
 import hashlib
 import json
 import os
+import platform
 import re
 import subprocess
 import sys
@@ -60,11 +61,14 @@ def source_digest() -> str:
 
 def graph_key(settings: dict[str, Any], shapes: dict[str, Any]) -> str:
     """The cache key of one update graph: the run's settings that reach the graph, the shapes of
-    its inputs, the torch version and the source of safeoc."""
+    its inputs, the torch version, the CPU's vector instruction set that the package's kernels
+    use (a cache folder shared between machines must not serve one CPU another's code) and the
+    source of safeoc."""
     facts = {
         "settings": settings,
         "shapes": shapes,
         "torch": torch.__version__,
+        "cpu": [platform.machine(), torch.backends.cpu.get_cpu_capability()],
         "source": source_digest(),
     }
     return hashlib.sha256(json.dumps(facts, sort_keys=True, default=str).encode()).hexdigest()[:32]
