@@ -7,7 +7,8 @@ AOTInductor into a package and stored under a key of everything the graph depend
 process loads the package through PyTorch's C++ loader in some milliseconds, without importing
 the compiler at all. A package that is not there yet is built by a child process
 (``python -m safeoc.deep.aot``) while the run goes on with the eager update; the run switches to
-the package at the first update after it is ready (``AheadOfTime.ready``).
+the package at the first update after it is ready (``FusedAdamUpdate.switch_when_built``); a
+sweep builds it before the run instead (``ensure_package``).
 
 The package computes what ``fused_step`` computes: the same equations, compiled by the same
 Inductor; the tests hold it to the eager update within the compiled path's tolerance.
@@ -131,7 +132,8 @@ BUILD_STALE_S = 900.0  # a build marker older than this is taken to be a dead bu
 
 class AheadOfTime:
     """Where the packages of one run's update live and how to build one: from the run's config
-    (``PPOCConfig.as_dict()``) in a child process, ``python -m safeoc.deep.aot``."""
+    (``dataclasses.asdict`` of its ``PPOCConfig``) in a child process,
+    ``python -m safeoc.deep.aot``."""
 
     def __init__(self, config: dict[str, Any]) -> None:
         self.config = config
