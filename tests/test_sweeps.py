@@ -98,6 +98,21 @@ def test_run_names_are_deterministic(tmp_path: Path) -> None:
     assert {r.folder for r in changed.runs}.isdisjoint({r.folder for r in a.runs})
 
 
+def test_a_deep_runs_name_ignores_its_operational_settings(tmp_path: Path) -> None:
+    # Pinning which compiler, how many threads or how often to checkpoint in a sweep file
+    # (settings that do not change what a run computes) keeps every finished run's folder,
+    # while a setting that does change it renames the run.
+    deep = 'trainer = "deep"\nseeds = [0, 1]\n[base]\nenv = "CartPole-v1"\nn_steps = 128\n'
+
+    def folders(extra: str) -> list[str]:
+        return [r.folder for r in load_sweep(write(tmp_path, deep + extra), tmp_path / "x").runs]
+
+    plain = folders("")
+    assert folders('compiler = "torch"\nthreads = 2\ncheckpoint_every = 3\n') == plain
+    assert folders('compiler = "aot"\n') == plain
+    assert set(folders("psi = 0.5\n")).isdisjoint(plain)
+
+
 @pytest.fixture(scope="module")
 def local_sweep(tmp_path_factory: pytest.TempPathFactory) -> Path:
     tmp = tmp_path_factory.mktemp("local")
@@ -394,3 +409,27 @@ def test_every_example_sweep_file_loads(path: Path, tmp_path: Path) -> None:
     # run's settings a valid config.
     sweep = load_sweep(path, tmp_path / "out")
     assert sweep.runs and all(run.folder.startswith(str(tmp_path)) for run in sweep.runs)
+
+
+def test_every_deep_preset_pins_the_compiler_of_its_committed_runs(tmp_path: Path) -> None:
+    # The committed Fig. 5, risky-task and MinAtar runs were trained with torch.compile; each
+    # preset writes that compiler into its sweep files, so a relaunch trains those runs again
+    # bit for bit whatever PPOCConfig's default compiler is.
+    from safeoc.experiments import PRESET_COMPILER
+    from safeoc.experiments.minatar import MinatarSettings, stage_text, tuning_text
+    from safeoc.experiments.mujoco import Fig5Settings
+    from safeoc.experiments.mujoco import sweep_text as fig5_text
+    from safeoc.experiments.risky_mujoco import RiskySettings
+    from safeoc.experiments.risky_mujoco import sweep_text as risky_text
+
+    assert PRESET_COMPILER == "torch"
+    texts = [
+        fig5_text(Fig5Settings(), None),
+        fig5_text(Fig5Settings(), 1.0, new_arm=True, new_psi_star=0.2),
+        risky_text(RiskySettings(), None),
+        tuning_text(MinatarSettings()),
+        stage_text(MinatarSettings(), (3e-4, 0.01), 0.5),
+    ]
+    for i, text in enumerate(texts):
+        sweep = load_sweep(write(tmp_path, text, f"{i}.toml"), tmp_path / "x")
+        assert {r.config["compiler"] for r in sweep.runs} == {"torch"}, i

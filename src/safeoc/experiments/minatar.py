@@ -17,10 +17,11 @@ runs skipped, unfinished ones resumed, locally or on Ray):
 
 Every run of stages 1 and 2 is evaluated over ``eval_episodes`` episodes per mode when it
 finishes (the tuning runs are not evaluated). The settings shared by every run (``BASE``: the
-rollout, the update, the losses' weights, the reward scaling and the variance target; and the
-tuned pair) are written into each stage's sweep file, so a later change of one of those
-defaults changes no run. Before stage 0 trains anything, every stage's sweep file is built and
-checked (stage 2 with each psi of the grid as psi*), so a bad setting stops the command at once.
+rollout, the update, the losses' weights, the reward scaling, the variance target and the
+compiled path; and the tuned pair) are written into each stage's sweep file, so a later change
+of one of those defaults changes no run. Before stage 0 trains anything, every stage's sweep
+file is built and checked (stage 2 with each psi of the grid as psi*), so a bad setting stops
+the command at once.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from safeoc.experiments import PRESET_COMPILER
 from safeoc.experiments.risky_mujoco import (
     PSI_GRID,
     RiskyRun,
@@ -80,6 +82,7 @@ BASE: dict[str, Any] = {
     "reward_clip": 10.0,
     "variance_target": TARGET,
     "variance_lambda": 1.0,
+    "compiler": PRESET_COMPILER,
 }
 REFERENCE = (3e-4, 0.01)  # Pgx's learning rate and entropy bonus
 STAGE_FILES = ("minatar_tuning.toml", "minatar_stage1.toml", "minatar_stage2.toml")

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+from safeoc.experiments import PRESET_COMPILER
 from safeoc.experiments.arm_check import check_arms, read_arm_checks
 from safeoc.experiments.stats import (
     bootstrap_interval,
@@ -173,6 +174,7 @@ def sweep_text(
         "[base]",
         f"total_steps = {settings.steps}",
         f"variance_target = {json.dumps(settings.variance_target)}",
+        f"compiler = {json.dumps(PRESET_COMPILER)}",
     ]
     lines += [f"{k} = {json.dumps(v)}" for k, v in sorted(settings.extra.items())]
     runs = stage_runs(settings, psi_star)

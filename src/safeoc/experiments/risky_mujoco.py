@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from safeoc.experiments import PRESET_COMPILER
 from safeoc.returns import ACTING_TARGETS
 from safeoc.runs import RunFolder, deep_final_return, refuse_two_runs_of_one_setting
 
@@ -112,6 +113,7 @@ def sweep_text(settings: RiskySettings, psi_star: dict[str, float] | None) -> st
         "",
         "[base]",
         f"total_steps = {settings.steps}",
+        f"compiler = {json.dumps(PRESET_COMPILER)}",
     ]
     for run in stage_runs(settings, psi_star):
         lines += ["", "[[runs]]"] + [f"{k} = {json.dumps(v)}" for k, v in run.items()]

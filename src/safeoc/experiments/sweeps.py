@@ -21,7 +21,8 @@ soon as the run finishes, by the worker that trained it, while its checkpoint is
 Any field of the trainer's configuration can be set (tabular: ``TabularRunConfig`` and
 ``SOCConfig`` fields, e.g. ``psi``, ``temperature``, ``bootstrap``, ``alpha_theta``; deep:
 ``PPOCConfig`` fields, e.g. ``psi``, ``n_options``, ``env``). Every run gets a folder named
-from its settings and a hash of its whole configuration; a finished run has ``result.json``
+from its settings and a hash of its configuration (the deep trainer's operational settings,
+such as ``compiler`` or ``threads``, left out); a finished run has ``result.json``
 and is skipped when the sweep is launched again, an unfinished one is resumed from its
 checkpoint. Results are gathered in ``results.parquet``, one column per setting.
 """
@@ -137,8 +138,19 @@ class Sweep:
     runs: tuple[RunSpec, ...]
 
 
+def run_identity(trainer: str, config: dict[str, Any]) -> dict[str, Any]:
+    """The settings that say what a run computes: for the deep trainer all but the operational
+    ones (threads, checkpoints, which compiler), so that pinning one of those in a sweep file
+    renames no run."""
+    if trainer != "deep":
+        return config
+    from safeoc.deep.config import OPERATIONAL_FIELDS
+
+    return {k: v for k, v in config.items() if k not in OPERATIONAL_FIELDS}
+
+
 def run_name(settings: dict[str, Any], config: dict[str, Any]) -> str:
-    """A folder name from the settings that vary, plus a hash of the whole configuration."""
+    """A folder name from the settings that vary, plus a hash of ``config`` (``run_identity``)."""
     digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:8]
     label = "_".join(f"{k}={v}" for k, v in sorted(settings.items()))
     safe = "".join(c if c.isalnum() or c in "=._-" else "-" for c in label)
@@ -226,7 +238,7 @@ def load_sweep(path: str | os.PathLike[str], out: str | os.PathLike[str] | None 
                         trainer,
                         settings,
                         config,
-                        str(folder.resolve() / run_name(settings, config)),
+                        str(folder.resolve() / run_name(settings, run_identity(trainer, config))),
                         eval_episodes,
                     )
                 )
