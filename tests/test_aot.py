@@ -5,6 +5,7 @@ eager update's."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import threading
 import warnings
 from pathlib import Path
@@ -15,6 +16,7 @@ import torch
 
 from safeoc.deep.aot import AheadOfTime, building_marker, ensure_package, graph_settings
 from safeoc.deep.config import PPOCConfig
+from safeoc.deep.fused import ISA_MARKER, remember_vector_isa, trust_probed_vector_isa
 from safeoc.deep.ppoc import SafePPOC
 from safeoc.experiments.sweeps import run_sweep
 
@@ -100,6 +102,7 @@ def test_a_run_builds_its_package_in_the_background_and_switches_to_it(
     package = first.fused.pending
     assert package.is_file() and not building_marker(package).exists()
     assert {p.name for p in package.parent.iterdir()} == {package.name, f"{package.stem}.log"}
+    assert (tmp_path / ISA_MARKER).is_file()  # the child remembered the ISA it probed
     for _ in range(2):
         assert learn_alike(first, eager)["aot_update"] == 1.0
     assert first.fused.kind == "aot" and first.fused.pending is None
@@ -194,3 +197,27 @@ def test_a_package_being_built_elsewhere_is_waited_for(
     monkeypatch.setattr("safeoc.deep.aot.build_package", lambda step, args, p: p.touch())
     assert ensure_package(config) == path and path.is_file()  # none there: built here
     assert not building_marker(path).exists()
+
+
+def test_a_probed_vector_isa_is_trusted_only_where_the_marker_matches(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Builds and compiled runs skip the compiler's probe of the CPU's vector instruction set
+    # when an earlier process remembered the one it picked, for this torch and these CPU flags.
+    import torch._inductor.config as inductor_config
+    from torch._inductor.cpu_vec_isa import pick_vec_isa
+
+    if not pick_vec_isa():
+        pytest.skip("this CPU has no vector instruction set the compiler uses")
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(inductor_config.cpp, "vec_isa_ok", None)
+    assert not trust_probed_vector_isa()  # nothing remembered in this cache
+    remember_vector_isa()
+    saved = json.loads((tmp_path / ISA_MARKER).read_text())
+    assert saved["isa"] == str(pick_vec_isa()) and saved["torch"] == torch.__version__
+    assert trust_probed_vector_isa() and inductor_config.cpp.vec_isa_ok is True
+    for key in ("torch", "cpu", "isa"):
+        inductor_config.cpp.vec_isa_ok = None
+        (tmp_path / ISA_MARKER).write_text(json.dumps({**saved, key: "another"}))
+        assert not trust_probed_vector_isa(), key
+        assert inductor_config.cpp.vec_isa_ok is None, key

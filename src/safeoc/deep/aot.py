@@ -92,9 +92,15 @@ def build_package(
     step: Callable[..., torch.Tensor], args: tuple[torch.Tensor, ...], path: Path
 ) -> None:
     """Capture ``step`` at the example ``args`` (theta, m, v, t, lr, table), compile it with
-    AOTInductor and write the package to ``path`` (atomically: a reader sees all or nothing)."""
+    AOTInductor and write the package to ``path`` (atomically: a reader sees all or nothing).
+    The CPU's vector ISA is taken from an earlier probe on this machine where there is one, and
+    remembered after the build (``fused.trust_probed_vector_isa``): the probe compiles and runs
+    test programs, ~4 s of a build on the project's machine."""
     from torch.fx.experimental.proxy_tensor import make_fx
 
+    from safeoc.deep.fused import remember_vector_isa, trust_probed_vector_isa
+
+    trust_probed_vector_isa()
     graph = make_fx(functional_step(step))(*(a.clone() for a in args))
     program = torch.export.export(graph, tuple(a.clone() for a in args), strict=False)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -102,6 +108,7 @@ def build_package(
     try:
         torch._inductor.aoti_compile_and_package(program, package_path=str(partial))
         os.replace(partial, path)
+        remember_vector_isa()
     finally:
         partial.unlink(missing_ok=True)
 
