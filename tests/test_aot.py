@@ -221,3 +221,40 @@ def test_a_probed_vector_isa_is_trusted_only_where_the_marker_matches(
         (tmp_path / ISA_MARKER).write_text(json.dumps({**saved, key: "another"}))
         assert not trust_probed_vector_isa(), key
         assert inductor_config.cpp.vec_isa_ok is None, key
+
+
+def test_a_run_says_when_it_builds_its_package_and_when_it_switches(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # No real build: the "child" writes the package file at the start of update 3 (two updates
+    # after the build began), and the "package" is the eager step. What is checked is what the
+    # run says, once each, and that progress.csv agrees.
+    from safeoc.deep import fused
+    from safeoc.deep.training import train_deep
+
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "cache"))
+    agents: list[SafePPOC] = []
+    looked = []
+    switch = fused.FusedAdamUpdate.switch_when_built
+
+    def switch_when_built(self: fused.FusedAdamUpdate, path: Path) -> None:
+        looked.append(path)
+        if len(looked) == 2:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.touch()
+        switch(self, path)
+
+    monkeypatch.setattr(AheadOfTime, "start_build", lambda self, path: None)
+    monkeypatch.setattr(fused.FusedAdamUpdate, "switch_when_built", switch_when_built)
+    monkeypatch.setattr(fused, "LoadedStep", lambda path: agents[0].fused.eager_step)
+    monkeypatch.setattr(
+        "safeoc.deep.training.SafePPOC", lambda cfg: agents.append(SafePPOC(cfg)) or agents[-1]
+    )
+    notes: list[str] = []
+    cfg = small_config(compile=True, compiler="aot")
+    train_deep(tmp_path / "run", cfg, progress=False, tensorboard=False, echo=notes.append)
+    building, switched = notes
+    assert "is being built in the background (log: " in building and ".log)" in building
+    assert switched == "note: the compiled update is built: update 3 and later ones run it"
+    aot = pd.read_csv(tmp_path / "run" / "progress.csv")["aot_update"].tolist()
+    assert aot == [0.0, 0.0, 1.0, 1.0, 1.0]

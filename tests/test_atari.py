@@ -207,7 +207,7 @@ def test_the_compiled_update_equals_the_eager_one_on_the_nature_cnn() -> None:
         total_steps=4 * 32,
         compile=False,
     )
-    a, b = SafePPOC(dataclasses.replace(cfg, compile=True)), SafePPOC(cfg)
+    a, b = SafePPOC(dataclasses.replace(cfg, compile=True, compiler="torch")), SafePPOC(cfg)
     assert isinstance(a.net.critic, NatureTrunk)
     for _ in range(3):
         stats_a, stats_b = a.learn(a.collect()), b.learn(b.collect())

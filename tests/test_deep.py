@@ -479,7 +479,7 @@ def test_compiled_update_equals_the_eager_one(target: str, side: bool) -> None:
         variance_target=target,
         side_variance_heads=side,
     )
-    a = SafePPOC(dataclasses.replace(cfg, compile=True))
+    a = SafePPOC(dataclasses.replace(cfg, compile=True, compiler="torch"))
     b = SafePPOC(cfg)
     assert a.fused.compiled and not b.fused.compiled
     for _ in range(3):  # the learning rate is annealed after update 0
@@ -850,7 +850,9 @@ def test_at_psi_0_the_variance_target_changes_only_the_variance_critic(compiled:
     # PPOC (psi 0) is the baseline of Safe-PPOC with any variance target (the risky-task
     # experiment trains it once): the variance critic has its own trunk, loss and clip group,
     # so training with td or deviation leaves every other parameter the same bit for bit.
-    cfg = PPOCConfig(**{**SMALL, "env": "Pendulum-v1", "psi": 0.0, "compile": compiled})
+    cfg = PPOCConfig(
+        **{**SMALL, "env": "Pendulum-v1", "psi": 0.0, "compile": compiled, "compiler": "torch"}
+    )
     a = SafePPOC(dataclasses.replace(cfg, variance_target="td"))
     b = SafePPOC(dataclasses.replace(cfg, variance_target="deviation"))
     for _ in range(2):

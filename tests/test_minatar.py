@@ -262,7 +262,7 @@ def test_the_compiled_update_equals_the_eager_one_on_images(network: str) -> Non
         compile=False,
         network=network,  # type: ignore[arg-type]
     )
-    a, b = SafePPOC(dataclasses.replace(cfg, compile=True)), SafePPOC(cfg)
+    a, b = SafePPOC(dataclasses.replace(cfg, compile=True, compiler="torch")), SafePPOC(cfg)
     for _ in range(3):
         stats_a, stats_b = a.learn(a.collect()), b.learn(b.collect())
         for key in ("total", "variance", "policy", "value"):

@@ -112,13 +112,15 @@ class PPOCConfig:
     """Updates between checkpoints."""
     compile: bool | None = None
     """torch.compile the update (none: on for runs of 40,960 steps or more)."""
-    compiler: Literal["torch", "aot"] = "torch"
-    """How a compiled update is built: torch (torch.compile in each process) or aot.
+    compiler: Literal["torch", "aot"] = "aot"
+    """How a compiled update is built: aot (once, cached on disk) or torch (torch.compile).
 
     aot: the update's graph is compiled once ahead of time into a package cached on disk
     (beside Inductor's cache) and loaded by later runs in milliseconds, without tracing it again
     (torch.compile spends ~3-6 s on that in every process); a run that finds no package builds
-    it in a child process and updates eagerly until it is there."""
+    it in a child process and updates eagerly until it is there, so the first run of a setting
+    on a machine switches paths mid-run (``aot_update`` in progress.csv). torch: torch.compile
+    in every process, the same path from the first update (the committed experiments')."""
     subprocess_envs: bool = False
     """Step each environment in its own process, on its own core."""
 

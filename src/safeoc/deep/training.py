@@ -107,16 +107,22 @@ def train_deep(
                 with removed_on_failure(folder):
                     run.write_config(asdict(cfg), TRAINER)
                     save_checkpoint(run.checkpoint_file(TRAINER), agent)  # resumable from its start
-            return run_updates(folder, agent, progress, tensorboard, max_updates)
+            return run_updates(folder, agent, progress, tensorboard, max_updates, echo)
     finally:
         agent.envs.close()
 
 
 def run_updates(
-    folder: Path, agent: SafePPOC, progress: bool, tensorboard: bool, max_updates: int | None
+    folder: Path,
+    agent: SafePPOC,
+    progress: bool,
+    tensorboard: bool,
+    max_updates: int | None,
+    echo: Callable[[str], None] | None = None,
 ) -> SafePPOC:
     """Collect and learn until the run's last update (or ``max_updates`` more), logging every
-    update and checkpointing every ``checkpoint_every``."""
+    update and checkpointing every ``checkpoint_every``; ``echo`` gets a note when the compiled
+    update is being built in the background and when the run switches to it."""
     cfg, run = agent.cfg, RunFolder(folder)
     writer = None
     if tensorboard:
@@ -141,8 +147,11 @@ def run_updates(
             start = time.perf_counter()
             rollout = agent.collect()
             middle = time.perf_counter()
+            pending = agent.fused.pending
             stats = agent.learn(rollout)
             end = time.perf_counter()
+            if echo is not None:
+                note_compiled_path(agent, pending, echo)
             check_finite(folder, agent, stats, saved)
             recent = float(np.mean(agent.recent_returns)) if agent.recent_returns else float("nan")
             row = {
@@ -166,6 +175,22 @@ def run_updates(
     if writer is not None:
         writer.close()
     return agent
+
+
+def note_compiled_path(
+    agent: SafePPOC, pending: Path | None, echo: Callable[[str], None]
+) -> None:
+    """A note when an update started the background build of the compiled update (``pending``:
+    the package awaited before it) and when the run switched to the package."""
+    fused = agent.fused
+    if fused.pending is not None and pending is None:
+        echo(
+            "note: the compiled update of these settings is not in the cache yet: it is being "
+            f"built in the background (log: {fused.pending.with_suffix('.log')}), and updates "
+            "run eagerly until it is there"
+        )
+    elif pending is not None and fused.pending is None and fused.kind == "aot":
+        echo(f"note: the compiled update is built: update {agent.update} and later ones run it")
 
 
 def check_finite(folder: Path, agent: SafePPOC, stats: dict[str, float], saved: int) -> None:
