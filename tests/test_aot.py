@@ -6,6 +6,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import socket
+import subprocess
 import threading
 import warnings
 from pathlib import Path
@@ -14,7 +17,15 @@ import pandas as pd
 import pytest
 import torch
 
-from safeoc.deep.aot import AheadOfTime, building_marker, ensure_package, graph_settings
+from safeoc.deep.aot import (
+    OUTSIDE_THE_GRAPH,
+    AheadOfTime,
+    building_marker,
+    ensure_package,
+    example_for_config,
+    functional_step,
+    graph_settings,
+)
 from safeoc.deep.config import PPOCConfig
 from safeoc.deep.fused import ISA_MARKER, remember_vector_isa, trust_probed_vector_isa
 from safeoc.deep.ppoc import SafePPOC
@@ -38,7 +49,7 @@ def package_of(cfg: PPOCConfig) -> Path:
     return agent.fused.package_path_for(AheadOfTime(dataclasses.asdict(cfg)), table)
 
 
-def test_the_package_key_follows_the_graph_not_the_seed_or_the_length(
+def test_the_package_key_follows_the_graph_not_the_settings_outside_it(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
@@ -49,21 +60,68 @@ def test_the_package_key_follows_the_graph_not_the_seed_or_the_length(
         dataclasses.replace(cfg, seed=3),
         dataclasses.replace(cfg, total_steps=cfg.total_steps * 2),
         dataclasses.replace(cfg, threads=2, checkpoint_every=3, compiler="torch"),
+        dataclasses.replace(cfg, psi=0.2, gamma=0.9, variance_target="td"),  # outside the graph
     )
     for other in same:
         assert package_of(other) == path
     changed = (
-        dataclasses.replace(cfg, psi=0.2),  # a constant of the loss
+        dataclasses.replace(cfg, vf_coef=0.7),  # a constant of the loss
         dataclasses.replace(cfg, n_options=3),  # the shapes
         dataclasses.replace(cfg, n_minibatches=2),  # the minibatch's rows
         dataclasses.replace(cfg, max_grad_norm=0.5),  # the clip
-        dataclasses.replace(cfg, variance_target="td"),
+        dataclasses.replace(cfg, side_variance_heads=True),  # more heads
     )
     paths = {package_of(other) for other in changed}
     assert path not in paths and len(paths) == len(changed)
     monkeypatch.setattr("torch.backends.cpu.get_cpu_capability", lambda: "another CPU's ISA")
     assert package_of(cfg) != path
     assert "seed" not in graph_settings(dataclasses.asdict(cfg))
+
+
+def traced_update(cfg: PPOCConfig) -> tuple[str, list[torch.Tensor]]:
+    """The update's graph as the package is built from it: its code (ops and the constants in
+    them) and its tensor constants."""
+    from torch.fx.experimental.proxy_tensor import make_fx
+
+    step, args, _ = example_for_config(dataclasses.asdict(cfg))
+    graph = make_fx(functional_step(step))(*(a.clone() for a in args))
+    constants = [v for _, v in sorted(vars(graph).items()) if isinstance(v, torch.Tensor)]
+    return graph.code, constants
+
+
+def test_the_settings_the_key_leaves_out_never_reach_the_graph() -> None:
+    # One package serves every value of a setting that acts before the update (advantages,
+    # rewards, observations, the schedule): changing any one of them leaves the traced graph
+    # as it was, while settings of the loss or the clip change it (so the check can fail).
+    base = small_config(side_variance_heads=True)
+    code, constants = traced_update(base)
+    outside = {
+        "seed": 3,
+        "total_steps": 2 * base.total_steps,
+        "psi": 0.7,
+        "gamma": 0.9,
+        "gae_lambda": 0.5,
+        "n_epochs": 3,
+        "learning_rate": 1e-3,
+        "anneal_lr": False,
+        "variance_target": "td",
+        "variance_lambda": 0.5,
+        "deliberation_cost": 0.1,
+        "normalize_obs": False,
+        "obs_clip": 3.0,
+        "scale_rewards": False,
+        "reward_clip": 2.0,
+        "sign_rewards": True,
+    }
+    assert set(outside) == OUTSIDE_THE_GRAPH
+    for name, value in outside.items():
+        other_code, other_constants = traced_update(dataclasses.replace(base, **{name: value}))
+        assert other_code == code, name
+        assert len(other_constants) == len(constants), name
+        assert all(map(torch.equal, other_constants, constants)), name
+    inside = {"clip": 0.3, "vf_coef": 0.7, "ent_coef": 0.05, "max_grad_norm": 0.4}
+    for name, value in inside.items():
+        assert traced_update(dataclasses.replace(base, **{name: value}))[0] != code, name
 
 
 def assert_close_runs(a: SafePPOC, b: SafePPOC) -> None:
@@ -96,9 +154,8 @@ def test_a_run_builds_its_package_in_the_background_and_switches_to_it(
     assert learn_alike(first, eager)["aot_update"] == 0.0
     assert first.fused.kind == "eager" and first.fused.pending is not None
     build = first.fused.ahead.build
-    assert build is not None and build.wait(timeout=600) == 0, first.fused.pending.with_suffix(
-        ".log"
-    ).read_text()
+    assert build is not None and os.getsid(build.pid) == build.pid  # its own session: no Ctrl-C
+    assert build.wait(timeout=600) == 0, first.fused.pending.with_suffix(".log").read_text()
     package = first.fused.pending
     assert package.is_file() and not building_marker(package).exists()
     assert {p.name for p in package.parent.iterdir()} == {package.name, f"{package.stem}.log"}
@@ -133,6 +190,53 @@ def test_a_build_under_way_elsewhere_is_not_started_twice(
     agent = SafePPOC(cfg)
     agent.learn(agent.collect())
     assert agent.fused.kind == "eager" and agent.fused.ahead.build is None
+
+
+def a_dead_process() -> int:
+    child = subprocess.Popen(["true"])
+    child.wait()
+    return child.pid
+
+
+def test_a_killed_builds_marker_is_taken_over_at_once(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # A marker names its build's process: while that process lives no second build starts;
+    # once it is gone (a killed build) the next update builds, without waiting BUILD_STALE_S.
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr("safeoc.deep.aot.sys.executable", "false")  # a child that fails at once
+    cfg = small_config(compile=True, compiler="aot")
+    marker = building_marker(package_of(cfg))
+    marker.parent.mkdir(parents=True)
+    marker.write_text(f"{os.getpid()} {socket.gethostname()}\n")  # a live build
+    agent = SafePPOC(cfg)
+    agent.learn(agent.collect())
+    assert agent.fused.ahead.build is None and agent.fused.pending is not None
+    marker.write_text(f"{a_dead_process()} {socket.gethostname()}\n")  # killed
+    agent.learn(agent.collect())
+    assert agent.fused.ahead.build is not None and agent.fused.ahead.build.wait(timeout=60)
+    marker.write_text(f"{a_dead_process()} another-host\n")  # maybe alive: left alone
+    another = SafePPOC(cfg)
+    another.learn(another.collect())
+    assert another.fused.ahead.build is None
+
+
+def test_a_sweep_worker_takes_over_a_killed_builds_marker(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
+    config = dataclasses.asdict(small_config(compile=True, compiler="aot"))
+    path = package_of(small_config(compile=True, compiler="aot"))
+    path.parent.mkdir(parents=True)
+    building_marker(path).write_text(f"{a_dead_process()} {socket.gethostname()}\n")
+    monkeypatch.setattr("safeoc.deep.aot.build_package", lambda step, args, p: p.touch())
+
+    def wait(seconds: float) -> None:
+        raise AssertionError("waited for a build that is gone")
+
+    monkeypatch.setattr("safeoc.deep.aot.time.sleep", wait)
+    assert ensure_package(config) == path  # built here at once
+    assert path.is_file() and not building_marker(path).exists()
 
 
 def test_the_compiler_setting_is_checked() -> None:

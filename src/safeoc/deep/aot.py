@@ -22,6 +22,7 @@ import json
 import os
 import platform
 import re
+import socket
 import subprocess
 import sys
 import tempfile
@@ -150,19 +151,14 @@ class AheadOfTime:
         return cache_root() / f"{graph_key(graph_settings(self.config), shapes)}{PACKAGE_SUFFIX}"
 
     def start_build(self, path: Path) -> None:
-        """Build ``path`` in a child process, unless a fresh marker says another process builds
-        it already. The child runs at the run's priority: an eager update is ~4x slower than the
-        package's, so the sooner it is built the sooner the run goes fast."""
+        """Build ``path`` in a child process, unless a live marker says another process builds
+        it already (``claim_marker``). The child runs at the run's priority (an eager update is
+        several times slower than the package's, so the sooner it is built the sooner the run
+        goes fast) in a session of its own, so that a Ctrl-C of the run leaves the build to
+        finish for the next run."""
         marker = building_marker(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            fd = os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        except FileExistsError:
-            if time_since_modified(marker) < BUILD_STALE_S:
-                return
-            marker.unlink(missing_ok=True)
-            return self.start_build(path)
-        os.close(fd)
+        if not claim_marker(marker):
+            return
         spec = path.with_suffix(".json")
         spec.write_text(json.dumps(self.config))
         with open(path.with_suffix(".log"), "wb") as log:
@@ -172,6 +168,7 @@ class AheadOfTime:
                 stdout=log,
                 stderr=subprocess.STDOUT,
                 env={**os.environ, "OMP_NUM_THREADS": "1"},
+                start_new_session=True,
             )
 
     def failed(self) -> bool:
@@ -179,18 +176,74 @@ class AheadOfTime:
         return self.build is not None and self.build.poll() not in (None, 0)
 
 
+# Settings that act before the update and never in its graph (the advantages, the rewards, the
+# observations, the schedule, the number of epochs): one package serves every value of them.
+# tests/test_aot.py traces the graph with each changed and finds it the same.
+OUTSIDE_THE_GRAPH = frozenset(
+    {"seed", "total_steps", "psi", "gamma", "gae_lambda", "n_epochs", "learning_rate"}
+    | {"anneal_lr", "variance_target", "variance_lambda", "deliberation_cost", "normalize_obs"}
+    | {"obs_clip", "scale_rewards", "reward_clip", "sign_rewards"}
+)
+
+
 def graph_settings(config: dict[str, Any]) -> dict[str, Any]:
-    """The settings of a run that can reach its update graph: all but its seed, its length and
-    the operational ones (threads, checkpoints, which compiler)."""
+    """The settings of a run that can reach its update graph: all but the operational ones
+    (threads, checkpoints, which compiler) and ``OUTSIDE_THE_GRAPH``."""
     from safeoc.deep.config import OPERATIONAL_FIELDS
 
     return {
-        k: v for k, v in config.items() if k not in {"seed", "total_steps", *OPERATIONAL_FIELDS}
+        k: v
+        for k, v in config.items()
+        if k not in OUTSIDE_THE_GRAPH and k not in OPERATIONAL_FIELDS
     }
 
 
 def building_marker(path: Path) -> Path:
+    """The file that says the package at ``path`` is being built, and by which process."""
     return path.with_suffix(".building")
+
+
+def claim_marker(marker: Path) -> bool:
+    """Create the build marker for this process: True when created here (replacing the marker
+    of a build that is gone, ``build_is_alive``), False when another build is under way."""
+    marker.parent.mkdir(parents=True, exist_ok=True)
+    while True:
+        try:
+            os.close(os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
+            return True
+        except FileExistsError:
+            if build_is_alive(marker):
+                return False
+            marker.unlink(missing_ok=True)
+
+
+def sign_marker(marker: Path) -> None:
+    """Write the building process (this one) and its host into its marker."""
+    marker.write_text(f"{os.getpid()} {socket.gethostname()}\n")
+
+
+def build_is_alive(marker: Path) -> bool:
+    """Whether a marker stands for a build under way: younger than ``BUILD_STALE_S`` and, where
+    it names a process of this host, that process still exists (a killed build's marker is then
+    taken over at once instead of after ``BUILD_STALE_S``)."""
+    if time_since_modified(marker) >= BUILD_STALE_S:
+        return False
+    try:
+        pid, host = marker.read_text().split()
+        owner = int(pid)
+    except (OSError, ValueError):  # not signed yet
+        return True
+    return host != socket.gethostname() or process_exists(owner)
+
+
+def process_exists(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
 
 
 def time_since_modified(path: Path) -> float:
@@ -239,15 +292,10 @@ def ensure_package(config: dict[str, Any], poll_s: float = 1.0) -> Path:
     step, args, path = example_for_config(config)
     marker = building_marker(path)
     while not path.is_file():
-        path.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            os.close(os.open(marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY))
-        except FileExistsError:
-            if time_since_modified(marker) >= BUILD_STALE_S:
-                marker.unlink(missing_ok=True)
-            else:
-                time.sleep(poll_s)
+        if not claim_marker(marker):
+            time.sleep(poll_s)
             continue
+        sign_marker(marker)
         try:
             build_package(step, args, path)
         finally:
@@ -260,6 +308,7 @@ def main(argv: list[str] | None = None) -> int:
     spec, target = (argv if argv is not None else sys.argv[1:])[:2]
     path = Path(target)
     torch.set_num_threads(1)
+    sign_marker(building_marker(path))
     try:
         build_for_config(json.loads(Path(spec).read_text()), path)
     finally:

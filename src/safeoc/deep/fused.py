@@ -30,7 +30,7 @@ import torch
 from torch import nn
 from torch.func import functional_call, grad
 
-from safeoc.deep.aot import AheadOfTime, LoadedStep, building_marker
+from safeoc.deep.aot import AheadOfTime, LoadedStep, build_is_alive, building_marker
 
 Batch = Any  # a NamedTuple of tensors with one row per sample (``ppoc.Minibatch``)
 Losses = Callable[[Batch], dict[str, torch.Tensor]]
@@ -226,10 +226,14 @@ class FusedAdamUpdate:
         return self.step(*args)
 
     def switch_when_built(self, path: Path) -> None:
-        """At the start of an update: take the package once it is there; stay eager for good
-        (with a warning naming the build's log) if this process's build of it failed."""
+        """At the start of an update: take the package once it is there; build it here if the
+        other process that was building it is gone; stay eager for good (with a warning naming
+        the build's log) if this process's build of it failed."""
         if path.is_file():
             self.step, self.kind, self.pending = LoadedStep(path), "aot", None
+        elif self.ahead is not None and self.ahead.build is None:
+            if not build_is_alive(building_marker(path)):
+                self.ahead.start_build(path)
         elif self.ahead is not None and self.ahead.failed():
             self.pending = None
             building_marker(path).unlink(missing_ok=True)  # a later run may try again

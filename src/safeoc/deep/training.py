@@ -177,9 +177,7 @@ def run_updates(
     return agent
 
 
-def note_compiled_path(
-    agent: SafePPOC, pending: Path | None, echo: Callable[[str], None]
-) -> None:
+def note_compiled_path(agent: SafePPOC, pending: Path | None, echo: Callable[[str], None]) -> None:
     """A note when an update started the background build of the compiled update (``pending``:
     the package awaited before it) and when the run switched to the package."""
     fused = agent.fused
