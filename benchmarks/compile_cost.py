@@ -11,8 +11,12 @@ eagerly):
 - warm: psi 0.1 after an untimed run of the same command, so the compiled update is cached;
 - fresh machine: psi 0.1 with an empty compile cache (``TORCHINDUCTOR_CACHE_DIR`` a new
   temporary folder: no compiled code, no remembered CPU probe);
-- new settings: a psi no run has used (0.1 plus a nonce), in the warm cache: what a user
-  trying a new setting pays.
+- new psi: a psi no run has used (0.1 plus a nonce), in the warm cache: what a user trying a
+  new psi pays (psi acts on the advantages, outside the update's graph);
+- new loss weight: a value function weight no run has used (``--vf-coef`` 0.5 plus a nonce),
+  in the warm cache: a setting inside the update's graph, so a new graph to compile.
+
+Each new value leaves its compiled update in the compile cache (some MB).
 
 Prints each run's wall time, its first update (rollout and update), the update from which an
 ``aot`` run ran its package (``aot_update`` in progress.csv), and what each cold run lost
@@ -35,12 +39,15 @@ from pathlib import Path
 COMPILERS = ("torch", "aot")
 
 
-def timed_run(env: str, psi: float, compiler: str, updates: int, cache: str | None) -> dict:
+def timed_run(
+    env: str, compiler: str, updates: int, cache: str | None, psi: float = 0.1, vf: float = 0.5
+) -> dict:
     """One whole training process: its wall time and what its progress.csv says."""
     with tempfile.TemporaryDirectory() as tmp:
         run = Path(tmp) / "run"
         command = [sys.executable, "-m", "safeoc.cli", "train", "deep", "--env", env]
-        command += ["--psi", repr(psi), "--options", "2", "--compiler", compiler]
+        command += ["--psi", repr(psi), "--vf-coef", repr(vf), "--options", "2"]
+        command += ["--compiler", compiler]
         command += ["--max-updates", str(updates), "--out", str(run)]
         command += ["--no-progress", "--no-tensorboard"]
         environ = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -66,7 +73,7 @@ def wait_for_builds() -> None:
 
 
 def describe(name: str, result: dict, warm: dict | None) -> str:
-    line = f"{name:32s} {result['wall_s']:6.1f} s (first update {result['first_update_s']:5.1f} s)"
+    line = f"{name:36s} {result['wall_s']:6.1f} s (first update {result['first_update_s']:5.1f} s)"
     if result["aot_from"] is not None:
         line += f", the package from update {result['aot_from']}"
     if warm is not None:
@@ -83,16 +90,21 @@ def main() -> None:
     results: dict[str, dict] = {}
     nonce = (time.time_ns() // 1000) % 100_000 * 1e-9
     for compiler in args.compilers:
-        timed_run(args.env, 0.1, compiler, args.updates, None)  # fills the cache
-        warm = results[f"{compiler} warm"] = timed_run(args.env, 0.1, compiler, args.updates, None)
+        timed_run(args.env, compiler, args.updates, None)  # fills the cache
+        warm = results[f"{compiler} warm"] = timed_run(args.env, compiler, args.updates, None)
         print(describe(f"{compiler}, warm", warm, None), flush=True)
         with tempfile.TemporaryDirectory() as cache:
-            fresh = timed_run(args.env, 0.1, compiler, args.updates, cache)
+            fresh = timed_run(args.env, compiler, args.updates, cache)
         results[f"{compiler} fresh machine"] = fresh
         print(describe(f"{compiler}, fresh machine", fresh, warm), flush=True)
-        new = timed_run(args.env, 0.1 + nonce, compiler, args.updates, None)
-        results[f"{compiler} new settings"] = new
-        print(describe(f"{compiler}, new settings (psi {0.1 + nonce!r})", new, warm), flush=True)
+        psi = 0.1 + nonce
+        new = timed_run(args.env, compiler, args.updates, None, psi=psi)
+        results[f"{compiler} new psi"] = new
+        print(describe(f"{compiler}, new psi ({psi!r})", new, warm), flush=True)
+        vf = 0.5 + nonce
+        new = timed_run(args.env, compiler, args.updates, None, vf=vf)
+        results[f"{compiler} new loss weight"] = new
+        print(describe(f"{compiler}, new vf_coef ({vf!r})", new, warm), flush=True)
     print(json.dumps({"env": args.env, "updates": args.updates, "runs": results}))
 
 
