@@ -36,6 +36,7 @@ from safeoc.deep.training import load_checkpoint, train_deep
 from safeoc.returns import gae, td_errors, variance_rewards
 from safeoc.runs import CHECKPOINT_FILES
 
+ROOT = Path(__file__).resolve().parents[1]
 CHECKPOINT_FILE = CHECKPOINT_FILES["deep"]
 
 TINY_DEEP_RUN = [
@@ -894,6 +895,20 @@ def test_side_variance_heads_change_nothing_else() -> None:
     assert set(estimates) == {"deviation", "td", "dve", "moment"}
     shape = (cfg.num_envs, cfg.n_options)
     assert all(x.shape == shape and (x >= 0).all() for x in estimates.values())
+
+
+def test_a_saved_config_without_a_compiler_reads_as_torch_compile() -> None:
+    # Runs saved before the compiler was a setting (the committed Fig. 5 runs) were compiled by
+    # torch.compile; resumed or extended, they keep that path, whatever today's default is.
+    assert PPOCConfig().compiler == "aot"
+    saved = dataclasses.asdict(PPOCConfig())
+    del saved["compiler"]
+    assert PPOCConfig.from_dict(saved).compiler == "torch"
+    assert PPOCConfig.from_dict({**saved, "compiler": "aot"}).compiler == "aot"
+    committed = json.loads(
+        next((ROOT / "results" / "mujoco" / "runs").glob("*/config.json")).read_text()
+    )
+    assert "compiler" not in committed and PPOCConfig.from_dict(committed).compiler == "torch"
 
 
 def test_configs_from_before_the_variance_target_read_as_the_papers() -> None:

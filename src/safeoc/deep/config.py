@@ -235,6 +235,8 @@ class PPOCConfig:
             data.setdefault("network", "auto")
         if version <= 4:  # written before rewards could be signed: auto, which is off for
             data.setdefault("sign_rewards", None)  # every environment those versions could run
+        # Written before the compiler was a setting: torch.compile was the one compiled path.
+        data.setdefault("compiler", "torch")
         require_fields(data, {f.name for f in fields(cls)}, OPERATIONAL_FIELDS, where)
         try:
             return cls(**data)
