@@ -150,8 +150,10 @@ def run_updates(
             pending = agent.fused.pending
             stats = agent.learn(rollout)
             end = time.perf_counter()
-            if echo is not None:
-                note_compiled_path(agent, pending, echo)
+            message = compiled_path_note(agent, pending)
+            if echo is not None and message is not None:
+                with bar.external_write_mode():  # on its own line, the bar redrawn below it
+                    echo(message)
             check_finite(folder, agent, stats, saved)
             recent = float(np.mean(agent.recent_returns)) if agent.recent_returns else float("nan")
             row = {
@@ -177,18 +179,19 @@ def run_updates(
     return agent
 
 
-def note_compiled_path(agent: SafePPOC, pending: Path | None, echo: Callable[[str], None]) -> None:
+def compiled_path_note(agent: SafePPOC, pending: Path | None) -> str | None:
     """A note when an update started the background build of the compiled update (``pending``:
-    the package awaited before it) and when the run switched to the package."""
+    the package awaited before it) and when the run switched to the package; else None."""
     fused = agent.fused
     if fused.pending is not None and pending is None:
-        echo(
+        return (
             "note: the compiled update of these settings is not in the cache yet: it is being "
             f"built in the background (log: {fused.pending.with_suffix('.log')}), and updates "
             "run eagerly until it is there"
         )
-    elif pending is not None and fused.pending is None and fused.kind == "aot":
-        echo(f"note: the compiled update is built: update {agent.update} and later ones run it")
+    if pending is not None and fused.pending is None and fused.kind == "aot":
+        return f"note: the compiled update is built: update {agent.update} and later ones run it"
+    return None
 
 
 def check_finite(folder: Path, agent: SafePPOC, stats: dict[str, float], saved: int) -> None:
