@@ -221,13 +221,22 @@ def test_a_killed_builds_marker_is_taken_over_at_once(
     assert another.fused.ahead.build is None
 
 
+def sweep_config_and_package(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> tuple[dict[str, object], Path]:
+    """A compiled aot run's config (as a sweep worker gets it) and its package's path, in an
+    empty cache under ``tmp_path`` whose package folder exists."""
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
+    cfg = small_config(compile=True, compiler="aot")
+    path = package_of(cfg)
+    path.parent.mkdir(parents=True)
+    return dataclasses.asdict(cfg), path
+
+
 def test_a_sweep_worker_takes_over_a_killed_builds_marker(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
-    config = dataclasses.asdict(small_config(compile=True, compiler="aot"))
-    path = package_of(small_config(compile=True, compiler="aot"))
-    path.parent.mkdir(parents=True)
+    config, path = sweep_config_and_package(tmp_path, monkeypatch)
     building_marker(path).write_text(f"{a_dead_process()} {socket.gethostname()}\n")
     monkeypatch.setattr("safeoc.deep.aot.build_package", lambda step, args, p: p.touch())
 
@@ -284,10 +293,7 @@ def test_a_sweep_builds_the_package_before_its_runs_so_every_update_runs_it(
 def test_a_package_being_built_elsewhere_is_waited_for(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
-    config = dataclasses.asdict(small_config(compile=True, compiler="aot"))
-    path = package_of(small_config(compile=True, compiler="aot"))
-    path.parent.mkdir(parents=True)
+    config, path = sweep_config_and_package(tmp_path, monkeypatch)
     building_marker(path).touch()  # another process builds it ...
     threading.Timer(0.5, path.touch).start()  # ... and is done in half a second
 
