@@ -285,11 +285,11 @@ def replay(env_id: str, kwargs: dict[str, Any], burn: int, steps: int) -> tuple[
         if term or trunc:
             break
     (copy, other) = rollout_envs(PPOCConfig(env=env_id, env_kwargs=kwargs), 2)
-    from safeoc.deep.envstate import restore
+    from safeoc.deep.envstate import reseed, restore
 
     restore(copy, snap)
     restore(other, snap)
-    other.unwrapped._np_random = np.random.default_rng(12345)
+    reseed(other, np.random.SeedSequence(12345))
     same, differs = True, False
     for a, (o, r, term) in zip(actions, record, strict=False):
         o2, r2, term2, _, _ = copy.step(a)
@@ -307,18 +307,23 @@ def replay(env_id: str, kwargs: dict[str, Any], burn: int, steps: int) -> tuple[
         ("Hopper-v5", {}, False),
         ("FrozenLake-v1", {"is_slippery": True}, True),
         ("safeoc/FrozenFourRooms-v0", {}, True),
+        ("MinAtar/Breakout-v1", {}, True),
+        ("MinAtar/Asterix-v1", {}, True),
     ],
 )
 def test_a_restored_snapshot_replays_the_recorded_rewards_exactly(
     env_id: str, kwargs: dict[str, Any], stochastic: bool
 ) -> None:
+    if env_id.startswith("MinAtar/"):
+        pytest.importorskip("minatar")
     env = make_env(env_id, kwargs)
     env.reset(seed=0)
     assert can_snapshot(env)
     same, differs = replay(env_id, kwargs, burn=15, steps=60)
     assert same
-    # Slippery transitions and frozen rewards come from the environment's generator, which
-    # the oracle renews per roll-out; Hopper's steps use none.
+    # Slippery transitions and frozen rewards come from the environment's generator, MinAtar's
+    # spawns and sticky actions from the game's RandomState; the oracle renews both per
+    # roll-out. Hopper's steps use none.
     assert differs == stochastic
 
 

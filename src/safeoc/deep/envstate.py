@@ -119,6 +119,18 @@ def minatar_restore(game: Any, snap: dict[str, np.ndarray]) -> None:
     game.random.set_state(("MT19937", snap["minatar_rng_key"], int(pos), int(has_gauss), gauss))
 
 
+def reseed(env: gym.Env, seed: np.random.SeedSequence) -> None:
+    """Give ``env`` fresh randomness from ``seed`` and leave its state as it is: Gymnasium's
+    generator ``np_random`` (``default_rng(seed)``) and, for a MinAtar game, the
+    ``RandomState`` that draws its spawns and sticky actions (seeded by the first 32-bit word
+    of ``seed``), so that copies restored to one snapshot and reseeded differently draw their
+    noise independently."""
+    base = env.unwrapped
+    base._np_random = np.random.default_rng(seed)
+    if is_minatar(base):
+        base.game.seed(int(seed.generate_state(1)[0]))
+
+
 def can_snapshot(env: gym.Env) -> bool:
     """Whether ``snapshot`` holds the whole state of ``env`` (MuJoCo, classic control with a
     ``state`` array, toy text), so that a resumed run continues its episodes exactly."""

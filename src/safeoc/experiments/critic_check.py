@@ -13,8 +13,8 @@ module measures both by brute force at states the agent itself visits (docs/crit
    visited steps drawn uniformly (reservoir sampling), each with the environment's snapshot,
    the normalised observation and the option in control after the termination decision.
 3. ``rollout_returns``: from each state M copies of the environment without a time limit, each
-   restored to the snapshot and given a fresh generator of its own (so the environment's noise
-   varies across roll-outs), stepped together with batched acting. The first step keeps w (the
+   restored to the snapshot and reseeded (``envstate.reseed``: the environment's noise varies
+   across roll-outs), stepped together with batched acting. The first step keeps w (the
    termination decision at s is already made); later steps terminate by beta, re-choose by mu
    and act by pi. A switch (re-choice after a termination) costs xi = ``deliberation_cost``,
    subtracted from the reward of the step that arrived there (docs/deep.md). A roll-out ends at
@@ -46,7 +46,7 @@ from safeoc.checks import check_int
 from safeoc.deep.acting import act_compiled, act_reference
 from safeoc.deep.config import PPOCConfig
 from safeoc.deep.envs import make_env
-from safeoc.deep.envstate import can_snapshot, restore, snapshot
+from safeoc.deep.envstate import can_snapshot, reseed, restore, snapshot
 from safeoc.deep.networks import NumpyHeads
 from safeoc.io import write_json, written_together
 from safeoc.plotting.calibration import save_calibration_figure
@@ -240,7 +240,7 @@ def rollout_returns(
     m = len(envs)
     for j, env in enumerate(envs):
         restore(env, visit.snapshot)
-        env.unwrapped._np_random = np.random.default_rng(stream(seed, ROLLOUT_ENV, index, j))
+        reseed(env, stream(seed, ROLLOUT_ENV, index, j))
     rng = np.random.default_rng(stream(seed, ROLLOUT_ACTING, index))
     heads = agent.acting_heads()
     space = envs[0].action_space
