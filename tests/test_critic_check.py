@@ -258,6 +258,11 @@ def test_summary_by_hand_and_the_verdicts_thresholds() -> None:
     assert mom["mc_mean"] == 2.5 and mom["mc_var"] == pytest.approx(5 / 3)
     assert mom["se_mean"] == pytest.approx(np.sqrt(5 / 12))
     assert mom["se_var"] == pytest.approx(np.sqrt((2.5625 - (5 / 3) ** 2 / 3) / 4))
+    # Equal returns: variance 0 exactly (0.7 x 3 leaves 1.8e-32 after subtracting the rounded
+    # mean), so that the summaries leave the state out as they leave out any zero variance.
+    same = mc_moments(np.array([[0.7, 0.7, 0.7], [1.0, 2.0, 3.0]]))
+    assert same["mc_var"][0] == 0.0 and same["se_var"][0] == 0.0
+    assert same["mc_var"][1] == pytest.approx(1.0)
     assert [default_horizon(g) for g in (0.99, 0.9, 0.0)] == [917, 88, 1]
     assert 0.99**917 < 1e-4 <= 0.99**916
     with pytest.raises(ValueError, match="give --horizon"):
