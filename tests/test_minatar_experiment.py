@@ -155,6 +155,57 @@ def test_the_report_applies_the_stated_rules(tmp_path: Path) -> None:
     assert before == {f: (out / f).read_bytes() for f in files}
 
 
+def file_check(out: Path, run: str, median: float, within: float, states: int = 30) -> None:
+    """A check of ``run`` filed as ``arm_check.check_arm`` files it."""
+    where = out / "arm_checks" / run
+    where.mkdir(parents=True)
+    head = {"median_ratio": median, "ratio_iqr": [median / 2, median * 2]}
+    head |= {"within_factor_2": within, "calibrated": 0.67 <= median <= 1.5 and within >= 0.7}
+    check = {
+        "global_step": 4096,
+        "settings": {"states": states, "rollouts": 50},
+        "summary": {
+            "variance": {"deviation": head, "constant": {**head, "calibrated": False}},
+            "q_squared_error_over_variance_median": 0.02,
+        },
+    }
+    (where / "critic_check.json").write_text(json.dumps(check))
+    (where / "source.json").write_text(json.dumps({"run": run, "checkpoint": "its own"}))
+
+
+def test_the_report_shows_the_oracles_check_of_safe_ppocs_seed_0_per_game(tmp_path: Path) -> None:
+    # psi* = 1.0 in SMALL: the checks of seed 0 at psi 1.0 are reported, in the games' order;
+    # a check of another run (PPOC, another psi, another seed) is not.
+    out = tmp_path / "minatar"
+    write_small_experiment(out)
+    assert reproduce_minatar(out, SMALL, report_only=True)["arm_checks"] == []
+    assert "variance critic against Monte Carlo" not in (out / "report.md").read_text()
+    file_check(out, "Asterix-v1_o2_psi=1.0_seed=0", 1.2, 0.8)
+    file_check(out, "Breakout-v1_o2_psi=1.0_seed=0", 0.9, 0.75)
+    for other in (
+        "Breakout-v1_o2_psi=0.0_seed=0",
+        "Breakout-v1_o2_psi=0.5_seed=0",
+        "Breakout-v1_o2_psi=1.0_seed=1",
+    ):
+        file_check(out, other, 7.0, 0.1)
+    summary = reproduce_minatar(out, SMALL, report_only=True)
+    rows = summary["arm_checks"]
+    assert [(r["env"], r["psi"], r["run"].split("_")[-1]) for r in rows] == [
+        ("MinAtar/Breakout-v1", 1.0, "seed=0"),
+        ("MinAtar/Asterix-v1", 1.0, "seed=0"),
+    ]
+    report = (out / "report.md").read_text()
+    section = report[report.index("variance critic against Monte Carlo") :]
+    assert "30 states x 50 roll-outs" in section
+    lines = [line for line in section.splitlines() if line.startswith("| MinAtar/")]
+    assert lines == [
+        "| MinAtar/Breakout-v1 | deviation | 1.0 | 4,096 | 0.90 [0.45, 1.80], 75% ok | "
+        "0.90 [0.45, 1.80], 75% | 0.02 | its own |",
+        "| MinAtar/Asterix-v1 | deviation | 1.0 | 4,096 | 1.20 [0.60, 2.40], 80% ok | "
+        "1.20 [0.60, 2.40], 80% | 0.02 | its own |",
+    ]
+
+
 @pytest.mark.parametrize(
     ("kw", "message"),
     [
@@ -163,6 +214,8 @@ def test_the_report_applies_the_stated_rules(tmp_path: Path) -> None:
         ({"ent_coefs": (-0.1,)}, "ent_coefs must hold positive numbers"),
         ({"sweep_game": "MinAtar/Freeway-v1"}, "the sweep task 'MinAtar/Freeway-v1' must be"),
         ({"psi_grid": (0.0,)}, "psi_grid must hold psi > 0 only"),
+        ({"check_states": 1}, "check_states must be >= 2"),
+        ({"check_rollouts": 0}, "check_rollouts must be >= 2"),
     ],
 )
 def test_bad_settings_are_refused(kw: dict[str, object], message: str) -> None:
@@ -247,6 +300,9 @@ def test_the_commands_defaults_are_the_planned_experiment(monkeypatch: pytest.Mo
     monkeypatch.setattr(minatar, "reproduce_minatar", capture)
     assert main(["reproduce", "minatar", "--out", "/nonexistent"]) == 0
     assert seen == [MinatarSettings()]
+    args = ["--check-states", "4", "--check-rollouts", "6"]
+    assert main(["reproduce", "minatar", "--out", "/nonexistent", *args]) == 0
+    assert (seen[1].check_states, seen[1].check_rollouts) == (4, 6)
 
 
 PIPELINE = MinatarSettings(
@@ -313,11 +369,21 @@ def fake_training(calls: list[tuple[str, list]], budget: list[int]):
 def test_the_stages_follow_the_rules_through_an_interruption(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    import safeoc.experiments.minatar as minatar
     import safeoc.experiments.sweeps as sweeps
 
     calls: list[tuple[str, list]] = []
     budget = [8 + 8 + 2]  # the tuning, stage 1 and two of stage 2's runs (PPO on Breakout)
     monkeypatch.setattr(sweeps, "run_sweep", fake_training(calls, budget))
+    checked: list[tuple[list[str], int, int]] = []
+
+    def record_checks(
+        runs: list[Path], out: Path, scratch: Path, states: int, rollouts: int, *args: object
+    ) -> list:
+        checked.append(([r.name for r in runs], states, rollouts))
+        return []
+
+    monkeypatch.setattr(minatar, "check_arms", record_checks)
     out = tmp_path / "m"
     with pytest.raises(KeyboardInterrupt):
         reproduce_minatar(out, PIPELINE, echo=lambda line: None)
@@ -361,6 +427,15 @@ def test_the_stages_follow_the_rules_through_an_interruption(
     report = (out / "report.md").read_text()
     assert "Seeds 0-1 of PPOC and Safe-PPOC on this game are runs of the psi sweep" in report
     assert report.count("Seeds 0-1 of PPOC and Safe-PPOC") == 1  # the sweep game only
+    # The oracle is asked once (the first launch stopped in stage 2) for seed 0 of Safe-PPOC at
+    # psi* on each game, in the games' order.
+    assert len(checked) == 1
+    names, states, rollouts = checked[0]
+    assert (states, rollouts) == (30, 50)
+    settings = [json.loads((out / "runs" / n / "config.json").read_text()) for n in names]
+    assert [(c["env"], c["n_options"], c["psi"], c["seed"]) for c in settings] == [
+        (game, 2, 0.5, 0) for game in PIPELINE.games
+    ]
 
 
 def test_the_report_counts_only_planned_evaluated_seeds(tmp_path: Path) -> None:

@@ -682,7 +682,7 @@ def test_a_log_of_an_older_trainer_is_compared_on_the_columns_both_logs_have(
 
 def test_an_arm_check_with_undefined_values_is_a_row_of_na() -> None:
     # A check whose estimator had no valid state files null (JSON's NaN) for its ratios.
-    from safeoc.experiments.mujoco import arm_check_lines
+    from safeoc.experiments.arm_check import arm_check_lines
 
     empty = {"median_ratio": None, "ratio_iqr": [None, None], "within_factor_2": None}
     good = {"median_ratio": 1.234, "ratio_iqr": [0.5, 2.0], "within_factor_2": 0.75}

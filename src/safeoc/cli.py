@@ -716,6 +716,10 @@ def reproduce_minatar_cmd(
     tuning_seeds: Annotated[int, Opt(help="Seeds per pair of the tuning.")] = 2,
     tuning_steps: Annotated[int, Opt(help="Environment steps per tuning run.")] = 1_000_000,
     eval_episodes: Annotated[int, Opt(help="Evaluation episodes per run and mode.")] = 100,
+    check_states: Annotated[
+        int, Opt(help="States of the oracle's check of Safe-PPOC's seed 0 on each game.")
+    ] = 30,
+    check_rollouts: Annotated[int, Opt(help="Roll-outs per state checked.")] = 50,
     backend: Annotated[BackendKind, Opt(help="Where runs train.")] = BackendKind.local,
     workers: Annotated[int, Opt(help="Local backend: runs in parallel, one thread each.")] = 1,
     address: Annotated[str | None, Opt(help="Ray backend: HOST:PORT of the cluster.")] = None,
@@ -739,6 +743,8 @@ def reproduce_minatar_cmd(
         tuning_seeds=tuning_seeds,
         tuning_steps=tuning_steps,
         eval_episodes=eval_episodes,
+        check_states=check_states,
+        check_rollouts=check_rollouts,
     )
     with stopped_by_ctrl_c(lambda: SWEEP_STOP):
         summary = reproduce_minatar(

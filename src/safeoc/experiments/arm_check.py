@@ -13,7 +13,7 @@ retrained log is compared with the run's: equal means the checkpoint checked is 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -28,6 +28,7 @@ CHECKS_DIR = "arm_checks"
 SOURCE_FILE = "source.json"  # written last: a check without it is done again
 CHECK_SEED = 0  # the oracle's own seed (states drawn, roll-outs)
 OWN_CHECKPOINT = "the run's own final checkpoint"
+RETRAINED_DIR = "retrained"  # runs trained again for their checkpoint (not committed)
 
 
 def logged_columns(progress: pd.DataFrame) -> list[str]:
@@ -157,3 +158,77 @@ def check_arms(
             for run, future in zip(todo, futures, strict=True):
                 echo(f"checked {run.name}: {future.result()['checkpoint']}")
     return [read_arm_check(out / CHECKS_DIR / r.name) for r in runs]
+
+
+def arm_check_rows(
+    out: Path, runs: Sequence[Any], envs: Sequence[str], first_target: str
+) -> list[dict[str, Any]]:
+    """The filed checks of ``OUT/arm_checks``, one row per run of ``runs`` (each with
+    ``name``, ``env``, ``target`` and ``psi``), in the order of ``envs``, ``first_target``
+    first within a task: its task, target and psi, the step checked, which checkpoint, the
+    acting head's and the constant predictor's calibration, and Q's squared error over the
+    variance."""
+    by_name = {r.name: r for r in runs}
+    rows = []
+    for check in read_arm_checks(out):
+        run = by_name.get(check["run"])
+        if run is None:
+            continue
+        variance = check["summary"]["variance"]
+        rows.append(
+            {
+                "run": run.name,
+                "env": run.env,
+                "target": run.target,
+                "psi": run.psi,
+                "step": check["global_step"],
+                "checkpoint": check["checkpoint"],
+                "acting": variance[run.target],
+                "constant": variance["constant"],
+                "floor": check["summary"]["q_squared_error_over_variance_median"],
+                "states": check["settings"]["states"],
+                "rollouts": check["settings"]["rollouts"],
+            }
+        )
+    order = {env: k for k, env in enumerate(envs)}
+    rows.sort(key=lambda r: (order.get(r["env"], len(order)), r["target"] != first_target))
+    return rows
+
+
+def arm_check_lines(rows: list[dict[str, Any]]) -> list[str]:
+    """The section on each arm's variance critic against the Monte Carlo oracle."""
+    if not rows:
+        return []
+
+    # A filed check keeps an undefined value (no valid state) as JSON's null: "n/a".
+    from safeoc.experiments.risky_mujoco import number as fixed
+
+    def cell(e: dict[str, Any]) -> str:
+        low, high = e["ratio_iqr"]
+        within = None if e["within_factor_2"] is None else 100 * e["within_factor_2"]
+        ratios = f"{fixed(e['median_ratio'], 2)} [{fixed(low, 2)}, {fixed(high, 2)}]"
+        return f"{ratios}, {fixed(within, 0)}%" + (" ok" if e["calibrated"] else "")
+
+    lines = [
+        "## Each Safe-PPOC arm's variance critic against Monte Carlo (seed 0)",
+        "",
+        f"`safeoc check-critic` on the final checkpoint of seed 0 of each arm "
+        f"({rows[0]['states']} states x {rows[0]['rollouts']} roll-outs from restored states; "
+        "`arm_checks/RUN/critic_check.json` and `calibration.png`): median sigma / Monte Carlo "
+        "variance of the head psi acts through [interquartile range], the share of states "
+        "within a factor 2 (ok: median in [0.67, 1.5] and at least 70% within a factor 2), the "
+        "constant predictor (the mean MC variance everywhere) beside it, and the median of "
+        "(Q - MC mean)^2 / MC variance. A checkpoint no longer kept was made again by training "
+        "the run again from its config.json; the column says so, and whether the retrained "
+        "log equals the run's.",
+        "",
+        "| task | target | psi | step | the acting head | constant | (Q - MC mean)^2 / MC "
+        "variance | checkpoint |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['env']} | {r['target']} | {r['psi']} | {r['step']:,} | {cell(r['acting'])} | "
+            f"{cell(r['constant'])} | {fixed(r['floor'], 2)} | {r['checkpoint']} |"
+        )
+    return [*lines, ""]

@@ -13,7 +13,11 @@ runs skipped, unfinished ones resumed, locally or on Ray):
    ``psi_grid`` and PPOC, on ``sweep_seeds`` seeds of ``sweep_game``;
 2. psi*: the largest psi whose mean final return over those seeds is at least ``tolerance`` x
    PPOC's (the smallest psi of the grid when none is; ``risky_mujoco.choose_psis``);
-3. stage 2: PPO (1 option), PPOC and Safe-PPOC with psi* on ``seeds`` seeds of every game.
+3. stage 2: PPO (1 option), PPOC and Safe-PPOC with psi* on ``seeds`` seeds of every game;
+4. the Monte Carlo oracle (``safeoc check-critic``, ``check_states`` x ``check_rollouts``) on
+   the final checkpoint of seed 0 of Safe-PPOC on every game (``arm_check.check_arms``, filed in
+   ``DIR/arm_checks``): a diagnostic of the variance critic the penalty acts through, not a
+   claim.
 
 Every run of stages 1 and 2 is evaluated over ``eval_episodes`` episodes per mode when it
 finishes (the tuning runs are not evaluated). The settings shared by every run (``BASE``: the
@@ -36,6 +40,12 @@ from typing import Any
 import numpy as np
 
 from safeoc.experiments import PRESET_COMPILER
+from safeoc.experiments.arm_check import (
+    RETRAINED_DIR,
+    arm_check_lines,
+    arm_check_rows,
+    check_arms,
+)
 from safeoc.experiments.risky_mujoco import (
     PSI_GRID,
     RiskyRun,
@@ -105,6 +115,8 @@ class MinatarSettings:
     ent_coefs: tuple[float, ...] = (0.003, 0.01)
     tuning_seeds: int = 2
     tuning_steps: int = 1_000_000
+    check_states: int = 30  # the oracle on seed 0 of Safe-PPOC per game: states x roll-outs
+    check_rollouts: int = 50
 
     def __post_init__(self) -> None:
         unknown = [g for g in self.games if g not in KNOWN_GAMES]
@@ -120,6 +132,9 @@ class MinatarSettings:
         for name in ("tuning_seeds", "tuning_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        for name in ("check_states", "check_rollouts"):
+            if getattr(self, name) < 2:
+                raise ValueError(f"{name} must be >= 2, got {getattr(self, name)!r}")
         for name in ("learning_rates", "ent_coefs"):
             values = getattr(self, name)
             if not values or any(not (isinstance(v, float) and v > 0) for v in values):
@@ -473,6 +488,7 @@ def render_report(summary: dict[str, Any]) -> str:
         lines += game_lines(game, entry)
         if game == s["sweep_game"] and entry["arms"]:
             lines += [sweep_game_note(s["sweep_seeds"], s["tuning_seeds"]), ""]
+    lines += arm_check_lines(summary.get("arm_checks", []))
     return "\n".join(lines)
 
 
@@ -554,9 +570,26 @@ def game_lines(game: str, entry: dict[str, Any]) -> list[str]:
     ]
 
 
+def checked_runs(runs: list[MinatarRun], settings: MinatarSettings, psi_star: float) -> list[str]:
+    """The runs the oracle checks: seed 0 of Safe-PPOC at ``psi_star`` on each game."""
+    return [
+        r.name
+        for game in settings.games
+        for r in runs
+        if (r.env, r.arm, r.psi, r.seed) == (game, SAFE, psi_star, 0)
+    ]
+
+
 def report_minatar(out: Path, settings: MinatarSettings) -> dict[str, Any]:
-    """Summary, figures and report from the finished runs in ``out/runs`` and ``out/tuning``."""
-    summary = summarise(read_runs(out / "runs"), tuning_rows(out / "tuning"), settings)
+    """Summary, figures and report from the finished runs in ``out/runs`` and ``out/tuning``
+    and the oracle's checks filed in ``out/arm_checks``."""
+    runs = read_runs(out / "runs")
+    summary = summarise(runs, tuning_rows(out / "tuning"), settings)
+    psi_star = summary["psi_rule"]["targets"][TARGET]["psi_star"] if summary["psi_rule"] else None
+    checked = set(checked_runs(runs, settings, psi_star)) if psi_star is not None else set()
+    summary["arm_checks"] = arm_check_rows(
+        out, [r for r in runs if r.name in checked], settings.games, TARGET
+    )
     curves = {game: entry["curves"] for game, entry in summary["games"].items()}
     write_report_files(out, summary, curves, settings.sweep_game, render_report(summary))
     return summary
@@ -596,4 +629,14 @@ def reproduce_minatar(
     psi_star = float(rule["targets"][TARGET]["psi_star"])
     echo(f"psi* = {psi_star}")
     stage(2, stage_text(settings, tuned, psi_star), folder / "runs")
+    checked = checked_runs(read_runs(folder / "runs"), settings, psi_star)
+    check_arms(
+        [folder / "runs" / name for name in checked],
+        folder,
+        folder / RETRAINED_DIR,
+        settings.check_states,
+        settings.check_rollouts,
+        workers,
+        echo,
+    )
     return report_minatar(folder, settings)

@@ -39,7 +39,12 @@ import numpy as np
 from scipy import stats
 
 from safeoc.experiments import PRESET_COMPILER
-from safeoc.experiments.arm_check import check_arms, read_arm_checks
+from safeoc.experiments.arm_check import (
+    RETRAINED_DIR,
+    arm_check_lines,
+    arm_check_rows,
+    check_arms,
+)
 from safeoc.experiments.stats import (
     bootstrap_interval,
     iqm,
@@ -888,7 +893,7 @@ def report_mujoco(out: Path, settings: Fig5Settings) -> dict[str, Any]:
     )
     psi_rule["main_runs_psi"] = main_runs_psi(runs, settings)
     summary = summarise(runs, settings, psi_rule)
-    summary["arm_checks"] = arm_check_rows(out, runs, settings)
+    summary["arm_checks"] = arm_check_rows(out, runs, settings.envs, settings.variance_target)
     summary["provenance"] = provenance_line(out)
     if (out / CALIBRATION_FILE).is_file():
         summary["critic_calibration"] = read_json(out / CALIBRATION_FILE)
@@ -984,9 +989,6 @@ def reproduce_mujoco(
     return report_mujoco(folder, settings)
 
 
-RETRAINED_DIR = "retrained"  # runs trained again for their checkpoint (not committed)
-
-
 def arm_check_runs(
     runs: list[Run], settings: Fig5Settings, psi_star: float, new_psi: float
 ) -> list[str]:
@@ -1000,76 +1002,3 @@ def arm_check_runs(
         for r in runs
         if (r.env, r.options, r.psi, r.target, r.seed) == (env, 2, psi, target, 0)
     ]
-
-
-def arm_check_rows(out: Path, runs: list[Run], settings: Fig5Settings) -> list[dict[str, Any]]:
-    """The filed checks of ``OUT/arm_checks`` (``arm_check``), one row per run, by task, the
-    paper's target first: its task, target and psi, the step checked, which checkpoint, the
-    acting head's and the constant predictor's calibration, and Q's squared error over the
-    variance."""
-    by_name = {r.name: r for r in runs}
-    rows = []
-    for check in read_arm_checks(out):
-        run = by_name.get(check["run"])
-        if run is None:
-            continue
-        variance = check["summary"]["variance"]
-        rows.append(
-            {
-                "run": run.name,
-                "env": run.env,
-                "target": run.target,
-                "psi": run.psi,
-                "step": check["global_step"],
-                "checkpoint": check["checkpoint"],
-                "acting": variance[run.target],
-                "constant": variance["constant"],
-                "floor": check["summary"]["q_squared_error_over_variance_median"],
-                "states": check["settings"]["states"],
-                "rollouts": check["settings"]["rollouts"],
-            }
-        )
-    order = {env: k for k, env in enumerate(settings.envs)}
-    rows.sort(
-        key=lambda r: (order.get(r["env"], len(order)), r["target"] != settings.variance_target)
-    )
-    return rows
-
-
-def arm_check_lines(rows: list[dict[str, Any]]) -> list[str]:
-    """The section on each arm's variance critic against the Monte Carlo oracle."""
-    if not rows:
-        return []
-
-    # A filed check keeps an undefined value (no valid state) as JSON's null: "n/a".
-    from safeoc.experiments.risky_mujoco import number as fixed
-
-    def cell(e: dict[str, Any]) -> str:
-        low, high = e["ratio_iqr"]
-        within = None if e["within_factor_2"] is None else 100 * e["within_factor_2"]
-        ratios = f"{fixed(e['median_ratio'], 2)} [{fixed(low, 2)}, {fixed(high, 2)}]"
-        return f"{ratios}, {fixed(within, 0)}%" + (" ok" if e["calibrated"] else "")
-
-    lines = [
-        "## Each Safe-PPOC arm's variance critic against Monte Carlo (seed 0)",
-        "",
-        f"`safeoc check-critic` on the final checkpoint of seed 0 of each arm "
-        f"({rows[0]['states']} states x {rows[0]['rollouts']} roll-outs from restored states; "
-        "`arm_checks/RUN/critic_check.json` and `calibration.png`): median sigma / Monte Carlo "
-        "variance of the head psi acts through [interquartile range], the share of states "
-        "within a factor 2 (ok: median in [0.67, 1.5] and at least 70% within a factor 2), the "
-        "constant predictor (the mean MC variance everywhere) beside it, and the median of "
-        "(Q - MC mean)^2 / MC variance. A checkpoint no longer kept was made again by training "
-        "the run again from its config.json; the column says so, and whether the retrained "
-        "log equals the run's.",
-        "",
-        "| task | target | psi | step | the acting head | constant | (Q - MC mean)^2 / MC "
-        "variance | checkpoint |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        lines.append(
-            f"| {r['env']} | {r['target']} | {r['psi']} | {r['step']:,} | {cell(r['acting'])} | "
-            f"{cell(r['constant'])} | {fixed(r['floor'], 2)} | {r['checkpoint']} |"
-        )
-    return [*lines, ""]
