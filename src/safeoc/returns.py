@@ -487,3 +487,22 @@ def option_critic_advantages(
             a_x = VARIANCE_ADVANTAGES[name](delta, live, cut_t, x_t, x_next, gamma, lam)
         out[f"ret_side_{name}"] = a_x + x_t
     return out
+
+
+def sample_moments(returns: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Mean, unbiased variance and their standard errors along the last axis; samples all
+    equal have variance exactly 0 (subtracting their rounded mean would leave ~1e-32).
+
+    Args:
+        returns: samples on the last axis, shape (..., n) with n >= 2.
+
+    Returns:
+        ``(mean, var, se_mean, se_var)``, each of shape (...).
+    """
+    n = returns.shape[-1]
+    mean = returns.mean(axis=-1)
+    centred = np.where(np.ptp(returns, axis=-1, keepdims=True) == 0, 0.0, returns - mean[..., None])
+    var = (centred**2).sum(axis=-1) / (n - 1)
+    m4 = (centred**4).mean(axis=-1)
+    se_var = np.sqrt(np.maximum(m4 - var**2 * (n - 3) / (n - 1), 0.0) / n)
+    return mean, var, np.sqrt(var / n), se_var

@@ -50,6 +50,7 @@ from safeoc.deep.envstate import can_snapshot, reseed, restore, snapshot
 from safeoc.deep.networks import NumpyHeads
 from safeoc.io import write_json, written_together
 from safeoc.plotting.calibration import save_calibration_figure
+from safeoc.returns import sample_moments
 from safeoc.runs import RunFolder
 
 if TYPE_CHECKING:
@@ -285,17 +286,10 @@ def rollout_returns(
 
 def mc_moments(returns: np.ndarray) -> dict[str, float]:
     """Mean and variance (ddof 1) of the returns along the last axis, with standard errors
-    sqrt(s^2 / M) and sqrt((m4 - s^4 (M - 3) / (M - 1)) / M); returns all equal have variance
-    exactly 0 (the rounded mean would leave a residue of ~1e-32, whose ratio to any estimate is
-    meaningless)."""
-    x = np.asarray(returns, dtype=np.float64)
-    n = x.shape[-1]
-    mean = x.mean(axis=-1)
-    centred = np.where(np.ptp(x, axis=-1, keepdims=True) == 0, 0.0, x - mean[..., None])
-    var = (centred**2).sum(axis=-1) / (n - 1)
-    m4 = (centred**4).mean(axis=-1)
-    se_var = np.sqrt(np.maximum(m4 - var**2 * (n - 3) / (n - 1), 0.0) / n)
-    return {"mc_mean": mean, "mc_var": var, "se_mean": np.sqrt(var / n), "se_var": se_var}
+    sqrt(s^2 / M) and sqrt((m4 - s^4 (M - 3) / (M - 1)) / M) (``returns.sample_moments``:
+    returns all equal have variance exactly 0)."""
+    mean, var, se_mean, se_var = sample_moments(np.asarray(returns, dtype=np.float64))
+    return {"mc_mean": mean, "mc_var": var, "se_mean": se_mean, "se_var": se_var}
 
 
 @dataclass

@@ -18,6 +18,7 @@ import numba
 import numpy as np
 
 from safeoc.envs.model import TabularModel
+from safeoc.returns import sample_moments
 from safeoc.tabular.engine import cdf_index, draw_reward
 from safeoc.tabular.exact import OptionPolicy
 from safeoc.tabular.soc import draw
@@ -118,24 +119,6 @@ def rollout_returns(
                     w = cdf_index(mu_cdf[s2], rng.random())
                 s = s2
             out[i, k] = total
-
-
-def sample_moments(returns: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Mean, unbiased variance and their standard errors along the last axis.
-
-    Args:
-        returns: samples on the last axis, shape (..., n) with n >= 2.
-
-    Returns:
-        ``(mean, var, se_mean, se_var)``, each of shape (...).
-    """
-    n = returns.shape[-1]
-    mean = returns.mean(axis=-1)
-    centred = returns - mean[..., None]
-    var = (centred**2).sum(axis=-1) / (n - 1)
-    m4 = (centred**4).mean(axis=-1)
-    se_var = np.sqrt(np.maximum(m4 - var**2 * (n - 3) / (n - 1), 0.0) / n)
-    return mean, var, np.sqrt(var / n), se_var
 
 
 def monte_carlo(
