@@ -155,6 +155,26 @@ def test_the_report_applies_the_stated_rules(tmp_path: Path) -> None:
     assert before == {f: (out / f).read_bytes() for f in files}
 
 
+def test_the_tables_show_each_seeds_final_return_in_the_order_of_the_seeds(
+    tmp_path: Path,
+) -> None:
+    # write_run's final return is its level + 1.02; a collapsed seed is shown as it is, and the
+    # runs are put in seed order whatever order they are read in.
+    from safeoc.experiments.minatar import read_runs, render_report, summarise, tuning_rows
+
+    out = tmp_path / "minatar"
+    write_small_experiment(out)
+    write_run(out / "runs", SMALL.sweep_game, 2, 0.25, 0, 0.0, 1.0)  # collapsed
+    write_run(out / "runs", SMALL.sweep_game, 2, 0.25, 1, 40.0, 10.0)
+    runs = read_runs(out / "runs")
+    settings = MinatarSettings(**{**SMALL.__dict__, "psi_grid": (0.25, 0.5, 1.0)})
+    summary = summarise(list(reversed(runs)), tuning_rows(out / "tuning"), settings)
+    report = render_report(summary)
+    assert "| its std over seeds | per seed | eval return |" in report
+    assert "| Safe-PPOC | 0.25 | 2 | 21.0 | 28.3 | 1.0, 41.0 | 20.0 | 5.5 | 9.0 |" in report
+    assert "| PPOC | 0.0 | 3 | 42.0 | 1.0 | 41.0, 42.0, 43.0 | 41.0 | 11.0 | 19.0 |" in report
+
+
 def file_check(out: Path, run: str, median: float, within: float, states: int = 30) -> None:
     """A check of ``run`` filed as ``arm_check.check_arm`` files it."""
     where = out / "arm_checks" / run

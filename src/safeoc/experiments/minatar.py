@@ -409,7 +409,7 @@ def summarise(
         if r.env == settings.sweep_game and r.n_options == 2 and r.seed < settings.sweep_seeds
     ]
     for psi in (0.0, *settings.psi_grid):
-        chosen = [r for r in sweep_runs if r.psi == psi]
+        chosen = sorted((r for r in sweep_runs if r.psi == psi), key=lambda r: r.seed)
         if chosen:
             key = PPOC if psi == 0 else TARGET
             out["psi_sweep"].setdefault(key, {})[str(psi)] = arm_stats(chosen)
@@ -504,17 +504,21 @@ def sweep_game_note(sweep_seeds: int, tuning_seeds: int) -> str:
 
 
 def stats_row(name: str, g: dict[str, Any]) -> str:
+    """One arm's row; the final return of each seed, in the order of the seeds, shows a seed
+    that collapsed, which the mean and the std over seeds blur."""
+    per_seed = ", ".join(number(v) for v in g["final_return"]["per_seed"])
     return (
         f"| {name} | {g['psi']} | {len(g['seeds'])} | {number(g['final_return']['mean'])} | "
-        f"{number(g['final_return']['seed_std'])} | {number(g['eval_mean']['mean'])} | "
-        f"{number(g['eval_std']['mean'])} | {number(g['eval_cvar']['mean'])} |"
+        f"{number(g['final_return']['seed_std'])} | {per_seed} | "
+        f"{number(g['eval_mean']['mean'])} | {number(g['eval_std']['mean'])} | "
+        f"{number(g['eval_cvar']['mean'])} |"
     )
 
 
 TABLE_HEAD = [
-    "| arm | psi | seeds | final return | its std over seeds | eval return | per-episode std "
-    "| CVaR_10% |",
-    "|---|---|---|---|---|---|---|---|",
+    "| arm | psi | seeds | final return | its std over seeds | per seed | eval return "
+    "| per-episode std | CVaR_10% |",
+    "|---|---|---|---|---|---|---|---|---|",
 ]
 
 
