@@ -146,6 +146,8 @@ def test_the_report_applies_the_stated_rules(tmp_path: Path) -> None:
     report = (out / "report.md").read_text()
     assert "**Runs finished: 21 of 21**" in report and "**psi* = 1.0**" in report
     assert "Chosen: learning rate **0.001**" in report and "](risk_return.png)" in report
+    assert "## psi* (MinAtar/Breakout-v1, seeds 0-1)" in report
+    assert "tuned on PPOC over seed 0 of this game" in report
     files = ("report.md", "summary.json", "risk_return.png", "curves_breakout_v1.png")
     before = {f: (out / f).read_bytes() for f in files}
     assert main(["reproduce", "minatar", "--out", str(out), "--report-only", "--seeds", "3"]) == 0
@@ -445,8 +447,8 @@ def test_the_stages_follow_the_rules_through_an_interruption(
             "lower per-episode std": "holds",
         }
     report = (out / "report.md").read_text()
-    assert "Seeds 0-1 of PPOC and Safe-PPOC on this game are runs of the psi sweep" in report
-    assert report.count("Seeds 0-1 of PPOC and Safe-PPOC") == 1  # the sweep game only
+    assert "The runs of PPOC and Safe-PPOC on seeds 0-1 of this game are the psi sweep's" in report
+    assert report.count("are the psi sweep's") == 1  # the sweep game only
     # The oracle is asked once (the first launch stopped in stage 2) for seed 0 of Safe-PPOC at
     # psi* on each game, in the games' order.
     assert len(checked) == 1

@@ -59,6 +59,7 @@ from safeoc.experiments.risky_mujoco import (
     number,
     read_run,
     result_rows,
+    seeds_text,
     verdict,
     write_report_files,
 )
@@ -495,9 +496,9 @@ def render_report(summary: dict[str, Any]) -> str:
 def sweep_game_note(sweep_seeds: int, tuning_seeds: int) -> str:
     """The caveat of the sweep game's claims (the psi rule reuses the sweep's seeds)."""
     return (
-        f"Seeds 0-{sweep_seeds - 1} of PPOC and Safe-PPOC on this game are runs of the psi "
-        "sweep, the seeds on which psi* was chosen, which favours Safe-PPOC here; the learning "
-        f"rate and entropy bonus of every arm were tuned on PPOC over seeds 0-{tuning_seeds - 1} "
+        f"The runs of PPOC and Safe-PPOC on {seeds_text(sweep_seeds)} of this game are the psi "
+        "sweep's, on which psi* was chosen, which favours Safe-PPOC here; the learning rate and "
+        f"entropy bonus of every arm were tuned on PPOC over {seeds_text(tuning_seeds)} "
         "of this game (runs of their own, not reused). The other games' claims rest on seeds no "
         "choice was made on."
     )
@@ -525,7 +526,7 @@ TABLE_HEAD = [
 def psi_lines(summary: dict[str, Any]) -> list[str]:
     s, rule = summary["settings"], summary["psi_rule"]
     lines = [
-        f"## psi* ({s['sweep_game']}, seeds 0-{s['sweep_seeds'] - 1})",
+        f"## psi* ({s['sweep_game']}, {seeds_text(s['sweep_seeds'])})",
         "",
         f"The largest psi whose mean final return is at least {s['tolerance']:.0%} of PPOC's on "
         "the same seeds.",

@@ -787,13 +787,15 @@ def calibration_lines(calibration: dict[str, Any] | None) -> list[str]:
 
 def psi_rule_lines(s: dict[str, Any], rule: dict[str, Any]) -> list[str]:
     """The psi* section: the rule, the sweep's means and the choice (or a fixed psi)."""
+    from safeoc.experiments.risky_mujoco import seeds_text
+
     if not rule["mean_final_return_by_psi"]:
         return [f"**psi* = {rule['psi_star']}**, fixed by `--psi` (the rule was not applied)."]
     means = rule["mean_final_return_by_psi"]
     fallback = " (no psi reached the bar: the smallest psi of the grid)"
     return [
         f"The largest psi of the sweep whose mean final return (as in every table here: the "
-        f"mean over the last {LAST} updates) over seeds 0-{s['sweep_seeds'] - 1} is at least "
+        f"mean over the last {LAST} updates) over {seeds_text(s['sweep_seeds'])} is at least "
         f"{s['tolerance']:.0%} of PPOC's (psi = 0) on {s['sweep_env']}: bar {rule['bar']:.1f}.",
         "",
         "| psi | " + " | ".join(means) + " |",

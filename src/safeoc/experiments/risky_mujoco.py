@@ -407,6 +407,11 @@ def stage_runs_flat(settings: RiskySettings, psi_star: dict[str, float] | None) 
     ]
 
 
+def seeds_text(n: int) -> str:
+    """The first ``n`` seeds in words: "seed 0" or "seeds 0-4"."""
+    return "seed 0" if n == 1 else f"seeds 0-{n - 1}"
+
+
 def number(x: float, digits: int = 1) -> str:
     return "n/a" if x is None or np.isnan(x) else f"{x:.{digits}f}"
 
@@ -450,9 +455,9 @@ def render_report(summary: dict[str, Any]) -> str:
 def psi_lines(summary: dict[str, Any]) -> list[str]:
     s, rule = summary["settings"], summary["psi_rule"]
     lines = [
-        f"The largest psi of each target's sweep on {s['sweep_env']} (seeds 0-"
-        f"{s['sweep_seeds'] - 1}) whose mean final return is at least {s['tolerance']:.0%} of "
-        "PPOC's on the same seeds.",
+        f"The largest psi of each target's sweep on {s['sweep_env']} "
+        f"({seeds_text(s['sweep_seeds'])}) whose mean final return is at least "
+        f"{s['tolerance']:.0%} of PPOC's on the same seeds.",
         "",
         *(
             ["![risk and return of the psi sweeps](risk_return.png)", ""]
