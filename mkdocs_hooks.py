@@ -2,6 +2,9 @@
 
 - The committed reports (``results/*/report.md`` and their figures), ``benchmarks/RESULTS.md``
   and ``CHANGELOG.md`` become pages, read from the repository at build time.
+- A committed report that the navigation does not list yet is added to its "Results" section,
+  titled by the report's first heading, so committing a new experiment's report cannot break
+  ``mkdocs build --strict`` (which refuses a page left out of the navigation).
 - ``cli.md`` is generated from the Typer app (``safeoc.cli_reference``).
 - Relative links in every page are resolved against the page's file in the repository: a link
   to a file that is a page or an image of the site points to it there; a link to any other
@@ -39,6 +42,55 @@ def site_path_of(repo_path: str) -> str | None:
     if repo_path.startswith("docs/"):
         return repo_path.removeprefix("docs/")
     return outside_pages().get(repo_path)
+
+
+def report_title(report: Path) -> str:
+    """A report's first Markdown heading, or its folder's name."""
+    for line in report.read_text().splitlines():
+        if line.startswith("# "):
+            return line[2:].strip()
+    return report.parent.name
+
+
+def nav_paths(nav: Any) -> set[str]:
+    """Every page path a (nested) navigation lists."""
+    if isinstance(nav, str):
+        return {nav}
+    if isinstance(nav, dict):
+        return set().union(*(nav_paths(v) for v in nav.values()))
+    if isinstance(nav, list):
+        return set().union(*(nav_paths(v) for v in nav))
+    return set()
+
+
+def with_every_report(nav: list[Any]) -> list[Any]:
+    """``nav`` with each committed report it lacks appended to its "Results" section (before
+    "Benchmarks"), or to a new "Results" section at its end."""
+    listed = nav_paths(nav)
+    missing = [
+        {report_title(ROOT / repo): site}
+        for repo, site in outside_pages().items()
+        if repo.endswith("/report.md") and site not in listed
+    ]
+    if not missing:
+        return nav
+    out = [dict(e) if isinstance(e, dict) else e for e in nav]
+    for entry in out:
+        if isinstance(entry, dict) and "Results" in entry:
+            section = list(entry["Results"])
+            at = next(
+                (i for i, e in enumerate(section) if isinstance(e, dict) and "Benchmarks" in e),
+                len(section),
+            )
+            entry["Results"] = section[:at] + missing + section[at:]
+            return out
+    return [*out, {"Results": missing}]
+
+
+def on_config(config: Any) -> Any:
+    if config.get("nav"):
+        config["nav"] = with_every_report(config["nav"])
+    return config
 
 
 def on_files(files: Files, config: Any) -> Files:

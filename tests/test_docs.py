@@ -173,3 +173,35 @@ def test_the_cli_reference_lists_every_command_and_option() -> None:
     (line,) = [x for x in page.splitlines() if x.startswith("| `--variance-target` |")]
     assert line.startswith("| `--variance-target` | td \\| deviation \\| dve |")
     assert line.endswith("[deviation] |")  # the deep trainer's defaults come from PPOCConfig
+
+
+def load_hooks() -> object:
+    spec = importlib.util.spec_from_file_location("mkdocs_hooks", ROOT / "mkdocs_hooks.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_a_committed_report_missing_from_the_navigation_is_added_to_results() -> None:
+    pytest.importorskip("mkdocs")
+    hooks = load_hooks()
+    title = hooks.report_title(ROOT / "results" / "mujoco" / "report.md")
+    assert title == "Fig. 5 at the paper's scale: PPO, PPOC and Safe-PPOC"
+    results = [{"The four rooms": "reports/fourrooms/report.md"}, {"Benchmarks": "benchmarks.md"}]
+    nav = [{"Home": "index.md"}, {"Results": results}]
+    listed = hooks.with_every_report(nav)
+    section = listed[1]["Results"]
+    assert section[0] == results[0] and section[-1] == results[-1]  # before Benchmarks
+    assert {title: "reports/mujoco/report.md"} in section
+    added = set().union(*(e.values() for e in section[1:-1]))
+    assert added == {
+        f"reports/{p.parent.name}/report.md"
+        for p in ROOT.glob("results/*/report.md")
+        if p.parent.name != "fourrooms"
+    }
+    assert nav[1]["Results"] == results  # the given navigation is not changed
+    assert hooks.with_every_report(listed) == listed
+    assert hooks.on_config({"nav": nav})["nav"] == listed  # what the build uses
+    alone = hooks.with_every_report([{"Home": "index.md"}])
+    assert alone[0] == {"Home": "index.md"} and "Results" in alone[1]
