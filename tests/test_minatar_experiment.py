@@ -148,7 +148,9 @@ def test_the_report_applies_the_stated_rules(tmp_path: Path) -> None:
     assert "Chosen: learning rate **0.001**" in report and "](risk_return.png)" in report
     assert "## psi* (MinAtar/Breakout-v1, seeds 0-1)" in report
     assert "tuned on PPOC over seed 0 of this game" in report
+    assert "## Risk and return on each game" in report and "](risk_return_games.png)" in report
     files = ("report.md", "summary.json", "risk_return.png", "curves_breakout_v1.png")
+    files += ("risk_return_games.png",)
     before = {f: (out / f).read_bytes() for f in files}
     assert main(["reproduce", "minatar", "--out", str(out), "--report-only", "--seeds", "3"]) == 0
     # The command's defaults are the full experiment (other settings): it reports on the same
@@ -557,6 +559,31 @@ def test_the_defaults_are_the_written_plan() -> None:
     )
     assert (s.learning_rates, s.ent_coefs) == ((1e-4, 3e-4, 1e-3), (0.003, 0.01))
     assert (s.tuning_seeds, s.tuning_steps) == (2, 1_000_000)
+
+
+def test_the_games_figure_shows_each_seeds_policy_and_each_arms_means(tmp_path: Path) -> None:
+    from safeoc.experiments.minatar import read_runs, summarise, tuning_rows
+    from safeoc.plotting.risky import arms_risk_return_figure
+
+    out = tmp_path / "minatar"
+    write_small_experiment(out)
+    summary = summarise(read_runs(out / "runs"), tuning_rows(out / "tuning"), SMALL)
+    games = {game: entry["arms"] for game, entry in summary["games"].items()}
+    games["MinAtar/Seaquest-v1"] = {}  # no finished run: no panel
+    fig = arms_risk_return_figure(games)
+    panels = [ax for ax in fig.axes if ax.lines]
+    assert [ax.get_title() for ax in panels] == list(SMALL.games)
+    lines = {line.get_label(): line for line in panels[0].lines if line.get_label() != "_seeds"}
+    assert set(lines) == {"PPO", "PPOC", "Safe-PPOC"}
+    # write_run: per seed, evaluation mean level and per-episode std spread; PPOC 40+s, 10+s.
+    seeds = [line for line in panels[0].lines if line.get_label() == "_seeds"]
+    ppoc = next(line for line in seeds if line.get_color() == lines["PPOC"].get_color())
+    assert list(ppoc.get_xdata()) == [10.0, 11.0, 12.0]
+    assert list(ppoc.get_ydata()) == [40.0, 41.0, 42.0]
+    assert (lines["PPOC"].get_xdata()[0], lines["PPOC"].get_ydata()[0]) == (11.0, 41.0)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
 
 
 def test_each_arm_of_the_curves_has_its_own_colour() -> None:

@@ -485,12 +485,31 @@ def render_report(summary: dict[str, Any]) -> str:
             "",
         ]
     lines += psi_lines(summary)
+    lines += games_figure_lines(summary)
     for game, entry in summary["games"].items():
         lines += game_lines(game, entry)
         if game == s["sweep_game"] and entry["arms"]:
             lines += [sweep_game_note(s["sweep_seeds"], s["tuning_seeds"]), ""]
     lines += arm_check_lines(summary.get("arm_checks", []))
     return "\n".join(lines)
+
+
+GAMES_FIGURE = "risk_return_games.png"
+
+
+def games_figure_lines(summary: dict[str, Any]) -> list[str]:
+    """The section of the arms' risk-return figure, where a game has finished runs."""
+    if not any(entry["arms"] for entry in summary["games"].values()):
+        return []
+    return [
+        "## Risk and return on each game",
+        "",
+        f"![each seed's final policy, per game]({GAMES_FIGURE})",
+        "",
+        "Each small point is one seed's final policy (its evaluation's mean return against its "
+        "per-episode std), each large one an arm's means over its seeds.",
+        "",
+    ]
 
 
 def sweep_game_note(sweep_seeds: int, tuning_seeds: int) -> str:
@@ -596,6 +615,11 @@ def report_minatar(out: Path, settings: MinatarSettings) -> dict[str, Any]:
         out, [r for r in runs if r.name in checked], settings.games, TARGET
     )
     curves = {game: entry["curves"] for game, entry in summary["games"].items()}
+    arms = {game: entry["arms"] for game, entry in summary["games"].items()}
+    if any(arms.values()):
+        from safeoc.plotting.risky import save_arms_risk_return
+
+        save_arms_risk_return(out / GAMES_FIGURE, arms)
     write_report_files(out, summary, curves, settings.sweep_game, render_report(summary))
     return summary
 

@@ -62,3 +62,39 @@ def save_risk_return(path: Path, sweep: dict[str, dict[str, Any]], env: str) -> 
     fig.suptitle(f"{env}: the psi sweeps (labels: psi)", fontsize=9)
     fig.tight_layout()
     return save_png(fig, path)
+
+
+def arms_risk_return_figure(games: dict[str, dict[str, Any]]) -> Any:
+    """One panel per game with finished runs: each seed's final policy as a small point (its
+    per-episode return std, its mean return at evaluation) and each arm's means over seeds as
+    a large one (``games``: game -> arm -> ``group_stats``); returns the figure."""
+    shown = {game: arms for game, arms in games.items() if arms}
+    n = max(len(shown), 1)
+    fig, axes = plt.subplots(1, n, figsize=(max(5.2, 3.6 * n), 3.6), dpi=100, squeeze=False)
+    for ax, (game, arms) in zip(axes[0], shown.items(), strict=False):
+        for name, g in arms.items():
+            colour = COLOURS.get(name, "tab:purple")
+            x, y = np.array(g["eval_std"]["per_seed"]), np.array(g["eval_mean"]["per_seed"])
+            ax.plot(x, y, "o", color=colour, ms=4, alpha=0.45, label="_seeds")
+            ax.plot(
+                g["eval_std"]["mean"],
+                g["eval_mean"]["mean"],
+                "D",
+                color=colour,
+                ms=8,
+                mec="white",
+                label=name,
+            )
+        ax.set_title(game, fontsize=9)
+        ax.set_xlabel("per-episode return std")
+    axes[0][0].set_ylabel("mean return at evaluation")
+    if shown:
+        axes[0][0].legend(frameon=False, fontsize=8)
+    fig.suptitle("final policies: each seed (small), each arm's means (large)", fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def save_arms_risk_return(path: Path, games: dict[str, dict[str, Any]]) -> Path:
+    """``arms_risk_return_figure`` written to ``path``."""
+    return save_png(arms_risk_return_figure(games), path)
