@@ -184,7 +184,6 @@ def load_hooks() -> object:
 
 
 def test_a_committed_report_missing_from_the_navigation_is_added_to_results() -> None:
-    pytest.importorskip("mkdocs")
     hooks = load_hooks()
     title = hooks.report_title(ROOT / "results" / "mujoco" / "report.md")
     assert title == "Fig. 5 at the paper's scale: PPO, PPOC and Safe-PPOC"
