@@ -179,15 +179,23 @@ def test_the_tables_show_each_seeds_final_return_in_the_order_of_the_seeds(
     assert "| PPOC | 0.0 | 3 | 42.0 | 1.0 | 41.0, 42.0, 43.0 | 41.0 | 11.0 | 19.0 |" in report
 
 
-def file_check(out: Path, run: str, median: float, within: float, states: int = 30) -> None:
+def file_check(
+    out: Path,
+    run: str,
+    median: float,
+    within: float,
+    states: int = 30,
+    rollouts: int = 50,
+    folder: str = "arm_checks",
+) -> None:
     """A check of ``run`` filed as ``arm_check.check_arm`` files it."""
-    where = out / "arm_checks" / run
+    where = out / folder / run
     where.mkdir(parents=True)
     head = {"median_ratio": median, "ratio_iqr": [median / 2, median * 2]}
     head |= {"within_factor_2": within, "calibrated": 0.67 <= median <= 1.5 and within >= 0.7}
     check = {
         "global_step": 4096,
-        "settings": {"states": states, "rollouts": 50},
+        "settings": {"states": states, "rollouts": rollouts},
         "summary": {
             "variance": {"deviation": head, "constant": {**head, "calibrated": False}},
             "q_squared_error_over_variance_median": 0.02,
@@ -228,6 +236,23 @@ def test_the_report_shows_the_oracles_check_of_safe_ppocs_seed_0_per_game(tmp_pa
         "| MinAtar/Asterix-v1 | deviation | 1.0 | 4,096 | 1.20 [0.60, 2.40], 80% ok | "
         "1.20 [0.60, 2.40], 80% | 0.02 | its own |",
     ]
+    assert summary["arm_rechecks"] == [] and "again with" not in report
+    # The same checks with more roll-outs, filed apart: a section of their own, after the first.
+    file_check(out, "Breakout-v1_o2_psi=1.0_seed=0", 1.0, 0.9, rollouts=200, folder="arm_rechecks")
+    file_check(out, "Breakout-v1_o2_psi=0.0_seed=0", 7.0, 0.1, rollouts=200, folder="arm_rechecks")
+    summary = reproduce_minatar(out, SMALL, report_only=True)
+    assert [r["run"] for r in summary["arm_rechecks"]] == ["Breakout-v1_o2_psi=1.0_seed=0"]
+    assert [r["run"] for r in summary["arm_checks"]] == [r["run"] for r in rows]
+    report = (out / "report.md").read_text()
+    again = report[report.index("again with 200 roll-outs per state") :]
+    assert "The same checks on the same states" in again
+    assert "30 states x 200 roll-outs" in again and "`arm_rechecks/RUN/critic_check.json`" in again
+    assert [line for line in again.splitlines() if line.startswith("| MinAtar/")] == [
+        "| MinAtar/Breakout-v1 | deviation | 1.0 | 4,096 | 1.00 [0.50, 2.00], 90% ok | "
+        "1.00 [0.50, 2.00], 90% | 0.02 | its own |",
+    ]
+    first = report[: report.index("again with 200")]
+    assert first.count("| MinAtar/") == 2 and "`arm_checks/RUN/critic_check.json`" in first
 
 
 @pytest.mark.parametrize(
@@ -240,6 +265,8 @@ def test_the_report_shows_the_oracles_check_of_safe_ppocs_seed_0_per_game(tmp_pa
         ({"psi_grid": (0.0,)}, "psi_grid must hold psi > 0 only"),
         ({"check_states": 1}, "check_states must be >= 2"),
         ({"check_rollouts": 0}, "check_rollouts must be >= 2"),
+        ({"recheck_rollouts": 1}, "recheck_rollouts must be 0 or >= 2, got 1"),
+        ({"recheck_rollouts": -5}, "recheck_rollouts must be 0 or >= 2, got -5"),
     ],
 )
 def test_bad_settings_are_refused(kw: dict[str, object], message: str) -> None:
@@ -324,9 +351,9 @@ def test_the_commands_defaults_are_the_planned_experiment(monkeypatch: pytest.Mo
     monkeypatch.setattr(minatar, "reproduce_minatar", capture)
     assert main(["reproduce", "minatar", "--out", "/nonexistent"]) == 0
     assert seen == [MinatarSettings()]
-    args = ["--check-states", "4", "--check-rollouts", "6"]
+    args = ["--check-states", "4", "--check-rollouts", "6", "--recheck-rollouts", "0"]
     assert main(["reproduce", "minatar", "--out", "/nonexistent", *args]) == 0
-    assert (seen[1].check_states, seen[1].check_rollouts) == (4, 6)
+    assert (seen[1].check_states, seen[1].check_rollouts, seen[1].recheck_rollouts) == (4, 6, 0)
 
 
 PIPELINE = MinatarSettings(
@@ -399,12 +426,13 @@ def test_the_stages_follow_the_rules_through_an_interruption(
     calls: list[tuple[str, list]] = []
     budget = [8 + 8 + 2]  # the tuning, stage 1 and two of stage 2's runs (PPO on Breakout)
     monkeypatch.setattr(sweeps, "run_sweep", fake_training(calls, budget))
-    checked: list[tuple[list[str], int, int]] = []
+    checked: list[tuple[list[str], int, int, object]] = []
 
     def record_checks(
         runs: list[Path], out: Path, scratch: Path, states: int, rollouts: int, *args: object
     ) -> list:
-        checked.append(([r.name for r in runs], states, rollouts))
+        folder = args[2] if len(args) > 2 else "arm_checks"
+        checked.append(([r.name for r in runs], states, rollouts, folder))
         return []
 
     monkeypatch.setattr(minatar, "check_arms", record_checks)
@@ -452,10 +480,11 @@ def test_the_stages_follow_the_rules_through_an_interruption(
     assert "The runs of PPOC and Safe-PPOC on seeds 0-1 of this game are the psi sweep's" in report
     assert report.count("are the psi sweep's") == 1  # the sweep game only
     # The oracle is asked once (the first launch stopped in stage 2) for seed 0 of Safe-PPOC at
-    # psi* on each game, in the games' order.
-    assert len(checked) == 1
-    names, states, rollouts = checked[0]
-    assert (states, rollouts) == (30, 50)
+    # psi* on each game, in the games' order, and again for the same runs with more roll-outs.
+    assert len(checked) == 2
+    names, states, rollouts, folder = checked[0]
+    assert (states, rollouts, folder) == (30, 50, "arm_checks")
+    assert checked[1] == (names, 30, 200, "arm_rechecks")
     settings = [json.loads((out / "runs" / n / "config.json").read_text()) for n in names]
     assert [(c["env"], c["n_options"], c["psi"], c["seed"]) for c in settings] == [
         (game, 2, 0.5, 0) for game in PIPELINE.games

@@ -651,6 +651,32 @@ def test_a_run_without_its_checkpoint_is_retrained_and_its_log_compared(tmp_path
     assert found["checkpoint"] == "a retrained copy, its log equal to the run's bit for bit"
 
 
+def test_a_second_set_of_checks_is_filed_apart_and_leaves_the_first_alone(tmp_path: Path) -> None:
+    # The MinAtar preset checks its runs twice (50, then more roll-outs per state): each set in
+    # its own folder with its own settings, the same states, and neither redone when filed.
+    from safeoc.experiments.arm_check import check_arms, read_arm_checks
+    from safeoc.experiments.sweeps import train_deep_run
+
+    cfg = PPOCConfig(env="CartPole-v1", total_steps=256, n_steps=128, n_minibatches=4)
+    run = tmp_path / "runs" / "cartpole"
+    train_deep_run(run, cfg)
+    scratch, quiet = tmp_path / "retrained", lambda line: None
+    first = check_arms([run], tmp_path, scratch, 3, 2, echo=quiet)
+    before = (tmp_path / "arm_checks" / "cartpole" / "critic_check.json").read_bytes()
+    lines: list[str] = []
+    second = check_arms([run], tmp_path, scratch, 3, 4, echo=lines.append, checks_dir="again")
+    assert sum(line.startswith("checked") for line in lines) == 1
+    assert (tmp_path / "arm_checks" / "cartpole" / "critic_check.json").read_bytes() == before
+    assert [c["settings"]["rollouts"] for c in read_arm_checks(tmp_path)] == [2]
+    assert [c["settings"]["rollouts"] for c in read_arm_checks(tmp_path, "again")] == [4]
+    assert (first[0]["settings"]["rollouts"], second[0]["settings"]["rollouts"]) == (2, 4)
+    assert [r["step"] for r in first[0]["rows"]] == [r["step"] for r in second[0]["rows"]]
+    lines.clear()
+    check_arms([run], tmp_path, scratch, 3, 4, echo=lines.append, checks_dir="again")
+    check_arms([run], tmp_path, scratch, 3, 2, echo=lines.append)
+    assert lines == []
+
+
 def test_a_log_of_an_older_trainer_is_compared_on_the_columns_both_logs_have(
     tmp_path: Path,
 ) -> None:

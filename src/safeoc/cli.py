@@ -720,6 +720,9 @@ def reproduce_minatar_cmd(
         int, Opt(help="States of the oracle's check of Safe-PPOC's seed 0 on each game.")
     ] = 30,
     check_rollouts: Annotated[int, Opt(help="Roll-outs per state checked.")] = 50,
+    recheck_rollouts: Annotated[
+        int, Opt(help="Roll-outs per state of the same checks done again (0: none).")
+    ] = 200,
     backend: Annotated[BackendKind, Opt(help="Where runs train.")] = BackendKind.local,
     workers: Annotated[int, Opt(help="Local backend: runs in parallel, one thread each.")] = 1,
     address: Annotated[str | None, Opt(help="Ray backend: HOST:PORT of the cluster.")] = None,
@@ -745,6 +748,7 @@ def reproduce_minatar_cmd(
         eval_episodes=eval_episodes,
         check_states=check_states,
         check_rollouts=check_rollouts,
+        recheck_rollouts=recheck_rollouts,
     )
     with stopped_by_ctrl_c(lambda: SWEEP_STOP):
         summary = reproduce_minatar(

@@ -2,8 +2,9 @@
 
 An experiment's reports quote the calibration of each Safe-PPOC arm's variance critic on one
 seed: ``check_arms`` checks each run given at its final checkpoint and files the check under
-``OUT/arm_checks/RUN/`` (``critic_check.json`` and ``calibration.png``, as ``check-critic``
-writes them, and ``source.json``, which says which checkpoint was checked). Run folders keep
+``OUT/arm_checks/RUN/`` (or ``OUT/CHECKS_DIR/RUN/``: ``checks_dir``, for a second set of checks
+with other settings): ``critic_check.json`` and ``calibration.png``, as ``check-critic`` writes
+them, and ``source.json``, which says which checkpoint was checked. Run folders keep
 only their small files once committed; where a run's checkpoint is gone, the run is trained
 again from its ``config.json`` into a scratch folder, as the sweep runner trains it, and the
 retrained log is compared with the run's: equal means the checkpoint checked is the run's own
@@ -100,12 +101,19 @@ def checkpoint_source(run: Path, scratch: Path) -> tuple[Path, str]:
     return copy, comparison_text(run, copy)
 
 
-def check_arm(run: Path, out: Path, scratch: Path, states: int, rollouts: int) -> dict[str, Any]:
+def check_arm(
+    run: Path,
+    out: Path,
+    scratch: Path,
+    states: int,
+    rollouts: int,
+    checks_dir: str = CHECKS_DIR,
+) -> dict[str, Any]:
     """``check-critic`` on ``run``'s final checkpoint (``checkpoint_source``), filed in
-    ``out/arm_checks/RUN``."""
+    ``out/checks_dir/RUN``."""
     from safeoc.experiments.critic_check import check_critic
 
-    where = out / CHECKS_DIR / run.name
+    where = out / checks_dir / run.name
     (where / SOURCE_FILE).unlink(missing_ok=True)  # an earlier check's, until this one is filed
     folder, source = checkpoint_source(run, scratch)
     check_critic(folder, states=states, rollouts=rollouts, seed=CHECK_SEED, out=where)
@@ -118,9 +126,9 @@ def read_arm_check(where: Path) -> dict[str, Any]:
     return {**read_json(where / "critic_check.json"), **read_json(where / SOURCE_FILE)}
 
 
-def read_arm_checks(out: Path) -> list[dict[str, Any]]:
-    """Every check filed under ``out/arm_checks``, by run name."""
-    folder = out / CHECKS_DIR
+def read_arm_checks(out: Path, checks_dir: str = CHECKS_DIR) -> list[dict[str, Any]]:
+    """Every check filed under ``out/checks_dir``, by run name."""
+    folder = out / checks_dir
     if not folder.is_dir():
         return []
     found = sorted(p for p in folder.iterdir() if (p / SOURCE_FILE).is_file())
@@ -143,34 +151,41 @@ def check_arms(
     rollouts: int = 50,
     workers: int = 1,
     echo: Callable[[str], None] = print,
+    checks_dir: str = CHECKS_DIR,
 ) -> list[dict[str, Any]]:
-    """``check_arm`` on each of ``runs`` not checked yet at ``states`` x ``rollouts`` (a
-    check filed with other settings is done again), ``workers`` at a time (one thread each);
-    the filed checks of all of them."""
+    """``check_arm`` on each of ``runs`` not checked yet at ``states`` x ``rollouts`` in
+    ``out/checks_dir`` (a check filed with other settings is done again), ``workers`` at a
+    time (one thread each); the filed checks of all of them."""
     from safeoc.experiments.sweeps import single_thread
 
-    todo = [r for r in runs if not filed_with(out / CHECKS_DIR / r.name, states, rollouts)]
+    todo = [r for r in runs if not filed_with(out / checks_dir / r.name, states, rollouts)]
     for run in todo:
         echo(f"check-critic {run.name} ({states} states x {rollouts} roll-outs)")
     if todo:
         with ProcessPoolExecutor(max_workers=workers, initializer=single_thread) as pool:
-            futures = [pool.submit(check_arm, r, out, scratch, states, rollouts) for r in todo]
+            futures = [
+                pool.submit(check_arm, r, out, scratch, states, rollouts, checks_dir) for r in todo
+            ]
             for run, future in zip(todo, futures, strict=True):
                 echo(f"checked {run.name}: {future.result()['checkpoint']}")
-    return [read_arm_check(out / CHECKS_DIR / r.name) for r in runs]
+    return [read_arm_check(out / checks_dir / r.name) for r in runs]
 
 
 def arm_check_rows(
-    out: Path, runs: Sequence[Any], envs: Sequence[str], first_target: str
+    out: Path,
+    runs: Sequence[Any],
+    envs: Sequence[str],
+    first_target: str,
+    checks_dir: str = CHECKS_DIR,
 ) -> list[dict[str, Any]]:
-    """The filed checks of ``OUT/arm_checks``, one row per run of ``runs`` (each with
+    """The filed checks of ``OUT/checks_dir``, one row per run of ``runs`` (each with
     ``name``, ``env``, ``target`` and ``psi``), in the order of ``envs``, ``first_target``
     first within a task: its task, target and psi, the step checked, which checkpoint, the
     acting head's and the constant predictor's calibration, and Q's squared error over the
     variance."""
     by_name = {r.name: r for r in runs}
     rows = []
-    for check in read_arm_checks(out):
+    for check in read_arm_checks(out, checks_dir):
         run = by_name.get(check["run"])
         if run is None:
             continue
@@ -195,8 +210,14 @@ def arm_check_rows(
     return rows
 
 
-def arm_check_lines(rows: list[dict[str, Any]]) -> list[str]:
-    """The section on each arm's variance critic against the Monte Carlo oracle."""
+HEADING = "## Each Safe-PPOC arm's variance critic against Monte Carlo (seed 0)"
+
+
+def arm_check_lines(
+    rows: list[dict[str, Any]], checks_dir: str = CHECKS_DIR, heading: str = HEADING, note: str = ""
+) -> list[str]:
+    """The section on each arm's variance critic against the Monte Carlo oracle (the checks
+    filed in ``checks_dir``; ``note``: a paragraph after the heading)."""
     if not rows:
         return []
 
@@ -210,11 +231,12 @@ def arm_check_lines(rows: list[dict[str, Any]]) -> list[str]:
         return f"{ratios}, {fixed(within, 0)}%" + (" ok" if e["calibrated"] else "")
 
     lines = [
-        "## Each Safe-PPOC arm's variance critic against Monte Carlo (seed 0)",
+        heading,
         "",
+        *([note, ""] if note else []),
         f"`safeoc check-critic` on the final checkpoint of seed 0 of each arm "
         f"({rows[0]['states']} states x {rows[0]['rollouts']} roll-outs from restored states; "
-        "`arm_checks/RUN/critic_check.json` and `calibration.png`): median sigma / Monte Carlo "
+        f"`{checks_dir}/RUN/critic_check.json` and `calibration.png`): median sigma / Monte Carlo "
         "variance of the head psi acts through [interquartile range], the share of states "
         "within a factor 2 (ok: median in [0.67, 1.5] and at least 70% within a factor 2), the "
         "constant predictor (the mean MC variance everywhere) beside it, and the median of "

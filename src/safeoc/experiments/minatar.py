@@ -17,7 +17,9 @@ runs skipped, unfinished ones resumed, locally or on Ray):
 4. the Monte Carlo oracle (``safeoc check-critic``, ``check_states`` x ``check_rollouts``) on
    the final checkpoint of seed 0 of Safe-PPOC on every game (``arm_check.check_arms``, filed in
    ``DIR/arm_checks``): a diagnostic of the variance critic the penalty acts through, not a
-   claim.
+   claim; then the same checks (the same states) with ``recheck_rollouts`` roll-outs per state,
+   filed in ``DIR/arm_rechecks``, since at 50 roll-outs the Monte Carlo variance's own noise
+   can put even an exact head outside a factor 2 at many states (benchmarks/oracle_noise.py).
 
 Every run of stages 1 and 2 is evaluated over ``eval_episodes`` episodes per mode when it
 finishes (the tuning runs are not evaluated). The settings shared by every run (``BASE``: the
@@ -41,6 +43,7 @@ import numpy as np
 
 from safeoc.experiments import PRESET_COMPILER
 from safeoc.experiments.arm_check import (
+    HEADING,
     RETRAINED_DIR,
     arm_check_lines,
     arm_check_rows,
@@ -118,6 +121,7 @@ class MinatarSettings:
     tuning_steps: int = 1_000_000
     check_states: int = 30  # the oracle on seed 0 of Safe-PPOC per game: states x roll-outs
     check_rollouts: int = 50
+    recheck_rollouts: int = 200  # the same checks again with more roll-outs (0: none)
 
     def __post_init__(self) -> None:
         unknown = [g for g in self.games if g not in KNOWN_GAMES]
@@ -136,6 +140,8 @@ class MinatarSettings:
         for name in ("check_states", "check_rollouts"):
             if getattr(self, name) < 2:
                 raise ValueError(f"{name} must be >= 2, got {getattr(self, name)!r}")
+        if self.recheck_rollouts == 1 or self.recheck_rollouts < 0:
+            raise ValueError(f"recheck_rollouts must be 0 or >= 2, got {self.recheck_rollouts!r}")
         for name in ("learning_rates", "ent_coefs"):
             values = getattr(self, name)
             if not values or any(not (isinstance(v, float) and v > 0) for v in values):
@@ -491,10 +497,23 @@ def render_report(summary: dict[str, Any]) -> str:
         if game == s["sweep_game"] and entry["arms"]:
             lines += [sweep_game_note(s["sweep_seeds"], s["tuning_seeds"]), ""]
     lines += arm_check_lines(summary.get("arm_checks", []))
+    rechecks = summary.get("arm_rechecks", [])
+    if rechecks:
+        heading = f"{HEADING}, again with {rechecks[0]['rollouts']} roll-outs per state"
+        lines += arm_check_lines(rechecks, RECHECKS_DIR, heading, RECHECK_NOTE)
     return "\n".join(lines)
 
 
 GAMES_FIGURE = "risk_return_games.png"
+RECHECKS_DIR = "arm_rechecks"
+RECHECK_NOTE = (
+    "The same checks on the same states, each with more roll-outs (added on 2026-12-21, after "
+    "the first check above was filed): with 50 roll-outs the Monte Carlo variance is itself "
+    "noisy enough to put even an exact variance head outside a factor 2 at 11% of the states "
+    "for a Bernoulli(0.1) reward and at 40% for lognormal returns "
+    "(`python benchmarks/oracle_noise.py`), so the 70% of the verdict can fail for the "
+    "oracle's noise rather than the critic's error."
+)
 
 
 def games_figure_lines(summary: dict[str, Any]) -> list[str]:
@@ -611,9 +630,9 @@ def report_minatar(out: Path, settings: MinatarSettings) -> dict[str, Any]:
     summary = summarise(runs, tuning_rows(out / "tuning"), settings)
     psi_star = summary["psi_rule"]["targets"][TARGET]["psi_star"] if summary["psi_rule"] else None
     checked = set(checked_runs(runs, settings, psi_star)) if psi_star is not None else set()
-    summary["arm_checks"] = arm_check_rows(
-        out, [r for r in runs if r.name in checked], settings.games, TARGET
-    )
+    chosen = [r for r in runs if r.name in checked]
+    summary["arm_checks"] = arm_check_rows(out, chosen, settings.games, TARGET)
+    summary["arm_rechecks"] = arm_check_rows(out, chosen, settings.games, TARGET, RECHECKS_DIR)
     curves = {game: entry["curves"] for game, entry in summary["games"].items()}
     arms = {game: entry["arms"] for game, entry in summary["games"].items()}
     if any(arms.values()):
@@ -658,14 +677,14 @@ def reproduce_minatar(
     psi_star = float(rule["targets"][TARGET]["psi_star"])
     echo(f"psi* = {psi_star}")
     stage(2, stage_text(settings, tuned, psi_star), folder / "runs")
-    checked = checked_runs(read_runs(folder / "runs"), settings, psi_star)
-    check_arms(
-        [folder / "runs" / name for name in checked],
-        folder,
-        folder / RETRAINED_DIR,
-        settings.check_states,
-        settings.check_rollouts,
-        workers,
-        echo,
-    )
+    checked = [
+        folder / "runs" / name
+        for name in checked_runs(read_runs(folder / "runs"), settings, psi_star)
+    ]
+    scratch = folder / RETRAINED_DIR
+    states = settings.check_states
+    check_arms(checked, folder, scratch, states, settings.check_rollouts, workers, echo)
+    if settings.recheck_rollouts:
+        rollouts = settings.recheck_rollouts
+        check_arms(checked, folder, scratch, states, rollouts, workers, echo, RECHECKS_DIR)
     return report_minatar(folder, settings)
