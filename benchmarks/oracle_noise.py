@@ -13,7 +13,9 @@ M in {20, 50, 200} this prints, through the oracle's own functions (``returns.sa
 - ``estimated rel SE``: the median of the oracle's estimate of it (``se_var / mc_var``, what a
   check reports as ``mc_variance_relative_se_median``);
 - ``exact head within x2``: the share of states where the true variance is within a factor 2
-  of the MC variance (the best any head can score at this M);
+  of the MC variance (the best any head can score at this M), and ``its median ratio``: the
+  median of true variance / MC variance, what the check's median ratio reads for an exact head
+  (above 1 where the MC variance is skewed low);
 - ``bootstrap estimate``: the same share estimated from each state's M returns alone (200
   states, 500 resamples each), to show whether the roll-outs can tell it.
 
@@ -68,6 +70,7 @@ def family_row(name: str, m: int, states: int, g: np.random.Generator) -> dict[s
         "true_rel_se": float(np.std(var) / true_var),
         "estimated_rel_se": float(np.median(se_var[positive] / var[positive])),
         "exact_within_x2": exact["within_factor_2"],
+        "exact_median_ratio": exact["median_ratio"],
         "bootstrap_within_x2": bootstrap_share(draw(g, (200, m)), g, 500),
     }
 
@@ -81,13 +84,13 @@ def main() -> None:
     rows = [family_row(name, m, args.states, g) for name in FAMILIES for m in (20, 50, 200)]
     print(
         f"{'returns':<14} {'M':>4} {'true rel SE':>11} {'estimated rel SE':>16} "
-        f"{'exact head within x2':>20} {'bootstrap estimate':>18}"
+        f"{'exact head within x2':>20} {'its median ratio':>16} {'bootstrap estimate':>18}"
     )
     for r in rows:
         print(
             f"{r['family']:<14} {r['M']:>4} {r['true_rel_se']:>11.2f} "
             f"{r['estimated_rel_se']:>16.2f} {100 * r['exact_within_x2']:>19.1f}% "
-            f"{100 * r['bootstrap_within_x2']:>17.1f}%"
+            f"{r['exact_median_ratio']:>16.2f} {100 * r['bootstrap_within_x2']:>17.1f}%"
         )
     print(json.dumps(rows))
 
