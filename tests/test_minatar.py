@@ -301,3 +301,39 @@ def test_at_psi_0_a_shared_trunk_does_not_see_the_variance_target() -> None:
         if not torch.equal(p, b.net.state_dict()[name])
     }
     assert differ == {"sigma_head.weight", "sigma_head.bias"}
+
+
+def test_an_evaluation_episode_is_capped_only_where_the_game_has_no_time_limit() -> None:
+    from safeoc.deep.envs import make_env as make_deep_env
+    from safeoc.deep.evaluate import EPISODE_STEP_CAP, step_cap
+
+    assert step_cap(make_deep_env("MinAtar/Breakout-v1", {})) == EPISODE_STEP_CAP == 108_000
+    assert step_cap(make_deep_env("CartPole-v1", {})) is None
+    limited = make_deep_env("MinAtar/Breakout-v1", {"max_episode_steps": 1000})
+    assert step_cap(limited) is None
+
+
+def test_an_evaluation_that_never_ends_stops_with_one_line(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # A policy whose episode runs past the cap stops `safeoc evaluate` with one line naming
+    # the remedy, and writes no evaluation (here the cap is lowered to 3 steps of CartPole).
+    import safeoc.deep.evaluate as evaluate
+    from safeoc.cli import main
+
+    run = tmp_path / "run"
+    args = ["train", "deep", "--env", "CartPole-v1", "--steps", "256", "--n-steps", "128"]
+    assert main([*args, "--minibatches", "4", "--out", str(run), "--no-progress"]) == 0
+    capsys.readouterr()
+    monkeypatch.setattr(evaluate, "step_cap", lambda env: 3)
+    assert main(["evaluate", str(run), "--episodes", "2"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        "error: an evaluation episode of CartPole-v1 ran 3 steps without ending, and the "
+        "environment has no time limit: give it one with --env-kwargs "
+        "'{\"max_episode_steps\": N}'"
+    ]
+    assert not (run / "eval" / "evaluation.json").exists()
+    monkeypatch.setattr(evaluate, "step_cap", lambda env: 10_000)
+    assert main(["evaluate", str(run), "--episodes", "2"]) == 0
+    assert (run / "eval" / "evaluation.json").exists()

@@ -97,6 +97,17 @@ def choose(
     return np.clip(action, action_space.low, action_space.high), option
 
 
+EPISODE_STEP_CAP = 108_000  # steps of an evaluation episode where the env has no time limit
+
+
+def step_cap(env: gym.Env) -> int | None:
+    """The most steps an evaluation episode may take: none where the environment has a time
+    limit, ``EPISODE_STEP_CAP`` where it has none (MinAtar's games), so that a policy that
+    never ends an episode stops the evaluation with an error instead of running forever."""
+    spec = env.spec
+    return None if spec is not None and spec.max_episode_steps is not None else EPISODE_STEP_CAP
+
+
 def run_episode(
     agent: SafePPOC,
     env: gym.Env,
@@ -105,13 +116,22 @@ def run_episode(
     rng: np.random.Generator,
     seed: int,
     frames: list[np.ndarray] | None = None,
+    max_steps: int | None = None,
 ) -> Episode:
     """One episode: its undiscounted return, the option of every step and its penalty events
-    (steps with ``info["penalty"] != 0``)."""
+    (steps with ``info["penalty"] != 0``); ``ValueError`` if it runs ``max_steps`` steps
+    without ending."""
     raw, _ = env.reset(seed=seed)
     option: int | None = None
     total, trace, penalties, done = 0.0, [], 0, False
     while not done:
+        if max_steps is not None and len(trace) >= max_steps:
+            env_id = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
+            raise ValueError(
+                f"an evaluation episode of {env_id} ran {max_steps:,} steps without ending, and "
+                "the environment has no time limit: give it one with --env-kwargs "
+                "'{\"max_episode_steps\": N}'"
+            )
         action, option = choose(agent, heads, raw, option, deterministic, rng, env.action_space)
         raw, reward, terminated, truncated, info = env.step(action)
         if frames is not None:
@@ -154,8 +174,9 @@ def evaluate_deep(
     for mode in ("deterministic", "stochastic"):
         env = make_env(agent.cfg.env, agent.cfg.env_kwargs)
         rng = np.random.default_rng(seed)
+        cap = step_cap(env)
         results = [
-            run_episode(agent, env, heads, mode == "deterministic", rng, seed + k)
+            run_episode(agent, env, heads, mode == "deterministic", rng, seed + k, max_steps=cap)
             for k in range(episodes)
         ]
         returns = np.array([e.ret for e in results])
@@ -191,7 +212,8 @@ def write_gif(agent: SafePPOC, heads: NumpyHeads, path: Path, seed: int) -> str 
     try:
         env = make_env(agent.cfg.env, agent.cfg.env_kwargs, render_mode="rgb_array")
         frames: list[np.ndarray] = []
-        run_episode(agent, env, heads, True, np.random.default_rng(seed), seed, frames)
+        rng = np.random.default_rng(seed)
+        run_episode(agent, env, heads, True, rng, seed, frames, max_steps=step_cap(env))
         env.close()
         from PIL import Image
 
