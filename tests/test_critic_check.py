@@ -411,3 +411,27 @@ def test_folders_that_cannot_be_checked_are_refused_in_one_line(
         err = capsys.readouterr().err
         assert message in err and err.count("\n") == 1, err
         assert not (folder / "critic_check").exists()
+
+
+def test_a_verdict_failed_on_the_share_alone_at_few_rollouts_suggests_more() -> None:
+    from safeoc.experiments.critic_check import noise_hints
+
+    def head(median: float, within: float) -> dict[str, object]:
+        ok = 0.67 <= median <= 1.5 and within >= 0.7
+        return {"median_ratio": median, "within_factor_2": within, "calibrated": ok}
+
+    variance = {
+        "deviation": head(0.8, 0.62),  # the median passes, the share fails: a hint
+        "td": head(3.0, 0.2),  # the median fails: the critic's error, no hint
+        "dve": head(1.0, 0.9),  # calibrated
+        "constant": head(1.0, 0.5),  # the baseline is not a head
+    }
+    result = {"settings": {"rollouts": 50}, "summary": {"variance": variance}}
+    assert noise_hints(result) == [
+        "sigma deviation: median ratio in range but 62% within x2; at 50 roll-outs the Monte "
+        "Carlo noise alone can do that: run again with --rollouts 200 and the same --seed (the "
+        "same states)"
+    ]
+    assert noise_hints({**result, "settings": {"rollouts": 200}}) == []
+    variance["deviation"] = head(0.6, 0.62)
+    assert noise_hints(result) == []

@@ -556,6 +556,31 @@ def check_critic(
     return {**result, "folder": str(out_folder)}
 
 
+ENOUGH_ROLLOUTS = 200  # where an exact head is within a factor 2 at >= 87% of states
+
+
+def noise_hints(result: dict[str, Any]) -> list[str]:
+    """A line per variance head whose verdict failed on the factor-2 share alone, with a median
+    ratio in range, at fewer than ``ENOUGH_ROLLOUTS`` roll-outs: there the Monte Carlo noise can
+    put even an exact head outside a factor 2 at up to 40% of the states for skewed returns
+    (benchmarks/oracle_noise.py), so the same states with more roll-outs tell."""
+    rollouts = result["settings"]["rollouts"]
+    if rollouts >= ENOUGH_ROLLOUTS:
+        return []
+    lines = []
+    for name, e in result["summary"]["variance"].items():
+        median, share = e["median_ratio"], e["within_factor_2"]
+        if name == BASELINE or e["calibrated"] or median is None or share is None:
+            continue
+        if calibrated({**e, "within_factor_2": 1.0}):  # the median alone passes
+            lines.append(
+                f"sigma {name}: median ratio in range but {100 * share:.0f}% within x2; at "
+                f"{rollouts} roll-outs the Monte Carlo noise alone can do that: run again with "
+                f"--rollouts {ENOUGH_ROLLOUTS} and the same --seed (the same states)"
+            )
+    return lines
+
+
 def summary_table(result: dict[str, Any]) -> str:
     """The estimators' summaries as a short plain-text table."""
 
@@ -585,6 +610,7 @@ def summary_table(result: dict[str, Any]) -> str:
         f"median (Q - MC mean)^2 / MC variance: {num(s['q_squared_error_over_variance_median'])}"
         + (f" (Monte Carlo noise alone: {num(noise)})" if noise is not None else "")
     )
+    lines += noise_hints(result)
     cost = result["cost"]
     lines.append(
         f"{cost['env_steps']} environment steps in {cost['rollout_seconds']:.1f} s "
