@@ -4,9 +4,10 @@ fresh machine, and with settings the cache has not seen.
 Run: ``python benchmarks/compile_cost.py [--env Hopper-v5] [--updates 40]``. Every run is the
 default 1M-step command ``safeoc train deep --env ENV --psi PSI --options 2 --compiler C``
 stopped after ``--updates`` updates, one whole process on one thread, timed from its start to
-its end. For each compiler (``torch``: torch.compile in every process; ``aot``: the update
-compiled ahead of time into a cached package, built in a child process while the run updates
-eagerly):
+its end. For each compiler (``torch``: torch.compile in every process; ``aot``, the default:
+the update compiled ahead of time into a cached package, which a run that does not find it
+builds in a child process and waits for before its first update; ``aot-eager``: the same with
+``--compile-start eager``, the run updating eagerly while the package is built):
 
 - warm: psi 0.1 after an untimed run of the same command, so the compiled update is cached;
 - fresh machine: psi 0.1 with an empty compile cache (``TORCHINDUCTOR_CACHE_DIR`` a new
@@ -36,7 +37,12 @@ import tempfile
 import time
 from pathlib import Path
 
-COMPILERS = ("torch", "aot")
+COMPILERS = ("torch", "aot", "aot-eager")
+FLAGS = {
+    "torch": ["--compiler", "torch"],
+    "aot": ["--compiler", "aot"],
+    "aot-eager": ["--compiler", "aot", "--compile-start", "eager"],
+}
 
 
 def timed_run(
@@ -47,7 +53,7 @@ def timed_run(
         run = Path(tmp) / "run"
         command = [sys.executable, "-m", "safeoc.cli", "train", "deep", "--env", env]
         command += ["--psi", repr(psi), "--vf-coef", repr(vf), "--options", "2"]
-        command += ["--compiler", compiler]
+        command += FLAGS[compiler]
         command += ["--max-updates", str(updates), "--out", str(run)]
         command += ["--no-progress", "--no-tensorboard"]
         environ = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -88,8 +94,8 @@ def main() -> None:
     parser.add_argument("--compilers", nargs="+", choices=COMPILERS, default=list(COMPILERS))
     args = parser.parse_args()
     results: dict[str, dict] = {}
-    nonce = (time.time_ns() // 1000) % 100_000 * 1e-9
     for compiler in args.compilers:
+        nonce = (time.time_ns() // 1000) % 100_000 * 1e-9  # values no earlier run has used
         timed_run(args.env, compiler, args.updates, None)  # fills the cache
         warm = results[f"{compiler} warm"] = timed_run(args.env, compiler, args.updates, None)
         print(describe(f"{compiler}, warm", warm, None), flush=True)

@@ -1,12 +1,14 @@
 """The update compiled ahead of time (``compiler="aot"``): its package's cache key, its build
-in a child process while the run updates eagerly, the switch, and its numbers against the
-eager update's."""
+in a child process (waited for by default, so that a seed's numbers do not depend on the cache
+or on timing; with ``compile_start="eager"`` in the background while the run updates eagerly,
+then the switch), and its numbers against the eager update's."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
 import os
+import re
 import socket
 import subprocess
 import threading
@@ -18,17 +20,20 @@ import pytest
 import torch
 
 from safeoc.deep.aot import (
+    BUILD_TIMES,
     OUTSIDE_THE_GRAPH,
     AheadOfTime,
     building_marker,
-    ensure_package,
+    cache_root,
     example_for_config,
+    expected_build_time,
     functional_step,
     graph_settings,
 )
 from safeoc.deep.config import PPOCConfig
 from safeoc.deep.fused import ISA_MARKER, remember_vector_isa, trust_probed_vector_isa
 from safeoc.deep.ppoc import SafePPOC
+from safeoc.deep.training import train_deep
 from safeoc.experiments.sweeps import run_sweep
 
 SMALL = dict(n_steps=64, num_envs=2, n_minibatches=4, n_epochs=2)
@@ -143,14 +148,15 @@ def learn_alike(a: SafePPOC, b: SafePPOC) -> dict[str, float]:
 def test_a_run_builds_its_package_in_the_background_and_switches_to_it(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    # A first run finds no package: it starts the child build and updates eagerly; once the
-    # package is there it switches at the start of an update. Its numbers stay the eager run's
-    # to the tolerances of the torch.compile test (tests/test_deep.py), learning rate annealed.
+    # With the eager start, a first run finds no package: it starts the child build and updates
+    # eagerly; once the package is there it switches at the start of an update. Its numbers
+    # stay the eager run's to the tolerances of the torch.compile test (tests/test_deep.py),
+    # learning rate annealed.
     # A second run finds the package and runs it from its first update.
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
     cfg = small_config()
     eager = SafePPOC(cfg)
-    first = SafePPOC(dataclasses.replace(cfg, compile=True, compiler="aot"))
+    first = SafePPOC(dataclasses.replace(cfg, compile=True, compiler="aot", compile_start="eager"))
     assert learn_alike(first, eager)["aot_update"] == 0.0
     assert first.fused.kind == "eager" and first.fused.pending is not None
     build = first.fused.ahead.build
@@ -159,6 +165,7 @@ def test_a_run_builds_its_package_in_the_background_and_switches_to_it(
     package = first.fused.pending
     assert package.is_file() and not building_marker(package).exists()
     assert {p.name for p in package.parent.iterdir()} == {package.name, f"{package.stem}.log"}
+    assert first.fused.ahead.waits is False
     assert (tmp_path / ISA_MARKER).is_file()  # the child remembered the ISA it probed
     for _ in range(2):
         assert learn_alike(first, eager)["aot_update"] == 1.0
@@ -183,7 +190,7 @@ def test_a_build_under_way_elsewhere_is_not_started_twice(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
-    cfg = small_config(compile=True, compiler="aot")
+    cfg = small_config(compile=True, compiler="aot", compile_start="eager")
     marker = building_marker(package_of(cfg))
     marker.parent.mkdir(parents=True)
     marker.touch()  # another process's fresh marker
@@ -205,7 +212,7 @@ def test_a_killed_builds_marker_is_taken_over_at_once(
     # once it is gone (a killed build) the next update builds, without waiting BUILD_STALE_S.
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
     monkeypatch.setattr("safeoc.deep.aot.sys.executable", "false")  # a child that fails at once
-    cfg = small_config(compile=True, compiler="aot")
+    cfg = small_config(compile=True, compiler="aot", compile_start="eager")
     marker = building_marker(package_of(cfg))
     marker.parent.mkdir(parents=True)
     marker.write_text(f"{os.getpid()} {socket.gethostname()}\n")  # a live build
@@ -221,31 +228,80 @@ def test_a_killed_builds_marker_is_taken_over_at_once(
     assert another.fused.ahead.build is None
 
 
-def sweep_config_and_package(
+def empty_cache_and_package(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> tuple[dict[str, object], Path]:
-    """A compiled aot run's config (as a sweep worker gets it) and its package's path, in an
-    empty cache under ``tmp_path`` whose package folder exists."""
+) -> tuple[AheadOfTime, Path]:
+    """A compiled aot run's builder and its package's path, in an empty cache under
+    ``tmp_path`` whose package folder exists."""
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
     cfg = small_config(compile=True, compiler="aot")
     path = package_of(cfg)
     path.parent.mkdir(parents=True)
-    return dataclasses.asdict(cfg), path
+    return AheadOfTime(dataclasses.asdict(cfg), notify=lambda note: None), path
 
 
-def test_a_sweep_worker_takes_over_a_killed_builds_marker(
+class FakeBuild:
+    """A child build (``subprocess.Popen``'s place) that writes its package, or fails without
+    it, at its ``polls``-th poll."""
+
+    def __init__(self, path: Path, polls: int, writes: bool = True) -> None:
+        self.path, self.polls, self.writes = path, polls, writes
+
+    def poll(self) -> int | None:
+        self.polls -= 1
+        if self.polls > 0:
+            return None
+        if self.writes:
+            self.path.touch()
+        return 0 if self.writes else 1
+
+
+def fake_children(
+    monkeypatch: pytest.MonkeyPatch, polls: int = 1, writes: bool = True
+) -> list[Path]:
+    """Child builds replaced by ``FakeBuild``s; returns the packages they were started for."""
+    started: list[Path] = []
+
+    def popen(command: list[str], **kwargs: object) -> FakeBuild:
+        started.append(Path(command[-1]))
+        return FakeBuild(started[-1], polls, writes)
+
+    monkeypatch.setattr("safeoc.deep.aot.subprocess.Popen", popen)
+    return started
+
+
+def test_a_run_that_waits_takes_over_a_killed_builds_marker(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    config, path = sweep_config_and_package(tmp_path, monkeypatch)
+    ahead, path = empty_cache_and_package(tmp_path, monkeypatch)
     building_marker(path).write_text(f"{a_dead_process()} {socket.gethostname()}\n")
-    monkeypatch.setattr("safeoc.deep.aot.build_package", lambda step, args, p: p.touch())
+    started = fake_children(monkeypatch)
+    assert ahead.wait_for(path, poll_s=0.0) and started == [path]  # built here at once
+    assert path.is_file()
+    assert (cache_root() / BUILD_TIMES).read_text().count("\n") == 1  # remembered its time
 
-    def wait(seconds: float) -> None:
-        raise AssertionError("waited for a build that is gone")
 
-    monkeypatch.setattr("safeoc.deep.aot.time.sleep", wait)
-    assert ensure_package(config) == path  # built here at once
-    assert path.is_file() and not building_marker(path).exists()
+def test_a_package_being_built_elsewhere_is_waited_for(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    ahead, path = empty_cache_and_package(tmp_path, monkeypatch)
+    building_marker(path).write_text(f"{os.getpid()} {socket.gethostname()}\n")  # alive ...
+    threading.Timer(0.5, path.touch).start()  # ... and done in half a second
+    notes: list[str] = []
+    ahead.notify = notes.append
+    started = fake_children(monkeypatch)
+    assert ahead.wait_for(path, poll_s=0.05) and started == []
+    waiting, built = notes
+    assert "another process is building it before the first update" in waiting
+    assert "about 1 minute" in waiting  # no build of this machine remembered yet
+    assert built.startswith("note: the compiled update is built (") and "every update" in built
+    assert not (cache_root() / BUILD_TIMES).exists()  # not built here: no time to remember
+    # Another process's build that ends without its package: this process builds it.
+    path.unlink()
+    building_marker(path).write_text(f"{os.getpid()} {socket.gethostname()}\n")
+    threading.Timer(0.3, building_marker(path).unlink).start()
+    assert ahead.wait_for(path, poll_s=0.05) and started == [path] and path.is_file()
+    assert re.fullmatch(r"about \d+ s here before", expected_build_time())  # remembered
 
 
 def test_the_compiler_setting_is_checked() -> None:
@@ -258,7 +314,7 @@ def test_a_failed_build_leaves_the_run_eager_with_a_warning(
 ) -> None:
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
     monkeypatch.setattr("safeoc.deep.aot.sys.executable", "false")  # a child that fails
-    agent = SafePPOC(small_config(compile=True, compiler="aot"))
+    agent = SafePPOC(small_config(compile=True, compiler="aot", compile_start="eager"))
     agent.learn(agent.collect())
     assert agent.fused.ahead.build.wait(timeout=60) != 0
     with pytest.warns(RuntimeWarning, match=r"build of the update failed \(see .*\.log\)"):
@@ -268,13 +324,22 @@ def test_a_failed_build_leaves_the_run_eager_with_a_warning(
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         agent.learn(agent.collect())  # warned once
+    # A run that waits for its build: eager from its first update to its last, warned once.
+    waits = SafePPOC(small_config(compile=True, compiler="aot"))
+    with pytest.warns(RuntimeWarning, match=r"build of the update failed \(see .*\.log\)"):
+        assert waits.learn(waits.collect())["aot_update"] == 0.0
+    assert waits.fused.kind == "eager" and waits.fused.pending is None
+    assert not building_marker(package_of(waits.cfg)).exists()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert waits.learn(waits.collect())["aot_update"] == 0.0
 
 
-def test_a_sweep_builds_the_package_before_its_runs_so_every_update_runs_it(
+def test_a_sweeps_runs_wait_for_their_package_so_every_update_runs_it(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    # Two workers, two seeds of one graph: one builds the package in its process, the other
-    # waits for it; neither run updates eagerly, so their numbers do not depend on timing.
+    # Two workers, two seeds of one graph: one run builds the package, the other waits for
+    # that build; neither run updates eagerly, so their numbers do not depend on timing.
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "cache"))
     sweep = tmp_path / "sweep.toml"
     sweep.write_text(
@@ -286,27 +351,9 @@ def test_a_sweep_builds_the_package_before_its_runs_so_every_update_runs_it(
     for folder in (tmp_path / "out").iterdir():
         if folder.is_dir():
             assert (pd.read_csv(folder / "progress.csv")["aot_update"] == 1.0).all(), folder
-    (package,) = (tmp_path / "cache" / "safeoc_aot").iterdir()  # built once, no child's log
-    assert package.suffix == ".pt2"
-
-
-def test_a_package_being_built_elsewhere_is_waited_for(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    config, path = sweep_config_and_package(tmp_path, monkeypatch)
-    building_marker(path).touch()  # another process builds it ...
-    threading.Timer(0.5, path.touch).start()  # ... and is done in half a second
-
-    def build_here(*args: object) -> None:
-        raise AssertionError("built again")
-
-    monkeypatch.setattr("safeoc.deep.aot.build_package", build_here)
-    assert ensure_package(config, poll_s=0.05) == path
-    building_marker(path).unlink()
-    path.unlink()
-    monkeypatch.setattr("safeoc.deep.aot.build_package", lambda step, args, p: p.touch())
-    assert ensure_package(config) == path and path.is_file()  # none there: built here
-    assert not building_marker(path).exists()
+    built = sorted(p.name for p in (tmp_path / "cache" / "safeoc_aot").iterdir())
+    (package,) = [name for name in built if name.endswith(".pt2")]  # built once
+    assert built == sorted([BUILD_TIMES, package, package.replace(".pt2", ".log")])
 
 
 def test_a_probed_vector_isa_is_trusted_only_where_the_marker_matches(
@@ -336,11 +383,10 @@ def test_a_probed_vector_isa_is_trusted_only_where_the_marker_matches(
 def test_a_run_says_when_it_builds_its_package_and_when_it_switches(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    # No real build: the "child" writes the package file at the start of update 3 (two updates
-    # after the build began), and the "package" is the eager step. What is checked is what the
-    # run says, once each, and that progress.csv agrees.
+    # The eager start. No real build: the "child" writes the package file at the start of
+    # update 3 (two updates after the build began), and the "package" is the eager step. What
+    # is checked is what the run says, once each, and that progress.csv agrees.
     from safeoc.deep import fused
-    from safeoc.deep.training import train_deep
 
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "cache"))
     agents: list[SafePPOC] = []
@@ -361,10 +407,84 @@ def test_a_run_says_when_it_builds_its_package_and_when_it_switches(
         "safeoc.deep.training.SafePPOC", lambda cfg: agents.append(SafePPOC(cfg)) or agents[-1]
     )
     notes: list[str] = []
-    cfg = small_config(compile=True, compiler="aot")
+    cfg = small_config(compile=True, compiler="aot", compile_start="eager")
     train_deep(tmp_path / "run", cfg, progress=False, tensorboard=False, echo=notes.append)
     building, switched = notes
     assert "is being built in the background (log: " in building and ".log)" in building
     assert switched == "note: the compiled update is built: update 3 and later ones run it"
     aot = pd.read_csv(tmp_path / "run" / "progress.csv")["aot_update"].tolist()
     assert aot == [0.0, 0.0, 1.0, 1.0, 1.0]
+
+
+TIMING_COLUMNS = ("steps_per_second", "rollout_seconds", "update_seconds")
+
+
+def run_numbers(folder: Path) -> tuple[pd.DataFrame, dict[str, object]]:
+    """A run's progress.csv without its timing columns, and its checkpoint."""
+    progress = pd.read_csv(folder / "progress.csv").drop(columns=list(TIMING_COLUMNS))
+    return progress, torch.load(folder / "checkpoint.pt", weights_only=True)
+
+
+def assert_equal_state(a: object, b: object, where: str = "checkpoint") -> None:
+    """Two checkpoints' contents equal bit for bit: every tensor, number and entry."""
+    if isinstance(a, torch.Tensor):
+        assert isinstance(b, torch.Tensor) and torch.equal(a, b), where
+    elif isinstance(a, dict):
+        assert isinstance(b, dict) and a.keys() == b.keys(), where
+        for key in a:
+            assert_equal_state(a[key], b[key], f"{where}[{key!r}]")
+    elif isinstance(a, list | tuple):
+        assert type(a) is type(b) and len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            assert_equal_state(x, y, f"{where}[{i}]")
+    else:
+        assert a == b, where
+
+
+def assert_same_numbers(a: Path, b: Path) -> None:
+    (progress_a, state_a), (progress_b, state_b) = run_numbers(a), run_numbers(b)
+    pd.testing.assert_frame_equal(progress_a, progress_b, check_exact=True)
+    assert_equal_state(state_a, state_b)
+
+
+def test_a_seed_gives_the_same_numbers_with_an_empty_a_warm_or_a_slow_cache(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The default compiled path: the first run finds an empty cache and builds the package (a
+    # real child build), the second finds it there, the third finds another process building it
+    # (a live marker) that takes a while and then writes it. Every run waits for the package
+    # before its first update, so all three give the same progress.csv and checkpoint bit for
+    # bit. (With compile_start="eager" the first run's updates would run eagerly while the
+    # package is built, and its numbers differ from the second's from the first update on.)
+    cfg = small_config(compile=True)
+    assert cfg.compiler == "aot" and cfg.compile_start == "wait"
+
+    def train(name: str, cache: Path) -> Path:
+        monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(cache))
+        notes: list[str] = []
+        train_deep(tmp_path / name, cfg, progress=False, tensorboard=False, echo=notes.append)
+        assert any("before the first update" in note for note in notes), notes
+        return tmp_path / name
+
+    cold = train("cold", tmp_path / "cache")
+    assert (pd.read_csv(cold / "progress.csv")["aot_update"] == 1.0).all()
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "cache"))
+    (package,) = cache_root().glob("*.pt2")
+    notes: list[str] = []
+    train_deep(tmp_path / "warm", cfg, progress=False, tensorboard=False, echo=notes.append)
+    assert notes == []  # nothing to wait for
+    assert_same_numbers(cold, tmp_path / "warm")
+
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "slow_cache"))
+    slow_package = cache_root() / package.name
+    marker = building_marker(slow_package)
+    marker.parent.mkdir(parents=True)
+    marker.write_text(f"{os.getpid()} {socket.gethostname()}\n")  # another build under way
+
+    def finish_the_other_build() -> None:
+        slow_package.write_bytes(package.read_bytes())
+        marker.unlink()
+
+    threading.Timer(2.0, finish_the_other_build).start()
+    slow = train("slow", tmp_path / "slow_cache")
+    assert_same_numbers(cold, slow)

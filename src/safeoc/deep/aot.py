@@ -6,9 +6,11 @@ the compiler, ~1.4 s) before its cached kernels load. Here the update's graph is
 AOTInductor into a package and stored under a key of everything the graph depends on; a later
 process loads the package through PyTorch's C++ loader in some milliseconds, without importing
 the compiler at all. A package that is not there yet is built by a child process
-(``python -m safeoc.deep.aot``) while the run goes on with the eager update; the run switches to
-the package at the first update after it is ready (``FusedAdamUpdate.switch_when_built``); a
-sweep builds it before the run instead (``ensure_package``).
+(``python -m safeoc.deep.aot``, one thread, so that every build of a graph is the same). By
+default a run waits for it before its first update (``AheadOfTime.wait_for``), so that every
+update runs the package and a seed's numbers do not depend on the cache or on timing; with
+``compile_start="eager"`` the run goes on with the eager update meanwhile and switches to the
+package at the first update after it is ready (``FusedAdamUpdate.switch_when_built``).
 
 The package computes what ``fused_step`` computes: the same equations, compiled by the same
 Inductor; the tests hold it to the eager update within the compiled path's tolerance.
@@ -19,15 +21,18 @@ from __future__ import annotations
 import getpass
 import hashlib
 import json
+import logging
 import os
 import platform
 import re
 import socket
+import statistics
 import subprocess
 import sys
 import tempfile
 import time
 from collections.abc import Callable
+from contextlib import suppress
 from pathlib import Path
 from typing import Any
 
@@ -141,21 +146,26 @@ BUILD_STALE_S = 900.0  # a build marker older than this is taken to be a dead bu
 class AheadOfTime:
     """Where the packages of one run's update live and how to build one: from the run's config
     (``dataclasses.asdict`` of its ``PPOCConfig``) in a child process,
-    ``python -m safeoc.deep.aot``."""
+    ``python -m safeoc.deep.aot``. ``notify`` receives the notes of a wait for a build."""
 
-    def __init__(self, config: dict[str, Any]) -> None:
+    def __init__(self, config: dict[str, Any], notify: Callable[[str], None] | None = None) -> None:
         self.config = config
         self.build: subprocess.Popen[bytes] | None = None
+        self.notify = notify if notify is not None else LOG.info
+
+    @property
+    def waits(self) -> bool:
+        """Whether a run waits for its package before its first update (``compile_start``)."""
+        return self.config.get("compile_start", "wait") == "wait"
 
     def package_path(self, shapes: dict[str, Any]) -> Path:
         return cache_root() / f"{graph_key(graph_settings(self.config), shapes)}{PACKAGE_SUFFIX}"
 
     def start_build(self, path: Path) -> None:
         """Build ``path`` in a child process, unless a live marker says another process builds
-        it already (``claim_marker``). The child runs at the run's priority (an eager update is
-        several times slower than the package's, so the sooner it is built the sooner the run
-        goes fast) in a session of its own, so that a Ctrl-C of the run leaves the build to
-        finish for the next run."""
+        it already (``claim_marker``). The child runs at the run's priority (the sooner it is
+        built the sooner the run goes fast) in a session of its own, so that a Ctrl-C of the
+        run leaves the build to finish for the next run."""
         marker = building_marker(path)
         if not claim_marker(marker):
             return
@@ -174,6 +184,56 @@ class AheadOfTime:
     def failed(self) -> bool:
         """Whether this process's child build ended without writing its package."""
         return self.build is not None and self.build.poll() not in (None, 0)
+
+    def wait_for(self, path: Path, poll_s: float = 0.2) -> bool:
+        """Make the package at ``path`` exist before going on: build it in a child process, or
+        wait while another process builds it (a live marker; a dead build's marker is taken
+        over and the package built here). True once it is there; False when this process's
+        build failed (its log says why)."""
+        started = time.monotonic()
+        self.start_build(path)
+        who = "building it" if self.build is not None else "another process is building it"
+        self.notify(
+            f"note: the compiled update of these settings is not in the cache yet: {who} "
+            f"before the first update, so that the run's numbers do not depend on timing "
+            f"({expected_build_time()}, once per setting and machine; "
+            f"log: {path.with_suffix('.log')})"
+        )
+        while not path.is_file():
+            if self.build is not None and self.build.poll() is not None:
+                if path.is_file():
+                    break
+                return False
+            if self.build is None and not build_is_alive(building_marker(path)):
+                self.start_build(path)
+            time.sleep(poll_s)
+        seconds = time.monotonic() - started
+        if self.build is not None:
+            record_build_time(seconds)
+        self.notify(f"note: the compiled update is built ({seconds:.0f} s); every update runs it")
+        return True
+
+
+LOG = logging.getLogger("safeoc")
+BUILD_TIMES = "build_seconds.txt"  # one line per build of this machine: its seconds
+
+
+def record_build_time(seconds: float) -> None:
+    """Remember how long a build took here (for the next wait's note)."""
+    with suppress(OSError), (cache_root() / BUILD_TIMES).open("a") as f:
+        f.write(f"{seconds:.1f}\n")
+
+
+def expected_build_time() -> str:
+    """About how long a build takes: the median of this machine's earlier builds, or the
+    project machine's measured range when there were none."""
+    try:
+        times = [float(x) for x in (cache_root() / BUILD_TIMES).read_text().split()]
+    except (OSError, ValueError):
+        times = []
+    if not times:
+        return "about 1 minute on a 2-core machine"
+    return f"about {statistics.median(times[-20:]):.0f} s here before"
 
 
 # Settings that act before the update and never in its graph (the advantages, the rewards, the
@@ -282,25 +342,6 @@ def build_for_config(config: dict[str, Any], path: Path) -> None:
     if built != path:
         raise SystemExit(f"the config builds {built.name}, not {path.name}")
     build_package(step, args, path)
-
-
-def ensure_package(config: dict[str, Any], poll_s: float = 1.0) -> Path:
-    """The package of the update of a run with ``config``, built here first if it is not in
-    the cache, or waited for while another process builds it (a fresh marker): a run started
-    after this call runs the package from its first update, so its numbers do not depend on
-    how fast a background build was (what sweeps need)."""
-    step, args, path = example_for_config(config)
-    marker = building_marker(path)
-    while not path.is_file():
-        if not claim_marker(marker):
-            time.sleep(poll_s)
-            continue
-        sign_marker(marker)
-        try:
-            build_package(step, args, path)
-        finally:
-            marker.unlink(missing_ok=True)
-    return path
 
 
 def main(argv: list[str] | None = None) -> int:

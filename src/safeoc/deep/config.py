@@ -17,9 +17,10 @@ COMPILE_FROM_STEPS = 40_960
 MAX_OPTIONS = 1024
 # Settings that change how fast a run goes, not what it computes: a saved config may lack them.
 OPERATIONAL_FIELDS = frozenset(
-    {"threads", "checkpoint_every", "compile", "compiler", "subprocess_envs"}
+    {"threads", "checkpoint_every", "compile", "compiler", "compile_start", "subprocess_envs"}
 )
 COMPILERS = ("torch", "aot")
+COMPILE_STARTS = ("wait", "eager")
 
 
 @dataclass(frozen=True)
@@ -117,10 +118,18 @@ class PPOCConfig:
 
     aot: the update's graph is compiled once ahead of time into a package cached on disk
     (beside Inductor's cache) and loaded by later runs in milliseconds, without tracing it again
-    (torch.compile spends ~3-6 s on that in every process); a run that finds no package builds
-    it in a child process and updates eagerly until it is there, so the first run of a setting
-    on a machine switches paths mid-run (``aot_update`` in progress.csv). torch: torch.compile
-    in every process, the same path from the first update (the committed experiments')."""
+    (torch.compile spends ~3-6 s on that in every process); the first run of a setting on a
+    machine builds it (``compile_start``). torch: torch.compile in every process, from the
+    first update."""
+    compile_start: Literal["wait", "eager"] = "wait"
+    """A run whose aot package is not built yet: wait for it (same numbers), or start eagerly.
+
+    wait (the default): the package is built (or another process's build of it awaited) before
+    the first update, so every update runs it and a seed's numbers do not depend on the cache
+    or on timing; the first run of a setting on a machine waits for the build once. eager: the
+    run updates eagerly while the package is built in the background and switches to it once it
+    is there: it starts sooner, but its numbers then depend on when the build ends (the eager
+    and compiled updates round differently; ``aot_update`` in progress.csv says which ran)."""
     subprocess_envs: bool = False
     """Step each environment in its own process, on its own core."""
 
@@ -177,6 +186,11 @@ class PPOCConfig:
         if self.compiler not in COMPILERS:
             raise ValueError(
                 f"compiler must be one of {', '.join(COMPILERS)}, got {self.compiler!r}"
+            )
+        if self.compile_start not in COMPILE_STARTS:
+            raise ValueError(
+                f"compile_start must be one of {', '.join(COMPILE_STARTS)}, "
+                f"got {self.compile_start!r}"
             )
         if self.total_steps < self.n_steps * self.num_envs:
             raise ValueError(

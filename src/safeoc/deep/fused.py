@@ -211,17 +211,23 @@ class FusedAdamUpdate:
 
     def first_aot_step(self, *args: Any) -> torch.Tensor:
         """At the first minibatch of a run compiled ahead of time: load the package of this
-        update's graph, or start building it in the background and go on eagerly until it is
-        there (``read`` switches at the start of an update). Frozen parameters (a mask baked
-        into the graph) take ``torch.compile`` instead."""
-        assert self.ahead is not None
+        update's graph. One not built yet is built first (``AheadOfTime.wait_for``: every
+        update then runs it; a failed build leaves the whole run eager, with a warning), or with
+        ``compile_start="eager"`` built in the background while the run goes on eagerly until
+        it is there (``read`` switches at the start of an update). Frozen parameters (a mask
+        baked into the graph) take ``torch.compile`` instead."""
+        ahead = self.ahead
+        assert ahead is not None
         if self.frozen is not None:
             return self.first_compiled_step(*args)
-        path = self.package_path_for(self.ahead, args[5].table)
-        if path.is_file():
+        path = self.package_path_for(ahead, args[5].table)
+        if not path.is_file() and ahead.waits and not ahead.wait_for(path):
+            warn_failed_build(path)
+            self.step = self.eager_step
+        elif path.is_file():
             self.step, self.kind = LoadedStep(path), "aot"
         else:
-            self.ahead.start_build(path)
+            ahead.start_build(path)
             self.step, self.pending = self.eager_step, path
         return self.step(*args)
 
@@ -236,13 +242,7 @@ class FusedAdamUpdate:
                 self.ahead.start_build(path)
         elif self.ahead is not None and self.ahead.failed():
             self.pending = None
-            building_marker(path).unlink(missing_ok=True)  # a later run may try again
-            log = path.with_suffix(".log")
-            warnings.warn(
-                f"the ahead-of-time build of the update failed (see {log}); it stays eager",
-                RuntimeWarning,
-                stacklevel=2,
-            )
+            warn_failed_build(path)
 
     def graph_shapes(self, table: torch.Tensor) -> dict[str, Any]:
         """Everything of this update besides the run's settings that its graph depends on."""
@@ -382,6 +382,18 @@ class FusedAdamUpdate:
                     "exp_avg": m.view(p.shape).clone(),
                     "exp_avg_sq": v.view(p.shape).clone(),
                 }
+
+
+def warn_failed_build(path: Path) -> None:
+    """Warn that this process's build of the package at ``path`` failed and the run stays
+    eager; its marker is removed, so that a later run tries again."""
+    building_marker(path).unlink(missing_ok=True)
+    warnings.warn(
+        f"the ahead-of-time build of the update failed (see {path.with_suffix('.log')}); "
+        "it stays eager",
+        RuntimeWarning,
+        stacklevel=3,
+    )
 
 
 ISA_MARKER = "safeoc_vector_isa.json"

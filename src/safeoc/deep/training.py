@@ -121,8 +121,9 @@ def run_updates(
     echo: Callable[[str], None] | None = None,
 ) -> SafePPOC:
     """Collect and learn until the run's last update (or ``max_updates`` more), logging every
-    update and checkpointing every ``checkpoint_every``; ``echo`` gets a note when the compiled
-    update is being built in the background and when the run switches to it."""
+    update and checkpointing every ``checkpoint_every``; ``echo`` gets a note when the run waits
+    for its compiled update to be built, or (``compile_start="eager"``) when it is being built in
+    the background and when the run switches to it."""
     cfg, run = agent.cfg, RunFolder(folder)
     writer = None
     if tensorboard:
@@ -139,6 +140,8 @@ def run_updates(
         leave=False,
     )
     with bar:
+        if echo is not None and agent.fused.ahead is not None:
+            agent.fused.ahead.notify = lambda note: write_above(bar, echo, note)
         stop = (
             cfg.n_updates if max_updates is None else min(cfg.n_updates, agent.update + max_updates)
         )
@@ -152,8 +155,7 @@ def run_updates(
             end = time.perf_counter()
             message = compiled_path_note(agent, pending)
             if echo is not None and message is not None:
-                with bar.external_write_mode():  # on its own line, the bar redrawn below it
-                    echo(message)
+                write_above(bar, echo, message)
             check_finite(folder, agent, stats, saved)
             recent = float(np.mean(agent.recent_returns)) if agent.recent_returns else float("nan")
             row = {
@@ -177,6 +179,12 @@ def run_updates(
     if writer is not None:
         writer.close()
     return agent
+
+
+def write_above(bar: tqdm, echo: Callable[[str], None], note: str) -> None:
+    """``echo`` a note on its own line, the progress bar redrawn below it."""
+    with bar.external_write_mode():
+        echo(note)
 
 
 def compiled_path_note(agent: SafePPOC, pending: Path | None) -> str | None:

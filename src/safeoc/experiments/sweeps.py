@@ -39,7 +39,7 @@ import sys
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -344,10 +344,6 @@ def train_deep_run(folder: Path, cfg: Any) -> dict[str, float]:
 
     run = RunFolder(folder)
     resume = run.has_checkpoint(TRAINER)
-    if cfg.compiled and cfg.compiler == "aot":  # every update of the run runs the package
-        from safeoc.deep.aot import ensure_package
-
-        ensure_package(asdict(cfg))
     train_deep(
         folder,
         None if resume else cfg,
