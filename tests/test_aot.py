@@ -447,6 +447,22 @@ def assert_same_numbers(a: Path, b: Path) -> None:
     assert_equal_state(state_a, state_b)
 
 
+def built_elsewhere_after(package: Path, delay_s: float) -> None:
+    """In the current cache (``cache_root``): a live marker of "another process" building
+    ``package``'s graph, which writes a copy of ``package`` and removes its marker after
+    ``delay_s`` seconds."""
+    target = cache_root() / package.name
+    marker = building_marker(target)
+    marker.parent.mkdir(parents=True)
+    marker.write_text(f"{os.getpid()} {socket.gethostname()}\n")
+
+    def finish() -> None:
+        target.write_bytes(package.read_bytes())
+        marker.unlink()
+
+    threading.Timer(delay_s, finish).start()
+
+
 def test_a_seed_gives_the_same_numbers_with_an_empty_a_warm_or_a_slow_cache(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -476,15 +492,18 @@ def test_a_seed_gives_the_same_numbers_with_an_empty_a_warm_or_a_slow_cache(
     assert_same_numbers(cold, tmp_path / "warm")
 
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "slow_cache"))
-    slow_package = cache_root() / package.name
-    marker = building_marker(slow_package)
-    marker.parent.mkdir(parents=True)
-    marker.write_text(f"{os.getpid()} {socket.gethostname()}\n")  # another build under way
-
-    def finish_the_other_build() -> None:
-        slow_package.write_bytes(package.read_bytes())
-        marker.unlink()
-
-    threading.Timer(2.0, finish_the_other_build).start()
+    built_elsewhere_after(package, delay_s=2.0)
     slow = train("slow", tmp_path / "slow_cache")
     assert_same_numbers(cold, slow)
+
+    # A run stopped after two updates and resumed where the package is gone (another process
+    # building it again) waits for it too: it ends where the uninterrupted run ends.
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "cache"))
+    part = tmp_path / "resumed"
+    train_deep(part, cfg, progress=False, tensorboard=False, max_updates=2)
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path / "resume_cache"))
+    built_elsewhere_after(package, delay_s=1.0)
+    notes = []
+    train_deep(part, resume=True, progress=False, tensorboard=False, echo=notes.append)
+    assert any("another process is building it" in note for note in notes), notes
+    assert_same_numbers(cold, part)
