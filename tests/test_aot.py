@@ -255,6 +255,9 @@ class FakeBuild:
             self.path.touch()
         return 0 if self.writes else 1
 
+    def wait(self, timeout: float | None = None) -> int:
+        return 0 if self.writes else 1
+
 
 def fake_children(
     monkeypatch: pytest.MonkeyPatch, polls: int = 1, writes: bool = True

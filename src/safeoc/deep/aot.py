@@ -210,11 +210,14 @@ class AheadOfTime:
         seconds = time.monotonic() - started
         if self.build is not None:
             record_build_time(seconds)
+            with suppress(subprocess.TimeoutExpired):  # reaped once it has tidied up
+                self.build.wait(timeout=CHILD_EXIT_S)
         self.notify(f"note: the compiled update is built ({seconds:.0f} s); every update runs it")
         return True
 
 
 LOG = logging.getLogger("safeoc")
+CHILD_EXIT_S = 30.0  # how long a run waits for its build's child to exit after the package
 BUILD_TIMES = "build_seconds.txt"  # one line per build of this machine: its seconds
 
 
