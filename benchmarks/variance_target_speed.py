@@ -1,4 +1,4 @@
-"""Safe-PPOC's speed with each variance target, and with the side heads, in one process.
+"""Safe-PPOC's speed with each variance target and loss, and with the side heads, in one process.
 
 Run: ``python benchmarks/variance_target_speed.py [--env Hopper-v5] [--updates 8]``. One agent
 per setting (the default 1M-step configuration, so the compiled update; psi 0.1, 2 options),
@@ -22,6 +22,9 @@ SETTINGS = {
     "deviation": {"variance_target": "deviation"},
     "dve": {"variance_target": "dve"},
     "deviation+side heads": {"variance_target": "deviation", "side_variance_heads": True},
+    "deviation:gamma": {"variance_target": "deviation", "variance_loss": "gamma"},
+    "deviation:beta-nll": {"variance_target": "deviation", "variance_loss": "beta-nll"},
+    "deviation+side losses": {"variance_target": "deviation", "side_variance_losses": True},
 }
 
 

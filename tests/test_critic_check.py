@@ -435,3 +435,70 @@ def test_a_verdict_failed_on_the_share_alone_at_few_rollouts_suggests_more() -> 
     assert noise_hints({**result, "settings": {"rollouts": 200}}) == []
     variance["deviation"] = head(0.6, 0.62)
     assert noise_hints(result) == []
+
+
+class ExactQHeads:
+    """The network's acting heads with Q replaced by the exact Q(s, w) of its policy."""
+
+    def __init__(self, heads: NumpyHeads, q_sw: np.ndarray) -> None:
+        self.heads, self.q_sw, self.std = heads, q_sw, heads.std
+
+    def __call__(self, obs: np.ndarray) -> dict[str, np.ndarray]:
+        return {**self.heads(obs), "q": self.q_sw[obs.argmax(axis=1)]}
+
+
+def test_each_heads_target_is_measured_along_the_rollouts() -> None:
+    # With Q exact, the mean over the roll-outs of (G - Q)^2 (the deviation target) and of
+    # sum_t gamma^2t delta_t^2 (the paper's td target, its TD errors formed as training forms
+    # them along each roll-out) both equal the exact variance of the return (Theorem 1: the
+    # TD errors of an exact critic are uncorrelated). Their standard errors from the roll-outs
+    # give z-scores as for the MC moments; the dve target (discount (gamma lambda)^2) is
+    # below them. The summary says target / MC variance per head.
+    agent = chain_agent()
+    exact = evaluate(network_policy(agent), MODEL, GAMMA)
+    heads = ExactQHeads(NumpyHeads(agent.net), exact.Q_sw)
+    agent.acting_heads = lambda: heads  # type: ignore[method-assign]
+    agent.variance_estimates = lambda obs: {  # type: ignore[method-assign]
+        "deviation": exact.sigma_sw[obs.argmax(axis=1)],
+        "td": exact.sigma_sw[obs.argmax(axis=1)],
+        "dve": exact.sigma_sw[obs.argmax(axis=1)],
+        "moment": exact.sigma_sw[obs.argmax(axis=1)],
+    }
+    m = measure(agent, states=12, rollouts=500, seed=3)
+    targets = m.target_means(variance_lambda=1.0)
+    s, w = states_and_options(m)
+    want = exact.sigma_sw[s, w]
+    deviation = (m.returns - m.q[:, None]) ** 2
+    z = [
+        (targets["deviation"] - want) / (deviation.std(axis=1, ddof=1) / np.sqrt(500)),
+        (targets["td"] - want) / (m.td_sums.std(axis=1, ddof=1) / np.sqrt(500)),
+    ]
+    assert_unbiased(np.concatenate(z))
+    assert (targets["dve"] < 0.9 * targets["td"]).all()  # lambda 0.95 discounts the tail
+    assert np.allclose(targets["moment"], (m.returns**2).mean(axis=1) - m.q**2)
+    assert np.isnan(m.target_means(variance_lambda=0.9)["deviation"]).all()
+    mom = m.moments()
+    summary = summarise(m.q, m.estimates, mom["mc_mean"], mom["mc_var"], None, 500, targets)
+    td = summary["variance"]["td"]
+    assert td["target_median_ratio"] == pytest.approx(np.median(targets["td"] / mom["mc_var"]))
+    assert 0.85 < td["target_mean_ratio"] < 1.15
+    assert "target_median_ratio" not in summary["variance"]["constant"]
+    # Q off by c everywhere: each TD error before the roll-out's last step moves by -(1 -
+    # gamma) c, the last (no next value) by -c, and the moves are uncorrelated with the exact
+    # TD errors, so E[sum gamma^2t delta_t^2] = sigma + c^2 E[f(L)], f(L) = (1 - gamma)^2
+    # sum_{t < L-1} gamma^2t + gamma^2(L-1), L the roll-out's length; (G - Q)^2 gains c^2.
+    c = 20.0
+    heads.q_sw = exact.Q_sw + c
+    m = measure(agent, states=12, rollouts=500, seed=3)
+    targets = m.target_means(variance_lambda=1.0)
+    length = m.lengths.astype(np.float64)
+    g2 = GAMMA**2
+    f = (1 - GAMMA) ** 2 * (1 - g2 ** (length - 1)) / (1 - g2) + g2 ** (length - 1)
+    s, w = states_and_options(m)
+    want_td = exact.sigma_sw[s, w] + c**2 * f.mean(axis=1)
+    z_td = (targets["td"] - want_td) / (m.td_sums.std(axis=1, ddof=1) / np.sqrt(500))
+    assert np.abs(z_td).max() < 4.5 and float((z_td**2).mean()) < 2.0, z_td
+    assert (np.abs(targets["td"] - exact.sigma_sw[s, w]) > 10).all()  # the shift is seen
+    assert np.allclose(
+        targets["deviation"], ((m.returns - exact.Q_sw[s, w][:, None] - c) ** 2).mean(1)
+    )

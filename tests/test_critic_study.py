@@ -67,3 +67,39 @@ def test_fig5_report_quotes_the_calibration_of_the_papers_target(tmp_path: Path)
     data = fig5_calibration(study, tmp_path)
     assert data["checks"] == [] and "Hopper-v5, Walker2d-v5, HalfCheetah-v5" in data["note"]
     assert read_json(tmp_path / "critic_calibration.json") == data
+
+
+def test_a_sweep_is_trained_and_checked_at_the_given_steps_and_resumed(tmp_path: Path) -> None:
+    # Two runs (psi 1 and 0), each stopped at update 2 of 4 and at its end to be checked, the
+    # acting head and its two loss side heads side by side; a second call trains and checks
+    # nothing again (every check filed), and the report rebuilds from the files alone.
+    from safeoc.experiments.critic_study import STUDY_FILE, train_and_check
+
+    sweep = tmp_path / "study.toml"
+    sweep.write_text(
+        'trainer = "deep"\nname = "losses"\nseeds = [0]\n[base]\nenv = "CartPole-v1"\n'
+        "total_steps = 256\nn_steps = 64\nn_minibatches = 4\nn_epochs = 1\n"
+        "side_variance_losses = true\n[grid]\npsi = [1.0, 0.0]\n"
+    )
+    runs, out = tmp_path / "runs", tmp_path / "out"
+    summary = train_and_check(sweep, runs, out, (100, 256), 3, 4, echo=lambda _: None)
+    steps = sorted((c["run"][:7], c["step"]) for c in summary["checks"])
+    assert steps == [("psi=0.0", 128), ("psi=0.0", 256), ("psi=1.0", 128), ("psi=1.0", 256)]
+    heads = set(summary["checks"][0]["summary"]["variance"])
+    assert heads == {"deviation", "deviation:gamma", "deviation:beta-nll", "constant"}
+    assert all(
+        "target_median_ratio" in summary["checks"][0]["summary"]["variance"][h]
+        for h in heads - {"constant"}
+    )
+    report = (out / "report.md").read_bytes()
+    assert read_json(out / STUDY_FILE)["title"].startswith("The variance heads of losses")
+    assert b"deviation:gamma" in report and b", target " in report
+    for run in runs.iterdir():
+        if run.is_dir():
+            assert len((run / "progress.csv").read_text().splitlines()) == 1 + 4
+    stamps = {p: p.stat().st_mtime_ns for p in out.rglob("critic_check.json")}
+    train_and_check(sweep, runs, out, (100, 256), 3, 4, echo=lambda _: None)
+    assert {p: p.stat().st_mtime_ns for p in out.rglob("critic_check.json")} == stamps
+    assert (out / "report.md").read_bytes() == report
+    study_report(out)
+    assert (out / "report.md").read_bytes() == report

@@ -867,24 +867,38 @@ def test_at_psi_0_the_variance_target_changes_only_the_variance_critic(compiled:
     assert differ and all(n.startswith(("variance.", "sigma_head.")) for n in differ), differ
 
 
-def test_side_variance_heads_change_nothing_else() -> None:
+@pytest.mark.parametrize(
+    "main_loss, sides, names",
+    [
+        ("mse", {"side_variance_heads": True}, ("td", "dve", "moment")),
+        ("gamma", {"side_variance_losses": True}, ("deviation", "deviation:beta-nll")),
+    ],
+)
+def test_side_variance_heads_change_nothing_else(
+    main_loss: str, sides: dict[str, bool], names: tuple[str, ...]
+) -> None:
     # psi acts through the main variance critic only: with the side heads trained beside it
-    # (their own trunks, clip groups and loss), every other parameter and logged value is the
-    # same bit for bit, and the side heads do learn.
+    # (their own trunks, clip groups and loss: other targets, or the same target fitted by other
+    # losses), every other parameter and logged value is the same bit for bit, and the side
+    # heads do learn, each logging the fit on its own targets.
     cfg = PPOCConfig(
         **{**SMALL, "env": "Pendulum-v1", "psi": 0.5, "max_grad_norm": 0.05},
         variance_target="deviation",
+        variance_loss=main_loss,
     )
     a = SafePPOC(cfg)
-    b = SafePPOC(dataclasses.replace(cfg, side_variance_heads=True))
-    assert b.cfg.side_targets == ("td", "dve", "moment")
+    b = SafePPOC(dataclasses.replace(cfg, **sides))
+    assert b.cfg.side_targets == names
     start = copy.deepcopy(b.net.side.state_dict())
     for _ in range(3):
         stats_a, stats_b = a.learn(a.collect()), b.learn(b.collect())
         for key, value in stats_a.items():
             if key not in ("variance", "side_variance_raw"):
                 assert value == stats_b[key] or (np.isnan(value) and np.isnan(stats_b[key])), key
-        assert stats_b["side_variance_raw"] > 0 and stats_a["side_variance_raw"] == 0
+        assert stats_b["side_variance_raw"] != 0 and stats_a["side_variance_raw"] == 0
+        for name in names:
+            assert np.isfinite(stats_b[f"explained_variance_side_{name}"]), name
+            assert np.isfinite(stats_b[f"log_target_over_sigma_side_{name}"]), name
     side_names = {f"side.{k}" for k in start}
     for name, p in b.net.state_dict().items():
         if name in side_names:
@@ -892,7 +906,7 @@ def test_side_variance_heads_change_nothing_else() -> None:
         else:
             assert torch.equal(p, a.net.state_dict()[name]), name
     estimates = b.variance_estimates(b.obs)
-    assert set(estimates) == {"deviation", "td", "dve", "moment"}
+    assert set(estimates) == {cfg.variance_head, *names}
     shape = (cfg.num_envs, cfg.n_options)
     assert all(x.shape == shape and (x >= 0).all() for x in estimates.values())
 
@@ -925,3 +939,37 @@ def test_configs_from_before_the_variance_target_read_as_the_papers() -> None:
         PPOCConfig.from_dict(new)
     with pytest.raises(ValueError, match="variance_target must be one of td, deviation, dve"):
         PPOCConfig(variance_target="moment")  # type: ignore[arg-type]
+
+
+def test_configs_from_before_the_variance_loss_read_as_the_squared_error() -> None:
+    # config.json of version 5 (every committed run) lacks the loss fields: those runs fitted
+    # their variance critics by the squared error, without loss side heads.
+    saved = dataclasses.asdict(PPOCConfig(variance_loss="gamma", side_variance_losses=True))
+    for name in ("variance_loss", "variance_loss_beta", "side_variance_losses"):
+        del saved[name]
+    old = PPOCConfig.from_dict({**saved, "config_version": 5})
+    assert (old.variance_loss, old.variance_loss_beta, old.side_variance_losses) == (
+        "mse",
+        0.5,
+        False,
+    )
+    with pytest.raises(ValueError, match="variance_loss"):
+        PPOCConfig.from_dict({**saved, "config_version": 6})
+
+
+def test_a_log_begun_with_fewer_columns_takes_the_new_ones(tmp_path: Path) -> None:
+    # A run begun by an older safeoc logged fewer diagnostics: resumed, its progress.csv keeps
+    # every old row and gains the new columns (empty in the old rows), instead of rows wider
+    # than its header; a row without an old column leaves that cell empty.
+    from safeoc.deep.training import append_progress
+
+    log = tmp_path / "progress.csv"
+    append_progress(log, {"update": 1, "loss": 0.5})
+    append_progress(log, {"update": 2, "loss": 0.25, "new": 7.0})
+    append_progress(log, {"update": 3, "new": 8.0})
+    assert log.read_text().splitlines() == [
+        "update,loss,new",
+        "1,0.5,",
+        "2,0.25,7.0",
+        "3,,8.0",
+    ]

@@ -126,8 +126,11 @@ def train_critics_only(cfg: PPOCConfig) -> tuple[SafePPOC, OptionPolicy, ExactVa
     return agent, policy, evaluate(policy, model, cfg.gamma)
 
 
-@pytest.mark.parametrize("target", ["td", "deviation"])
-def test_trained_critics_equal_the_exact_mean_and_variance(target: str) -> None:
+@pytest.mark.parametrize(
+    "target, loss",
+    [("td", "mse"), ("deviation", "mse"), ("deviation", "gamma"), ("deviation", "beta-nll")],
+)
+def test_trained_critics_equal_the_exact_mean_and_variance(target: str, loss: str) -> None:
     # 100k steps with the policies fixed: learned Q(s, w) and sigma(s, w) against the exact
     # values of that policy, errors averaged with the expected visits of (s, w) as weights.
     # sigma: within 10% of the exact sigma; Q: within 7% of the return's standard deviation
@@ -141,6 +144,7 @@ def test_trained_critics_equal_the_exact_mean_and_variance(target: str) -> None:
         n_epochs=4,
         total_steps=102_400,
         variance_target=target,
+        variance_loss=loss,
     )
     cfg = PPOCConfig(**{**cfg.__dict__, "learning_rate": 3e-3, "option_ent_coef": 0.0})
     agent, policy, exact = train_critics_only(cfg)

@@ -535,15 +535,38 @@ def reproduce_critic_study_cmd(
         Path | None,
         Opt(help="Also write the Fig. 5 tasks' calibration to this Fig. 5 results folder."),
     ] = None,
+    train: Annotated[
+        Path | None,
+        Opt(help="Train this sweep file's runs in --runs first, checking each at --check-at."),
+    ] = None,
+    check_at: Annotated[
+        str, Opt(help="With --train: the steps at which each run is checked, e.g. 301056,999424.")
+    ] = "301056,999424",
+    workers: Annotated[int, Opt(help="With --train: runs trained at a time.")] = 1,
 ) -> None:
-    """Every variance target against the Monte Carlo oracle, on every run of the study."""
+    """Every variance head against the Monte Carlo oracle, on every run of the study."""
     check_seed(seed)
     try:
         from safeoc.experiments.critic_check import check_settings
-        from safeoc.experiments.critic_study import check_study, study_report
+        from safeoc.experiments.critic_study import check_study, study_report, train_and_check
     except ImportError as err:
         raise UserError(f"needs the 'deep' extra: pip install -e '.[deep]' ({err})") from None
-    if report_only or runs is None:
+    if train is not None:
+        if runs is None:
+            raise UserError("--train needs --runs (the folder of the sweep's runs)")
+        check_settings(states, rollouts, None, prefix="--")
+        steps = parse_steps(check_at)
+        if workers < 1:
+            raise UserError(f"--workers must be at least 1, got {workers}")
+        command = (
+            f"safeoc reproduce critic-study --train {train} --runs {runs} --out {out} "
+            f"--check-at {check_at} --states {states} --rollouts {rollouts} --workers {workers}"
+        )
+        with stopped_by_ctrl_c(lambda: "stopped: the runs resume and the checks filed stay"):
+            summary = train_and_check(
+                train, runs, out, steps, states, rollouts, seed, workers, typer.echo, command
+            )
+    elif report_only or runs is None:
         summary = study_report(out)
     else:
         check_settings(states, rollouts, None, prefix="--")
@@ -557,6 +580,19 @@ def reproduce_critic_study_cmd(
 
         fig5_calibration(out, fig5_out)
         typer.echo(f"wrote {fig5_out}/critic_calibration.json")
+
+
+def parse_steps(text: str) -> tuple[int, ...]:
+    """``--check-at``: positive step counts separated by commas."""
+    try:
+        steps = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise UserError(
+            f"--check-at must be step counts like 301056,999424, got {text!r}"
+        ) from None
+    if not steps or min(steps) < 1:
+        raise UserError(f"--check-at must be positive step counts, got {text!r}")
+    return steps
 
 
 def parse_psi_grid(text: str) -> tuple[float, ...]:

@@ -143,6 +143,47 @@ def arrival_moments(
 VARIANCE_TARGETS = ("td", "deviation", "dve", "moment")
 # Targets psi may act through; "moment" (E[G^2] - Q^2) is a diagnostic head only.
 ACTING_TARGETS = ("td", "deviation", "dve")
+# How a variance head is fitted to its target (``ppoc.variance_loss``); each is minimised at
+# sigma(s, w) = E[R_sigma | s, w], so the loss changes the fit, never what is fitted.
+VARIANCE_LOSSES = ("mse", "gamma", "beta-nll")
+
+
+def head_name(target: str, loss: str) -> str:
+    """A variance head's name: its target, with ``:loss`` where it is not fitted by "mse"
+    (so the heads of runs from before the loss was a setting keep their names).
+
+    Args:
+        target: the head's variance target, one of ``VARIANCE_TARGETS``.
+        loss: its loss, one of ``VARIANCE_LOSSES``.
+
+    Returns:
+        "target" or "target:loss", e.g. "deviation" or "deviation:gamma".
+    """
+    return target if loss == "mse" else f"{target}:{loss}"
+
+
+def head_target(name: str) -> str:
+    """The target of the variance head ``name`` (``head_name``'s first part).
+
+    Args:
+        name: a head's name (``head_name``).
+
+    Returns:
+        Its target, e.g. "deviation" for "deviation:gamma".
+    """
+    return name.split(":")[0]
+
+
+def head_loss(name: str) -> str:
+    """The loss of the variance head ``name`` (``head_name``'s second part, else "mse").
+
+    Args:
+        name: a head's name (``head_name``).
+
+    Returns:
+        Its loss, e.g. "gamma" for "deviation:gamma" and "mse" for "deviation".
+    """
+    return name.split(":")[1] if ":" in name else "mse"
 
 
 def lambda_return_advantages(
@@ -443,8 +484,9 @@ def option_critic_advantages(
         xi: the deliberation cost xi of a switch.
         variance_target: the main head's target, a key of ``VARIANCE_ADVANTAGES``.
         variance_lambda: the lambda of the "deviation" target (main or side head).
-        side: the side heads, name ("td", "deviation", "dve" or "moment") -> (values at s_t,
-            arrival values at s_{t+1}), each of shape (T, N); None for none.
+        side: the side heads, name (``head_name``: "td", "deviation", "dve" or "moment", with
+            ":loss" for another loss than "mse") -> (values at s_t, arrival values at s_{t+1}),
+            each of shape (T, N); None for none.
 
     Returns:
         Arrays of shape (T, N) under the keys ``"a_q"`` (A_Q), ``"a_sigma"`` (A_sigma),
@@ -480,11 +522,12 @@ def option_critic_advantages(
     }
     for name, (x_t, x_end) in (side or {}).items():
         x_next = next_values(x_t, x_end, cut_t)
-        if name == "moment":
+        target = head_target(name)
+        if target == "moment":
             a_x = second_moment_advantages(reward, live, cut_t, q_next, x_t, x_next, gamma, lambda_)
         else:
-            lam = variance_lambda if name == "deviation" else lambda_
-            a_x = VARIANCE_ADVANTAGES[name](delta, live, cut_t, x_t, x_next, gamma, lam)
+            lam = variance_lambda if target == "deviation" else lambda_
+            a_x = VARIANCE_ADVANTAGES[target](delta, live, cut_t, x_t, x_next, gamma, lam)
         out[f"ret_side_{name}"] = a_x + x_t
     return out
 

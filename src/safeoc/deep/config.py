@@ -9,7 +9,7 @@ from typing import Any, Literal
 
 from safeoc.checks import check_bool, check_int, check_number
 from safeoc.io import require_fields
-from safeoc.returns import ACTING_TARGETS, VARIANCE_TARGETS
+from safeoc.returns import ACTING_TARGETS, VARIANCE_LOSSES, VARIANCE_TARGETS, head_name
 
 # From 20 default rollouts the compiled update pays for its first compilation (measured in
 # benchmarks/RESULTS.md: a 40,960-step run ~1.5x faster with the compile cache warm).
@@ -72,11 +72,26 @@ class PPOCConfig:
     lambda-return's variance (reward delta^2, discount (gamma lambda)^2)."""
     variance_lambda: float = 1.0
     """Lambda of the deviation target (1: the return to the rollout's end)."""
+    variance_loss: Literal["mse", "gamma", "beta-nll"] = "mse"
+    """Variance critic's loss: mse, gamma or beta-nll (each fits E[target]; docs/deep.md).
+
+    mse: (sigma - y)^2 / 2, whose gradient is an absolute error, so the few high-variance
+    states dominate it; gamma: the Gamma deviance y / sigma + log sigma, whose gradient is a
+    relative error (1 - y / sigma), so every scale is fitted alike; beta-nll: the gamma loss
+    weighted by a stopped sigma^beta (Seitzer et al., 2022; ``variance_loss_beta``), between
+    the two. All three are minimised, state by state, at sigma = E[y]."""
+    variance_loss_beta: float = 0.5
+    """beta of the beta-nll variance loss (0: the gamma loss; 2: mse's gradient)."""
     side_variance_heads: bool = False
     """Also train every other target's variance critic on the same data, for diagnosis.
 
     Each side head has its own trunk and gradient clip; psi acts through ``variance_target``
     only, so the run is otherwise the same (``safeoc check-critic`` compares all heads)."""
+    side_variance_losses: bool = False
+    """Also train the acting target's variance critic with every other loss, for diagnosis.
+
+    Side heads as ``side_variance_heads``' (own trunk, own clip, read by nothing psi acts
+    through), named ``target:loss``; with ``side_variance_heads`` both sets are trained."""
     network: Literal["auto", "mlp", "cnn", "cnn-shared"] = "auto"
     """Trunks: auto (cnn for H x W x C images, else mlp), mlp, cnn or cnn-shared.
 
@@ -159,6 +174,12 @@ class PPOCConfig:
                 f"variance_target must be one of {', '.join(ACTING_TARGETS)}, "
                 f"got {self.variance_target!r}"
             )
+        if self.variance_loss not in VARIANCE_LOSSES:
+            raise ValueError(
+                f"variance_loss must be one of {', '.join(VARIANCE_LOSSES)}, "
+                f"got {self.variance_loss!r}"
+            )
+        check_number("variance_loss_beta", self.variance_loss_beta, 0.0, 2.0)
         for name in ("gamma", "gae_lambda", "variance_lambda"):
             check_number(name, getattr(self, name), 0.0, 1.0)
         check_number("psi", self.psi, -1e6, 1e6)
@@ -175,6 +196,7 @@ class PPOCConfig:
             "scale_rewards",
             "subprocess_envs",
             "side_variance_heads",
+            "side_variance_losses",
         ):
             check_bool(name, getattr(self, name))
         if self.sign_rewards not in (None, True, False):
@@ -208,11 +230,29 @@ class PPOCConfig:
         return self.n_steps * self.num_envs
 
     @property
+    def variance_head(self) -> str:
+        """The name of the variance head psi acts through (``returns.head_name``)."""
+        return head_name(self.variance_target, self.variance_loss)
+
+    @property
     def side_targets(self) -> tuple[str, ...]:
-        """The targets of the side variance heads (every one but ``variance_target``)."""
-        if not self.side_variance_heads:
-            return ()
-        return tuple(t for t in VARIANCE_TARGETS if t != self.variance_target)
+        """The names of the side variance heads (``returns.head_name``): every other target
+        with the acting head's loss (``side_variance_heads``), then the acting target with every
+        other loss (``side_variance_losses``)."""
+        names = []
+        if self.side_variance_heads:
+            names += [
+                head_name(t, self.variance_loss)
+                for t in VARIANCE_TARGETS
+                if t != self.variance_target
+            ]
+        if self.side_variance_losses:
+            names += [
+                head_name(self.variance_target, loss)
+                for loss in VARIANCE_LOSSES
+                if loss != self.variance_loss
+            ]
+        return tuple(names)
 
     @property
     def compiled(self) -> bool:
@@ -249,6 +289,10 @@ class PPOCConfig:
             data.setdefault("network", "auto")
         if version <= 4:  # written before rewards could be signed: auto, which is off for
             data.setdefault("sign_rewards", None)  # every environment those versions could run
+        if version <= 5:  # written before the variance loss was a setting: the squared error
+            data.setdefault("variance_loss", "mse")
+            data.setdefault("variance_loss_beta", 0.5)
+            data.setdefault("side_variance_losses", False)
         # Written before the compiler was a setting: torch.compile was the one compiled path.
         data.setdefault("compiler", "torch")
         require_fields(data, {f.name for f in fields(cls)}, OPERATIONAL_FIELDS, where)

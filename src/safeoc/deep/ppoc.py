@@ -38,7 +38,13 @@ from safeoc.deep.envs import Image, make_envs
 from safeoc.deep.fused import AdamState, FusedAdamUpdate
 from safeoc.deep.networks import NumpyHeads, OptionCriticNet
 from safeoc.deep.running import RunningMeanStd, scale_rewards, standardise
-from safeoc.returns import arrival_moments, mixture_moments, option_critic_advantages
+from safeoc.returns import (
+    arrival_moments,
+    head_loss,
+    head_target,
+    mixture_moments,
+    option_critic_advantages,
+)
 
 CHECKPOINT_KIND = "safeoc-ppoc-v2"
 
@@ -209,13 +215,14 @@ class SafePPOC:
         ``obs``, (B, W) each, keyed by its target's name: the one psi acts through and the side
         heads trained beside it for diagnosis."""
         h = NumpyHeads(self.net)(obs)
-        out = {self.cfg.variance_target: h["sigma"]}
+        out = {self.cfg.variance_head: h["sigma"]}
         if self.cfg.side_targets:
             with torch.no_grad():
                 side = self.net.side_sigma(torch.as_tensor(obs, dtype=torch.float32)).double()
             for k, name in enumerate(self.cfg.side_targets):
                 x = side[:, k].numpy()
-                out[name] = np.maximum(x - h["q"] ** 2, 0.0) if name == "moment" else x
+                moment = head_target(name) == "moment"
+                out[name] = np.maximum(x - h["q"] ** 2, 0.0) if moment else x
         return out
 
     def at_arrival(
@@ -257,7 +264,7 @@ class SafePPOC:
         now, arriving = at_s.numpy()[rows, :, option], np.empty((len(option), at_s.shape[1]))
         for k, name in enumerate(self.cfg.side_targets):
             x = at_next[:, k].double().numpy()
-            if name == "moment":
+            if head_target(name) == "moment":
                 u, sigma_u, _, _ = self.arrival({**h, "x": x - h["q"] ** 2}, option, "x")
                 arriving[:, k] = sigma_u + u**2
             else:
@@ -420,11 +427,15 @@ class SafePPOC:
             )
 
         value = 0.5 * ((h["q"][rows, options] - mb.ret_q) ** 2).mean()
-        variance = 0.5 * ((h["sigma"][rows, options] - mb.ret_sigma) ** 2).mean()
+        variance = variance_loss(
+            h["sigma"][rows, options], mb.ret_sigma, cfg.variance_loss, cfg.variance_loss_beta
+        )
         side_variance = torch.zeros(())
         if net.side_targets:
             side = net.side_sigma(mb.obs)[rows, :, options]
-            side_variance = 0.5 * ((side - mb.ret_side) ** 2).mean(0).sum()
+            side_variance = side_variance_loss(
+                side, mb.ret_side, tuple(map(head_loss, net.side_targets)), cfg.variance_loss_beta
+            )
 
         term = torch.zeros(())
         if cfg.n_options > 1:
@@ -482,6 +493,7 @@ class SafePPOC:
         count = cfg.n_epochs * cfg.n_minibatches
         stats = dict(zip(TERM_NAMES, (sums / count).tolist(), strict=True))
         stats |= rollout_diagnostics(ro, extra, cfg.psi)
+        stats |= side_head_fits(ro, extra, cfg.side_targets)
         if self.fused.ahead is not None:  # which updates ran the package (the first may not)
             stats["aot_update"] = float(self.fused.kind == "aot")
         for w in range(cfg.n_options):
@@ -557,6 +569,49 @@ class SafePPOC:
         self.global_step, self.update = int(state["global_step"]), int(state["update"])
 
 
+SIGMA_FLOOR = 1e-8  # added to sigma inside the gamma and beta-nll losses: log 0 never occurs
+
+
+def variance_loss(sigma: torch.Tensor, y: torch.Tensor, loss: str, beta: float) -> torch.Tensor:
+    """One variance head's loss on a minibatch, the mean over its rows of
+
+        mse:       (sigma - y)^2 / 2
+        gamma:     y / s + log s,                 s = sigma + SIGMA_FLOOR
+        beta-nll:  sg(s)^beta (y / s + log s)     (Seitzer et al., 2022; sg: stopped gradient)
+
+    Each is minimised, state by state, at sigma = E[y | s, w] (for the last two, less the floor
+    of 1e-8): d/dsigma is (sigma - y) for mse and sg(s)^beta (s - y) / s^2 for the others, zero
+    in expectation exactly there. With sigma = softplus(z), d/dz of the gamma loss is
+    sigmoid(z) (1 - y / s) / s ~ (1 - y / s) where sigma is small: a relative error, so a
+    state of variance 0.01 is fitted as surely as one of 1 (mse's (sigma - y) sigmoid(z) fades
+    there). ``y`` is a variance target (>= 0; clipped at 0 against rounding)."""
+    if loss == "mse":
+        return 0.5 * ((sigma - y) ** 2).mean()
+    s = sigma + SIGMA_FLOOR
+    deviance = y.clamp_min(0.0) / s + torch.log(s)
+    if loss == "beta-nll":
+        deviance = deviance * s.detach() ** beta
+    elif loss != "gamma":
+        raise ValueError(f"unknown variance loss {loss!r}")
+    return deviance.mean()
+
+
+def side_variance_loss(
+    side: torch.Tensor, y: torch.Tensor, losses: tuple[str, ...], beta: float
+) -> torch.Tensor:
+    """The side heads' losses summed, (B, K) values and targets, head k by ``losses[k]``
+    (``variance_loss``); the squared-error heads together, as one mean per column."""
+    mse = [k for k, loss in enumerate(losses) if loss == "mse"]
+    total = torch.zeros(())
+    if mse:
+        picked = slice(None) if len(mse) == len(losses) else torch.tensor(mse)
+        total = 0.5 * ((side[:, picked] - y[:, picked]) ** 2).mean(0).sum()
+    for k, loss in enumerate(losses):
+        if loss != "mse":
+            total = total + variance_loss(side[:, k], y[:, k], loss, beta)
+    return total
+
+
 LOG_2PI = math.log(2.0 * math.pi)
 # The loss terms ``SafePPOC.losses`` returns, in the order the update steps return them.
 TERM_NAMES = (
@@ -629,6 +684,28 @@ def explained_variance(prediction: np.ndarray, target: np.ndarray) -> float:
     return float("nan") if var == 0 else 1.0 - float(np.var(target - prediction)) / var
 
 
+def log_target_over_sigma(sigma: np.ndarray, target: np.ndarray) -> float:
+    """log mean(y / sigma) over a rollout's rows: 0 when the head fits E[y] at every state in
+    relative terms (E[y | s] / sigma(s) = 1), whatever the scale; > 0 when it is too small
+    where its targets are, < 0 too large."""
+    ratio = np.maximum(target, 0.0) / np.maximum(sigma, 1e-12)
+    return float(np.log(max(float(ratio.mean()), 1e-300)))
+
+
+def side_head_fits(
+    ro: Rollout, extra: dict[str, np.ndarray], names: tuple[str, ...]
+) -> dict[str, float]:
+    """Per side head: the explained variance of its targets and ``log_target_over_sigma``."""
+    if ro.side is None:
+        return {}
+    out = {}
+    for k, name in enumerate(names):
+        x, y = ro.side[..., k], extra[f"ret_side_{name}"]  # for "moment": E[G^2], its own
+        out[f"explained_variance_side_{name}"] = explained_variance(x, y)
+        out[f"log_target_over_sigma_side_{name}"] = log_target_over_sigma(x, y)
+    return out
+
+
 def rollout_diagnostics(ro: Rollout, extra: dict[str, np.ndarray], psi: float) -> dict[str, float]:
     """What the variance penalty does to one rollout, and how well the critics fit it:
     std(psi A_sigma) / std(A_Q), corr(A_Q - psi A_sigma, A_Q), the explained variance of the
@@ -646,6 +723,7 @@ def rollout_diagnostics(ro: Rollout, extra: dict[str, np.ndarray], psi: float) -
         "adv_corr": corr,
         "explained_variance_q": explained_variance(ro.q, extra["ret_q"]),
         "explained_variance_sigma": explained_variance(ro.sigma, extra["ret_sigma"]),
+        "log_target_over_sigma": log_target_over_sigma(ro.sigma, extra["ret_sigma"]),
         "sigma_mean": float(ro.sigma.mean()),
         "return_deviation_mean": float(extra["ret_dev1"].mean()),
         "sigma_over_return_deviation": float(

@@ -233,13 +233,37 @@ def metric_group(key: str) -> str:
 
 
 def append_progress(path: Path, row: dict[str, Any]) -> None:
-    """Append one row to the CSV log (header on first write)."""
-    new = not path.exists()
+    """Append one row to the CSV log (header on first write), in the log's column order, empty
+    where the row lacks one. A log without some of the row's columns (a run begun by an older
+    safeoc, which logged fewer diagnostics) is rewritten first with the columns of both, the
+    old first, the cells it lacks empty."""
+    header = read_header(path)
+    if header is not None and not set(row) <= set(header):
+        columns = header + [k for k in row if k not in header]
+        with path.open(newline="") as f:
+            rows = list(csv.DictReader(f))
+
+        def write(tmp: Path) -> None:
+            with tmp.open("w", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=columns, restval="")
+                writer.writeheader()
+                writer.writerows(rows)
+
+        atomic_write(path, write)
+        header = columns
     with path.open("a", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(row))
-        if new:
+        writer = csv.DictWriter(f, fieldnames=header or list(row), restval="")
+        if header is None:
             writer.writeheader()
         writer.writerow(row)
+
+
+def read_header(path: Path) -> list[str] | None:
+    """The column names of a CSV log, or None when there is none yet."""
+    if not path.exists():
+        return None
+    with path.open(newline="") as f:
+        return next(csv.reader(f), None)
 
 
 def truncate_progress(path: Path, update: int) -> None:

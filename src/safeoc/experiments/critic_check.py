@@ -50,7 +50,7 @@ from safeoc.deep.envstate import can_snapshot, reseed, restore, snapshot
 from safeoc.deep.networks import NumpyHeads
 from safeoc.io import write_json, written_together
 from safeoc.plotting.calibration import save_calibration_figure
-from safeoc.returns import sample_moments
+from safeoc.returns import head_target, sample_moments
 from safeoc.runs import RunFolder
 
 if TYPE_CHECKING:
@@ -222,13 +222,17 @@ def rollout_envs(cfg: PPOCConfig, count: int) -> list[gym.Env]:
 
 @dataclass
 class Rollouts:
-    """The roll-outs from one state: return G (scaled-reward units), steps taken, and whether
-    each ended by the episode's termination (else: at the horizon, or truncated by the
-    environment itself)."""
+    """The roll-outs from one state: return G (scaled-reward units), steps taken, whether each
+    ended by the episode's termination (else: at the horizon, or truncated by the environment
+    itself), and sum_k c^k delta_k^2 of the mean critic's TD errors along each, for c = gamma^2
+    (``td_sums``: the fixed point of the paper's target) and c = (gamma lambda)^2
+    (``dve_sums``: of the dve target)."""
 
     returns: np.ndarray
     lengths: np.ndarray
     terminated: np.ndarray
+    td_sums: np.ndarray
+    dve_sums: np.ndarray
 
 
 def rollout_returns(
@@ -236,7 +240,10 @@ def rollout_returns(
 ) -> Rollouts:
     """One roll-out per environment of ``envs`` from ``visit`` (state number ``index``), all
     stepped together: G = sum_t gamma^t r'_t, r'_t the scaled reward less xi where the option
-    is switched at the next step (see the module docstring)."""
+    is switched at the next step (see the module docstring). Along each, the TD errors of
+    the mean critic as training forms them, delta_t = r'_t + gamma Q(s_{t+1}, w_{t+1}) -
+    Q(s_t, w_t) (the next option sampled; no next value after termination or at the horizon,
+    where the weight left is below gamma^(2H) < 1e-8), summed as sum_t c^t delta_t^2."""
     cfg = agent.cfg
     m = len(envs)
     for j, env in enumerate(envs):
@@ -254,6 +261,9 @@ def rollout_returns(
     terminated = np.zeros(m, dtype=bool)
     live = np.arange(m)
     discount, previous = 1.0, 0.0
+    c = np.array([gamma**2, (gamma * cfg.gae_lambda) ** 2])  # td, dve
+    sums, weight = np.zeros((2, m)), np.ones(2)  # weight: c^(t-1) at step t
+    q_prev, r_prev = np.zeros(m), np.zeros(m)  # Q(s_{t-1}, w_{t-1}) and r'_{t-1}
     for t in range(horizon):
         # At s itself (t = 0) the termination decision is made: w stays in control.
         step = act(
@@ -261,6 +271,12 @@ def rollout_returns(
         )
         if t > 0 and xi != 0.0:
             returns[live] -= xi * previous * step["switch"]
+            r_prev[live] -= xi * step["switch"]
+        if t > 0:
+            delta = r_prev[live] + gamma * step["q"] - q_prev[live]
+            sums[:, live] += weight[:, None] * delta**2
+            weight = weight * c
+        q_prev[live] = step["q"]
         option[live] = step["option"]
         actions = env_actions(agent, space, step["action"])
         rewards = np.empty(len(live))
@@ -271,14 +287,19 @@ def rollout_returns(
             rewards[k], done[k] = reward, term or trunc
             terminated[j] = term
             raws.append(raw)
-        returns[live] += discount * scaled_rewards(agent, rewards)
+        r_prev[live] = scaled_rewards(agent, rewards)
+        returns[live] += discount * r_prev[live]
         lengths[live] += 1
         obs[live] = agent.normalise(np.asarray(raws, dtype=np.float64), update=False)
+        ended = live[done]  # their last TD error: no next value
+        sums[:, ended] += weight[:, None] * (r_prev[ended] - q_prev[ended]) ** 2
         live = live[~done]
         if not len(live):
             break
         previous, discount = discount, discount * gamma
-    return Rollouts(returns, lengths, terminated)
+    else:  # at the horizon
+        sums[:, live] += weight[:, None] * (r_prev[live] - q_prev[live]) ** 2
+    return Rollouts(returns, lengths, terminated, sums[0], sums[1])
 
 
 # -- 4. per-state moments --------------------------------------------------------------------
@@ -305,9 +326,33 @@ class Measurement:
     terminated: np.ndarray  # (K, M)
     horizon: int
     seconds: float  # wall time of the roll-outs
+    td_sums: np.ndarray  # (K, M): sum_t gamma^2t delta_t^2 along each roll-out
+    dve_sums: np.ndarray  # (K, M): sum_t (gamma lambda)^2t delta_t^2
 
     def moments(self) -> dict[str, np.ndarray]:
         return mc_moments(self.returns)  # type: ignore[return-value]
+
+    def target_means(self, variance_lambda: float) -> dict[str, np.ndarray]:
+        """Per head (as ``estimates``), the mean over the roll-outs of the target it is
+        trained on, as a variance, (K,): what the head converges to at these states, against
+        which its fit is judged apart from its target's bias (``returns.head_target``):
+
+            deviation (lambda 1)   mean (G - Q)^2
+            td                     mean sum_t gamma^2t delta_t^2
+            dve                    mean sum_t (gamma lambda)^2t delta_t^2
+            moment                 mean G^2 - Q^2
+
+        nan for a deviation target of lambda < 1 (its bootstrapped mixture is not measured)."""
+        g, q = self.returns, self.q[:, None]
+        by_target = {
+            "deviation": ((g - q) ** 2).mean(axis=1)
+            if variance_lambda == 1.0
+            else np.full(len(self.q), np.nan),
+            "td": self.td_sums.mean(axis=1),
+            "dve": self.dve_sums.mean(axis=1),
+            "moment": (g**2).mean(axis=1) - self.q**2,
+        }
+        return {name: by_target[head_target(name)] for name in self.estimates}
 
 
 def measure(
@@ -353,6 +398,8 @@ def measure(
         terminated=np.stack([r.terminated for r in results]),
         horizon=h,
         seconds=time.perf_counter() - start,
+        td_sums=np.stack([r.td_sums for r in results]),
+        dve_sums=np.stack([r.dve_sums for r in results]),
     )
 
 
@@ -391,6 +438,18 @@ def estimator_summary(estimate: np.ndarray, target: np.ndarray) -> dict[str, Any
     }
 
 
+def target_ratios(target: np.ndarray, mc_var: np.ndarray) -> dict[str, float]:
+    """A head's training target against the MC variance: the median over the states of
+    target / MC variance and mean target / mean MC variance (nan where none is finite)."""
+    ok = np.isfinite(target) & (mc_var > 0)
+    if not ok.any():
+        return {"target_median_ratio": math.nan, "target_mean_ratio": math.nan}
+    return {
+        "target_median_ratio": float(np.median(target[ok] / mc_var[ok])),
+        "target_mean_ratio": float(target[ok].mean() / mc_var[ok].mean()),
+    }
+
+
 def calibrated(
     summary: dict[str, Any], low: float = 0.67, high: float = 1.5, within: float = 0.7
 ) -> bool:
@@ -409,11 +468,16 @@ def summarise(
     mc_var: np.ndarray,
     se_var: np.ndarray | None = None,
     rollouts: int | None = None,
+    targets: dict[str, np.ndarray] | None = None,
 ) -> dict[str, Any]:
     """Q against the MC mean, every variance estimate and the constant baseline (the mean MC
     variance over the states) against the MC variance, each with its verdict; the median of
     (Q - MC mean)^2 / MC variance (how far an estimator that regresses (G - Q)^2 sits above
-    the variance, since E[(G - Q)^2] = Var + (Q - mean)^2; Monte Carlo noise alone adds 1/M)."""
+    the variance, since E[(G - Q)^2] = Var + (Q - mean)^2; Monte Carlo noise alone adds 1/M).
+    With ``targets`` (``Measurement.target_means``), each head's summary also holds its own
+    target's mean over the MC variance (median over the states, ``target_median_ratio``, and
+    the ratio of the means, ``target_mean_ratio``): a head whose target is near 1 but which
+    is not fits badly; one whose target is off learns a biased target."""
     mc_var = np.asarray(mc_var, dtype=np.float64)
     baseline = float(mc_var.mean())
     heads = {name: np.asarray(v, dtype=np.float64) for name, v in estimates.items()}
@@ -422,6 +486,8 @@ def summarise(
     q_summary = estimator_summary(q, mc_mean)
     for s in (q_summary, *variance.values()):
         s["calibrated"] = calibrated(s)
+    for name, target in (targets or {}).items():
+        variance[name] |= target_ratios(np.asarray(target, dtype=np.float64), mc_var)
     positive = mc_var > 0
     error = (np.asarray(q) - np.asarray(mc_mean)) ** 2
     out: dict[str, Any] = {
@@ -441,9 +507,10 @@ def summarise(
     return out
 
 
-def state_rows(m: Measurement) -> list[dict[str, Any]]:
-    """One JSON row per state: where it was visited, its option, the critics' estimates, the
-    Monte Carlo moments and how its roll-outs ended."""
+def state_rows(m: Measurement, targets: dict[str, np.ndarray]) -> list[dict[str, Any]]:
+    """One JSON row per state: where it was visited, its option, the critics' estimates and
+    their targets' means (``Measurement.target_means``), the Monte Carlo moments and how its
+    roll-outs ended."""
     mom = m.moments()
     rows = []
     for i, v in enumerate(m.visits):
@@ -454,6 +521,7 @@ def state_rows(m: Measurement) -> list[dict[str, Any]]:
                 "option": v.option,
                 "q": float(m.q[i]),
                 "variance_estimates": {k: float(e[i]) for k, e in m.estimates.items()},
+                "target_means": {k: float(e[i]) for k, e in targets.items()},
                 **{k: float(mom[k][i]) for k in ("mc_mean", "se_mean", "mc_var", "se_var")},
                 "rollouts_terminated": int(m.terminated[i].sum()),
                 "mean_rollout_length": float(m.lengths[i].mean()),
@@ -503,7 +571,10 @@ def check_critic(
     agent = load_agent(Path(run))
     m = measure(agent, states, rollouts, seed, h, progress)
     mom = m.moments()
-    summary = summarise(m.q, m.estimates, mom["mc_mean"], mom["mc_var"], mom["se_var"], rollouts)
+    targets = m.target_means(cfg.variance_lambda)
+    summary = summarise(
+        m.q, m.estimates, mom["mc_mean"], mom["mc_var"], mom["se_var"], rollouts, targets
+    )
     steps = int(m.lengths.sum())
     result: dict[str, Any] = {
         "run": str(run),
@@ -527,7 +598,7 @@ def check_critic(
             "variance_standard_error": "sqrt((m4 - s^4 (M-3)/(M-1)) / M)",
             "verdict": "median ratio in [0.67, 1.5] and >= 70% of states within a factor 2",
         },
-        "rows": state_rows(m),
+        "rows": state_rows(m, targets),
         "summary": summary,
         "cost": {
             "env_steps": steps,
@@ -593,22 +664,28 @@ def summary_table(result: dict[str, Any]) -> str:
         f"{cfg['states']} states x {cfg['rollouts']} roll-outs, horizon {cfg['horizon']}, "
         f"returns in {cfg['units']} units",
         f"{'estimator':<20} {'median ratio':>12} {'IQR of ratio':>18} {'within x2':>9} "
-        f"{'Spearman':>8}  verdict",
+        f"{'Spearman':>8} {'target/MC':>9}  verdict",
     ]
     named = [("Q (mean)", s["q"])]
     named += [(f"sigma {k}", v) for k, v in s["variance"].items()]
     for name, e in named:
         low, high = e["ratio_iqr"]
         share = "nan" if e["within_factor_2"] is None else f"{100 * e['within_factor_2']:.0f}%"
+        target = num(e["target_median_ratio"]) if "target_median_ratio" in e else "-"
         lines.append(
             f"{name:<20} {num(e['median_ratio']):>12} {f'[{num(low)}, {num(high)}]':>18} "
-            f"{share:>9} {num(e['spearman'], '.2f'):>8}  "
+            f"{share:>9} {num(e['spearman'], '.2f'):>8} {target:>9}  "
             f"{'calibrated' if e['calibrated'] else 'NOT calibrated'}"
         )
     noise = s.get("q_squared_error_over_variance_mc_noise")
     lines.append(
         f"median (Q - MC mean)^2 / MC variance: {num(s['q_squared_error_over_variance_median'])}"
         + (f" (Monte Carlo noise alone: {num(noise)})" if noise is not None else "")
+    )
+    lines.append(
+        "target/MC: the median over the states of the head's own training target (its mean "
+        "over the roll-outs) / MC variance: near 1 with a ratio far from 1, the head does not "
+        "fit its target; far from 1, the target itself is biased"
     )
     lines += noise_hints(result)
     cost = result["cost"]

@@ -43,28 +43,127 @@ def check_study(
 ) -> dict[str, Any]:
     """Check every run's critics at its current checkpoint (skipping a run already checked at
     that step) and rebuild the report."""
+    for run in study_runs(runs_dir):
+        check_run(run, out, states, rollouts, seed, echo, progress)
+    return study_report(out)
+
+
+def check_run(
+    run: Path,
+    out: Path,
+    states: int,
+    rollouts: int,
+    seed: int,
+    echo: Callable[[str], None] = print,
+    progress: bool = False,
+) -> Path:
+    """Check one run's critics at its current checkpoint and file the result, with the run's
+    config and progress log, under ``OUT/runs/<run>/step_<step>/`` (nothing when filed there
+    already); returns that folder."""
     import tempfile
 
     from safeoc.deep.training import TRAINER, load_checkpoint
     from safeoc.experiments.critic_check import check_critic, summary_table
 
-    for run in study_runs(runs_dir):
-        with tempfile.TemporaryDirectory() as tmp:
-            # A still-running run rewrites its checkpoint: check a copy of it.
-            frozen = Path(tmp) / run.name
-            shutil.copytree(run, frozen, ignore=shutil.ignore_patterns("tb", ".lock"))
-            step = int(load_checkpoint(RunFolder(frozen).checkpoint_file(TRAINER))["global_step"])
-            where = out / "runs" / run.name / f"step_{step:07d}"
-            if (where / CHECK_FILE).is_file():
-                continue
-            echo(f"check-critic {run.name} at step {step:,}")
-            result = check_critic(frozen, states, rollouts, seed, out=where, progress=progress)
-            result["run"] = str(run)  # the run, not its temporary copy
-            write_json(where / CHECK_FILE, {k: v for k, v in result.items() if k != "folder"})
-            echo(summary_table(result))
-            shutil.copyfile(frozen / "config.json", where.parent / "config.json")
-            write_text(where / "progress.csv", progress_until(frozen / "progress.csv", step))
+    with tempfile.TemporaryDirectory() as tmp:
+        # A still-running run rewrites its checkpoint: check a copy of it.
+        frozen = Path(tmp) / run.name
+        shutil.copytree(run, frozen, ignore=shutil.ignore_patterns("tb", ".lock"))
+        step = int(load_checkpoint(RunFolder(frozen).checkpoint_file(TRAINER))["global_step"])
+        where = out / "runs" / run.name / f"step_{step:07d}"
+        if (where / CHECK_FILE).is_file():
+            return where
+        echo(f"check-critic {run.name} at step {step:,}")
+        result = check_critic(frozen, states, rollouts, seed, out=where, progress=progress)
+        result["run"] = str(run)  # the run, not its temporary copy
+        write_json(where / CHECK_FILE, {k: v for k, v in result.items() if k != "folder"})
+        echo(summary_table(result))
+        shutil.copyfile(frozen / "config.json", where.parent / "config.json")
+        write_text(where / "progress.csv", progress_until(frozen / "progress.csv", step))
+    return where
+
+
+def train_and_check(
+    sweep_file: Path,
+    runs_dir: Path,
+    out: Path,
+    at_steps: tuple[int, ...],
+    states: int,
+    rollouts: int,
+    seed: int = 0,
+    workers: int = 1,
+    echo: Callable[[str], None] = print,
+    command: str = "",
+) -> dict[str, Any]:
+    """Train the runs of ``sweep_file`` in ``runs_dir`` (resuming any begun), each stopped at
+    the first update at or after every step of ``at_steps`` to check its critics there
+    (``check_run``), then trained to its end; ``workers`` runs at a time. Resumable: a run
+    resumes from its checkpoint and a filed check is not made again. ``OUT/study.json``
+    records the study (``command`` and the report-only one) for its report."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from safeoc.experiments.sweeps import load_sweep, single_thread
+
+    sweep = load_sweep(sweep_file, runs_dir)
+    if sweep.trainer != "deep":
+        raise ValueError(f"{sweep_file}: the critic study checks deep runs, not {sweep.trainer!r}")
+    write_json(
+        out / STUDY_FILE,
+        {
+            "title": f"The variance heads of {sweep.name} against the Monte Carlo oracle",
+            "commands": [
+                command or f"safeoc reproduce critic-study --train {sweep_file} ...",
+                f"safeoc reproduce critic-study --out {out} --report-only",
+            ],
+            "design": f"The runs of `{sweep_file}`, their variance heads trained side by side "
+            "on the same data (psi acts through the run's `variance_target` fitted by its "
+            "`variance_loss`; the side heads, other losses or targets, only observe).",
+        },
+    )
+    jobs = [(spec, tuple(sorted(at_steps)), out, states, rollouts, seed) for spec in sweep.runs]
+    with ProcessPoolExecutor(max_workers=workers, initializer=single_thread) as pool:
+        for n, folder in enumerate(pool.map(stage_run, jobs), start=1):
+            echo(f"[{n}/{len(jobs)}] trained and checked {folder.name}")
     return study_report(out)
+
+
+def stage_run(job: tuple[Any, tuple[int, ...], Path, int, int, int]) -> Path:
+    """One run of ``train_and_check``: train to each checked update, check, train to the end."""
+    import math
+
+    from safeoc.experiments.sweeps import build_config, check_run_settings
+
+    spec, at_steps, out, states, rollouts, seed = job
+    folder, cfg = Path(spec.folder), build_config("deep", spec.config)
+    check_run_settings(folder, "deep", cfg)
+    checks = sorted({min(math.ceil(step / cfg.batch_size), cfg.n_updates) for step in at_steps})
+    for goal in (*checks, cfg.n_updates):
+        train_until(folder, cfg, goal)
+        if goal in checks:
+            where = check_run(folder, out, states, rollouts, seed, echo=lambda line: None)
+            print(f"{folder.name}: checked at update {goal} ({where})", flush=True)
+    return folder
+
+
+def train_until(folder: Path, cfg: Any, update: int) -> None:
+    """Train the run in ``folder`` (a new one with ``cfg``, or resumed) until ``update``."""
+    from safeoc.deep.training import TRAINER, load_checkpoint, train_deep
+
+    run = RunFolder(folder)
+    done = None
+    if run.has_checkpoint(TRAINER):
+        done = int(load_checkpoint(run.checkpoint_file(TRAINER))["update"])
+    if done is not None and done >= update:
+        return
+    train_deep(
+        folder,
+        None if done is not None else cfg,
+        resume=done is not None,
+        overwrite=done is None,
+        progress=False,
+        tensorboard=False,
+        max_updates=update - (done or 0),
+    )
 
 
 def progress_until(path: Path, step: int) -> str:
@@ -123,32 +222,54 @@ def fmt(x: Any, spec: str = ".2f") -> str:
 
 
 def cell(e: dict[str, Any], mean_ratio: float | None) -> str:
-    """median ratio [IQR], share within a factor 2, Spearman, ratio of the means, verdict."""
+    """median ratio [IQR], share within a factor 2, Spearman, ratio of the means, the head's
+    own target / MC variance (checks that measured it), verdict."""
     low, high = e["ratio_iqr"]
     share = "-" if e["within_factor_2"] is None else f"{100 * e['within_factor_2']:.0f}%"
     mark = " **ok**" if e["calibrated"] else ""
     means = "" if mean_ratio is None else f", means {fmt(mean_ratio)}"
+    target = f", target {fmt(e['target_median_ratio'])}" if "target_median_ratio" in e else ""
     return (
         f"{fmt(e['median_ratio'])} [{fmt(low)}, {fmt(high)}], {share}, "
-        f"rho {fmt(e['spearman'])}{means}{mark}"
+        f"rho {fmt(e['spearman'])}{means}{target}{mark}"
     )
+
+
+def head_order(rows: list[dict[str, Any]]) -> list[str]:
+    """The heads of the filed checks: ``TARGET_ORDER``'s first, then the others (heads fitted
+    by another loss, ``target:loss``) by name, the constant predictor last."""
+    found = {name for r in rows for name in r["summary"]["variance"]}
+    known = [t for t in TARGET_ORDER if t in found and t != "constant"]
+    others = sorted(found - set(TARGET_ORDER))
+    return known + others + (["constant"] if "constant" in found else [])
+
+
+STUDY_FILE = "study.json"  # the commands and the description of a study other than the first
+FIRST_STUDY = {
+    "title": "Which variance target measures the return's variance: the Monte Carlo oracle",
+    "commands": [
+        "safeoc sweep examples/sweeps/critic_study.toml --out runs/critic_study --workers 2",
+        "safeoc reproduce critic-study --runs runs/critic_study --out results/critic_study",
+        "safeoc reproduce critic-study --out results/critic_study --report-only",
+    ],
+    "design": "One run per task and psi, every target's variance critic trained side by side on "
+    "the same data (psi acts through the `deviation` target; the others only observe).",
+}
 
 
 def study_report(out: Path) -> dict[str, Any]:
     """``OUT/report.md`` and ``OUT/summary.json`` from the filed checks."""
     rows = collect_checks(out)
-    targets = [t for t in TARGET_ORDER if any(t in r["summary"]["variance"] for r in rows)]
+    targets = head_order(rows)
+    study = read_json(out / STUDY_FILE) if (out / STUDY_FILE).is_file() else FIRST_STUDY
     lines = [
-        "# Which variance target measures the return's variance: the Monte Carlo oracle",
+        f"# {study['title']}",
         "",
         "```",
-        "safeoc sweep examples/sweeps/critic_study.toml --out runs/critic_study --workers 2",
-        "safeoc reproduce critic-study --runs runs/critic_study --out results/critic_study",
-        "safeoc reproduce critic-study --out results/critic_study --report-only",
+        *study["commands"],
         "```",
         "",
-        "One run per task and psi, every target's variance critic trained side by side on the "
-        "same data (psi acts through the `deviation` target; the others only observe). For "
+        f"{study['design']} For "
         "each run's checkpoint, `safeoc check-critic` draws K states from the agent's own "
         "trajectories and rolls the agent out M times from each restored simulator state "
         "(options, terminations and re-choices included; normalisation frozen; no time limit; "
@@ -161,7 +282,16 @@ def study_report(out: Path) -> dict[str, Any]:
         "`floor` is the median of (Q - MC mean)^2 / MC variance, the bias above 1 that any "
         'target regressing (G - Q)^2 must carry (docs/deep.md, "Variance targets"); '
         "`length`: the mean length of the roll-outs (they end when the episode terminates); "
-        "`return`: the run's logged training return at the check (undiscounted, raw reward).",
+        "`return`: the run's logged training return at the check (undiscounted, raw reward)."
+        + (
+            " `target` (checks that measured it): the median over the states of the head's own "
+            "training target, its mean over the roll-outs, / MC variance: near 1 with a ratio "
+            "far from 1, the head does not fit its target; far from 1, the target is biased."
+            if any(
+                "target_median_ratio" in e for r in rows for e in r["summary"]["variance"].values()
+            )
+            else ""
+        ),
         "",
         "| task | psi | step | return | length | K x M | " + " | ".join(targets) + " | Q | floor |",
         "|---|---|---|---|---|---|" + "---|" * len(targets) + "---|---|",
