@@ -73,8 +73,9 @@ def timed_run(
 
 
 def wait_for_builds() -> None:
-    """Until no ``python -m safeoc.deep.aot`` child of an earlier run is left."""
-    while subprocess.run(["pgrep", "-f", "safeoc.deep.aot"], capture_output=True).returncode == 0:
+    """Until no ``python -m safeoc.deep.aot_build`` child of an earlier run is left."""
+    builds = ["pgrep", "-f", "safeoc.deep.aot_build"]
+    while subprocess.run(builds, capture_output=True).returncode == 0:
         time.sleep(1.0)
 
 

@@ -138,7 +138,9 @@ def main() -> None:
             [*command, *options, "--out", str(run), "--no-progress", "--no-tensorboard"], cache
         )
         if cache:  # a build the run left unfinished would run beside the next timings
-            subprocess.run(["pkill", "-f", f"safeoc.deep.aot {cache['TORCHINDUCTOR_CACHE_DIR']}"])
+            subprocess.run(
+                ["pkill", "-f", f"safeoc.deep.aot_build {cache['TORCHINDUCTOR_CACHE_DIR']}"]
+            )
         with (run / "progress.csv").open(newline="") as f:
             rows = list(csv.DictReader(f))
         timing = Path(tmp) / "sb3.json"

@@ -25,11 +25,10 @@ from safeoc.deep.aot import (
     AheadOfTime,
     building_marker,
     cache_root,
-    example_for_config,
     expected_build_time,
-    functional_step,
     graph_settings,
 )
+from safeoc.deep.aot_build import example_for_config, functional_step
 from safeoc.deep.config import PPOCConfig
 from safeoc.deep.fused import ISA_MARKER, remember_vector_isa, trust_probed_vector_isa
 from safeoc.deep.ppoc import SafePPOC

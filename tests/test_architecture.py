@@ -80,3 +80,61 @@ def test_the_rule_catches_an_import_upwards_and_a_module_outside_the_rooms(
         "safeoc.deep.x (deep) imports safeoc.tabular.train (tabular)",
         "safeoc.stray is in no room of docs/architecture.md",
     ]
+
+
+def module_graph(src: Path) -> dict[str, set[str]]:
+    """Each module of the package under ``src`` and the package's modules it imports (at the
+    top or inside a function; ``from safeoc.x import y`` counts as an import of safeoc.x, or
+    of safeoc.x.y where that is a module)."""
+    names = {
+        ".".join(path.relative_to(src).with_suffix("").parts).removesuffix(".__init__"): path
+        for path in (src / "safeoc").rglob("*.py")
+    }
+    graph = {}
+    for name, path in names.items():
+        targets = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module in names:
+                subs = {f"{node.module}.{a.name}" for a in node.names} & set(names)
+                targets |= subs or {node.module}
+            elif isinstance(node, ast.Import):
+                targets |= {a.name for a in node.names if a.name in names}
+        graph[name] = targets - {name}
+    return graph
+
+
+def import_circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The circles of imports among modules other than the package itself (``safeoc``,
+    whose ``__init__`` registers what the rooms below offer), each from its first module in
+    sorted order."""
+    circles = []
+    done: set[str] = set()
+
+    def visit(node: str, path: list[str]) -> None:
+        for nxt in sorted(graph.get(node, ())):
+            if nxt == "safeoc":
+                continue
+            if nxt in path:
+                circle = path[path.index(nxt) :]
+                start = circle.index(min(circle))
+                circle = circle[start:] + circle[:start]
+                if circle not in circles:
+                    circles.append(circle)
+            elif nxt not in done:
+                visit(nxt, [*path, nxt])
+        done.add(node)
+
+    for name in sorted(graph):
+        if name != "safeoc" and name not in done:
+            visit(name, [name])
+    return circles
+
+
+def test_no_module_imports_itself_through_others() -> None:
+    assert import_circles(module_graph(SRC)) == []
+
+
+def test_the_circle_check_sees_a_circle() -> None:
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}, "safeoc": {"a"}, "e": {"safeoc"}}
+    assert import_circles(graph) == [["a", "b", "c"]]
+    assert import_circles({"a": {"b"}, "b": set()}) == []

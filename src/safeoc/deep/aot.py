@@ -6,9 +6,10 @@ the compiler, ~1.4 s) before its cached kernels load. Here the update's graph is
 AOTInductor into a package and stored under a key of everything the graph depends on; a later
 process loads the package through PyTorch's C++ loader in some milliseconds, without importing
 the compiler at all. A package that is not there yet is built by a child process
-(``python -m safeoc.deep.aot``, one thread, so that every build of a graph is the same). By
-default a run waits for it before its first update (``AheadOfTime.wait_for``), so that every
-update runs the package and a seed's numbers do not depend on the cache or on timing; with
+(``python -m safeoc.deep.aot_build``, one thread, so that every build of a graph is the same;
+that module captures and compiles the graph and imports this one, never the other way round).
+By default a run waits for it before its first update (``AheadOfTime.wait_for``), so that
+every update runs the package and a seed's numbers do not depend on the cache or on timing; with
 ``compile_start="eager"`` the run goes on with the eager update meanwhile and switches to the
 package at the first update after it is ready (``FusedAdamUpdate.switch_when_built``).
 
@@ -81,44 +82,6 @@ def graph_key(settings: dict[str, Any], shapes: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(facts, sort_keys=True, default=str).encode()).hexdigest()[:32]
 
 
-def functional_step(step: Callable[..., torch.Tensor]) -> Callable[..., tuple[torch.Tensor, ...]]:
-    """``step(theta, m, v, t, lr, packed)``, which updates its first four inputs in place, as a
-    function of the same tensors (the table for ``packed``) that returns them updated."""
-    from safeoc.deep.fused import PackedRows
-
-    def pure(theta, m, v, t, lr, table):
-        theta, m, v, t = theta.clone(), m.clone(), v.clone(), t.clone()
-        terms = step(theta, m, v, t, lr, PackedRows(table))
-        return theta, m, v, t, terms
-
-    return pure
-
-
-def build_package(
-    step: Callable[..., torch.Tensor], args: tuple[torch.Tensor, ...], path: Path
-) -> None:
-    """Capture ``step`` at the example ``args`` (theta, m, v, t, lr, table), compile it with
-    AOTInductor and write the package to ``path`` (atomically: a reader sees all or nothing).
-    The CPU's vector ISA is taken from an earlier probe on this machine where there is one, and
-    remembered after the build (``fused.trust_probed_vector_isa``): the probe compiles and runs
-    test programs, ~4 s of a build on the project's machine."""
-    from torch.fx.experimental.proxy_tensor import make_fx
-
-    from safeoc.deep.fused import remember_vector_isa, trust_probed_vector_isa
-
-    trust_probed_vector_isa()
-    graph = make_fx(functional_step(step))(*(a.clone() for a in args))
-    program = torch.export.export(graph, tuple(a.clone() for a in args), strict=False)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(f"{path.stem}.{os.getpid()}.partial{PACKAGE_SUFFIX}")
-    try:
-        torch._inductor.aoti_compile_and_package(program, package_path=str(partial))
-        os.replace(partial, path)
-        remember_vector_isa()
-    finally:
-        partial.unlink(missing_ok=True)
-
-
 class LoadedStep:
     """A package's update as ``step(theta, m, v, t, lr, packed)``: in place, as ``fused_step``."""
 
@@ -146,7 +109,7 @@ BUILD_STALE_S = 900.0  # a build marker older than this is taken to be a dead bu
 class AheadOfTime:
     """Where the packages of one run's update live and how to build one: from the run's config
     (``dataclasses.asdict`` of its ``PPOCConfig``) in a child process,
-    ``python -m safeoc.deep.aot``. ``notify`` receives the notes of a wait for a build."""
+    ``python -m safeoc.deep.aot_build``. ``notify`` receives the notes of a wait for a build."""
 
     def __init__(self, config: dict[str, Any], notify: Callable[[str], None] | None = None) -> None:
         self.config = config
@@ -173,7 +136,7 @@ class AheadOfTime:
         spec.write_text(json.dumps(self.config))
         with open(path.with_suffix(".log"), "wb") as log:
             self.build = subprocess.Popen(
-                [sys.executable, "-m", "safeoc.deep.aot", str(spec), str(path)],
+                [sys.executable, "-m", "safeoc.deep.aot_build", str(spec), str(path)],
                 stdin=subprocess.DEVNULL,
                 stdout=log,
                 stderr=subprocess.STDOUT,
@@ -314,52 +277,3 @@ def time_since_modified(path: Path) -> float:
         return time.time() - path.stat().st_mtime
     except OSError:
         return float("inf")
-
-
-def example_for_config(
-    config: dict[str, Any],
-) -> tuple[Callable[..., torch.Tensor], tuple[torch.Tensor, ...], Path]:
-    """The update of a run with ``config``, example inputs of it (an agent of that config, one
-    rollout, its first minibatch) and the path of its package."""
-    from safeoc.deep.config import PPOCConfig
-    from safeoc.deep.ppoc import SafePPOC
-
-    cfg = PPOCConfig.from_dict({**config, "compile": False, "threads": 1})
-    agent = SafePPOC(cfg)
-    try:
-        ro = agent.collect()
-    finally:
-        agent.envs.close()
-    fused = agent.fused
-    fused.read()
-    packed = fused.pack(agent.batch(ro, agent.advantages(ro)))
-    table = packed.rows(slice(0, cfg.batch_size // cfg.n_minibatches)).table
-    lr = torch.tensor(float(cfg.learning_rate))
-    args = (fused.theta, fused.m, fused.v, fused.t, lr, table)
-    return fused.fused_step, args, fused.package_path_for(AheadOfTime(config), table)
-
-
-def build_for_config(config: dict[str, Any], path: Path) -> None:
-    """Build the package at ``path`` of the update of a run with ``config``."""
-    step, args, built = example_for_config(config)
-    if built != path:
-        raise SystemExit(f"the config builds {built.name}, not {path.name}")
-    build_package(step, args, path)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m safeoc.deep.aot CONFIG.json PACKAGE``: build one package (a child of a run)."""
-    spec, target = (argv if argv is not None else sys.argv[1:])[:2]
-    path = Path(target)
-    torch.set_num_threads(1)
-    sign_marker(building_marker(path))
-    try:
-        build_for_config(json.loads(Path(spec).read_text()), path)
-    finally:
-        building_marker(path).unlink(missing_ok=True)
-        Path(spec).unlink(missing_ok=True)
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
