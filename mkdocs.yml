@@ -58,6 +58,7 @@ validation:
 nav:
   - Home: index.md
   - Getting started: getting-started.md
+  - A tour of safeoc: tour.md
   - Tutorials:
       - The Python interface on Pendulum: tutorials/pendulum.md
       - The Python interface on the four rooms: tutorials/fourrooms.md
