@@ -137,7 +137,7 @@ class PPOCConfig:
     machine builds it (``compile_start``). torch: torch.compile in every process, from the
     first update."""
     compile_start: Literal["wait", "eager"] = "wait"
-    """A run whose aot package is not built yet: wait for it (same numbers), or start eagerly.
+    """No aot package yet: wait for its build, or start eagerly (the numbers then depend on timing).
 
     wait (the default): the package is built (or another process's build of it awaited) before
     the first update, so every update runs it and a seed's numbers do not depend on the cache
