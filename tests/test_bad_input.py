@@ -633,6 +633,9 @@ def test_plot_curves_with_a_runs_metrics_deleted_is_one_line(tmp_path: Path) -> 
     assert hashes(tmp_path) == before
 
 
+STUDY_TRAIN = ["reproduce", "critic-study", "--out", "new", "--train", "x.toml", "--runs", "r"]
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
@@ -645,6 +648,17 @@ def test_plot_curves_with_a_runs_metrics_deleted_is_one_line(tmp_path: Path) -> 
         (["reproduce", "fourrooms", "--quick", "--seed", "-2", "--out", "new"], "got -2"),
         (["train", "tabular", "--alpha-nu", "-1", "--out", "new"], "alpha_nu must be a finite"),
         (["train", "tabular", "--alpha-sigma", "1.5", "--out", "new"], "in [0, 1], got 1.5"),
+        (["train", "deep", "--variance-loss", "l1", "--out", "new"], "'l1' is not one of"),
+        (["train", "deep", "--compile-start", "later", "--out", "new"], "'later' is not one of"),
+        (
+            ["reproduce", "critic-study", "--out", "new", "--train", "x.toml"],
+            "--train needs --runs",
+        ),
+        (
+            [*STUDY_TRAIN, "--check-at", "300k"],
+            "--check-at must be step counts like 301056,999424, got '300k'",
+        ),
+        ([*STUDY_TRAIN, "--check-at", "0"], "--check-at must be positive step counts, got '0'"),
     ],
 )
 def test_the_last_bad_inputs_name_their_value(
