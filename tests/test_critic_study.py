@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 from safeoc.deep.ppoc import PPOCConfig
@@ -71,8 +72,9 @@ def test_fig5_report_quotes_the_calibration_of_the_papers_target(tmp_path: Path)
 
 def test_a_sweep_is_trained_and_checked_at_the_given_steps_and_resumed(tmp_path: Path) -> None:
     # Two runs (psi 1 and 0), each stopped at update 2 of 4 and at its end to be checked, the
-    # acting head and its two loss side heads side by side; a second call trains and checks
-    # nothing again (every check filed), and the report rebuilds from the files alone.
+    # acting head and its two loss side heads side by side; a second call, the run folders
+    # gone, trains and checks nothing again (every check filed), and the report rebuilds from
+    # the files alone.
     from safeoc.experiments.critic_study import STUDY_FILE, train_and_check
 
     sweep = tmp_path / "study.toml"
@@ -98,7 +100,9 @@ def test_a_sweep_is_trained_and_checked_at_the_given_steps_and_resumed(tmp_path:
         if run.is_dir():
             assert len((run / "progress.csv").read_text().splitlines()) == 1 + 4
     stamps = {p: p.stat().st_mtime_ns for p in out.rglob("critic_check.json")}
+    shutil.rmtree(runs)  # the run folders are not kept (not committed): nothing to train again
     train_and_check(sweep, runs, out, (100, 256), 3, 4, echo=lambda _: None)
+    assert not runs.exists()  # no run trained again
     assert {p: p.stat().st_mtime_ns for p in out.rglob("critic_check.json")} == stamps
     assert (out / "report.md").read_bytes() == report
     study_report(out)

@@ -98,8 +98,9 @@ def train_and_check(
     """Train the runs of ``sweep_file`` in ``runs_dir`` (resuming any begun), each stopped at
     the first update at or after every step of ``at_steps`` to check its critics there
     (``check_run``), then trained to its end; ``workers`` runs at a time. Resumable: a run
-    resumes from its checkpoint and a filed check is not made again. ``OUT/study.json``
-    records the study (``command`` and the report-only one) for its report."""
+    resumes from its checkpoint, a filed check is not made again, and a run whose checks are
+    all filed is not trained again (its folder may be gone: the checks are the results).
+    ``OUT/study.json`` records the study (``command`` and the report-only one) for its report."""
     from concurrent.futures import ProcessPoolExecutor
 
     from safeoc.experiments.sweeps import load_sweep, single_thread
@@ -137,6 +138,9 @@ def stage_run(job: tuple[Any, tuple[int, ...], Path, int, int, int]) -> Path:
     folder, cfg = Path(spec.folder), build_config("deep", spec.config)
     check_run_settings(folder, "deep", cfg)
     checks = sorted({min(math.ceil(step / cfg.batch_size), cfg.n_updates) for step in at_steps})
+    filed = [out / "runs" / folder.name / f"step_{u * cfg.batch_size:07d}" for u in checks]
+    if all((where / CHECK_FILE).is_file() for where in filed):
+        return folder  # nothing left for the study to learn from this run: not trained again
     for goal in (*checks, cfg.n_updates):
         train_until(folder, cfg, goal)
         if goal in checks:
