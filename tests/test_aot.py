@@ -298,6 +298,14 @@ def test_a_package_being_built_elsewhere_is_waited_for(
     assert "about 1 minute" in waiting  # no build of this machine remembered yet
     assert built.startswith("note: the compiled update is built (") and "every update" in built
     assert not (cache_root() / BUILD_TIMES).exists()  # not built here: no time to remember
+    # A long wait says so every STILL_WAITING_S seconds.
+    path.unlink()
+    monkeypatch.setattr("safeoc.deep.aot.STILL_WAITING_S", 0.0)
+    threading.Timer(0.3, path.touch).start()
+    del notes[:]
+    assert ahead.wait_for(path, poll_s=0.1)
+    assert any(n.startswith("note: still waiting for the compiled update's build (") for n in notes)
+    monkeypatch.setattr("safeoc.deep.aot.STILL_WAITING_S", 60.0)
     # Another process's build that ends without its package: this process builds it.
     path.unlink()
     building_marker(path).write_text(f"{os.getpid()} {socket.gethostname()}\n")

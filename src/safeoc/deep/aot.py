@@ -162,6 +162,7 @@ class AheadOfTime:
             f"({expected_build_time()}, once per setting and machine; "
             f"log: {path.with_suffix('.log')})"
         )
+        noted = started
         while not path.is_file():
             if self.build is not None and self.build.poll() is not None:
                 if path.is_file():
@@ -169,6 +170,12 @@ class AheadOfTime:
                 return False
             if self.build is None and not build_is_alive(building_marker(path)):
                 self.start_build(path)
+            if time.monotonic() - noted >= STILL_WAITING_S:
+                noted = time.monotonic()
+                self.notify(
+                    f"note: still waiting for the compiled update's build "
+                    f"({noted - started:.0f} s so far; log: {path.with_suffix('.log')})"
+                )
             time.sleep(poll_s)
         seconds = time.monotonic() - started
         if self.build is not None:
@@ -181,6 +188,7 @@ class AheadOfTime:
 
 LOG = logging.getLogger("safeoc")
 CHILD_EXIT_S = 30.0  # how long a run waits for its build's child to exit after the package
+STILL_WAITING_S = 60.0  # a note this often while a run waits for a build
 BUILD_TIMES = "build_seconds.txt"  # one line per build of this machine: its seconds
 
 
