@@ -502,3 +502,23 @@ def test_each_heads_target_is_measured_along_the_rollouts() -> None:
     assert np.allclose(
         targets["deviation"], ((m.returns - exact.Q_sw[s, w][:, None] - c) ** 2).mean(1)
     )
+
+
+def test_the_td_target_charges_the_switch_cost_as_the_return_does() -> None:
+    # With a deliberation cost xi = 2 and Q the exact mean of the return that pays it
+    # (``q_with_deliberation_cost``), the TD errors along the roll-outs (each switch charged to
+    # the step that arrived there, as in the return) are uncorrelated with mean zero, so
+    # E[sum gamma^2t delta_t^2] is the variance of that return: the MC variance of the same
+    # roll-outs. A TD error that left the cost out would be biased at every switch.
+    xi = 2.0
+    agent = chain_agent(deliberation_cost=xi)
+    policy = network_policy(agent)
+    q_xi = q_with_deliberation_cost(policy, MODEL, xi)
+    agent.acting_heads = lambda: ExactQHeads(NumpyHeads(agent.net), q_xi)  # type: ignore[method-assign]
+    agent.variance_estimates = lambda obs: {"td": np.ones((len(obs), 2))}  # type: ignore[method-assign]
+    m = measure(agent, states=20, rollouts=500, seed=4)
+    td = m.target_means(variance_lambda=1.0)["td"]
+    mom = m.moments()
+    se = np.sqrt(m.td_sums.var(axis=1, ddof=1) / 500 + mom["se_var"] ** 2)
+    z = (td - mom["mc_var"]) / se
+    assert np.abs(z).max() < 4 and float((z**2).mean()) < 2.0, z
