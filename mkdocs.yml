@@ -72,6 +72,7 @@ nav:
       - Is the variance critic right?: critic-check.md
       - The four rooms: environment.md
       - The risky MuJoCo tasks: risky-envs.md
+      - Experiments as files: experiments.md
       - Architecture: architecture.md
   - Results:
       - The four rooms (Figs. 1-4): reports/fourrooms/report.md

@@ -11,7 +11,7 @@ so is ``--compiler torch`` (the path of the committed runs, whatever the default
 
 Reusing runs trained at COMMIT as the baseline of a new arm is sound when this prints "same"
 for PPOC and PPO; "same" for Safe-PPOC says that a Safe-PPOC run retrained here (the arm
-checks of ``reproduce mujoco --new-arm``) is what COMMIT trains here. The committed runs
+checks of ``reproduce mujoco``) is what COMMIT trains here. The committed runs
 themselves may still differ in the last digits where they were trained on another machine
 (another CPU's floating-point kernels).
 """

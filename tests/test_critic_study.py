@@ -8,7 +8,7 @@ from pathlib import Path
 from safeoc.deep.ppoc import PPOCConfig
 from safeoc.deep.training import train_deep
 from safeoc.experiments.critic_study import check_study, fig5_calibration, study_report
-from safeoc.experiments.mujoco import calibration_lines
+from safeoc.experiments.engine import calibration_lines
 from safeoc.io import read_json
 
 

@@ -413,23 +413,16 @@ def test_every_example_sweep_file_loads(path: Path, tmp_path: Path) -> None:
 
 def test_every_deep_preset_pins_the_compiler_of_its_committed_runs(tmp_path: Path) -> None:
     # The committed Fig. 5, risky-task and MinAtar runs were trained with torch.compile; each
-    # preset writes that compiler into its sweep files, so a relaunch trains those runs again
-    # bit for bit whatever PPOCConfig's default compiler is.
-    from safeoc.experiments import PRESET_COMPILER
-    from safeoc.experiments.minatar import MinatarSettings, stage_text, tuning_text
-    from safeoc.experiments.mujoco import Fig5Settings
-    from safeoc.experiments.mujoco import sweep_text as fig5_text
-    from safeoc.experiments.risky_mujoco import RiskySettings
-    from safeoc.experiments.risky_mujoco import sweep_text as risky_text
+    # experiment file writes that compiler into its stage files, so a relaunch trains those runs
+    # again bit for bit whatever PPOCConfig's default compiler is.
+    from safeoc.experiments import engine
 
-    assert PRESET_COMPILER == "torch"
-    texts = [
-        fig5_text(Fig5Settings(), None),
-        fig5_text(Fig5Settings(), 1.0, new_arm=True, new_psi_star=0.2),
-        risky_text(RiskySettings(), None),
-        tuning_text(MinatarSettings()),
-        stage_text(MinatarSettings(), (3e-4, 0.01), 0.5),
-    ]
-    for i, text in enumerate(texts):
-        sweep = load_sweep(write(tmp_path, text, f"{i}.toml"), tmp_path / "x")
-        assert {r.config["compiler"] for r in sweep.runs} == {"torch"}, i
+    for name in engine.experiment_names():
+        exp = engine.load_experiment(name)
+        tuned, psi = engine.some_choice(exp)
+        base = engine.stage_base(exp, tuned)
+        texts = [engine.stage_text(exp, 2, engine.planned(exp, psi), base)]
+        texts += [engine.tuning_text(exp)] if exp.tuning else []
+        for i, text in enumerate(texts):
+            sweep = load_sweep(write(tmp_path, text, f"{name}{i}.toml"), tmp_path / "x")
+            assert {r.config["compiler"] for r in sweep.runs} == {"torch"}, name

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
+from typer.core import TyperGroup
 
 import safeoc  # registers the environments; its version for --version
 from safeoc.checks import Diverged
@@ -22,9 +23,6 @@ from safeoc.io import Interrupted, run_lock
 from safeoc.options import ConfigOption, config_options, with_config_options
 from safeoc.tabular.config import TabularRunConfig
 from safeoc.tabular.soc import SOCConfig
-
-MUJOCO_ENVS = ("Hopper-v5", "Walker2d-v5", "HalfCheetah-v5")  # experiments.mujoco.ENVS
-MUJOCO_PSI_GRID = (0.0, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)  # experiments.mujoco.PSI_GRID
 
 app = typer.Typer(
     rich_markup_mode=None,
@@ -43,10 +41,64 @@ theory_app = typer.Typer(
     rich_markup_mode=None, help="Numerical checks of the paper's theorems.", no_args_is_help=True
 )
 app.add_typer(theory_app, name="theory")
+
+
+def shipped_experiments() -> list[str]:
+    """The experiment files that ship with safeoc (``src/safeoc/experiments/NAME.toml``)."""
+    from importlib.resources import files
+
+    return sorted(
+        p.name[: -len(".toml")]
+        for p in files("safeoc.experiments").iterdir()
+        if p.name.endswith(".toml")
+    )
+
+
+def experiment_title(name: str) -> str:
+    from importlib.resources import files
+
+    import tomllib
+
+    return str(
+        tomllib.loads(files("safeoc.experiments").joinpath(f"{name}.toml").read_text())["title"]
+    )
+
+
+class ReproduceGroup(TyperGroup):
+    """``safeoc reproduce``: its own commands, and every experiment file by name or path."""
+
+    def get_command(self, ctx: Any, cmd_name: str) -> Any:
+        found = super().get_command(ctx, cmd_name)
+        return found if found is not None else experiment_command(cmd_name)
+
+    def list_commands(self, ctx: Any) -> list[str]:
+        return [*super().list_commands(ctx), *shipped_experiments()]
+
+
 reproduce_app = typer.Typer(
-    rich_markup_mode=None, help="Reproduce the paper's experiments.", no_args_is_help=True
+    cls=ReproduceGroup,
+    rich_markup_mode=None,
+    help="Reproduce the paper's experiments: fourrooms, critic-study, or an experiment file "
+    "by name (--list) or path (PATH.toml).",
+    invoke_without_command=True,
 )
 app.add_typer(reproduce_app, name="reproduce")
+
+
+@reproduce_app.callback()
+def reproduce_cb(
+    ctx: typer.Context,
+    list_: Annotated[bool, Opt("--list", help="List the experiment files that ship.")] = False,
+) -> None:
+    if list_:
+        for name in shipped_experiments():
+            typer.echo(f"{name:16s} {experiment_title(name)}")
+        raise typer.Exit(0)
+    if ctx.invoked_subcommand is None:
+        typer.echo(ctx.get_help())
+        raise typer.Exit(0)
+
+
 plot_app = typer.Typer(
     rich_markup_mode=None, help="Figures of finished work.", no_args_is_help=True
 )
@@ -603,162 +655,12 @@ def parse_psi_grid(text: str) -> tuple[float, ...]:
         raise UserError(f"--psi-grid must be comma-separated numbers, got {text!r}") from None
 
 
-@reproduce_app.command("mujoco")
-def reproduce_mujoco_cmd(
-    out: Annotated[Path, Opt(help="Output folder (runs/, sweep files, figures, report.md).")],
-    envs: Annotated[str, Opt(help="MuJoCo tasks, comma-separated.")] = ",".join(MUJOCO_ENVS),
-    sweep_env: Annotated[str, Opt(help="Task of the psi sweep.")] = "Hopper-v5",
-    psi_grid: Annotated[str, Opt(help="psi values of the sweep, comma-separated (0 = PPOC).")] = (
-        ",".join(str(p) for p in MUJOCO_PSI_GRID)
-    ),
-    seeds: Annotated[int, Opt(help="Seeds of PPOC and Safe-PPOC per task.")] = 10,
-    sweep_seeds: Annotated[int, Opt(help="Seeds per psi of the sweep.")] = 5,
-    ppo_seeds: Annotated[int, Opt(help="Seeds of PPO per task.")] = 5,
-    steps: Annotated[int, Opt(help="Environment steps per run.")] = 1_000_000,
-    psi: Annotated[
-        float | None, Opt(help="Safe-PPOC's psi [the rule: largest psi within 10% of PPOC].")
+def experiment_cmd(
+    ctx: typer.Context,
+    out: Annotated[
+        Path | None,
+        Opt(help="Output folder (runs/, stage files, figures, report.md) [results/NAME]."),
     ] = None,
-    eval_episodes: Annotated[int, Opt(help="Evaluation episodes per run and mode.")] = 20,
-    new_arm: Annotated[
-        bool,
-        Opt(help="Also Safe-PPOC with the default variance target (stages 3-4; Fig. 5: td)."),
-    ] = False,
-    check_states: Annotated[
-        int, Opt(help="With --new-arm: states of the oracle's check of each arm's seed 0.")
-    ] = 30,
-    check_rollouts: Annotated[int, Opt(help="With --new-arm: roll-outs per state checked.")] = 50,
-    backend: Annotated[BackendKind, Opt(help="Where runs train.")] = BackendKind.local,
-    workers: Annotated[int, Opt(help="Local backend: runs in parallel, one thread each.")] = 1,
-    address: Annotated[str | None, Opt(help="Ray backend: HOST:PORT of the cluster.")] = None,
-    report_only: Annotated[
-        bool, Opt(help="Only rebuild the report and figures from the finished runs in OUT/runs.")
-    ] = False,
-) -> None:
-    """Figure 5 of the paper: a psi sweep, PPO, PPOC and Safe-PPOC over seeds, a report."""
-    try:
-        from safeoc.experiments.mujoco import LAST, Fig5Settings, reproduce_mujoco
-    except ImportError as err:
-        raise UserError(f"needs the 'deep' extra: pip install -e '.[deep]' ({err})") from None
-    grid = parse_psi_grid(psi_grid)
-    settings = Fig5Settings(
-        envs=tuple(e.strip() for e in envs.split(",") if e.strip()),
-        sweep_env=sweep_env,
-        psi_grid=grid,
-        seeds=seeds,
-        sweep_seeds=sweep_seeds,
-        ppo_seeds=ppo_seeds,
-        steps=steps,
-        psi=psi,
-        eval_episodes=eval_episodes,
-        new_arm=new_arm,
-        check_states=check_states,
-        check_rollouts=check_rollouts,
-    )
-    with stopped_by_ctrl_c(lambda: SWEEP_STOP):
-        summary = reproduce_mujoco(
-            out,
-            settings,
-            backend=backend.value,
-            workers=workers,
-            address=address,
-            report_only=report_only,
-            echo=typer.echo,
-        )
-    typer.echo(f"psi* = {summary['psi_rule']['psi_star']}")
-    new_name = f"Safe-PPOC ({settings.new_target})"
-    if "psi_rule_new" in summary:
-        typer.echo(f"psi* of {settings.new_target} = {summary['psi_rule_new']['psi_star']}")
-    for env, task in summary["tasks"].items():
-        for name in ("PPO", "PPOC", "Safe-PPOC", new_name):
-            if name in task:
-                g = task[name]
-                typer.echo(
-                    f"{env} {name:10s} final undiscounted return (last {LAST} updates) "
-                    f"{g['final_return_mean']:.1f} "
-                    f"(std across {len(g['seeds'])} seeds {g['std_across_seeds']:.1f})"
-                )
-        for claim, verdict in task.get("claims", {}).items():
-            typer.echo(f"{env} {claim}: {verdict}")
-        for claim, verdict in task.get("claims_new", {}).items():
-            typer.echo(f"{env} {claim}, {new_name}: {verdict}")
-    typer.echo(f"wrote {out}/report.md, summary.json and the figures")
-
-
-@reproduce_app.command("risky-mujoco")
-def reproduce_risky_cmd(
-    out: Annotated[Path, Opt(help="Output folder (runs/, sweep files, figures, report.md).")],
-    envs: Annotated[str, Opt(help="Risky tasks, comma-separated.")] = (
-        "safeoc/RiskyHopper-v0,safeoc/RiskyHalfCheetah-v0"
-    ),
-    sweep_env: Annotated[str, Opt(help="Task of the psi sweeps.")] = "safeoc/RiskyHopper-v0",
-    psi_grid: Annotated[str, Opt(help="psi values of each target's sweep (> 0).")] = (
-        "0.05,0.1,0.2,0.5,1.0"
-    ),
-    seeds: Annotated[int, Opt(help="Seeds of every arm per task.")] = 10,
-    sweep_seeds: Annotated[int, Opt(help="Seeds per psi of the sweeps.")] = 3,
-    steps: Annotated[int, Opt(help="Environment steps per run.")] = 1_000_000,
-    eval_episodes: Annotated[int, Opt(help="Evaluation episodes per run and mode.")] = 100,
-    backend: Annotated[BackendKind, Opt(help="Where runs train.")] = BackendKind.local,
-    workers: Annotated[int, Opt(help="Local backend: runs in parallel, one thread each.")] = 1,
-    address: Annotated[str | None, Opt(help="Ray backend: HOST:PORT of the cluster.")] = None,
-    report_only: Annotated[
-        bool, Opt(help="Only rebuild the report and figures from the finished runs in OUT/runs.")
-    ] = False,
-) -> None:
-    """PPOC against Safe-PPOC (the paper's target and the default) on the risky MuJoCo tasks."""
-    try:
-        from safeoc.experiments.risky_mujoco import RiskySettings, reproduce_risky
-    except ImportError as err:
-        raise UserError(f"needs the 'deep' extra: pip install -e '.[deep]' ({err})") from None
-    grid = parse_psi_grid(psi_grid)
-    settings = RiskySettings(
-        envs=tuple(e.strip() for e in envs.split(",") if e.strip()),
-        sweep_env=sweep_env,
-        psi_grid=grid,
-        seeds=seeds,
-        sweep_seeds=sweep_seeds,
-        steps=steps,
-        eval_episodes=eval_episodes,
-    )
-    with stopped_by_ctrl_c(lambda: SWEEP_STOP):
-        summary = reproduce_risky(
-            out,
-            settings,
-            backend=backend.value,
-            workers=workers,
-            address=address,
-            report_only=report_only,
-            echo=typer.echo,
-        )
-    typer.echo(f"runs finished: {summary['runs_finished']} of {summary['runs_planned']}")
-    for env, task in summary["tasks"].items():
-        for pair, c in task["claims"].items():
-            for claim, v in c.get("verdicts", {"all claims": "unfinished"}).items():
-                typer.echo(f"{env} {pair}: {claim}: {v}")
-    typer.echo(f"wrote {out}/report.md, summary.json and the figures")
-
-
-@reproduce_app.command("minatar")
-def reproduce_minatar_cmd(
-    out: Annotated[Path, Opt(help="Output folder (tuning/, runs/, sweep files, report.md).")],
-    games: Annotated[
-        str,
-        Opt(help="MinAtar games, comma-separated; the first is the tuning's and psi sweep's."),
-    ] = ("MinAtar/Breakout-v1,MinAtar/Asterix-v1,MinAtar/Seaquest-v1"),
-    psi_grid: Annotated[str, Opt(help="psi values of the sweep (> 0).")] = "0.05,0.1,0.2,0.5,1.0",
-    seeds: Annotated[int, Opt(help="Seeds of every arm per game.")] = 5,
-    sweep_seeds: Annotated[int, Opt(help="Seeds per psi of the sweep.")] = 3,
-    steps: Annotated[int, Opt(help="Environment steps per run of stages 1 and 2.")] = 2_000_000,
-    tuning_seeds: Annotated[int, Opt(help="Seeds per pair of the tuning.")] = 2,
-    tuning_steps: Annotated[int, Opt(help="Environment steps per tuning run.")] = 1_000_000,
-    eval_episodes: Annotated[int, Opt(help="Evaluation episodes per run and mode.")] = 100,
-    check_states: Annotated[
-        int, Opt(help="States of the oracle's check of Safe-PPOC's seed 0 on each game.")
-    ] = 30,
-    check_rollouts: Annotated[int, Opt(help="Roll-outs per state checked.")] = 50,
-    recheck_rollouts: Annotated[
-        int, Opt(help="Roll-outs per state of the same checks done again (0: none).")
-    ] = 200,
     backend: Annotated[BackendKind, Opt(help="Where runs train.")] = BackendKind.local,
     workers: Annotated[int, Opt(help="Local backend: runs in parallel, one thread each.")] = 1,
     address: Annotated[str | None, Opt(help="Ray backend: HOST:PORT of the cluster.")] = None,
@@ -766,41 +668,43 @@ def reproduce_minatar_cmd(
         bool, Opt(help="Only rebuild the report and figures from the finished runs in OUT.")
     ] = False,
 ) -> None:
-    """PPO, PPOC and Safe-PPOC on MinAtar's games, tuned on PPOC first (docs/deep.md)."""
+    """Run an experiment file stage by stage (resumable), its checks, and its report."""
+    from safeoc.experiments.engine import ExperimentError, load_experiment, reproduce
+
+    name = ctx.info_name or ""
+    if workers < 1:
+        raise UserError(f"--workers must be at least 1, got {workers}")
     try:
-        from safeoc.experiments.minatar import MinatarSettings, reproduce_minatar
-    except ImportError as err:
-        raise UserError(f"needs the 'deep' extra: pip install -e '.[deep]' ({err})") from None
-    chosen = tuple(g.strip() for g in games.split(",") if g.strip())
-    settings = MinatarSettings(
-        games=chosen,
-        sweep_game=chosen[0] if chosen else "",
-        psi_grid=parse_psi_grid(psi_grid),
-        seeds=seeds,
-        sweep_seeds=sweep_seeds,
-        steps=steps,
-        tuning_seeds=tuning_seeds,
-        tuning_steps=tuning_steps,
-        eval_episodes=eval_episodes,
-        check_states=check_states,
-        check_rollouts=check_rollouts,
-        recheck_rollouts=recheck_rollouts,
-    )
-    with stopped_by_ctrl_c(lambda: SWEEP_STOP):
-        summary = reproduce_minatar(
-            out,
-            settings,
-            backend=backend.value,
-            workers=workers,
-            address=address,
-            report_only=report_only,
-            echo=typer.echo,
-        )
+        exp = load_experiment(name)
+        folder = out if out is not None else Path("results") / exp.name
+        with stopped_by_ctrl_c(lambda: SWEEP_STOP):
+            summary = reproduce(
+                exp, folder, backend.value, workers, address, report_only, typer.echo
+            )
+    except ExperimentError as err:
+        raise UserError(str(err)) from None
     typer.echo(f"runs finished: {summary['runs_finished']} of {summary['runs_planned']}")
-    for game, entry in summary["games"].items():
-        for claim, v in entry["claims"].get("verdicts", {"all claims": "unfinished"}).items():
-            typer.echo(f"{game} Safe-PPOC vs PPOC: {claim}: {v}")
-    typer.echo(f"wrote {out}/report.md, summary.json and the figures")
+    if summary["psi_rule"]:
+        for arm, rule in summary["psi_rule"]["arms"].items():
+            typer.echo(f"psi* of {arm} = {rule['psi_star']}")
+    for task, t in summary["tasks"].items():
+        for pair, c in t["pairs"].items():
+            for claim, v in c.get("verdicts", {"all claims": "unfinished"}).items():
+                typer.echo(f"{task} {pair}: {claim}: {v}")
+    typer.echo(f"wrote {folder}/report.md, summary.json and the figures")
+
+
+def experiment_command(name: str) -> Any:
+    """``experiment_cmd`` as a Click command for the experiment ``name``, its title as help."""
+    single = typer.Typer(
+        rich_markup_mode=None, add_completion=False, pretty_exceptions_enable=False
+    )
+    single.command()(experiment_cmd)
+    command = typer.main.get_command(single)
+    if name in shipped_experiments():
+        command.help = f"{experiment_title(name)} (experiment file {name}.toml)."
+        command.short_help = experiment_title(name)
+    return command
 
 
 @app.command("sweep")

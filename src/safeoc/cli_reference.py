@@ -31,8 +31,8 @@ def walk(command: Any, path: tuple[str, ...]) -> list[tuple[tuple[str, ...], Any
     """
     found = [(path, command)]
     if is_group(command):
-        for name in sorted(command.commands):
-            sub = command.commands[name]
+        for name in sorted(command.list_commands(None)):  # with the experiment files
+            sub = command.get_command(None, name)
             if not sub.hidden:
                 found += walk(sub, (*path, name))
     return found

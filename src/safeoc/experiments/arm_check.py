@@ -210,6 +210,11 @@ def arm_check_rows(
     return rows
 
 
+def number(x: float | None, digits: int = 1) -> str:
+    """``x`` with ``digits`` decimals; "n/a" for None (JSON's null) or a non-finite value."""
+    return "n/a" if x is None or not np.isfinite(x) else f"{x:.{digits}f}"
+
+
 HEADING = "## Each Safe-PPOC arm's variance critic against Monte Carlo (seed 0)"
 
 
@@ -222,7 +227,7 @@ def arm_check_lines(
         return []
 
     # A filed check keeps an undefined value (no valid state) as JSON's null: "n/a".
-    from safeoc.experiments.risky_mujoco import number as fixed
+    fixed = number
 
     def cell(e: dict[str, Any]) -> str:
         low, high = e["ratio_iqr"]

@@ -1,0 +1,636 @@
+"""The experiment engine (``experiments/engine.py``): experiment files, their stages and rules,
+the statistics and verdicts, and the committed experiments' reports rebuilt from their runs."""
+
+from __future__ import annotations
+
+import gzip
+import json
+import math
+import shutil
+import subprocess
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from safeoc.cli import main
+from safeoc.experiments import engine
+from safeoc.experiments.engine import Claim, ExperimentError, load_experiment, reproduce
+from safeoc.experiments.sweeps import SweepOutcome, load_sweep
+from safeoc.runs import RunFolder
+
+ROOT = Path(__file__).resolve().parents[1]
+COMMITTED = ("mujoco", "risky_mujoco", "minatar")
+BEFORE = ROOT / "tests" / "data" / "summary_numbers_before.json.gz"
+FILED = ("arm_checks", "arm_rechecks", "critic_calibration.json", "provenance.json")
+
+
+# -- the committed experiments -----------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def rebuilt(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, dict[str, Any]]]:
+    """Each committed experiment's report rebuilt by the engine from its committed run folders
+    (linked, not copied) and filed checks, into a fresh folder."""
+    found = {}
+    for name in COMMITTED:
+        committed, out = ROOT / "results" / name, tmp_path_factory.mktemp(name)
+        for folder in ("runs", "tuning"):
+            if (committed / folder).is_dir():
+                (out / folder).symlink_to(committed / folder)
+        for filed in FILED:
+            source = committed / filed
+            if source.is_dir():
+                shutil.copytree(source, out / filed)
+            elif source.is_file():
+                shutil.copy(source, out / filed)
+        found[name] = (out, engine.report(load_experiment(name), out))
+    return found
+
+
+def numbers(value: Any, out: set[float]) -> set[float]:
+    """Every finite number in a JSON value, to 9 significant digits."""
+    if isinstance(value, dict):
+        for v in value.values():
+            numbers(v, out)
+    elif isinstance(value, list | tuple):
+        for v in value:
+            numbers(v, out)
+    elif isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value):
+        out.add(float(f"{value:.9g}"))
+    return out
+
+
+# The claim tables' keys before the engine, by the engine's pair names.
+OLD_PAIRS = {
+    "claims": "Safe-PPOC vs PPOC",
+    "claims_new": "Safe-PPOC (deviation) vs PPOC",
+}
+
+
+@pytest.mark.parametrize("name", COMMITTED)
+def test_every_number_and_verdict_of_the_reports_before_the_engine_is_kept(
+    rebuilt: dict[str, tuple[Path, dict[str, Any]]], name: str
+) -> None:
+    # BEFORE holds every number and verdict of the three summary.json files as the experiments'
+    # own modules wrote them (commit fc53cd7), before one engine replaced them.
+    before = json.loads(gzip.decompress(BEFORE.read_bytes()))["experiments"][name]
+    out, _ = rebuilt[name]
+    summary = json.loads((out / "summary.json").read_text())
+    found = numbers(summary, set())
+    missing = [x for x in before["numbers"] if x not in found]
+    assert not missing, f"{len(missing)} numbers of {name}'s summary are gone, e.g. {missing[:5]}"
+    verdicts = {}
+    for key, old in before["verdicts"].items():
+        task, pair = key.split(" | ")
+        verdicts[key] = summary["tasks"][task]["pairs"][OLD_PAIRS.get(pair, pair)]["verdicts"]
+        assert verdicts[key] == old, key
+    assert len(verdicts) == sum(
+        "verdicts" in c for t in summary["tasks"].values() for c in t["pairs"].values()
+    )
+
+
+@pytest.mark.parametrize("name", COMMITTED)
+def test_report_only_rebuilds_the_committed_report_byte_for_byte(
+    rebuilt: dict[str, tuple[Path, dict[str, Any]]], name: str
+) -> None:
+    out, _ = rebuilt[name]
+    for file in ("report.md", "summary.json"):
+        assert (out / file).read_bytes() == (ROOT / "results" / name / file).read_bytes(), file
+
+
+@pytest.mark.parametrize("name", COMMITTED)
+def test_the_plan_is_exactly_the_committed_runs(
+    rebuilt: dict[str, tuple[Path, dict[str, Any]]], name: str
+) -> None:
+    # Every run folder committed is a run of the file's plan (with the psi its rules give), each
+    # with the settings the plan names, and every planned run is there, finished.
+    out, summary = rebuilt[name]
+    exp = load_experiment(name)
+    tuned = engine.tuned_settings(summary["tuning"], exp)
+    base = engine.stage_base(exp, tuned)
+    psi = engine.psi_used(summary["psi_rule"])
+    plan = {}
+    for run in engine.planned(exp, psi):
+        entry = dict(run.entry)
+        plan[engine.run_folder(out / "runs", base, entry, run.seed).name] = {
+            **entry,
+            "seed": run.seed,
+        }
+    committed = sorted(p.name for p in (out / "runs").iterdir() if p.is_dir())
+    assert committed == sorted(plan)
+    for folder, settings in plan.items():
+        run = RunFolder(out / "runs" / folder)
+        assert run.is_finished()
+        config = run.read_settings()
+        assert {k: config[k] for k in settings} == settings
+        assert config["total_steps"] == base["total_steps"]
+    assert summary["runs_finished"] == summary["runs_planned"]
+    assert summary["unplanned"] == []
+
+
+# -- a small experiment, trained by a stand-in for the sweep runner ----------------------------
+
+SMALL = """
+name = "small"
+title = "A small experiment"
+tasks = ["CartPole-v1", "Acrobot-v1"]
+seeds = 3
+eval_episodes = 4
+resamples = 500
+columns = ["final_return:mean_ci", "final_return:seed_std", "eval_std:mean"]
+pairs = [["Safe", "PPOC"]]
+
+[base]
+total_steps = 4096
+n_steps = 128
+
+[arms.PPO]
+n_options = 1
+psi = 0.0
+seeds = 2
+
+[arms.PPOC]
+n_options = 2
+psi = 0.0
+
+[arms.Safe]
+n_options = 2
+
+[tuning]
+task = "CartPole-v1"
+arm = "PPOC"
+grid = { learning_rate = [0.0001, 0.001], ent_coef = [0.003, 0.01] }
+seeds = 2
+steps = 2048
+reference = { learning_rate = 0.0003, ent_coef = 0.01 }
+
+[psi_rule]
+task = "CartPole-v1"
+seeds = 2
+grid = [0.5, 1.0, 2.0]
+baseline = "PPOC"
+tolerance = 0.9
+
+[comparisons]
+std_ratio = { metric = "eval_std", statistic = "mean_ratio" }
+return_ratio = { metric = "eval_mean", statistic = "mean_ratio" }
+
+[[claims]]
+name = "lower per-episode std"
+comparison = "std_ratio"
+below = 1.0
+rule = "holds"
+
+[[checks]]
+arms = ["Safe"]
+states = 3
+rollouts = 2
+folder = "arm_checks"
+"""
+
+# The stand-in's returns: PPOC 100, Safe-PPOC 95 at psi 0.5, 92 at psi 1 (both within 90%), 50 at
+# psi 2; PPO 80; the tuning's best pair (1e-3, 0.003), the tie (1e-4, 0.01) nearer Pgx's below it.
+LEVEL = {0.0: 100.0, 0.5: 95.0, 1.0: 92.0, 2.0: 50.0}
+TUNING = {(1e-4, 0.003): 10.0, (1e-4, 0.01): 30.0, (1e-3, 0.003): 30.0, (1e-3, 0.01): 20.0}
+
+
+def write_finished(spec: Any) -> None:
+    """A finished run as the sweep runner leaves it (config, progress, evaluation, result)."""
+    cfg, folder = dict(spec.config), Path(spec.folder)
+    if cfg["total_steps"] == 2048:
+        level = TUNING[cfg["learning_rate"], cfg["ent_coef"]]
+    else:
+        level = 80.0 if cfg["n_options"] == 1 else LEVEL[cfg["psi"]]
+    level += cfg["seed"]
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text(json.dumps(cfg))
+    rows = ["update,global_step,episodic_return"]
+    rows += [f"{k + 1},{128 * (k + 1)},{level}" for k in range(60)]
+    (folder / "progress.csv").write_text("\n".join(rows) + "\n")
+    if spec.eval_episodes:
+        spread = 10.0 / (1 + cfg["psi"]) + cfg["seed"]
+        (folder / "eval").mkdir()
+        stochastic = {"mean_return": level, "std_return": spread, "cvar_10": level - 2 * spread}
+        (folder / "eval" / "evaluation.json").write_text(json.dumps({"stochastic": stochastic}))
+    (folder / "result.json").write_text(json.dumps({"final_return": level}))
+
+
+def fake_sweeps(calls: list[tuple[str, list]], budget: list[int]) -> Any:
+    """``run_sweep`` that writes each unfinished run as finished, and stops like Ctrl-C when
+    ``budget`` runs are spent (-1: never)."""
+
+    def run_sweep(path: Path, out: Path, *args: object, **kwargs: object) -> SweepOutcome:
+        sweep = load_sweep(path, out)
+        calls.append((Path(path).name, list(sweep.runs)))
+        for spec in sweep.runs:
+            if RunFolder(spec.folder).is_finished():
+                continue
+            if budget[0] == 0:
+                raise KeyboardInterrupt
+            budget[0] -= 1
+            write_finished(spec)
+        return SweepOutcome([], [], 0)
+
+    return run_sweep
+
+
+@pytest.fixture
+def small(tmp_path: Path) -> Path:
+    path = tmp_path / "small.toml"
+    path.write_text(SMALL)
+    return path
+
+
+def test_the_stages_follow_the_rules_through_an_interruption(
+    small: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import safeoc.experiments.arm_check as arm_check
+    import safeoc.experiments.sweeps as sweeps
+
+    calls: list[tuple[str, list]] = []
+    budget = [8 + 10]  # the tuning (4 pairs x 2 seeds) and 10 of stage 1's runs
+    monkeypatch.setattr(sweeps, "run_sweep", fake_sweeps(calls, budget))
+    checked: list[tuple[list[str], int, int, str]] = []
+
+    def record(runs: list[Path], out: Path, scratch: Path, states: int, rollouts: int, *a: Any):
+        checked.append(([r.name for r in runs], states, rollouts, a[2]))
+        return []
+
+    monkeypatch.setattr(arm_check, "check_arms", record)
+    exp, out = load_experiment(str(small)), tmp_path / "out"
+    with pytest.raises(KeyboardInterrupt):
+        reproduce(exp, out, echo=lambda line: None)
+    budget[0] = -1
+    lines: list[str] = []
+    summary = reproduce(exp, out, echo=lines.append)
+    assert [name for name, _ in calls] == [
+        "small_stage0.toml",
+        "small_stage1.toml",
+        "small_stage0.toml",
+        "small_stage1.toml",
+        "small_stage2.toml",
+    ]
+    tuning, stage1, stage2 = (specs for _, specs in calls[2:])
+    # The tuning: PPOC on CartPole over the grid, unevaluated; the best mean (30) is tied by
+    # (1e-4, 0.01), one decade nearer Pgx's (3e-4, 0.01) than (1e-3, 0.003) is: it wins.
+    assert len(tuning) == 8 and {s.eval_episodes for s in tuning} == {0}
+    assert {(s.config["env"], s.config["n_options"], s.config["psi"]) for s in tuning} == {
+        ("CartPole-v1", 2, 0.0)
+    }
+    assert (summary["tuning"]["learning_rate"], summary["tuning"]["ent_coef"]) == (1e-4, 0.01)
+    for specs in (stage1, stage2):
+        assert {(s.config["learning_rate"], s.config["ent_coef"]) for s in specs} == {(1e-4, 0.01)}
+        assert {s.eval_episodes for s in specs} == {4}
+    # Stage 1: PPOC on the sweep's 2 seeds, 3 psi x 2 seeds, then PPO (2 x 2 tasks) and PPOC on
+    # the seeds it lacks (1 + 3); stage 2 adds Safe-PPOC at psi* = 1.0 (the largest within 90%
+    # of PPOC), seed 2 on CartPole and seeds 0-2 on Acrobot.
+    sweep = [(s.config["psi"], s.config["seed"]) for s in stage1[:8]]
+    assert sweep == [(0.0, 0), (0.0, 1), (0.5, 0), (0.5, 1), (1.0, 0), (1.0, 1), (2.0, 0), (2.0, 1)]
+    assert len(stage1) == 8 + 4 + 4 and len(stage2) == len(stage1) + 4
+    assert [(s.config["env"], s.config["psi"], s.config["seed"]) for s in stage2[-4:]] == [
+        ("CartPole-v1", 1.0, 2),
+        ("Acrobot-v1", 1.0, 0),
+        ("Acrobot-v1", 1.0, 1),
+        ("Acrobot-v1", 1.0, 2),
+    ]
+    rule = summary["psi_rule"]
+    assert rule["baseline_mean_final_return"] == 100.5 and rule["bar"] == pytest.approx(90.45)
+    assert rule["arms"]["Safe"]["psi_star"] == 1.0
+    assert rule["arms"]["Safe"]["mean_final_return_by_psi"] == {
+        "0.5": 95.5,
+        "1.0": 92.5,
+        "2.0": 50.5,
+    }
+    assert "psi* = {'Safe': 1.0}" in lines
+    assert (summary["runs_finished"], summary["runs_planned"]) == (8 + 20, 8 + 20)
+    for task in ("CartPole-v1", "Acrobot-v1"):
+        t = summary["tasks"][task]
+        assert {n: (g["psi"], g["seeds"]) for n, g in t["arms"].items()} == {
+            "PPO": (0.0, [0, 1]),
+            "PPOC": (0.0, [0, 1, 2]),
+            "Safe": (1.0, [0, 1, 2]),
+        }
+        c = t["pairs"]["Safe vs PPOC"]
+        # per-episode std 10/2 + seed against 10 + seed: (5+6+7)/(10+11+12) = 18/33.
+        assert c["std_ratio"] == pytest.approx(18 / 33) and c["return_ratio"] == pytest.approx(
+            93 / 101
+        )
+        assert c["verdicts"] == {"lower per-episode std": "holds"}
+    # The oracle checked seed 0 of Safe-PPOC at psi* on each task, on both launches' ends only.
+    assert len(checked) == 1
+    names, states, rollouts, folder = checked[0]
+    assert (states, rollouts, folder) == (3, 2, "arm_checks")
+    configs = [json.loads((out / "runs" / n / "config.json").read_text()) for n in names]
+    assert [(c["env"], c["psi"], c["seed"]) for c in configs] == [
+        ("CartPole-v1", 1.0, 0),
+        ("Acrobot-v1", 1.0, 0),
+    ]
+    report = (out / "report.md").read_text()
+    assert "- Safe: **psi* = 1.0**" in report and "Runs finished: 28 of 28" in report
+    # Launched again, nothing is trained and the report is the same.
+    calls.clear()
+    reproduce(exp, out, echo=lambda line: None)
+    assert (out / "report.md").read_text() == report
+
+
+def test_a_psi_the_main_runs_were_trained_with_is_used_and_said(
+    small: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import safeoc.experiments.sweeps as sweeps
+
+    text = small.read_text().replace(
+        "tolerance = 0.9", 'tolerance = 0.9\ntrained_with = { Safe = 0.5 }\ntrained_with_why = "X."'
+    )
+    small.write_text(text)
+    monkeypatch.setattr(sweeps, "run_sweep", fake_sweeps([], [-1]))
+    monkeypatch.setattr("safeoc.experiments.arm_check.check_arms", lambda *a, **k: [])
+    summary = reproduce(load_experiment(str(small)), tmp_path / "o", echo=lambda line: None)
+    assert summary["psi_rule"]["arms"]["Safe"] | {"mean_final_return_by_psi": None} == {
+        "psi_star": 1.0,
+        "trained_with": 0.5,
+        "no_psi_within_bar": False,
+        "mean_final_return_by_psi": None,
+    }
+    assert summary["tasks"]["Acrobot-v1"]["arms"]["Safe"]["psi"] == 0.5
+    report = (tmp_path / "o" / "report.md").read_text()
+    assert "**psi* = 1.0**; **its main runs were trained with psi = 0.5**: X." in report
+
+
+def test_a_folder_outside_the_plan_is_named_not_counted(
+    small: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import safeoc.experiments.sweeps as sweeps
+
+    monkeypatch.setattr(sweeps, "run_sweep", fake_sweeps([], [-1]))
+    monkeypatch.setattr("safeoc.experiments.arm_check.check_arms", lambda *a, **k: [])
+    exp, out = load_experiment(str(small)), tmp_path / "o"
+    before = reproduce(exp, out, echo=lambda line: None)
+    ppoc = next(
+        p for p in (out / "runs").iterdir() if "psi=0.0" in p.name and "n_options=2" in p.name
+    )
+    shutil.copytree(ppoc, out / "runs" / "another_ppoc")
+    after = engine.report(exp, out)
+    assert after["unplanned"] == ["another_ppoc"]
+    assert after["tasks"] == before["tasks"]
+    assert (
+        "1 folder of runs/ is not a run of this plan: another_ppoc"
+        in (out / "report.md").read_text()
+    )
+
+
+# -- verdicts and statistics -------------------------------------------------------------------
+
+
+def claim(rule: str, side: str = "below", bound: float = 1.0, test: str | None = None) -> Claim:
+    return Claim("c", "x", side, bound, rule, test)
+
+
+@pytest.mark.parametrize(
+    ("rule", "side", "value", "ci", "extra", "verdict"),
+    [
+        ("holds", "below", 0.8, [0.7, 0.9], {"return_ratio": 0.95}, "holds"),
+        ("holds", "below", 0.8, [0.7, 0.9], {"return_ratio": 0.85}, "holds at a return cost"),
+        ("holds", "below", 1.2, [1.1, 1.3], {"return_ratio": 1.0}, "is contradicted"),
+        ("holds", "below", 0.9, [0.7, 1.1], {"return_ratio": 1.0}, "inconclusive"),
+        ("holds", "above", 5.0, [1.0, 9.0], {"return_ratio": 1.0}, "holds"),
+        ("holds", "above", 5.0, [math.nan, math.nan], {"return_ratio": 1.0}, "inconclusive"),
+        ("reproduced", "below", 1.1, [0.5, 0.95], {}, "not reproduced"),  # the value decides
+        ("reproduced", "below", 0.8, [0.7, 0.9], {}, "reproduced"),
+        ("reproduced", "below", 0.8, [0.7, 1.1], {}, "inconclusive"),
+        ("reproduced", "below", 0.8, [0.7, 0.9], {"p": 0.2}, "inconclusive"),  # the test fails
+        ("reproduced", "below", 0.8, [0.7, 0.9], {"p": 0.01}, "reproduced"),
+    ],
+)
+def test_a_verdict_follows_its_stated_rule(
+    rule: str, side: str, value: float, ci: list[float], extra: dict, verdict: str
+) -> None:
+    c = {"x": value, "x_ci95": ci, **extra}
+    bound = 0.0 if side == "above" else 1.0
+    assert (
+        engine.VERDICTS[rule](c, claim(rule, side, bound, "p" if "p" in extra else None)) == verdict
+    )
+
+
+@pytest.mark.parametrize(
+    ("value", "high", "verdict"),
+    [
+        (0.95, 1.05, "reproduced"),
+        (0.95, 0.99, "inconclusive"),
+        (0.85, 1.1, "inconclusive"),
+        (0.8, 0.89, "not reproduced"),
+    ],
+)
+def test_comparable_return_needs_the_ratio_at_the_bound_and_its_ci_reaching_one(
+    value: float, high: float, verdict: str
+) -> None:
+    c = {"x": value, "x_ci95": [0.5, high]}
+    assert engine.comparable_verdict(c, claim("comparable", "above", 0.9)) == verdict
+
+
+def test_the_comparisons_are_the_stated_statistics_with_bootstrap_intervals(small: Path) -> None:
+    # Each statistic against its definition computed here, the Brown-Forsythe test against the
+    # one-way ANOVA of absolute deviations from the medians it is, and each CI against a plain
+    # percentile bootstrap loop (20,000 resamples; the engine's is scipy's with 500).
+    exp = load_experiment(str(small))
+    comparisons = {
+        "ratio": ("eval_std", "mean_ratio", "r"),
+        "difference": ("eval_std", "mean_difference", "d"),
+        "spread": ("eval_std", "std_ratio", "s"),
+        "p": ("eval_std", "brown_forsythe_p", "p"),
+    }
+    exp = replace(exp, comparisons=comparisons, claims=(), resamples=20_000)
+    rng = np.random.default_rng(3)
+    x, y = rng.lognormal(1.0, 0.4, 10), rng.lognormal(1.3, 0.5, 12)
+    c = engine.compare(exp, [{"eval_std": v} for v in x], [{"eval_std": v} for v in y], seed=0)
+    assert c["ratio"] == pytest.approx(x.sum() / 10 / (y.sum() / 12), rel=1e-12)
+    assert c["difference"] == pytest.approx(x.mean() - y.mean(), rel=1e-12)
+    assert c["spread"] == pytest.approx(
+        math.sqrt(((x - x.mean()) ** 2).sum() / 9) / math.sqrt(((y - y.mean()) ** 2).sum() / 11)
+    )
+    deviations = (np.abs(x - np.median(x)), np.abs(y - np.median(y)))
+    assert c["p"] == pytest.approx(stats.f_oneway(*deviations).pvalue, rel=1e-9)
+    assert "p_ci95" not in c
+    draws = np.random.default_rng(1)
+    for name, statistic in (
+        ("ratio", lambda a, b: a.mean() / b.mean()),
+        ("difference", lambda a, b: a.mean() - b.mean()),
+    ):
+        values = [statistic(draws.choice(x, 10), draws.choice(y, 12)) for _ in range(20_000)]
+        low, high = np.percentile(values, [2.5, 97.5])
+        width = high - low
+        assert c[name + "_ci95"][0] == pytest.approx(low, abs=0.03 * width)
+        assert c[name + "_ci95"][1] == pytest.approx(high, abs=0.03 * width)
+
+
+def test_a_groups_statistics_are_the_stated_ones(small: Path) -> None:
+    exp = load_experiment(str(small))
+    values = [3.0, 1.0, 8.0, 5.0, 2.0, 9.0, 4.0, 7.0]
+    runs = [
+        {"seed": k, "psi": 0.0, **{m: math.nan for m in engine.RUN_METRICS}, "final_return": v}
+        for k, v in enumerate(values)
+    ]
+    g = engine.group_stats(exp, runs, seed=0)
+    assert set(g) == {"seeds", "psi", "final_return"}  # a metric no run has is left out
+    f = g["final_return"]
+    assert f["per_seed"] == values and f["mean"] == pytest.approx(39 / 8)
+    assert f["seed_std"] == pytest.approx(math.sqrt(sum((v - 39 / 8) ** 2 for v in values) / 7))
+    assert f["iqm"] == pytest.approx((3 + 4 + 5 + 7) / 4)  # the middle half of 8 sorted values
+    assert f["mean_ci95"][0] < f["mean"] < f["mean_ci95"][1]
+    one = engine.group_stats(exp, runs[:1], seed=0)["final_return"]
+    assert math.isnan(one["seed_std"]) and all(math.isnan(v) for v in one["mean_ci95"])
+
+
+def test_a_curve_is_the_mean_and_sample_std_over_seeds_on_the_shortest_run() -> None:
+    runs = [
+        {"seed": 0, "steps": np.array([1.0, 2.0, 3.0]), "returns": np.array([1.0, 2.0, 9.0])},
+        {"seed": 1, "steps": np.array([1.0, 2.0]), "returns": np.array([3.0, np.nan])},
+    ]
+    c = engine.curve(runs)
+    assert c["steps"] == [1.0, 2.0] and c["mean"] == [2.0, 2.0] and c["seeds"] == [0, 1]
+    assert c["std"] == pytest.approx([math.sqrt(2.0), 0.0])
+
+
+# -- bad experiment files ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "message"),
+    [
+        ('name = "small"', 'name = "small"\nrunz = 1', r"unknown keys \['runz'\]"),
+        ("seeds = 3\n", "seeds = 0\n", "seeds must be >= 1, got 0"),
+        ('rule = "holds"', 'rule = "maybe"', "rule 'maybe' is not one of"),
+        ("below = 1.0", "below = 1.0\nabove = 2.0", "exactly one of 'below' and 'above'"),
+        ('comparison = "std_ratio"', 'comparison = "nope"', "'nope' is not a comparison"),
+        ("grid = [0.5, 1.0, 2.0]", "grid = [0.0, 1.0]", r"grid must hold distinct psi > 0"),
+        ('baseline = "PPOC"', 'baseline = "Safe"', "baseline must be an arm with a psi"),
+        (
+            'task = "CartPole-v1"\nseeds = 2\ngrid',
+            'task = "Pong"\nseeds = 2\ngrid',
+            "'Pong' is not",
+        ),
+        ('"eval_std:mean"]', '"eval_std:median"]', "column 'eval_std:median' must be"),
+        ('metric = "eval_std"', 'metric = "eval_sd"', "metric 'eval_sd' is not one of"),
+        ('arms = ["Safe"]', 'arms = ["Unsafe"]', "arms must name arms"),
+        ("n_steps = 128", "n_steps = -5", "a stage: the run .* is invalid"),
+        ("tolerance = 0.9", "tolerance = 1.5", r"tolerance must be in \(0, 1\]"),
+    ],
+)
+def test_a_bad_experiment_file_is_one_clear_error(
+    small: Path, old: str, new: str, message: str
+) -> None:
+    text = small.read_text()
+    assert old in text
+    small.write_text(text.replace(old, new, 1))
+    with pytest.raises(ExperimentError, match=message):
+        load_experiment(str(small))
+
+
+def test_the_command_says_a_bad_file_or_name_in_one_line(
+    small: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    small.write_text(small.read_text().replace("seeds = 3\n", "seeds = -1\n"))
+    for args in (
+        ["reproduce", str(small)],
+        ["reproduce", "no_such_experiment"],
+        ["reproduce", str(tmp_path / "missing.toml")],
+        ["reproduce", "mujoco", "--out", str(tmp_path / "empty"), "--report-only"],
+        ["reproduce", "mujoco", "--workers", "0"],
+    ):
+        assert main(args) == 2, args
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: ") and "\n" not in err and "Traceback" not in err, err
+    assert not (tmp_path / "empty").exists()
+
+
+def test_the_list_names_every_shipped_experiment(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["reproduce", "--list"]) == 0
+    listed = capsys.readouterr().out.splitlines()
+    assert [line.split()[0] for line in listed] == engine.experiment_names()
+    assert set(COMMITTED) <= set(engine.experiment_names())
+
+
+# -- provenance --------------------------------------------------------------------------------
+
+
+def test_provenance_keeps_the_first_commit_and_lists_later_ones(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    commits = iter(["aaa", "aaa", "bbb", "bbb", "ccc"])
+    monkeypatch.setattr(engine, "code_commit", lambda: next(commits))
+    for _ in range(5):
+        engine.record_provenance(tmp_path)
+    saved = json.loads((tmp_path / "provenance.json").read_text())
+    assert saved["commit"] == "aaa"
+    assert [r["commit"] for r in saved["resumed_by"]] == ["bbb", "ccc"]
+    assert engine.provenance_line(tmp_path) == (
+        "Trained by safeoc commit `aaa`; launched again (resuming runs or adding new ones) by "
+        "`bbb`, `ccc`."
+    )
+
+
+def test_the_commit_is_marked_only_when_the_package_has_uncommitted_changes(
+    tmp_path: Path,
+) -> None:
+    if shutil.which("git") is None:
+        pytest.skip("needs git")
+
+    def git(*args: str) -> str:
+        done = subprocess.run(["git", *args], cwd=tmp_path, capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr
+        return done.stdout.strip()
+
+    package = tmp_path / "src" / "safeoc"
+    package.mkdir(parents=True)
+    (package / "agent.py").write_text("x = 1\n")
+    (tmp_path / "report.md").write_text("old\n")
+    git("init", "-q")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "first")
+    head = git("rev-parse", "HEAD")
+    assert engine.code_commit(package) == head
+    (tmp_path / "report.md").write_text("new\n")  # a result, outside the package
+    (package / "new.py").write_text("y = 2\n")  # untracked
+    assert engine.code_commit(package) == head
+    (package / "agent.py").write_text("x = 2\n")
+    assert engine.code_commit(package) == f"{head} (with uncommitted changes)"
+    assert engine.code_commit(tmp_path / "elsewhere") is None
+
+
+# -- one real experiment, trained ---------------------------------------------------------------
+
+
+def test_a_small_experiment_trains_every_stage_and_skips_finished_runs(
+    small: Path, tmp_path: Path
+) -> None:
+    text = small.read_text()
+    text = text[: text.index("[tuning]")] + text[text.index("[psi_rule]") :]  # no tuning
+    text = text.replace("total_steps = 4096", "total_steps = 256\nn_minibatches = 4\nn_epochs = 1")
+    text = text.replace("grid = [0.5, 1.0, 2.0]", "grid = [0.5]").replace(
+        "seeds = 3\n", "seeds = 2\n"
+    )
+    text = text.replace('tasks = ["CartPole-v1", "Acrobot-v1"]', 'tasks = ["CartPole-v1"]')
+    small.write_text(text.replace("states = 3\nrollouts = 2", "states = 2\nrollouts = 2"))
+    exp, out = load_experiment(str(small)), tmp_path / "out"
+    summary = reproduce(exp, out, echo=lambda line: None)
+    t = summary["tasks"]["CartPole-v1"]
+    assert summary["psi_rule"]["arms"]["Safe"]["psi_star"] == 0.5  # the grid's only psi
+    assert {n: g["seeds"] for n, g in t["arms"].items()} == {
+        "PPO": [0, 1],
+        "PPOC": [0, 1],
+        "Safe": [0, 1],
+    }
+    assert set(t["pairs"]["Safe vs PPOC"]["verdicts"]) == {"lower per-episode std"}
+    assert len(list((out / "runs").glob("*/eval/evaluation.json"))) == 6
+    assert len(summary["checks"][0]["rows"]) == 1  # seed 0 of Safe-PPOC, checked
+    commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True)
+    if commit.returncode == 0:
+        recorded = json.loads((out / "provenance.json").read_text())["commit"]
+        assert recorded.startswith(commit.stdout.strip())
+    again: list[str] = []
+    reproduce(exp, out, echo=again.append)
+    assert any("already finished, 0 to run" in line for line in again)
+    assert not any(line.startswith("checked") for line in again)
