@@ -633,7 +633,6 @@ def test_plot_curves_with_a_runs_metrics_deleted_is_one_line(tmp_path: Path) -> 
     assert hashes(tmp_path) == before
 
 
-STUDY_TRAIN = ["reproduce", "critic-study", "--out", "new", "--train", "x.toml", "--runs", "r"]
 
 
 @pytest.mark.parametrize(
@@ -650,15 +649,8 @@ STUDY_TRAIN = ["reproduce", "critic-study", "--out", "new", "--train", "x.toml",
         (["train", "tabular", "--alpha-sigma", "1.5", "--out", "new"], "in [0, 1], got 1.5"),
         (["train", "deep", "--variance-loss", "l1", "--out", "new"], "'l1' is not one of"),
         (["train", "deep", "--compile-start", "later", "--out", "new"], "'later' is not one of"),
-        (
-            ["reproduce", "critic-study", "--out", "new", "--train", "x.toml"],
-            "--train needs --runs",
-        ),
-        (
-            [*STUDY_TRAIN, "--check-at", "300k"],
-            "--check-at must be step counts like 301056,999424, got '300k'",
-        ),
-        ([*STUDY_TRAIN, "--check-at", "0"], "--check-at must be positive step counts, got '0'"),
+        (["reproduce", "no_such_experiment", "--out", "new"], "no experiment 'no_such_experiment'"),
+        (["reproduce", "mujoco", "--out", "new", "--workers", "0"], "--workers must be at least 1"),
     ],
 )
 def test_the_last_bad_inputs_name_their_value(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -70,22 +71,25 @@ def test_fig5_report_quotes_the_calibration_of_the_papers_target(tmp_path: Path)
     assert read_json(tmp_path / "critic_calibration.json") == data
 
 
-def test_a_sweep_is_trained_and_checked_at_the_given_steps_and_resumed(tmp_path: Path) -> None:
-    # Two runs (psi 1 and 0), each stopped at update 2 of 4 and at its end to be checked, the
-    # acting head and its two loss side heads side by side; a second call, the run folders
-    # gone, trains and checks nothing again (every check filed), and the report rebuilds from
-    # the files alone.
-    from safeoc.experiments.critic_study import STUDY_FILE, train_and_check
+def test_a_study_file_is_trained_and_checked_at_its_steps_and_resumed(tmp_path: Path) -> None:
+    # An experiment file with a [study]: two runs (psi 1 and 0), each stopped at update 2 of 4
+    # and at its end to be checked, the acting head and its two loss side heads side by side;
+    # launched again, the run folders gone, it trains and checks nothing (every check filed),
+    # and the report rebuilds from the files alone.
+    from safeoc.experiments.engine import load_experiment, reproduce
 
-    sweep = tmp_path / "study.toml"
-    sweep.write_text(
-        'trainer = "deep"\nname = "losses"\nseeds = [0]\n[base]\nenv = "CartPole-v1"\n'
-        "total_steps = 256\nn_steps = 64\nn_minibatches = 4\nn_epochs = 1\n"
-        "side_variance_losses = true\n[grid]\npsi = [1.0, 0.0]\n"
-    )
     runs, out = tmp_path / "runs", tmp_path / "out"
-    summary = train_and_check(sweep, runs, out, (100, 256), 3, 4, echo=lambda _: None)
-    steps = sorted((c["run"][:7], c["step"]) for c in summary["checks"])
+    plan = tmp_path / "losses.toml"
+    plan.write_text(
+        'name = "losses"\ntitle = "The variance heads of losses"\ntasks = ["CartPole-v1"]\n'
+        "seeds = 1\n[base]\ntotal_steps = 256\nn_steps = 64\nn_minibatches = 4\n"
+        'n_epochs = 1\nside_variance_losses = true\n[arms."psi 1"]\npsi = 1.0\n'
+        '[arms."psi 0"]\npsi = 0.0\n[study]\ncheck_at = [100, 256]\nstates = 3\n'
+        f"rollouts = 4\nruns = {json.dumps(str(runs))}\n"
+    )
+    exp = load_experiment(str(plan))
+    summary = reproduce(exp, out, echo=lambda _: None)
+    steps = sorted((c["run"].split("_")[1], c["step"]) for c in summary["checks"])
     assert steps == [("psi=0.0", 128), ("psi=0.0", 256), ("psi=1.0", 128), ("psi=1.0", 256)]
     heads = set(summary["checks"][0]["summary"]["variance"])
     assert heads == {"deviation", "deviation:gamma", "deviation:beta-nll", "constant"}
@@ -94,16 +98,17 @@ def test_a_sweep_is_trained_and_checked_at_the_given_steps_and_resumed(tmp_path:
         for h in heads - {"constant"}
     )
     report = (out / "report.md").read_bytes()
-    assert read_json(out / STUDY_FILE)["title"].startswith("The variance heads of losses")
+    assert report.startswith(b"# The variance heads of losses\n")
+    assert b"safeoc reproduce losses --report-only" in report
     assert b"deviation:gamma" in report and b", target " in report
     for run in runs.iterdir():
         if run.is_dir():
             assert len((run / "progress.csv").read_text().splitlines()) == 1 + 4
     stamps = {p: p.stat().st_mtime_ns for p in out.rglob("critic_check.json")}
     shutil.rmtree(runs)  # the run folders are not kept (not committed): nothing to train again
-    train_and_check(sweep, runs, out, (100, 256), 3, 4, echo=lambda _: None)
+    reproduce(exp, out, echo=lambda _: None)
     assert not runs.exists()  # no run trained again
     assert {p: p.stat().st_mtime_ns for p in out.rglob("critic_check.json")} == stamps
     assert (out / "report.md").read_bytes() == report
-    study_report(out)
+    reproduce(exp, out, report_only=True, echo=lambda _: None)
     assert (out / "report.md").read_bytes() == report

@@ -24,6 +24,7 @@ from safeoc.runs import RunFolder
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMITTED = ("mujoco", "risky_mujoco", "minatar")
+STUDIES = ("critic_study", "critic_loss_study")
 BEFORE = ROOT / "tests" / "data" / "summary_numbers_before.json.gz"
 FILED = ("arm_checks", "arm_rechecks", "critic_calibration.json", "provenance.json")
 
@@ -36,7 +37,7 @@ def rebuilt(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, d
     """Each committed experiment's report rebuilt by the engine from its committed run folders
     (linked, not copied) and filed checks, into a fresh folder."""
     found = {}
-    for name in COMMITTED:
+    for name in COMMITTED + STUDIES:
         committed, out = ROOT / "results" / name, tmp_path_factory.mktemp(name)
         for folder in ("runs", "tuning"):
             if (committed / folder).is_dir():
@@ -47,7 +48,8 @@ def rebuilt(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, d
                 shutil.copytree(source, out / filed)
             elif source.is_file():
                 shutil.copy(source, out / filed)
-        found[name] = (out, engine.report(load_experiment(name), out))
+        exp = load_experiment(name)
+        found[name] = (out, reproduce(exp, out, report_only=True, echo=lambda line: None))
     return found
 
 
@@ -93,7 +95,7 @@ def test_every_number_and_verdict_of_the_reports_before_the_engine_is_kept(
     )
 
 
-@pytest.mark.parametrize("name", COMMITTED)
+@pytest.mark.parametrize("name", COMMITTED + STUDIES)
 def test_report_only_rebuilds_the_committed_report_byte_for_byte(
     rebuilt: dict[str, tuple[Path, dict[str, Any]]], name: str
 ) -> None:
@@ -130,6 +132,32 @@ def test_the_plan_is_exactly_the_committed_runs(
         assert config["total_steps"] == base["total_steps"]
     assert summary["runs_finished"] == summary["runs_planned"]
     assert summary["unplanned"] == []
+
+
+@pytest.mark.parametrize("name", STUDIES)
+def test_every_filed_check_of_a_study_is_of_a_planned_run_at_a_planned_step_or_said(
+    rebuilt: dict[str, tuple[Path, dict[str, Any]]], name: str
+) -> None:
+    # A study's checks are its results (its runs are not kept): each is of a run of the file's
+    # plan, with the plan's settings, and each planned run is checked at every step of check_at
+    # once its study has got there.
+    out, summary = rebuilt[name]
+    exp = load_experiment(name)
+    plan = {
+        engine.run_folder(out / "runs", exp.base, dict(r.entry), r.seed).name: dict(r.entry)
+        for r in engine.planned(exp, None)
+    }
+    checked: dict[str, set[int]] = {}
+    for check in summary["checks"]:
+        assert check["run"] in plan
+        config = json.loads((out / "runs" / check["run"] / "config.json").read_text())
+        assert {k: config[k] for k in plan[check["run"]]} == plan[check["run"]]
+        assert (check["states"], check["rollouts"]) == (exp.study.states, exp.study.rollouts)
+        checked.setdefault(check["run"], set()).add(check["step"])
+    assert exp.study is not None
+    if name == "critic_study":  # finished: every run checked at its final step
+        assert set(checked) == set(plan)
+        assert all(set(exp.study.check_at) <= steps for steps in checked.values())
 
 
 # -- a small experiment, trained by a stand-in for the sweep runner ----------------------------

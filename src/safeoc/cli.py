@@ -575,49 +575,34 @@ def reproduce_critic_study_cmd(
     out: Annotated[Path, Opt(help="Output folder (filed checks, report.md, summary.json).")],
     runs: Annotated[
         Path | None,
-        Opt(help="Run folders of examples/sweeps/critic_study.toml to check [none: report only]."),
+        Opt(help="Run folders to check at their current checkpoints [none: report only]."),
     ] = None,
     states: Annotated[int, Opt(help="States per check.")] = 30,
     rollouts: Annotated[int, Opt(help="Monte Carlo roll-outs per state.")] = 50,
     seed: Annotated[int, Opt(help="Seed of the checks.")] = 0,
     report_only: Annotated[
-        bool, Opt(help="Only rebuild the report from the checks filed in OUT.")
+        bool,
+        Opt(
+            help="Only rebuild the report from the checks in OUT (an experiment file's study: "
+            "safeoc reproduce NAME --report-only)."
+        ),
     ] = False,
     fig5_out: Annotated[
         Path | None,
-        Opt(help="Also write the Fig. 5 tasks' calibration to this Fig. 5 results folder."),
+        Opt(help="Write the Fig. 5 tasks' calibration from OUT's checks to this Fig. 5 folder."),
     ] = None,
-    train: Annotated[
-        Path | None,
-        Opt(help="Train this sweep file's runs in --runs first, checking each at --check-at."),
-    ] = None,
-    check_at: Annotated[
-        str, Opt(help="With --train: the steps at which each run is checked, e.g. 301056,999424.")
-    ] = "301056,999424",
-    workers: Annotated[int, Opt(help="With --train: runs trained at a time.")] = 1,
 ) -> None:
-    """Every variance head against the Monte Carlo oracle, on every run of the study."""
+    """Every variance head of some runs against the Monte Carlo oracle (a planned study that
+    trains and checks its runs at given steps is an experiment file: safeoc reproduce
+    critic_study)."""
     check_seed(seed)
     try:
         from safeoc.experiments.critic_check import check_settings
-        from safeoc.experiments.critic_study import check_study, study_report, train_and_check
+        from safeoc.experiments.critic_study import check_study, study_report
     except ImportError as err:
         raise UserError(f"needs the 'deep' extra: pip install -e '.[deep]' ({err})") from None
-    if train is not None:
-        if runs is None:
-            raise UserError("--train needs --runs (the folder of the sweep's runs)")
-        check_settings(states, rollouts, None, prefix="--")
-        steps = parse_steps(check_at)
-        if workers < 1:
-            raise UserError(f"--workers must be at least 1, got {workers}")
-        command = (
-            f"safeoc reproduce critic-study --train {train} --runs {runs} --out {out} "
-            f"--check-at {check_at} --states {states} --rollouts {rollouts} --workers {workers}"
-        )
-        with stopped_by_ctrl_c(lambda: "stopped: the runs resume and the checks filed stay"):
-            summary = train_and_check(
-                train, runs, out, steps, states, rollouts, seed, workers, typer.echo, command
-            )
+    if runs is None and fig5_out is not None and not report_only:
+        summary = {"checks": []}  # only the calibration below
     elif report_only or runs is None:
         summary = study_report(out)
     else:
@@ -626,33 +611,13 @@ def reproduce_critic_study_cmd(
             raise UserError(f"--runs {runs} is not a folder")
         with stopped_by_ctrl_c(lambda: "stopped: the checks filed so far are kept"):
             summary = check_study(runs, out, states, rollouts, seed, echo=typer.echo)
-    typer.echo(f"{len(summary['checks'])} checks; wrote {out}/report.md and summary.json")
+    if summary["checks"] or runs is not None or report_only:
+        typer.echo(f"{len(summary['checks'])} checks; wrote {out}/report.md and summary.json")
     if fig5_out is not None:
         from safeoc.experiments.critic_study import fig5_calibration
 
         fig5_calibration(out, fig5_out)
         typer.echo(f"wrote {fig5_out}/critic_calibration.json")
-
-
-def parse_steps(text: str) -> tuple[int, ...]:
-    """``--check-at``: positive step counts separated by commas."""
-    try:
-        steps = tuple(int(x) for x in text.split(","))
-    except ValueError:
-        raise UserError(
-            f"--check-at must be step counts like 301056,999424, got {text!r}"
-        ) from None
-    if not steps or min(steps) < 1:
-        raise UserError(f"--check-at must be positive step counts, got {text!r}")
-    return steps
-
-
-def parse_psi_grid(text: str) -> tuple[float, ...]:
-    """``--psi-grid``'s comma-separated numbers."""
-    try:
-        return tuple(float(p) for p in text.split(","))
-    except ValueError:
-        raise UserError(f"--psi-grid must be comma-separated numbers, got {text!r}") from None
 
 
 def experiment_cmd(
@@ -683,6 +648,9 @@ def experiment_cmd(
             )
     except ExperimentError as err:
         raise UserError(str(err)) from None
+    if "runs_planned" not in summary:  # a critic study: its checks
+        typer.echo(f"{len(summary['checks'])} checks; wrote {folder}/report.md and summary.json")
+        return
     typer.echo(f"runs finished: {summary['runs_finished']} of {summary['runs_planned']}")
     if summary["psi_rule"]:
         for arm, rule in summary["psi_rule"]["arms"].items():

@@ -255,6 +255,18 @@ class Check:
 
 
 @dataclass(frozen=True)
+class Study:
+    """A critic study instead of claims: every run stopped at the first update at or after each
+    step of ``check_at`` and its critics checked there by the Monte Carlo oracle (``states`` x
+    ``rollouts``), trained in ``runs`` (scratch: the filed checks are the results)."""
+
+    check_at: tuple[int, ...]
+    states: int
+    rollouts: int
+    runs: str
+
+
+@dataclass(frozen=True)
 class Experiment:
     """An experiment file, checked (``load_experiment``)."""
 
@@ -278,6 +290,7 @@ class Experiment:
     notes: dict[str, str]  # task -> a caveat after its tables
     sections: tuple[str, ...]  # extra report sections (``SECTIONS``)
     stage_prefix: str
+    study: Study | None
     data: dict[str, Any]  # the file as read (summary.json's "plan")
 
     @property
@@ -286,29 +299,32 @@ class Experiment:
         return list(RUN_METRICS)
 
 
-TOP_KEYS = {
-    "name",
-    "title",
-    "about",
-    "trainer",
-    "tasks",
-    "seeds",
-    "eval_episodes",
-    "resamples",
-    "base",
-    "arms",
-    "columns",
-    "comparisons",
-    "pairs",
-    "claims",
-    "psi_rule",
-    "tuning",
-    "checks",
-    "figures",
-    "notes",
-    "sections",
-    "stage_prefix",
-}
+TOP_KEYS = frozenset(
+    [
+        "name",
+        "title",
+        "about",
+        "trainer",
+        "tasks",
+        "seeds",
+        "eval_episodes",
+        "resamples",
+        "base",
+        "arms",
+        "columns",
+        "comparisons",
+        "pairs",
+        "claims",
+        "psi_rule",
+        "tuning",
+        "checks",
+        "figures",
+        "notes",
+        "sections",
+        "stage_prefix",
+        "study",
+    ]
+)
 
 
 def experiment_path(name: str) -> Path:
@@ -486,6 +502,21 @@ def read_checks(data: dict[str, Any], arms: dict[str, Arm], where: str) -> tuple
     return tuple(checks)
 
 
+def read_study(data: dict[str, Any], where: str) -> Study | None:
+    table = data.get("study")
+    if table is None:
+        return None
+    spot = f"{where} [study]"
+    only_keys(table, {"check_at", "states", "rollouts", "runs"}, spot)
+    steps = need(table, "check_at", list, spot)
+    if not steps or not all(isinstance(x, int) and x > 0 for x in steps):
+        raise ExperimentError(f"{spot}: check_at must be positive step counts, got {steps!r}")
+    counts = [positive(table, key, spot) for key in ("states", "rollouts")]
+    if min(counts) < 2:
+        raise ExperimentError(f"{spot}: states and rollouts must be >= 2, got {counts}")
+    return Study(tuple(steps), *counts, need(table, "runs", str, spot))
+
+
 def load_experiment(name: str) -> Experiment:
     """Read and check an experiment (a shipped name or a path); every stage's sweep file is
     built and checked too (``check_stage_files``), so a setting no run accepts stops here."""
@@ -516,7 +547,7 @@ def load_experiment(name: str) -> Experiment:
         arms=arms,
         eval_episodes=int(data.get("eval_episodes", 0)),
         resamples=positive(data, "resamples", where, 10_000),
-        columns=tuple(need(data, "columns", list, where)),
+        columns=tuple(data.get("columns", [])),
         comparisons=comparisons,
         pairs=pairs,  # type: ignore[arg-type]
         claims=read_claims(data, comparisons, where),
@@ -527,6 +558,7 @@ def load_experiment(name: str) -> Experiment:
         notes=dict(data.get("notes", {})),
         sections=tuple(data.get("sections", [])),
         stage_prefix=str(data.get("stage_prefix", data.get("name", path.stem))),
+        study=read_study(data, where),
         data=data,
     )
     check_consistency(exp, where)
@@ -1489,6 +1521,8 @@ def reproduce(
     """Every stage, the checks and the report (the module docstring's steps)."""
     from safeoc.experiments.sweeps import run_stage
 
+    if exp.study:
+        return run_study(exp, out, workers, echo, report_only)
     if report_only:
         if not (out / "runs").is_dir():
             raise ExperimentError(f"{out / 'runs'} holds no runs to report on")
@@ -1514,3 +1548,29 @@ def reproduce(
         stage(2, stage_text(exp, 2, planned(exp, psi), base), out / "runs")
     run_checks(exp, out, workers, echo, psi)
     return report(exp, out)
+
+
+def study_header(exp: Experiment) -> dict[str, Any]:
+    """A critic study's report head: its title, its two commands and its design."""
+    run = f"safeoc reproduce {exp.name}"
+    commands = [f"{run} --workers 2", f"{run} --report-only"]
+    return {"title": exp.title, "commands": commands, "design": exp.about}
+
+
+def run_study(exp: Experiment, out: Path, workers: int, echo: Echo, report_only: bool) -> dict:
+    """A critic study (``Study``): its one stage trained and checked at each step, resumable
+    (``critic_study.train_and_check``), then its report from the filed checks alone."""
+    from safeoc.experiments import critic_study
+
+    s = exp.study
+    assert s is not None
+    if not report_only:
+        path = out / f"{exp.stage_prefix}_stage1.toml"
+        with made_folder(out):
+            write_text(path, stage_text(exp, 1, planned(exp, None), exp.base))
+        critic_study.train_and_check(
+            path, Path(s.runs), out, s.check_at, s.states, s.rollouts, 0, workers, echo
+        )
+    elif not (out / "runs").is_dir():
+        raise ExperimentError(f"{out / 'runs'} holds no filed checks to report on")
+    return critic_study.study_report(out, study_header(exp))
