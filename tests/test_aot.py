@@ -123,7 +123,13 @@ def test_the_settings_the_key_leaves_out_never_reach_the_graph() -> None:
         assert other_code == code, name
         assert len(other_constants) == len(constants), name
         assert all(map(torch.equal, other_constants, constants)), name
-    inside = {"clip": 0.3, "vf_coef": 0.7, "ent_coef": 0.05, "max_grad_norm": 0.4}
+    inside = {
+        "clip": 0.3,
+        "vf_coef": 0.7,
+        "ent_coef": 0.05,
+        "max_grad_norm": 0.4,
+        "variance_max_grad_norm": 0.0,
+    }
     for name, value in inside.items():
         assert traced_update(dataclasses.replace(base, **{name: value}))[0] != code, name
 

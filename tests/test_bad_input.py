@@ -633,8 +633,6 @@ def test_plot_curves_with_a_runs_metrics_deleted_is_one_line(tmp_path: Path) -> 
     assert hashes(tmp_path) == before
 
 
-
-
 @pytest.mark.parametrize(
     ("args", "message"),
     [

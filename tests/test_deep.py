@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+import math
 from pathlib import Path
 from typing import NamedTuple
 
@@ -628,6 +629,62 @@ def test_compiled_clip_scales_only_gradients_above_the_norm() -> None:
         torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
         m, m_ref = adam.state[p]["exp_avg"], reference.state[q]["exp_avg"]
         torch.testing.assert_close(m, m_ref, rtol=1e-5, atol=1e-9)
+
+
+def test_each_group_is_clipped_at_its_own_norm_and_inf_leaves_it_alone() -> None:
+    # The first group unclipped (inf) although its gradient norm (~6.7) is far above the second
+    # group's clip norm 0.005, which clips the second (norm 0.02): against clip_grad_norm_ with
+    # each group's own norm and torch.optim.Adam over four steps.
+    norms = (float("inf"), 0.005)
+
+    def losses(mb: ClipBatch) -> dict[str, torch.Tensor]:
+        return {
+            "total": 0.5 * mb.x.mean() * (net.big**2).sum(),
+            "variance": 0.5 * (net.small**2).sum(),
+        }
+
+    torch.manual_seed(0)
+    net, eager = TwoGroups(), TwoGroups()
+    batch = ClipBatch(1.0 + 0.1 * torch.rand(16, 1))
+    adam = torch.optim.Adam(net.parameters(), lr=0.1, eps=1e-5)
+    groups = ([net.big], [net.small])
+    fused = FusedAdamUpdate(net, losses, ("total", "variance"), groups, adam, norms)
+    reference = torch.optim.Adam(eager.parameters(), lr=0.1, eps=1e-5)
+    fused.read()
+    packed = fused.pack(batch)
+    for _ in range(4):
+        fused(packed, lr=torch.tensor(0.1))
+        reference.zero_grad()
+        loss = 0.5 * batch.x.mean() * (eager.big**2).sum() + 0.5 * (eager.small**2).sum()
+        loss.backward()
+        for p, c in zip((eager.big, eager.small), norms, strict=True):
+            torch.nn.utils.clip_grad_norm_([p], c)
+        reference.step()
+    fused.write()
+    m_big = adam.state[net.big]["exp_avg"]
+    assert float(m_big.norm()) > 1.0  # the unclipped gradient's moment: ~0.1 x 6.7 and more
+    for p, q in ((net.big, eager.big), (net.small, eager.small)):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+        m, m_ref = adam.state[p]["exp_avg"], reference.state[q]["exp_avg"]
+        torch.testing.assert_close(m, m_ref, rtol=1e-5, atol=1e-9)
+    with pytest.raises(ValueError, match="one clip norm per group: 3 for 2 groups"):
+        FusedAdamUpdate(net, losses, ("total", "variance"), groups, adam, (1.0, 1.0, 1.0))
+
+
+@pytest.mark.parametrize(("setting", "variance"), [(None, 0.5), (0.0, math.inf), (2.0, 2.0)])
+def test_the_variance_groups_clip_norm_is_its_setting(
+    setting: float | None, variance: float
+) -> None:
+    # The rest keeps max_grad_norm (0.5); the variance critic and each side head get the
+    # variance groups' norm (none: max_grad_norm; 0: no clip).
+    cfg = PPOCConfig(
+        env="Pendulum-v1", variance_max_grad_norm=setting, side_variance_losses=True, **SMALL
+    )
+    agent = SafePPOC(cfg)
+    assert len(agent.clip_groups) == 2 + 2  # the rest, the variance critic, two loss side heads
+    assert agent.fused.clip_norms == (0.5, variance, variance, variance)
+    with pytest.raises(ValueError, match="variance_max_grad_norm"):
+        PPOCConfig(env="Pendulum-v1", variance_max_grad_norm=-1.0)
 
 
 def test_truncation_bootstraps_and_termination_does_not() -> None:

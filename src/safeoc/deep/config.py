@@ -107,6 +107,13 @@ class PPOCConfig:
     """Termination cost xi."""
     max_grad_norm: float = 0.5
     """Gradient-norm clip, per group (variance critic; each side head; the rest)."""
+    variance_max_grad_norm: float | None = None
+    """Gradient-norm clip of the variance critic's group and each side head's (none: as
+    max_grad_norm; 0: no clip).
+
+    A clip at a fixed norm cuts the rare large gradients of the scale-free losses (gamma,
+    beta-nll) on targets that are mostly tiny with rare large values, and so moves their fixed
+    point below E[target] (benchmarks/variance_loss_rare_events.py); unclipped they fit it."""
     norm_adv: bool = True
     """Normalise the advantages."""
     normalize_obs: bool = True
@@ -189,6 +196,8 @@ class PPOCConfig:
             check_number(name, getattr(self, name), 0.0, 1e6)
         for name in ("max_grad_norm", "obs_clip", "reward_clip"):
             check_number(name, getattr(self, name), 0.0, 1e9, open_low=True)
+        if self.variance_max_grad_norm is not None:
+            check_number("variance_max_grad_norm", self.variance_max_grad_norm, 0.0, 1e9)
         for name in (
             "anneal_lr",
             "norm_adv",
@@ -224,6 +233,16 @@ class PPOCConfig:
                 f"n_steps x num_envs ({self.n_steps * self.num_envs}) must be a "
                 f"multiple of n_minibatches ({self.n_minibatches})"
             )
+
+    @property
+    def clip_norms(self) -> tuple[float, float]:
+        """The clip norms of the rest and of each variance group (inf: no clip)."""
+        v = (
+            self.max_grad_norm
+            if self.variance_max_grad_norm is None
+            else self.variance_max_grad_norm
+        )
+        return self.max_grad_norm, (v if v > 0 else float("inf"))
 
     @property
     def batch_size(self) -> int:

@@ -138,7 +138,7 @@ class FusedAdamUpdate:
         term_names: tuple[str, ...],
         groups: tuple[list[nn.Parameter], ...],
         optimizer: AdamState | torch.optim.Adam,
-        max_grad_norm: float,
+        max_grad_norm: float | tuple[float, ...],
         compiled: bool = True,
         ahead: AheadOfTime | None = None,
     ) -> None:
@@ -157,7 +157,15 @@ class FusedAdamUpdate:
         self.optimizer = optimizer
         hyper = optimizer.param_groups[0]
         (self.beta1, self.beta2), self.eps = hyper["betas"], hyper["eps"]
-        self.max_grad_norm = max_grad_norm
+        norms = (
+            (max_grad_norm,) * len(groups)
+            if isinstance(max_grad_norm, float | int)
+            else max_grad_norm
+        )
+        if len(norms) != len(groups):
+            raise ValueError(f"one clip norm per group: {len(norms)} for {len(groups)} groups")
+        self.max_grad_norm = float(norms[0])
+        self.clip_norms = tuple(float(c) for c in norms)
         n = sum(self.sizes)
         self.theta, self.m, self.v = torch.zeros(n), torch.zeros(n), torch.zeros(n)
         self.t = torch.zeros(())
@@ -254,7 +262,7 @@ class FusedAdamUpdate:
             "groups": self.group_sizes,
             "terms": self.term_names,
             "adam": [self.beta1, self.beta2, self.eps, self.max_grad_norm],
-        }
+        } | ({"clips": list(self.clip_norms)} if len(set(self.clip_norms)) > 1 else {})
 
     def package_path_for(self, ahead: AheadOfTime, table: torch.Tensor) -> Path:
         return ahead.package_path(self.graph_shapes(table))
@@ -294,9 +302,9 @@ class FusedAdamUpdate:
             g = g.masked_fill(frozen, 0.0)
             before = theta.clone()
         clipped = []
-        for part in torch.split(g, self.group_sizes):
+        for part, c in zip(torch.split(g, self.group_sizes), self.clip_norms, strict=True):
             norm = torch.linalg.vector_norm(part)
-            clipped.append(part * torch.clamp(self.max_grad_norm / (norm + 1e-6), max=1.0))
+            clipped.append(part * torch.clamp(c / (norm + 1e-6), max=1.0))
         g = torch.cat(clipped)
         t.add_(1.0)
         m.mul_(self.beta1).add_(g, alpha=1.0 - self.beta1)

@@ -110,6 +110,13 @@ def chosen_image(cfg: PPOCConfig, image: Image | None, space: gym.spaces.Space) 
     return image if cfg.network != "mlp" else None
 
 
+def clip_norms(cfg: PPOCConfig, groups: int) -> tuple[float, ...]:
+    """The clip norm of each of ``net.clip_groups()``: the rest's, then the variance critic's
+    and each side head's (``PPOCConfig.clip_norms``)."""
+    rest, variance = cfg.clip_norms
+    return (rest, *(variance,) * (groups - 1))
+
+
 class SafePPOC:
     """The agent: network, optimiser, normalisers, environments and the training state."""
 
@@ -149,7 +156,7 @@ class SafePPOC:
             TERM_NAMES,
             self.clip_groups,
             self.optimizer,
-            cfg.max_grad_norm,
+            clip_norms(cfg, len(self.clip_groups)),
             compiled=cfg.compiled,
             ahead=AheadOfTime(asdict(cfg)) if cfg.compiled and cfg.compiler == "aot" else None,
         )
