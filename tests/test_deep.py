@@ -1014,6 +1014,17 @@ def test_configs_from_before_the_variance_loss_read_as_the_squared_error() -> No
         PPOCConfig.from_dict({**saved, "config_version": 6})
 
 
+def test_configs_from_before_the_variance_clip_read_as_max_grad_norm() -> None:
+    # config.json of version 6 lacks variance_max_grad_norm: those runs clipped every group at
+    # max_grad_norm, which None means; a version-7 config must hold it.
+    saved = dataclasses.asdict(PPOCConfig(variance_max_grad_norm=0.0))
+    del saved["variance_max_grad_norm"]
+    old = PPOCConfig.from_dict({**saved, "config_version": 6})
+    assert old.variance_max_grad_norm is None and old.clip_norms == (0.5, 0.5)
+    with pytest.raises(ValueError, match="variance_max_grad_norm"):
+        PPOCConfig.from_dict({**saved, "config_version": 7})
+
+
 def test_a_log_begun_with_fewer_columns_takes_the_new_ones(tmp_path: Path) -> None:
     # A run begun by an older safeoc logged fewer diagnostics: resumed, its progress.csv keeps
     # every old row and gains the new columns (empty in the old rows), instead of rows wider

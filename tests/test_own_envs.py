@@ -279,7 +279,7 @@ def test_deep_env_kwargs_and_module_ids(tmp_path: Path, monkeypatch: pytest.Monk
     args += ["--n-steps", "64", "--minibatches", "2", "--env-kwargs", '{"g": 3.7}']
     assert main([*args, "--no-compile", "--no-progress", "--no-tensorboard", "--out", "r"]) == 0
     saved = json.loads((tmp_path / "r" / "config.json").read_text())
-    assert saved["env_kwargs"] == {"g": 3.7} and saved["config_version"] == CONFIG_VERSION == 6
+    assert saved["env_kwargs"] == {"g": 3.7} and saved["config_version"] == CONFIG_VERSION == 7
     assert make_deep_env("deep_mod:deepmod/Pend-v0", saved["env_kwargs"]).unwrapped.g == 3.7
 
 

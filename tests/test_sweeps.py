@@ -412,11 +412,13 @@ def test_every_example_sweep_file_loads(path: Path, tmp_path: Path) -> None:
 
 
 def test_every_deep_preset_pins_the_compiler_of_its_committed_runs(tmp_path: Path) -> None:
-    # The committed Fig. 5, risky-task and MinAtar runs were trained with torch.compile; each
-    # experiment file writes that compiler into its stage files, so a relaunch trains those runs
-    # again bit for bit whatever PPOCConfig's default compiler is.
+    # Every experiment file names the compiler its committed runs were trained with (the claim
+    # experiments': torch.compile; the critic loss study's: the ahead-of-time package) in its
+    # stage files, so a relaunch trains those runs again bit for bit whatever PPOCConfig's
+    # default compiler is.
     from safeoc.experiments import engine
 
+    trained_with = {"critic_loss_study": "aot"}
     for name in engine.experiment_names():
         exp = engine.load_experiment(name)
         tuned, psi = engine.some_choice(exp)
@@ -425,4 +427,5 @@ def test_every_deep_preset_pins_the_compiler_of_its_committed_runs(tmp_path: Pat
         texts += [engine.tuning_text(exp)] if exp.tuning else []
         for i, text in enumerate(texts):
             sweep = load_sweep(write(tmp_path, text, f"{name}{i}.toml"), tmp_path / "x")
-            assert {r.config["compiler"] for r in sweep.runs} == {"torch"}, name
+            compilers = {r.config.get("compiler") for r in sweep.runs}
+            assert compilers == {trained_with.get(name, "torch")}, name

@@ -119,8 +119,9 @@ def read_table(path: str | os.PathLike[str]) -> dict[str, Any]:
 # hold network (older runs read as auto, which gives their MLP on every flat observation). A
 # config without the key is of version 1. 5: deep configs hold sign_rewards (older runs trained
 # on the rewards themselves). 6: deep configs hold variance_loss, variance_loss_beta and
-# side_variance_losses (older runs fitted their variance critics by the squared error).
-CONFIG_VERSION = 6
+# side_variance_losses (older runs fitted their variance critics by the squared error). 7: deep
+# configs hold variance_max_grad_norm (older runs clipped the variance groups at max_grad_norm).
+CONFIG_VERSION = 7
 
 
 def read_config(path: str | os.PathLike[str]) -> dict[str, Any]:

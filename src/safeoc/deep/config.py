@@ -312,6 +312,8 @@ class PPOCConfig:
             data.setdefault("variance_loss", "mse")
             data.setdefault("variance_loss_beta", 0.5)
             data.setdefault("side_variance_losses", False)
+        if version <= 6:  # written before the variance groups' clip was a setting: max_grad_norm
+            data.setdefault("variance_max_grad_norm", None)
         # Written before the compiler was a setting: torch.compile was the one compiled path.
         data.setdefault("compiler", "torch")
         require_fields(data, {f.name for f in fields(cls)}, OPERATIONAL_FIELDS, where)
