@@ -126,17 +126,17 @@ def train_critics_only(cfg: PPOCConfig) -> tuple[SafePPOC, OptionPolicy, ExactVa
     return agent, policy, evaluate(policy, model, cfg.gamma)
 
 
-@pytest.mark.parametrize(
-    "target, loss",
-    [("td", "mse"), ("deviation", "mse"), ("deviation", "gamma"), ("deviation", "beta-nll")],
-)
-def test_trained_critics_equal_the_exact_mean_and_variance(target: str, loss: str) -> None:
+@pytest.mark.parametrize("target", ["td", "deviation"])
+def test_trained_critics_equal_the_exact_mean_and_variance(target: str) -> None:
     # 100k steps with the policies fixed: learned Q(s, w) and sigma(s, w) against the exact
     # values of that policy, errors averaged with the expected visits of (s, w) as weights.
     # sigma: within 10% of the exact sigma; Q: within 7% of the return's standard deviation
     # sqrt(sigma) (the scale of the noise Q is learned from; |Q| ~ 1 is smaller than that
-    # std ~ 3, so a bound relative to |Q| would measure noise). Measured on seeds 0-3: sigma
-    # 1.1-5.1%, Q 2.5-4.6% (seed 0: 4.5%, 3.5%).
+    # std ~ 3, so a bound relative to |Q| would measure noise). The deviation run fits the same
+    # target by every loss at once: its acting head by the squared error, and one side head
+    # each by the gamma deviance and beta-NLL, on the same data (the side heads have trunks and
+    # clip groups of their own). Measured on seeds 0-3: sigma
+    # 1.1-5.1% (td), Q 2.5-4.6%; seed 0, deviation: 8.6% mse, 5.6% gamma, 5.6% beta-nll.
     cfg = chain_config(
         n_steps=64,
         num_envs=8,
@@ -144,17 +144,25 @@ def test_trained_critics_equal_the_exact_mean_and_variance(target: str, loss: st
         n_epochs=4,
         total_steps=102_400,
         variance_target=target,
-        variance_loss=loss,
+        side_variance_losses=target == "deviation",
     )
     cfg = PPOCConfig(**{**cfg.__dict__, "learning_rate": 3e-3, "option_ent_coef": 0.0})
     agent, policy, exact = train_critics_only(cfg)
     model = agent.envs.envs[0].unwrapped.model()
     h = NumpyHeads(agent.net)(np.eye(model.n_states))
+    with torch.no_grad():
+        side = agent.net.side_sigma(torch.eye(model.n_states)).double().numpy()  # (S, K, W)
     live = ~model.terminal
     visits = occupancy(policy, model, 1.0)[live]
     weighted = lambda x: float((visits * x).sum() / visits.sum())  # noqa: E731
     sigma = exact.sigma_sw[live]
-    assert weighted(np.abs(h["sigma"][live] - sigma)) < 0.10 * weighted(sigma)
+    heads = {cfg.variance_head: h["sigma"][live]}
+    heads |= {name: side[live][:, k] for k, name in enumerate(cfg.side_targets)}
+    assert set(heads) == (
+        {"td"} if target == "td" else {"deviation", "deviation:gamma", "deviation:beta-nll"}
+    )
+    for name, fitted in heads.items():
+        assert weighted(np.abs(fitted - sigma)) < 0.10 * weighted(sigma), name
     assert weighted(np.abs(h["q"][live] - exact.Q_sw[live])) < 0.07 * weighted(np.sqrt(sigma))
     # The policies were held: the options differ, so the test is not about one option.
     assert np.abs(policy.beta[live][:, 0] - policy.beta[live][:, 1]).max() > 0.3
