@@ -410,7 +410,9 @@ def bench_tabular_cmd(
 @app.command("evaluate")
 def evaluate_cmd(
     run: Annotated[Path, typer.Argument(help="Run folder of `safeoc train`.")],
-    exact: Annotated[bool, Opt("--exact", help="Tabular: exact evaluation.")] = False,
+    exact: Annotated[
+        bool, Opt("--exact", help="Exact evaluation (deep runs: on an env with an exact model).")
+    ] = False,
     monte_carlo: Annotated[
         int | None, Opt("--monte-carlo", help="Tabular: N roll-outs per start state.")
     ] = None,
@@ -418,16 +420,28 @@ def evaluate_cmd(
     episodes: Annotated[int, Opt(help="Deep: episodes per mode.")] = 10,
     gif: Annotated[bool, Opt(help="Deep: also write a GIF where rendering works.")] = False,
     seed: Annotated[int, Opt(help="Seed of the roll-outs.")] = 0,
-    out: Annotated[Path | None, Opt(help="Tabular output folder [RUN/eval_*].")] = None,
+    out: Annotated[
+        Path | None, Opt(help="Output folder of --exact/--monte-carlo [RUN/eval_*].")
+    ] = None,
 ) -> None:
-    """Evaluate a run: tabular runs exactly or by Monte Carlo, deep runs by roll-outs."""
+    """Evaluate a run: tabular runs exactly or by Monte Carlo, deep runs by roll-outs or exactly."""
     check_seed(seed)
 
     from safeoc.runs import RunFolder
 
     if RunFolder(run).trainer() == "deep":
-        if exact or monte_carlo is not None:
-            raise UserError("--exact and --monte-carlo are for tabular runs")
+        if monte_carlo is not None:
+            raise UserError("--monte-carlo is for tabular runs (deep runs: --episodes N)")
+        if exact:
+            from safeoc.experiments.evaluation import deep_exact_lines, evaluate_deep_exact
+
+            try:
+                with run_lock(run):
+                    summary = evaluate_deep_exact(run, out)
+            except ValueError as err:
+                raise UserError(str(err)) from None
+            typer.echo("\n".join(deep_exact_lines(summary)))
+            return
         if episodes < 1:
             raise UserError(f"--episodes must be >= 1, got {episodes}")
         from safeoc.deep.evaluate import evaluate_deep

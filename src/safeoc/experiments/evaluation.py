@@ -1,4 +1,5 @@
-"""Evaluating a trained tabular run: exact or Monte Carlo mean and variance per start state.
+"""Evaluating a trained run exactly: tabular runs (exact or Monte Carlo mean and variance per
+start state) and deep runs on an environment with an exact model (``evaluate_deep_exact``).
 
 Outputs in the evaluation folder (default ``RUN/eval_exact`` or ``RUN/eval_mc``):
 
@@ -25,8 +26,9 @@ import numpy as np
 
 from safeoc.checkpoint import save_arrays
 from safeoc.checks import check_memory
+from safeoc.envs.model import TabularModel
 from safeoc.io import write_json, written_together
-from safeoc.tabular.exact import OptionPolicy, evaluate
+from safeoc.tabular.exact import OptionPolicy, evaluate, occupancy, softmax
 from safeoc.tabular.montecarlo import default_horizon, monte_carlo
 from safeoc.tabular.train import load_run, make_problem
 
@@ -126,3 +128,169 @@ def summary_table(summary: dict[str, Any]) -> str:
     over = summary["mean_over_trials"]
     lines.append(f"{'all':>5}  {over['mean_return']:>12.3f}  {over['mean_variance']:>12.3f}")
     return "\n".join(lines)
+
+
+def state_inputs(env: gym.Env, model: TabularModel) -> np.ndarray:
+    """The network's input at every model state, (S, D): the one-hot code Gymnasium's
+    ``FlattenObservation`` gives a ``Discrete`` observation (of ``model.observation[s]``, or of
+    s), or e_s where the environment itself observes state s as the one-hot vector e_s."""
+    space = env.observation_space
+    states = np.arange(model.n_states)
+    observed = states if model.observation is None else np.asarray(model.observation)
+    if isinstance(space, gym.spaces.Discrete):
+        return np.stack([gym.spaces.flatten(space, int(o)) for o in observed]).astype(np.float64)
+    if isinstance(space, gym.spaces.Box) and space.shape == (model.n_states,):
+        return np.eye(model.n_states)
+    raise ValueError(
+        f"the observations of {env.spec.id if env.spec else env!r} ({space}) are neither "
+        "Discrete nor a one-hot code of the model's states: the network cannot be tabulated"
+    )
+
+
+def relative_error(estimate: np.ndarray, exact: np.ndarray, weights: np.ndarray) -> float:
+    """sum rho |estimate - exact| / sum rho |exact|: the weighted mean absolute error over the
+    weighted mean size of the exact value."""
+    return float((weights * np.abs(estimate - exact)).sum() / (weights * np.abs(exact)).sum())
+
+
+def start_moments(model: TabularModel, mean: np.ndarray, var: np.ndarray) -> tuple[float, float]:
+    """The mean and variance of the return from a start state drawn from ``model.start``: by the
+    law of total variance, Var G = E[Var(G | s0)] + Var(E[G | s0])."""
+    p = model.start
+    m = float(p @ mean)
+    return m, float(p @ var + p @ (mean - m) ** 2)
+
+
+def network_tables(agent: Any) -> tuple[TabularModel, OptionPolicy, dict[str, np.ndarray]]:
+    """The exact model of a Safe-PPOC agent's environment, the network's pi, beta and mu at
+    every model state, and its critics there (in the critics' units): ``q`` and one variance
+    per head (the acting head's name, then the side heads')."""
+    import torch
+
+    from safeoc.deep.networks import NumpyHeads
+    from safeoc.envs.model import tabular_model
+
+    cfg = agent.cfg
+    if cfg.signed_rewards or not agent.discrete:
+        raise ValueError(
+            f"{cfg.env}: an exact evaluation needs Discrete actions and rewards that are not signed"
+        )
+    raw_env = gym.make(cfg.env, **cfg.env_kwargs)
+    try:
+        model = tabular_model(raw_env)
+        inputs = state_inputs(raw_env, model)
+    finally:
+        raw_env.close()
+    obs = agent.normalise(inputs, update=False)
+    h = NumpyHeads(agent.net)(obs)
+    policy = OptionPolicy(
+        pi=softmax(h["pi_out"], 1.0), beta=h["beta"], mu=softmax(h["option_logits"], 1.0)
+    )
+    with torch.no_grad():
+        side = agent.net.side_sigma(torch.as_tensor(obs, dtype=torch.float32)).double().numpy()
+    critics = {"q": h["q"], cfg.variance_head: h["sigma"]}
+    critics |= {name: side[:, k] for k, name in enumerate(cfg.side_targets)}
+    return model, policy, critics
+
+
+def reward_scale(agent: Any) -> float:
+    """c: the critics learn rewards divided by c, the std of the discounted return frozen at
+    the checkpoint (1 without ``scale_rewards``)."""
+    return float(np.sqrt(agent.ret_rms.var + 1e-8)) if agent.cfg.scale_rewards else 1.0
+
+
+def exact_agent(agent: Any) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """The exact evaluation of a Safe-PPOC agent (``evaluate_deep_exact``): its summary and
+    its arrays per state and option."""
+    model, policy, critics = network_tables(agent)
+    gamma = agent.cfg.gamma
+    exact = evaluate(policy, model, gamma)
+    c = reward_scale(agent)
+    rho = occupancy(policy, model, gamma)
+    live = ~model.terminal
+    mean, var = start_moments(model, exact.start_mean, exact.start_var)
+    errors = {"q": relative_error(critics["q"][live], exact.Q_sw[live] / c, rho[live])}
+    errors |= {
+        name: relative_error(values[live], exact.sigma_sw[live] / c**2, rho[live])
+        for name, values in critics.items()
+        if name != "q"
+    }
+    summary: dict[str, Any] = {
+        "method": "exact",
+        "env": agent.cfg.env,
+        "global_step": int(agent.global_step),
+        "gamma": gamma,
+        "reward_scale": c,
+        "mean_return": mean,
+        "variance_of_return": var,
+        "mean_variance_over_starts": float(exact.start_var[model.start > 0].mean()),
+        "critic_relative_error": errors,
+    }
+    arrays = {
+        "start_mean": exact.start_mean,
+        "start_var": exact.start_var,
+        "Q_sw": exact.Q_sw,
+        "sigma_sw": exact.sigma_sw,
+        "visits": rho,
+        "pi": policy.pi,
+        "beta": policy.beta,
+        "mu": policy.mu,
+        "reward_scale": np.array(c),
+    }
+    arrays |= {f"critic_{name}": values for name, values in critics.items()}
+    return summary, arrays
+
+
+def evaluate_deep_exact(run_dir: str | Path, out: str | Path | None = None) -> dict[str, Any]:
+    """Evaluate a deep run exactly on its environment's model (``safeoc evaluate RUN --exact``).
+
+    The network's pi, beta and mu at every state make an option policy; the exact evaluator
+    gives its Q(s, w), sigma(s, w) and the mean and variance of the return from every start
+    state, and from the start distribution (``start_moments``). The learned critics are
+    compared with them in the critics' units (Q / c and sigma / c^2, ``reward_scale``; reward
+    clipping, which the model does not know, is ignored), each error weighted by the discounted
+    visits rho(s, w) = sum_t gamma^t Pr(S_t = s, W_t = w) of the policy from the start
+    distribution: ``relative_error`` of Q and of every variance head. Writes ``exact.json``
+    and ``exact.npz`` in ``out`` (default ``RUN/eval_exact``), and the grid maps of the mean
+    and variance per start cell on a grid world.
+    """
+    from safeoc.deep.evaluate import load_agent
+
+    run = Path(run_dir)
+    agent = load_agent(run)
+    summary, arrays = exact_agent(agent)
+    folder = Path(out) if out else run / "eval_exact"
+    with written_together(folder) as staging:
+        save_arrays(staging / "exact.npz", arrays, "safeoc-deep-exact-v1")
+        write_json(staging / "exact.json", summary)
+        base = gym.make(agent.cfg.env, **agent.cfg.env_kwargs).unwrapped
+        if hasattr(base, "grid"):
+            from safeoc.plotting.grid import save_value_maps
+
+            for name, key, kind in (
+                ("variance_map", "start_var", "variance"),
+                ("mean_map", "start_mean", "mean"),
+            ):
+                save_value_maps(
+                    staging / f"{name}.png",
+                    base.grid,
+                    {f"{kind} of return (exact)": arrays[key]},
+                    kind,
+                    base.goal_state,
+                )
+    summary["folder"] = str(folder)
+    return summary
+
+
+def deep_exact_lines(summary: dict[str, Any]) -> list[str]:
+    """What ``safeoc evaluate RUN --exact`` prints for a deep run."""
+    errors = ", ".join(f"{k} {v:.1%}" for k, v in summary["critic_relative_error"].items())
+    return [
+        f"exact, from the start distribution at step {summary['global_step']:,}: mean return "
+        f"{summary['mean_return']:.3f}, variance of return {summary['variance_of_return']:.3f} "
+        f"(mean over start states {summary['mean_variance_over_starts']:.3f})",
+        f"critics' visit-weighted relative error (reward scale {summary['reward_scale']:.3g}): "
+        + errors,
+        f"wrote {summary['folder']}/exact.json, exact.npz"
+        + (" and heat maps" if Path(summary["folder"], "variance_map.png").is_file() else ""),
+    ]
