@@ -51,13 +51,16 @@ def random_policy_agent(seed: int = 0, **kw: object) -> SafePPOC:
     return agent
 
 
-def discounted_returns(agent: SafePPOC, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+def discounted_returns(
+    agent: SafePPOC, episodes: int, seed: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Monte Carlo: the agent acts in its own environment (``deep.evaluate.choose``, stochastic),
     options drawn at the start and after each termination, as in training. Returns each
-    episode's discounted return and its start state."""
+    episode's discounted return, its start state and its length."""
     env = make_env(agent.cfg.env, agent.cfg.env_kwargs)
     heads, rng = NumpyHeads(agent.net), np.random.default_rng(seed)
     returns, starts = np.empty(episodes), np.empty(episodes, dtype=int)
+    lengths = np.zeros(episodes)
     for k in range(episodes):
         obs, _ = env.reset(seed=seed + k)
         starts[k] = int(np.argmax(obs))
@@ -67,9 +70,10 @@ def discounted_returns(agent: SafePPOC, episodes: int, seed: int) -> tuple[np.nd
             obs, reward, term, trunc, _ = env.step(action)
             ret += discount * reward
             discount *= GAMMA
+            lengths[k] += 1
             done = term or trunc
         returns[k] = ret
-    return returns, starts
+    return returns, starts, lengths
 
 
 def test_the_exact_mean_and_variance_of_the_networks_policy_match_its_roll_outs() -> None:
@@ -77,13 +81,14 @@ def test_the_exact_mean_and_variance_of_the_networks_policy_match_its_roll_outs(
     # start state, the exact mean against the Monte Carlo one: the sum of the three squared
     # z-scores must stay below 16.27 (chi-square, 3 degrees of freedom, p = 0.001); from the
     # start distribution, mean and variance within 4 standard errors (the variance's from the
-    # fourth central moment). Seed 8's options differ and its mu and beta are far from 0 and 1,
-    # so that with beta as 1 - beta, mu at temperature 2 or mu's options swapped, the sum is
-    # 505, 192 and 5,466 (by the exact evaluator; each fails it), and so does a policy
-    # tabulated one state off. (The law of total variance is checked by hand below.)
+    # fourth central moment), and so the expected steps per episode. Seed 8's options differ
+    # and its mu and beta are far from 0 and 1, so that with beta as 1 - beta, mu at
+    # temperature 2 or mu's options swapped, the sum is 505, 192 and 5,466 (by the exact
+    # evaluator; each fails it), and so does a policy tabulated one state off. (The law of
+    # total variance is checked by hand below.)
     agent = random_policy_agent(seed=8)
     summary, arrays = exact_agent(agent)
-    g, starts = discounted_returns(agent, 9000, seed=1)
+    g, starts, lengths = discounted_returns(agent, 9000, seed=1)
     chi2 = 0.0
     for s in range(3):
         x = g[starts == s]
@@ -95,6 +100,9 @@ def test_the_exact_mean_and_variance_of_the_networks_policy_match_its_roll_outs(
     se_var = np.sqrt((np.mean((g - g.mean()) ** 4) - g.var() ** 2) / n)
     assert abs(summary["mean_return"] - g.mean()) < 4 * se_mean
     assert abs(summary["variance_of_return"] - g.var(ddof=1)) < 4 * se_var
+    # The undiscounted occupancy: the expected length of an episode.
+    se_length = lengths.std(ddof=1) / np.sqrt(n)
+    assert abs(summary["steps_per_episode"] - lengths.mean()) < 4 * se_length
 
 
 def test_start_moments_by_the_law_of_total_variance() -> None:

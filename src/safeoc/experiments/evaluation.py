@@ -164,7 +164,8 @@ def start_moments(model: TabularModel, mean: np.ndarray, var: np.ndarray) -> tup
 def network_tables(agent: Any) -> tuple[TabularModel, OptionPolicy, dict[str, np.ndarray]]:
     """The exact model of a Safe-PPOC agent's environment, the network's pi, beta and mu at
     every model state, and its critics there (in the critics' units): ``q`` and one variance
-    per head (the acting head's name, then the side heads')."""
+    per head (the acting head's name, then the side heads'); ``frozen``, the mask of the
+    environment's ``frozen_states`` where it has them."""
     import torch
 
     from safeoc.deep.networks import NumpyHeads
@@ -179,6 +180,7 @@ def network_tables(agent: Any) -> tuple[TabularModel, OptionPolicy, dict[str, np
     try:
         model = tabular_model(raw_env)
         inputs = state_inputs(raw_env, model)
+        frozen = getattr(raw_env.unwrapped, "frozen_states", None)
     finally:
         raw_env.close()
     obs = agent.normalise(inputs, update=False)
@@ -190,7 +192,23 @@ def network_tables(agent: Any) -> tuple[TabularModel, OptionPolicy, dict[str, np
         side = agent.net.side_sigma(torch.as_tensor(obs, dtype=torch.float32)).double().numpy()
     critics = {"q": h["q"], cfg.variance_head: h["sigma"]}
     critics |= {name: side[:, k] for k, name in enumerate(cfg.side_targets)}
+    if frozen is not None:
+        critics["frozen"] = np.asarray(frozen, dtype=bool)
     return model, policy, critics
+
+
+def steps_per_episode(policy: OptionPolicy, model: TabularModel) -> np.ndarray:
+    """The expected number of steps per episode spent in each state (the undiscounted
+    occupancy, summed over options); NaN everywhere where the policy does not end its episodes
+    with probability 1 (the occupancy is then infinite)."""
+    with np.errstate(all="ignore"):
+        try:
+            visits = occupancy(policy, model, 1.0).sum(axis=1)
+        except np.linalg.LinAlgError:
+            return np.full(model.n_states, np.nan)
+    if not np.isfinite(visits).all() or (visits < -1e-9).any():
+        return np.full(model.n_states, np.nan)
+    return visits
 
 
 def reward_scale(agent: Any) -> float:
@@ -203,12 +221,14 @@ def exact_agent(agent: Any) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """The exact evaluation of a Safe-PPOC agent (``evaluate_deep_exact``): its summary and
     its arrays per state and option."""
     model, policy, critics = network_tables(agent)
+    frozen = critics.pop("frozen", None)
     gamma = agent.cfg.gamma
     exact = evaluate(policy, model, gamma)
     c = reward_scale(agent)
     rho = occupancy(policy, model, gamma)
     live = ~model.terminal
     mean, var = start_moments(model, exact.start_mean, exact.start_var)
+    steps = steps_per_episode(policy, model)
     errors = {"q": relative_error(critics["q"][live], exact.Q_sw[live] / c, rho[live])}
     errors |= {
         name: relative_error(values[live], exact.sigma_sw[live] / c**2, rho[live])
@@ -224,14 +244,18 @@ def exact_agent(agent: Any) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         "mean_return": mean,
         "variance_of_return": var,
         "mean_variance_over_starts": float(exact.start_var[model.start > 0].mean()),
+        "steps_per_episode": float(steps.sum()),
         "critic_relative_error": errors,
     }
+    if frozen is not None:
+        summary["frozen_steps_per_episode"] = float(steps[frozen].sum())
     arrays = {
         "start_mean": exact.start_mean,
         "start_var": exact.start_var,
         "Q_sw": exact.Q_sw,
         "sigma_sw": exact.sigma_sw,
         "visits": rho,
+        "steps_per_episode": steps,
         "pi": policy.pi,
         "beta": policy.beta,
         "mu": policy.mu,
@@ -250,9 +274,11 @@ def evaluate_deep_exact(run_dir: str | Path, out: str | Path | None = None) -> d
     compared with them in the critics' units (Q / c and sigma / c^2, ``reward_scale``; reward
     clipping, which the model does not know, is ignored), each error weighted by the discounted
     visits rho(s, w) = sum_t gamma^t Pr(S_t = s, W_t = w) of the policy from the start
-    distribution: ``relative_error`` of Q and of every variance head. Writes ``exact.json``
-    and ``exact.npz`` in ``out`` (default ``RUN/eval_exact``), and the grid maps of the mean
-    and variance per start cell on a grid world.
+    distribution: ``relative_error`` of Q and of every variance head. The expected steps per
+    episode in each state (``steps_per_episode``; on the four rooms, those in the frozen patch
+    too) are the undiscounted occupancy. Writes ``exact.json`` and ``exact.npz`` in ``out``
+    (default ``RUN/eval_exact``), and the grid maps of the mean and variance per start cell on
+    a grid world.
     """
     from safeoc.deep.evaluate import load_agent
 
