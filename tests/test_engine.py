@@ -662,3 +662,98 @@ def test_a_small_experiment_trains_every_stage_and_skips_finished_runs(
     reproduce(exp, out, echo=again.append)
     assert any("already finished, 0 to run" in line for line in again)
     assert not any(line.startswith("checked") for line in again)
+
+
+EXACT = """
+name = "tiny_exact"
+title = "A tiny exact experiment"
+tasks = ["safeoc/FrozenFourRooms-v0"]
+seeds = 2
+eval_episodes = 0
+resamples = 200
+exact = true
+columns = ["exact_mean:mean", "exact_variance:mean", "frozen_steps:mean", "sigma_error:mean"]
+pairs = [["Safe", "PPOC"]]
+
+[base]
+n_options = 2
+total_steps = 256
+num_envs = 2
+n_steps = 128
+n_minibatches = 4
+n_epochs = 1
+normalize_obs = false
+compile = false
+
+[arms.PPOC]
+psi = 0.0
+
+[arms.Safe]
+
+[psi_rule]
+task = "safeoc/FrozenFourRooms-v0"
+first_seed = 100
+seeds = 2
+grid = [0.5]
+baseline = "PPOC"
+tolerance = 0.9
+
+[comparisons]
+variance_ratio = { metric = "exact_variance", statistic = "mean_ratio" }
+return_ratio = { metric = "exact_mean", statistic = "mean_ratio" }
+sigma_error = { metric = "sigma_error", statistic = "first_mean" }
+
+[[claims]]
+name = "lower variance"
+comparison = "variance_ratio"
+below = 1.0
+rule = "holds"
+"""
+
+
+def test_an_exact_experiment_tunes_on_its_own_seeds_and_reads_every_runs_exact_evaluation(
+    tmp_path: Path,
+) -> None:
+    # The psi sweep on seeds 100-101 (first_seed), the comparison on seeds 0-1; every run
+    # evaluated exactly after training; the exact metrics and the first arm's own mean are
+    # those of the runs' exact.json files, read here on their own.
+    path = tmp_path / "tiny_exact.toml"
+    path.write_text(EXACT)
+    exp, out = load_experiment(str(path)), tmp_path / "out"
+    summary = reproduce(exp, out, echo=lambda line: None)
+    seeds = {}
+    for folder in (p for p in (out / "runs").iterdir() if p.is_dir()):
+        cfg = json.loads((folder / "config.json").read_text())
+        seeds.setdefault(cfg["psi"], set()).add(cfg["seed"])
+        assert (folder / "eval_exact" / "exact.json").is_file()
+    assert seeds == {0.0: {0, 1, 100, 101}, 0.5: {0, 1, 100, 101}}
+
+    def exact_of(arm_psi: float, seed: int) -> dict[str, Any]:
+        for folder in (p for p in (out / "runs").iterdir() if p.is_dir()):
+            cfg = json.loads((folder / "config.json").read_text())
+            if (cfg["psi"], cfg["seed"]) == (arm_psi, seed):
+                return json.loads((folder / "eval_exact" / "exact.json").read_text())
+        raise AssertionError
+
+    t = summary["tasks"]["safeoc/FrozenFourRooms-v0"]
+    safe = [exact_of(0.5, s) for s in (0, 1)]
+    ppoc = [exact_of(0.0, s) for s in (0, 1)]
+    assert t["arms"]["Safe"]["seeds"] == [0, 1]
+    assert t["arms"]["Safe"]["exact_variance"]["per_seed"] == [
+        e["variance_of_return"] for e in safe
+    ]
+    assert t["arms"]["PPOC"]["frozen_steps"]["per_seed"] == [
+        e["frozen_steps_per_episode"] for e in ppoc
+    ]
+    errors = [e["critic_relative_error"]["deviation"] for e in safe]
+    assert t["arms"]["Safe"]["sigma_error"]["per_seed"] == errors
+    pair = t["pairs"]["Safe vs PPOC"]
+    assert pair["sigma_error"] == pytest.approx(np.mean(errors))
+    ratio = np.mean([e["variance_of_return"] for e in safe]) / np.mean(
+        [e["variance_of_return"] for e in ppoc]
+    )
+    assert pair["variance_ratio"] == pytest.approx(ratio)
+    assert "seeds 100-101" in (out / "report.md").read_text()
+    again: list[str] = []
+    reproduce(exp, out, echo=again.append)
+    assert not any(line.startswith("evaluated exactly") for line in again)

@@ -99,6 +99,28 @@ RUN_METRICS: dict[str, tuple[str, Callable[[dict[str, Any]], float]]] = {
         "penalties / episode",
         lambda r: float(r["eval"].get("penalty_events", {}).get("per_episode", math.nan)),
     ),
+    # From ``safeoc evaluate RUN --exact`` (an experiment with ``exact = true``):
+    "exact_mean": ("exact mean return", lambda r: float(r["exact"].get("mean_return", math.nan))),
+    "exact_variance": (
+        "exact variance of return",
+        lambda r: float(r["exact"].get("variance_of_return", math.nan)),
+    ),
+    "frozen_steps": (
+        "steps in the frozen patch / episode",
+        lambda r: float(r["exact"].get("frozen_steps_per_episode", math.nan)),
+    ),
+    "q_error": (
+        "Q's exact relative error",
+        lambda r: float(r["exact"].get("critic_relative_error", {}).get("q", math.nan)),
+    ),
+    "sigma_error": (
+        "sigma's exact relative error",
+        lambda r: float(
+            r["exact"]
+            .get("critic_relative_error", {})
+            .get(r["exact"].get("variance_head"), math.nan)
+        ),
+    ),
 }
 
 # A table column "metric:statistic": the statistic of a group (its label after the metric's).
@@ -116,6 +138,7 @@ STATISTICS: dict[str, tuple[Callable[..., Any], bool]] = {
     "mean_difference": (lambda x, y, axis=-1: np.mean(x, axis) - np.mean(y, axis), True),
     "std_ratio": (std_ratio, True),
     "brown_forsythe_p": (lambda x, y: stats.levene(x, y, center="median").pvalue, False),
+    "first_mean": (lambda x, y, axis=-1: np.mean(x, axis), True),  # arm a's own mean
 }
 
 
@@ -215,9 +238,10 @@ class Arm:
 @dataclass(frozen=True)
 class PsiRule:
     """psi* of each swept arm: the largest psi of ``grid`` whose mean final return over seeds
-    ``0..seeds-1`` of ``task`` is at least ``tolerance`` x the ``baseline`` arm's on the same
-    seeds; with none, the smallest psi of the grid. ``trained_with``: arms whose main runs were
-    trained with another psi (and why), which the report states beside the rule's."""
+    ``first_seed..first_seed+seeds-1`` of ``task`` is at least ``tolerance`` x the ``baseline``
+    arm's on the same seeds; with none, the smallest psi of the grid. ``trained_with``: arms
+    whose main runs were trained with another psi (and why), which the report states beside
+    the rule's."""
 
     task: str
     seeds: int
@@ -226,6 +250,11 @@ class PsiRule:
     tolerance: float
     trained_with: dict[str, float] = field(default_factory=dict)
     trained_with_why: str = ""
+    first_seed: int = 0  # e.g. 100: tuning seeds apart from the comparison's
+
+    @property
+    def sweep_seeds(self) -> range:
+        return range(self.first_seed, self.first_seed + self.seeds)
 
 
 @dataclass(frozen=True)
@@ -323,6 +352,7 @@ TOP_KEYS = frozenset(
         "sections",
         "stage_prefix",
         "study",
+        "exact",
     ]
 )
 
@@ -389,6 +419,7 @@ def read_psi_rule(data: dict[str, Any], exp_tasks: tuple[str, ...], where: str) 
         return None
     spot = f"{where} [psi_rule]"
     allowed = {"task", "seeds", "grid", "baseline", "tolerance", "trained_with", "trained_with_why"}
+    allowed.add("first_seed")
     only_keys(table, allowed, spot)
     grid = tuple(float(p) for p in need(table, "grid", list, spot))
     if not grid or any(not p > 0 for p in grid) or len(set(grid)) != len(grid):
@@ -407,6 +438,7 @@ def read_psi_rule(data: dict[str, Any], exp_tasks: tuple[str, ...], where: str) 
         tolerance,
         {k: float(v) for k, v in table.get("trained_with", {}).items()},
         str(table.get("trained_with_why", "")),
+        positive(table, "first_seed", spot) if "first_seed" in table else 0,
     )
 
 
@@ -577,7 +609,9 @@ def check_consistency(exp: Experiment, where: str) -> None:
             raise ExperimentError(f"{where}: [psi_rule] baseline must be an arm with a psi")
         if set(rule.trained_with) - set(swept):
             raise ExperimentError(f"{where}: trained_with must name swept arms {swept}")
-        if rule.seeds > min(exp.arms[a].seeds for a in [rule.baseline, *swept]):
+        if rule.first_seed == 0 and rule.seeds > min(
+            exp.arms[a].seeds for a in [rule.baseline, *swept]
+        ):
             raise ExperimentError(f"{where}: [psi_rule] seeds exceed an arm's seeds")
     if exp.tuning is not None and exp.tuning.arm not in exp.arms:
         raise ExperimentError(f"{where}: [tuning] arm {exp.tuning.arm!r} is not an arm")
@@ -592,6 +626,8 @@ def check_consistency(exp: Experiment, where: str) -> None:
     unknown += [f for f in exp.figures if f not in FIGURES]
     if unknown:
         raise ExperimentError(f"{where}: unknown sections or figures {unknown}")
+    if not isinstance(exp.data.get("exact", False), bool):
+        raise ExperimentError(f"{where}: exact must be true or false, got {exp.data['exact']!r}")
     if exp.eval_episodes < 0:
         raise ExperimentError(f"{where}: eval_episodes must be >= 0, got {exp.eval_episodes}")
 
@@ -624,10 +660,10 @@ def planned(exp: Experiment, psi_used: dict[str, float] | None) -> list[PlannedR
     order: list[tuple[str, str, float, range]] = []
     rule = exp.psi_rule
     if rule is not None:
-        order.append((rule.baseline, rule.task, np.nan, range(rule.seeds)))
+        order.append((rule.baseline, rule.task, np.nan, rule.sweep_seeds))
         for psi in rule.grid:
             order += [
-                (a.name, rule.task, psi, range(rule.seeds)) for a in exp.arms.values() if a.swept
+                (a.name, rule.task, psi, rule.sweep_seeds) for a in exp.arms.values() if a.swept
             ]
     for arm in exp.arms.values():
         if arm.swept and psi_used is None:
@@ -755,7 +791,12 @@ def read_run(folder: Path, metrics: list[str]) -> dict[str, Any] | None:
     if not run.is_finished():
         return None
     progress = run.read_progress()
-    files = {"progress": progress, "eval": (run.read_evaluation() or {}).get("stochastic", {})}
+    exact = folder / "eval_exact" / "exact.json"
+    files = {
+        "progress": progress,
+        "eval": (run.read_evaluation() or {}).get("stochastic", {}),
+        "exact": read_json(exact) if exact.is_file() else {},
+    }
     return {
         "name": folder.name,
         "steps": column(progress, "global_step"),
@@ -807,7 +848,7 @@ def choose_psi(exp: Experiment, runs: Runs) -> dict[str, Any]:
     its main runs were trained with."""
     rule = exp.psi_rule
     assert rule is not None
-    seeds = range(rule.seeds)
+    seeds = rule.sweep_seeds
     baseline = runs.group(rule.baseline, rule.task, None, seeds)
     base_mean = mean_final_return(baseline, rule.seeds, rule.baseline)
     bar = rule.tolerance * base_mean
@@ -981,7 +1022,7 @@ def sweep_summary(exp: Experiment, runs: Runs) -> dict[str, Any]:
     rule = exp.psi_rule
     if rule is None:
         return {}
-    seeds, out = range(rule.seeds), {}
+    seeds, out = rule.sweep_seeds, {}
     base = runs.group(rule.baseline, rule.task, None, seeds)
     if base:
         out[rule.baseline] = {str(base[0]["psi"]): group_stats(exp, base, SWEEP_SEED)}
@@ -1061,6 +1102,22 @@ def check_rows(exp: Experiment, out: Path, check: Check, runs: Runs, psi: dict |
     return {"folder": check.folder, "rows": rows}
 
 
+def evaluate_exactly(
+    exp: Experiment, out: Path, tuned: dict[str, float] | None, psi: dict[str, float], echo: Echo
+) -> None:
+    """``safeoc evaluate RUN --exact`` of every finished run of the plan that has no exact
+    evaluation yet (an experiment with ``exact = true``)."""
+    from safeoc.experiments.evaluation import evaluate_deep_exact
+
+    base = stage_base(exp, tuned)
+    runs = planned(exp, None) + (planned(exp, psi) if exp.psi_rule else [])
+    for run in runs:
+        folder = run_folder(out / "runs", base, dict(run.entry), run.seed)
+        if RunFolder(folder).is_finished() and not (folder / "eval_exact" / "exact.json").is_file():
+            evaluate_deep_exact(folder)
+            echo(f"evaluated exactly: {folder.name}")
+
+
 def run_checks(exp: Experiment, out: Path, workers: int, echo: Echo, psi: dict) -> None:
     tuning = or_none(lambda: choose_tuning(exp, out)) if exp.tuning else None
     summary_runs = Runs(exp, out, tuned_settings(tuning, exp))
@@ -1085,9 +1142,9 @@ def interval(ci: list[float] | tuple[float, float], digits: int = 2) -> str:
     return f"[{number(ci[0], digits)}, {number(ci[1], digits)}]"
 
 
-def seeds_text(n: int) -> str:
-    """The first ``n`` seeds in words: "seed 0" or "seeds 0-4"."""
-    return "seed 0" if n == 1 else f"seeds 0-{n - 1}"
+def seeds_text(n: int, first: int = 0) -> str:
+    """``n`` seeds from ``first`` in words: "seed 0" or "seeds 0-4"."""
+    return f"seed {first}" if n == 1 else f"seeds {first}-{first + n - 1}"
 
 
 def relative_size(ratio: float, of: str | None = None) -> str:
@@ -1201,10 +1258,11 @@ def psi_rule_lines(exp: Experiment, summary: dict[str, Any]) -> list[str]:
     if rule is None:
         return []
     lines = [
-        f"## psi* ({rule.task}, {seeds_text(rule.seeds)})",
+        f"## psi* ({rule.task}, {seeds_text(rule.seeds, rule.first_seed)})",
         "",
         f"For each swept arm, the largest psi of {list(rule.grid)} whose mean final return (the "
-        f"mean of the last {FINAL_UPDATES} logged returns of a run) over {seeds_text(rule.seeds)} "
+        f"mean of the last {FINAL_UPDATES} logged returns of a run) over "
+        f"{seeds_text(rule.seeds, rule.first_seed)} "
         f"is at least {rule.tolerance:.0%} of {rule.baseline}'s on the same seeds; with none, "
         "the smallest psi of the grid.",
         "",
@@ -1546,6 +1604,8 @@ def reproduce(
         psi = psi_used(choose_psi(exp, Runs(exp, out, tuned)))
         echo(f"psi* = {psi}")
         stage(2, stage_text(exp, 2, planned(exp, psi), base), out / "runs")
+    if exp.data.get("exact", False):
+        evaluate_exactly(exp, out, tuned, psi, echo)
     run_checks(exp, out, workers, echo, psi)
     return report(exp, out)
 

@@ -241,6 +241,7 @@ def exact_agent(agent: Any) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         "global_step": int(agent.global_step),
         "gamma": gamma,
         "reward_scale": c,
+        "variance_head": agent.cfg.variance_head,
         "mean_return": mean,
         "variance_of_return": var,
         "mean_variance_over_starts": float(exact.start_var[model.start > 0].mean()),
