@@ -71,6 +71,7 @@ nav:
       - Safe-PPOC: deep.md
       - Is the variance critic right?: critic-check.md
       - The four rooms: environment.md
+      - The continuous four rooms: point-fourrooms.md
       - The risky MuJoCo tasks: risky-envs.md
       - Experiments as files: experiments.md
       - Architecture: architecture.md

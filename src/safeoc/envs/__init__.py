@@ -22,6 +22,10 @@ from safeoc.envs.model import TabularModel, tabular_model
 ENV_IDS = ("safeoc/FrozenFourRooms-v0", "safeoc/FourRooms-v0")
 MAX_EPISODE_STEPS = 500
 
+POINT_ENV_ID = "safeoc/PointFourRooms-v0"
+"""The continuous frozen four rooms (``envs/point.py``), ``POINT_MAX_EPISODE_STEPS`` steps."""
+POINT_MAX_EPISODE_STEPS = 1000
+
 RISKY_ENV_IDS = ("safeoc/RiskyHalfCheetah-v0", "safeoc/RiskyHopper-v0", "safeoc/RiskyWalker2d-v0")
 """The risky MuJoCo tasks of O-RAAC (``envs/risky.py``, docs/risky-envs.md); they need MuJoCo
 (the ``deep`` extra), which is imported only when one is made."""
@@ -31,8 +35,9 @@ RISKY_MAX_EPISODE_STEPS = 1000
 def register_envs() -> None:
     """Register the safeoc environments (idempotent).
 
-    Registers ``ENV_IDS`` (the four rooms, ``MAX_EPISODE_STEPS`` steps) and ``RISKY_ENV_IDS``
-    (``RISKY_MAX_EPISODE_STEPS`` steps) with Gymnasium, each one only if it is not registered yet.
+    Registers ``ENV_IDS`` (the four rooms, ``MAX_EPISODE_STEPS`` steps), ``POINT_ENV_ID``
+    (``POINT_MAX_EPISODE_STEPS``) and ``RISKY_ENV_IDS`` (``RISKY_MAX_EPISODE_STEPS`` steps)
+    with Gymnasium, each one only if it is not registered yet.
     """
     entry = "safeoc.envs.fourrooms:FourRoomsEnv"
     layouts = {ENV_IDS[0]: FROZEN_FOUR_ROOMS_LAYOUT, ENV_IDS[1]: FOUR_ROOMS_LAYOUT}
@@ -44,6 +49,12 @@ def register_envs() -> None:
                 max_episode_steps=MAX_EPISODE_STEPS,
                 kwargs={"layout": layout},
             )
+    if POINT_ENV_ID not in gym.registry:
+        gym.register(
+            id=POINT_ENV_ID,
+            entry_point="safeoc.envs.point:PointFourRoomsEnv",
+            max_episode_steps=POINT_MAX_EPISODE_STEPS,
+        )
     classes = ("RiskyHalfCheetahEnv", "RiskyHopperEnv", "RiskyWalker2dEnv")
     for env_id, name in zip(RISKY_ENV_IDS, classes, strict=True):
         if env_id not in gym.registry:
@@ -190,6 +201,7 @@ __all__ = [
     "FOUR_ROOMS_LAYOUT",
     "FROZEN_FOUR_ROOMS_LAYOUT",
     "MAX_EPISODE_STEPS",
+    "POINT_ENV_ID",
     "RISKY_ENV_IDS",
     "RISKY_MAX_EPISODE_STEPS",
     "FourRoomsEnv",

@@ -193,3 +193,23 @@ def save_trajectories(
         handles=handles, loc="outside lower center", ncol=n_options + 1, frameon=False, fontsize=8
     )
     return save_png(fig, path)
+
+
+def save_point_paths(
+    path: str | os.PathLike[str],
+    grid: GridLayout,
+    goal_state: int,
+    paths: list[np.ndarray],
+    title: str,
+) -> Path:
+    """Paths of the continuous four rooms' robot on the map: each (T, 2) array of positions
+    (row, column) in cells, where cell (r, c) spans [r, r + 1) x [c, c + 1); a dot at each
+    path's start."""
+    fig, ax = plt.subplots(figsize=(4.2, 4.4), dpi=110, layout="constrained")
+    draw_grid(ax, grid, goal_state)
+    for k, p in enumerate(paths):
+        colour = plt.get_cmap("tab10")(k % 10)
+        ax.plot(p[:, 1] - 0.5, p[:, 0] - 0.5, color=colour, lw=1.2)
+        ax.plot(p[0, 1] - 0.5, p[0, 0] - 0.5, "o", color=colour, ms=4)
+    ax.set_title(title, fontsize=9)
+    return save_png(fig, path)
