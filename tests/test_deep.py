@@ -459,7 +459,9 @@ def test_evaluate_deep_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
         assert result[mode]["cvar_10"] == pytest.approx(np.sort(returns)[:2].mean())  # worst 2
         steps = sum(n for _, n in result[mode]["first_episode_option_segments"])
         assert steps == result[mode]["returns"][0]  # CartPole pays 1 per step
-    assert main(["evaluate", str(out), "--exact"]) == 2
+    assert main(["evaluate", str(out), "--exact"]) == 2  # CartPole has no exact model
+    assert "exposes no exact model" in capsys.readouterr().err
+    assert main(["evaluate", str(out), "--monte-carlo", "10"]) == 2
     assert "for tabular runs" in capsys.readouterr().err
 
 

@@ -40,6 +40,7 @@ def test_a_tutorials_code_runs_as_written(
         exec(compile(block, str(page), "exec"), namespace)
 
 
+@pytest.mark.xdist_group("ray")  # its `ray stop --force` stops every Ray cluster here
 def test_the_ray_tutorial_runs_as_written(tmp_path: Path) -> None:
     # Its bash blocks in one shell, from a copy of the repository's examples, with a free port
     # where the page says 6380; the sweep's results must be there at the end.

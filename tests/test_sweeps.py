@@ -8,6 +8,7 @@ import shutil
 import signal
 import socket
 import subprocess
+import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -168,12 +169,14 @@ def free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def ray_cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+def ray_cluster() -> Iterator[str]:
     """A real Ray cluster on 127.0.0.1: a head node and one worker node, one CPU each."""
     if shutil.which("ray") is None:
         pytest.skip("ray is not installed (pip install -e '.[ray]')")
     os.environ["RAY_AUTH_MODE"] = "disabled"  # a loopback test cluster; see docs/sweeps.md
-    temp = tmp_path_factory.mktemp("ray")
+    # A short folder: Ray's socket paths under it (session_<date>_<pid>/sockets/...) must stay
+    # within AF_UNIX's 107 bytes, which pytest-xdist's basetemp (.../popen-gw0/) can exceed.
+    temp = Path(tempfile.mkdtemp(prefix="ray", dir="/tmp"))
     port = free_port()
     address = f"127.0.0.1:{port}"
     env = {**os.environ, "RAY_AUTH_MODE": "disabled"}
@@ -200,12 +203,14 @@ def ray_cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
         yield address
     finally:
         subprocess.run(["ray", "stop", "--force"], env=env, capture_output=True)
+        shutil.rmtree(temp, ignore_errors=True)
 
 
 def numeric(frame: pd.DataFrame) -> pd.DataFrame:
     return frame.sort_values("folder").drop(columns=["seconds"]).reset_index(drop=True)
 
 
+@pytest.mark.xdist_group("ray")  # one Ray user at a time (pyproject: loadgroup)
 def test_same_sweep_on_ray(ray_cluster: str, local_sweep: Path, tmp_path: Path) -> None:
     out = tmp_path / "ray"
     assert (
@@ -229,6 +234,7 @@ def test_same_sweep_on_ray(ray_cluster: str, local_sweep: Path, tmp_path: Path) 
     pd.testing.assert_frame_equal(a, b, rtol=1e-9)  # training is bit-identical; BLAS may round
 
 
+@pytest.mark.xdist_group("ray")  # one Ray user at a time (pyproject: loadgroup)
 def test_killed_worker_does_not_lose_runs(ray_cluster: str, tmp_path: Path) -> None:
     text = TINY.replace("episodes = 40", "episodes = 4000").replace("trials = 2", "trials = 3")
     text = text.replace("seeds = [0, 1]", "seeds = [0]")
@@ -415,7 +421,7 @@ def test_every_deep_preset_pins_the_compiler_of_its_committed_runs(tmp_path: Pat
     # Every experiment file names the compiler its committed runs were trained with (the claim
     # experiments': torch.compile; the critic loss study's: the ahead-of-time package) in its
     # stage files, so a relaunch trains those runs again bit for bit whatever PPOCConfig's
-    # default compiler is.
+    # default compiler is; a file whose runs are eager (compile = false) names none.
     from safeoc.experiments import engine
 
     trained_with = {"critic_loss_study": "aot"}
@@ -428,4 +434,7 @@ def test_every_deep_preset_pins_the_compiler_of_its_committed_runs(tmp_path: Pat
         for i, text in enumerate(texts):
             sweep = load_sweep(write(tmp_path, text, f"{name}{i}.toml"), tmp_path / "x")
             compilers = {r.config.get("compiler") for r in sweep.runs}
+            if exp.base.get("compile") is False:  # eager runs: no compiler to pin
+                assert compilers == {None} and not any(r.config["compile"] for r in sweep.runs)
+                continue
             assert compilers == {trained_with.get(name, "torch")}, name
