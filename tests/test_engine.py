@@ -708,6 +708,7 @@ name = "lower variance"
 comparison = "variance_ratio"
 below = 1.0
 rule = "holds"
+[figures.fourrooms]
 """
 
 
@@ -754,6 +755,22 @@ def test_an_exact_experiment_tunes_on_its_own_seeds_and_reads_every_runs_exact_e
     )
     assert pair["variance_ratio"] == pytest.approx(ratio)
     assert "seeds 100-101" in (out / "report.md").read_text()
+    for figure in ("fig2_return", "fig2_td_error", "fig3_trajectories", "fig4_variance"):
+        assert (out / f"deep_{figure}.png").stat().st_size > 10_000
     again: list[str] = []
     reproduce(exp, out, echo=again.append)
     assert not any(line.startswith("evaluated exactly") for line in again)
+
+
+def test_the_tabular_four_rooms_claims_stand_beside_the_deep_ones(tmp_path: Path) -> None:
+    claims = engine.read_tabular_fourrooms(ROOT / "results" / "fourrooms_deep")
+    committed = json.loads((ROOT / "results" / "fourrooms" / "summary.json").read_text())
+    assert claims == committed["claims"]
+    text = "\n".join(engine.tabular_fourrooms_lines(claims))
+    exact = committed["claims"]["lower_variance_exact"]
+    low, high = exact["ratio_ci95"]
+    row = f"{exact['ratio_safe_over_oc']:.3f} [{low:.3f}, {high:.3f}] | True |"
+    assert row in text and text.count("| True |") == len(claims)
+    assert "not beside" in "\n".join(
+        engine.tabular_fourrooms_lines(engine.read_tabular_fourrooms(tmp_path))
+    )

@@ -1446,6 +1446,8 @@ def save_figures(exp: Experiment, out: Path, summary: dict[str, Any]) -> None:
             exp.psi_rule.baseline,
             column_label,
         )
+    if "fourrooms" in exp.figures:
+        fourrooms_figures(exp, out, summary)
     if "arms_risk_return" in exp.figures and any(t["arms"] for t in summary["tasks"].values()):
         plots.save_arms_risk_return(
             out / ARMS_FIGURE, {k: t["arms"] for k, t in summary["tasks"].items()}
@@ -1491,10 +1493,123 @@ def calibration_lines(calibration: dict[str, Any] | None) -> list[str]:
     return [*lines, *(["", calibration["note"]] if calibration.get("note") else []), ""]
 
 
+TABULAR_FOURROOMS = Path("fourrooms") / "summary.json"  # beside OUT: results/fourrooms
+
+
+def read_tabular_fourrooms(out: Path) -> dict[str, Any] | None:
+    """The claims of ``safeoc reproduce fourrooms`` (``results/fourrooms/summary.json`` when
+    ``out`` is ``results/NAME``), or None where that report is not beside ``out``."""
+    path = out.parent / TABULAR_FOURROOMS
+    return read_json(path)["claims"] if path.is_file() else None
+
+
+def tabular_fourrooms_lines(claims: dict[str, Any] | None) -> list[str]:
+    """The tabular four rooms' claims beside the deep ones: each ratio Safe OC / option-critic
+    with its 95% CI and whether it was reproduced."""
+    lines = ["## The tabular method on the same task", ""]
+    if not claims:
+        missing = "The tabular report (`results/fourrooms/summary.json`) is not beside this one."
+        return [*lines, missing, ""]
+    lines += [
+        "`safeoc reproduce fourrooms` ([report](../fourrooms/report.md)): tabular Safe OC "
+        "against option-critic, 50 trials each, on the same task.",
+        "",
+        "| claim | Safe OC / option-critic [95% CI] | reproduced |",
+        "|---|---|---|",
+    ]
+    for c in claims.values():
+        ratio = f"{number(c['ratio_safe_over_oc'], 3)} {interval(c['ratio_ci95'], 3)}"
+        lines.append(f"| {c['claim']} | {ratio} | {c['reproduced']} |")
+    return [*lines, ""]
+
+
 SECTIONS: dict[str, tuple[Callable[[Path], Any], Callable[[Any], list[str]]]] = {
     "critic_calibration": (read_calibration, calibration_lines),
+    "tabular_fourrooms": (read_tabular_fourrooms, tabular_fourrooms_lines),
 }
-FIGURES = ("curves", "risk_return", "arms_risk_return")
+FIGURES = ("curves", "risk_return", "arms_risk_return", "fourrooms")
+FOURROOMS_START = (2, 2)  # the trajectories' start cell, as in ``safeoc reproduce fourrooms``
+
+
+def main_groups(exp: Experiment, out: Path, summary: dict[str, Any], task: str) -> dict:
+    """The finished main runs of every arm on ``task`` (its psi* where swept), by arm."""
+    tuned = summary["tuning"]
+    runs = Runs(exp, out, tuned_settings(tuned, exp) if tuned else None)
+    psi = psi_used(summary["psi_rule"]) if summary["psi_rule"] else {}
+    groups = {}
+    for arm in exp.arms.values():
+        if arm.swept and arm.name not in psi:
+            continue
+        found = runs.group(arm.name, task, psi.get(arm.name), range(arm.seeds))
+        if found:
+            groups[arm.name] = found
+    return groups
+
+
+def fourrooms_figures(exp: Experiment, out: Path, summary: dict[str, Any]) -> None:
+    """The deep Figs. 2-4 on a four-rooms task, from the run folders' logs and exact
+    evaluations: ``deep_fig2_return.png`` and ``deep_fig2_td_error.png`` (the logged return and
+    mean |TD error| per update, mean +- std over seeds), ``deep_fig3_trajectories.png`` (three
+    episodes of seed 0's tabulated policy of each arm from cell ``FOURROOMS_START``, sampled on
+    the exact model, options coloured) and ``deep_fig4_variance.png`` (the exact variance of
+    return per start cell, the mean over seeds, every arm on one scale)."""
+    import gymnasium as gym
+
+    from safeoc.envs.model import tabular_model
+    from safeoc.plotting.curves import save_learning_curves
+    from safeoc.plotting.grid import save_trajectories, save_value_maps
+    from safeoc.tabular.exact import OptionPolicy
+    from safeoc.tabular.montecarlo import sample_trajectory
+
+    task = exp.tasks[0]
+    groups = main_groups(exp, out, summary, task)
+    exact = {
+        arm: [out / "runs" / r["name"] / "eval_exact" / "exact.npz" for r in g]
+        for arm, g in groups.items()
+    }
+    exact = {arm: [p for p in paths if p.is_file()] for arm, paths in exact.items()}
+    if not all(exact.values()) or not exact:
+        return
+    env = gym.make(task).unwrapped
+    model = tabular_model(env)
+    for key, label, name in (
+        ("returns", "logged return (mean of the last 100 episodes)", "deep_fig2_return.png"),
+        ("abs_td_mean", "mean |TD error| per update", "deep_fig2_td_error.png"),
+    ):
+        curves = {}
+        for arm, g in groups.items():
+            values = [
+                r["returns"]
+                if key == "returns"
+                else column(RunFolder(out / "runs" / r["name"]).read_progress(), key)
+                for r in g
+            ]
+            n = min(len(v) for v in values)
+            curves[arm] = np.stack([v[:n] for v in values])
+        save_learning_curves(
+            out / name, curves, label, window=1, xlabel="update", runs_label="seeds"
+        )
+    rng, panels = np.random.default_rng(11), {}
+    start = env.grid.state_of(FOURROOMS_START)
+    for arm, paths in exact.items():
+        with np.load(paths[0], allow_pickle=False) as a:
+            policy = OptionPolicy(pi=a["pi"], beta=a["beta"], mu=a["mu"])
+        n_options = policy.beta.shape[-1]
+        panels[f"{arm} (seed {groups[arm][0]['seed']})"] = [
+            sample_trajectory(policy, model, start, rng, 500) for _ in range(3)
+        ]
+    save_trajectories(
+        out / "deep_fig3_trajectories.png", env.grid, env.goal_state, panels, n_options
+    )
+    maps = {}
+    for arm, paths in exact.items():
+        variances = []
+        for path in paths:
+            with np.load(path, allow_pickle=False) as a:
+                variances.append(a["start_var"])
+        maps[f"{arm}, exact ({len(paths)} seeds)"] = np.mean(variances, axis=0)
+    label = "variance of the discounted return (exact, mean over seeds)"
+    save_value_maps(out / "deep_fig4_variance.png", env.grid, maps, label, env.goal_state)
 
 
 # -- provenance --------------------------------------------------------------------------------

@@ -30,6 +30,8 @@ def save_learning_curves(
     ylabel: str,
     window: int = 20,
     title: str | None = None,
+    xlabel: str = "episode",
+    runs_label: str = "trials",
 ) -> Path:
     """Plot, for each algorithm, per-episode values (trials, episodes): mean +- std over trials.
 
@@ -53,11 +55,11 @@ def save_learning_curves(
             episodes,
             mean,
             color=colour,
-            label=f"{name} ({values.shape[0]} trials; band: +- std)",
+            label=f"{name} ({values.shape[0]} {runs_label}; band: +- std)",
             lw=1.3,
             zorder=10 + k,
         )
-    ax.set_xlabel("episode")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(
         title or f"{ylabel}: mean +- std over trials (moving average of {window})", fontsize=9
