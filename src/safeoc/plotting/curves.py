@@ -62,7 +62,10 @@ def save_learning_curves(
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(
-        title or f"{ylabel}: mean +- std over trials (moving average of {window})", fontsize=9
+        title
+        or f"{ylabel}: mean +- std over {runs_label}"
+        + (f" (moving average of {window})" if window > 1 else ""),
+        fontsize=9,
     )
     ax.legend(frameon=False)
     fig.tight_layout()
