@@ -459,6 +459,12 @@ def test_evaluate_deep_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
         assert result[mode]["cvar_10"] == pytest.approx(np.sort(returns)[:2].mean())  # worst 2
         steps = sum(n for _, n in result[mode]["first_episode_option_segments"])
         assert steps == result[mode]["returns"][0]  # CartPole pays 1 per step
+        # 1 per step for n steps: a discounted return of (1 - gamma^n) / (1 - gamma).
+        by_hand = (1 - 0.99**returns) / (1 - 0.99)
+        assert np.allclose(result[mode]["discounted_returns"], by_hand)
+        assert result[mode]["discounted_mean"] == pytest.approx(by_hand.mean())
+        assert result[mode]["discounted_var"] == pytest.approx(by_hand.var(ddof=1))
+        assert result[mode]["frozen_steps"] == [0] * 20  # CartPole has no frozen patch
     assert main(["evaluate", str(out), "--exact"]) == 2  # CartPole has no exact model
     assert "exposes no exact model" in capsys.readouterr().err
     assert main(["evaluate", str(out), "--monte-carlo", "10"]) == 2

@@ -217,3 +217,32 @@ def test_evaluate_exact_refuses_a_deep_run_without_a_model(
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no exact model" in err[0]
     assert not (run / "eval_exact").exists()
+
+
+def test_the_monte_carlo_evaluation_agrees_with_the_exact_one_on_the_four_rooms(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # A barely trained agent started north of the goal, with no time limit to speak of (5,000
+    # steps: gamma^5000 ~ 1e-22): the discounted return's mean and the steps in the frozen
+    # patch of 300 stochastic episodes of `safeoc evaluate` within 4 standard errors of the
+    # exact evaluation's; the variance within 4 of its (from the fourth central moment).
+    run = tmp_path / "run"
+    kwargs = '{"start_cells": [[6, 9]], "max_episode_steps": 5000}'
+    args = ["train", "deep", "--env", "safeoc/FrozenFourRooms-v0", "--env-kwargs", kwargs]
+    args += ["--options", "2", "--steps", "512", "--num-envs", "2", "--n-steps", "256"]
+    args += ["--no-compile", "--no-tensorboard", "--no-progress", "--out", str(run)]
+    assert main(args) == 0
+    assert main(["evaluate", str(run), "--exact"]) == 0
+    assert main(["evaluate", str(run), "--episodes", "300"]) == 0
+    capsys.readouterr()
+    exact = json.loads((run / "eval_exact" / "exact.json").read_text())
+    mc = json.loads((run / "eval" / "evaluation.json").read_text())["stochastic"]
+    g, frozen = np.array(mc["discounted_returns"]), np.array(mc["frozen_steps"])
+    n = len(g)
+    assert abs(g.mean() - exact["mean_return"]) < 4 * g.std(ddof=1) / np.sqrt(n)
+    se_var = np.sqrt((np.mean((g - g.mean()) ** 4) - g.var() ** 2) / n)
+    assert abs(g.var(ddof=1) - exact["variance_of_return"]) < 4 * se_var
+    assert abs(frozen.mean() - exact["frozen_steps_per_episode"]) < 4 * frozen.std(
+        ddof=1
+    ) / np.sqrt(n)
+    assert frozen.mean() > 0.5  # the patch is visited, so the count is tested

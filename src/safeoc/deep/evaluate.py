@@ -52,12 +52,16 @@ def cvar(returns: Any, alpha: float = CVAR_ALPHA) -> float:
 
 
 class Episode(NamedTuple):
-    """One evaluation episode: its undiscounted return, the option of every step and the
-    number of steps whose ``info["penalty"]`` was non-zero (0 without the key)."""
+    """One evaluation episode: its undiscounted return, the option of every step, the number
+    of steps whose ``info["penalty"]`` was non-zero (0 without the key), its discounted return
+    sum_t gamma^t r_{t+1} (the run's gamma) and the number of steps that arrived where
+    ``info["frozen"]`` is true (the four rooms' patch; 0 without the key)."""
 
     ret: float
     trace: list[int]
     penalty_events: int
+    discounted: float = 0.0
+    frozen_steps: int = 0
 
 
 def load_agent(run: Path) -> SafePPOC:
@@ -124,6 +128,7 @@ def run_episode(
     raw, _ = env.reset(seed=seed)
     option: int | None = None
     total, trace, penalties, done = 0.0, [], 0, False
+    discounted, discount, frozen = 0.0, 1.0, 0
     while not done:
         if max_steps is not None and len(trace) >= max_steps:
             env_id = env.spec.id if env.spec is not None else type(env.unwrapped).__name__
@@ -137,10 +142,13 @@ def run_episode(
         if frames is not None:
             frames.append(env.render())
         total += float(reward)
+        discounted += discount * float(reward)
+        discount *= agent.cfg.gamma
         trace.append(option)
         penalties += int(info.get("penalty", 0.0) != 0.0)
+        frozen += int(bool(info.get("frozen", False)))
         done = terminated or truncated
-    return Episode(total, trace, penalties)
+    return Episode(total, trace, penalties, discounted, frozen)
 
 
 def option_segments(trace: list[int]) -> list[list[int]]:
@@ -162,7 +170,9 @@ def evaluate_deep(
     Per mode: ``mean_return``, ``std_return``, ``returns``, ``option_share``,
     ``first_episode_option_segments``, ``cvar_10`` (``cvar`` at alpha 0.1) and
     ``penalty_events``: ``total``, ``per_episode`` (the mean) and ``episodes`` (the count of
-    each episode), from ``info["penalty"] != 0``."""
+    each episode), from ``info["penalty"] != 0``; ``discounted_mean`` and ``discounted_var``
+    (the sample variance) of the discounted return from the start distribution, and
+    ``frozen_steps_per_episode`` (steps arriving where ``info["frozen"]``, the mean)."""
     folder = Path(run)
     agent = load_agent(folder)
     heads = NumpyHeads(agent.net)
@@ -182,6 +192,7 @@ def evaluate_deep(
         returns = np.array([e.ret for e in results])
         traces = [e.trace for e in results]
         events = [e.penalty_events for e in results]
+        discounted = np.array([e.discounted for e in results])
         out[mode] = {
             "mean_return": float(returns.mean()),
             "std_return": float(returns.std(ddof=1)) if len(returns) > 1 else float("nan"),
@@ -196,6 +207,11 @@ def evaluate_deep(
                 "per_episode": float(np.mean(events)),
                 "episodes": events,
             },
+            "discounted_mean": float(discounted.mean()),
+            "discounted_var": float(discounted.var(ddof=1)) if episodes > 1 else float("nan"),
+            "discounted_returns": discounted.tolist(),
+            "frozen_steps_per_episode": float(np.mean([e.frozen_steps for e in results])),
+            "frozen_steps": [e.frozen_steps for e in results],
         }
         env.close()
     eval_folder = RunFolder(folder).eval_folder

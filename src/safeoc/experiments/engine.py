@@ -99,6 +99,18 @@ RUN_METRICS: dict[str, tuple[str, Callable[[dict[str, Any]], float]]] = {
         "penalties / episode",
         lambda r: float(r["eval"].get("penalty_events", {}).get("per_episode", math.nan)),
     ),
+    "eval_discounted_mean": (
+        "eval discounted return",
+        lambda r: float(r["eval"].get("discounted_mean", math.nan)),
+    ),
+    "eval_discounted_variance": (
+        "eval variance of the discounted return",
+        lambda r: float(r["eval"].get("discounted_var", math.nan)),
+    ),
+    "eval_frozen_steps": (
+        "eval steps in the frozen patch / episode",
+        lambda r: float(r["eval"].get("frozen_steps_per_episode", math.nan)),
+    ),
     # From ``safeoc evaluate RUN --exact`` (an experiment with ``exact = true``):
     "exact_mean": ("exact mean return", lambda r: float(r["exact"].get("mean_return", math.nan))),
     "exact_variance": (
