@@ -57,8 +57,9 @@ def main() -> None:
     print(f"PointFourRooms-v0: {point:,.0f} steps/s; FrozenFourRooms-v0: {grid:,.0f} steps/s")
     print(f"ratio continuous / discrete: {point / grid:.2f}")
     base = gym.make("safeoc/PointFourRooms-v0").unwrapped
-    title = "PointFourRooms-v0: four random-force episodes"
-    save_point_paths(args.picture, base.grid, base.goal_state, random_paths(4, 400, 3), title)
+    title = "four random-force episodes"
+    panels = {title: [(p, None) for p in random_paths(4, 400, 3)]}
+    save_point_paths(args.picture, base.grid, base.goal_state, panels)
     print(f"wrote {args.picture}")
 
 

@@ -774,3 +774,75 @@ def test_the_tabular_four_rooms_claims_stand_beside_the_deep_ones(tmp_path: Path
     assert "not beside" in "\n".join(
         engine.tabular_fourrooms_lines(engine.read_tabular_fourrooms(tmp_path))
     )
+
+
+POINT = """
+name = "tiny_point"
+title = "A tiny continuous four rooms"
+tasks = ["safeoc/PointFourRooms-v0"]
+seeds = 1
+eval_episodes = 3
+resamples = 200
+columns = ["eval_discounted_variance:mean", "eval_frozen_steps:mean"]
+pairs = [["Safe", "PPOC"]]
+
+[base]
+n_options = 2
+total_steps = 256
+num_envs = 2
+n_steps = 128
+n_minibatches = 4
+n_epochs = 1
+compile = false
+env_kwargs = { max_episode_steps = 40 }
+
+[arms.PPOC]
+psi = 0.0
+
+[arms.Safe]
+psi = 0.5
+
+[figures.point_fourrooms]
+episodes = 3
+"""
+
+
+def test_a_continuous_four_rooms_experiment_files_its_maps_and_draws_them(tmp_path: Path) -> None:
+    # Seed 0 of each arm: the Monte Carlo map from every free cell's centre but the goal's and
+    # three paths from cell (2, 2), filed once in the run's eval/ and drawn from there.
+    from safeoc.checkpoint import load_arrays
+
+    path = tmp_path / "tiny_point.toml"
+    path.write_text(POINT)
+    exp, out = load_experiment(str(path)), tmp_path / "out"
+    reproduce(exp, out, echo=lambda line: None)
+    files = sorted((out / "runs").glob("*/eval/point_fourrooms.npz"))
+    assert len(files) == 2
+    keys = ("mean", "variance", "positions", "options")
+    a = load_arrays(files[0], "safeoc-point-fourrooms-v1", keys)
+    free = ~np.isnan(a["variance"])
+    assert free.sum() == 103 and np.isnan(a["variance"][7, 9])  # every start cell; not the goal
+    assert not free[0, 0] and (a["variance"][free] >= 0).all()
+    first = a["positions"][:, 0]
+    assert np.allclose(first, 2.5)  # the paths start at the centre of cell (2, 2)
+    steps = (a["options"] >= 0).sum(axis=1)
+    assert (steps >= 1).all() and (steps <= 40).all()  # the time limit of env_kwargs
+    for figure in ("deep_fig3_paths.png", "deep_fig4_variance.png"):
+        assert (out / figure).stat().st_size > 10_000
+    stamp = files[0].stat().st_mtime_ns
+    again: list[str] = []
+    reproduce(exp, out, echo=again.append)
+    assert files[0].stat().st_mtime_ns == stamp and not any("Monte Carlo maps" in x for x in again)
+
+
+def test_a_stage_file_writes_every_setting_as_toml_reads_it_back() -> None:
+    import tomllib
+
+    table = {
+        "env_kwargs": {"max_episode_steps": 40, "start cells": [[6, 9], [8, 9]]},
+        "psi": 0.5,
+        "compile": False,
+        "env": 'safeoc/Frozen"FourRooms-v0',
+        "grid": [1e-4, 3],
+    }
+    assert tomllib.loads("\n".join(engine.toml_lines(table))) == table

@@ -697,8 +697,21 @@ def stage_base(exp: Experiment, tuned: dict[str, float] | None) -> dict[str, Any
     return {**exp.base, **(tuned or {})}
 
 
+def toml_key(key: str) -> str:
+    return key if key and all(c.isalnum() or c in "_-" for c in key) else json.dumps(key)
+
+
+def toml_value(value: Any) -> str:
+    """A setting as TOML: tables inline, lists item by item, the rest as JSON writes it."""
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{toml_key(k)} = {toml_value(v)}" for k, v in value.items()) + " }"
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    return json.dumps(value)
+
+
 def toml_lines(table: dict[str, Any]) -> list[str]:
-    return [f"{k} = {json.dumps(v)}" for k, v in table.items()]
+    return [f"{toml_key(k)} = {toml_value(v)}" for k, v in table.items()]
 
 
 def stage_text(exp: Experiment, stage: int, runs: list[PlannedRun], base: dict[str, Any]) -> str:
@@ -1460,6 +1473,8 @@ def save_figures(exp: Experiment, out: Path, summary: dict[str, Any]) -> None:
         )
     if "fourrooms" in exp.figures:
         fourrooms_figures(exp, out, summary)
+    if "point_fourrooms" in exp.figures:
+        point_fourrooms_figures(exp, out, summary)
     if "arms_risk_return" in exp.figures and any(t["arms"] for t in summary["tasks"].values()):
         plots.save_arms_risk_return(
             out / ARMS_FIGURE, {k: t["arms"] for k, t in summary["tasks"].items()}
@@ -1539,7 +1554,7 @@ SECTIONS: dict[str, tuple[Callable[[Path], Any], Callable[[Any], list[str]]]] = 
     "critic_calibration": (read_calibration, calibration_lines),
     "tabular_fourrooms": (read_tabular_fourrooms, tabular_fourrooms_lines),
 }
-FIGURES = ("curves", "risk_return", "arms_risk_return", "fourrooms")
+FIGURES = ("curves", "risk_return", "arms_risk_return", "fourrooms", "point_fourrooms")
 FOURROOMS_START = (2, 2)  # the trajectories' start cell, as in ``safeoc reproduce fourrooms``
 
 
@@ -1556,6 +1571,62 @@ def main_groups(exp: Experiment, out: Path, summary: dict[str, Any], task: str) 
         if found:
             groups[arm.name] = found
     return groups
+
+
+def seed_zero_runs(exp: Experiment, out: Path, summary: dict[str, Any]) -> dict[str, Path]:
+    """Seed 0's finished main run of each arm on the experiment's first task, by arm."""
+    groups = main_groups(exp, out, summary, exp.tasks[0])
+    return {arm: out / "runs" / g[0]["name"] for arm, g in groups.items() if g[0]["seed"] == 0}
+
+
+def file_point_maps(exp: Experiment, out: Path, echo: Echo) -> None:
+    """The continuous four rooms' Monte Carlo maps and paths of seed 0 of each arm
+    (``evaluation.point_fourrooms_maps``, ``episodes`` per cell: the figure's setting, 30 by
+    default), filed in each run's ``eval/`` once."""
+    from safeoc.experiments.evaluation import POINT_FILE, point_fourrooms_maps
+
+    episodes = int(exp.figures["point_fourrooms"].get("episodes", 30))
+    for arm, run in seed_zero_runs(exp, out, summarise(exp, out)).items():
+        if not (run / "eval" / POINT_FILE).is_file():
+            point_fourrooms_maps(run, episodes=episodes)
+            echo(f"Monte Carlo maps and paths of {arm}, seed 0: {run.name}")
+
+
+def point_fourrooms_figures(exp: Experiment, out: Path, summary: dict[str, Any]) -> None:
+    """``deep_fig3_paths.png`` (three episodes of seed 0 of each arm from cell (2, 2), options
+    coloured) and ``deep_fig4_variance.png`` (the Monte Carlo variance of the discounted return
+    from each cell's centre, seed 0 of each arm, on one scale), from the filed maps."""
+    import gymnasium as gym
+
+    from safeoc.checkpoint import load_arrays
+    from safeoc.experiments.evaluation import POINT_FILE
+    from safeoc.plotting.grid import save_point_paths, save_value_maps
+
+    files = {a: r / "eval" / POINT_FILE for a, r in seed_zero_runs(exp, out, summary).items()}
+    files = {a: f for a, f in files.items() if f.is_file()}
+    if not files:
+        return
+    base = gym.make(exp.tasks[0]).unwrapped
+    kind, keys = "safeoc-point-fourrooms-v1", ("variance", "positions", "options", "episodes")
+    arrays = {a: load_arrays(f, kind, keys) for a, f in files.items()}
+    cells = base.grid.cells
+    panels = {
+        f"{arm} (seed 0)": [
+            (p[~np.isnan(p[:, 0])], o[o >= 0])
+            for p, o in zip(a["positions"], a["options"], strict=True)
+        ]
+        for arm, a in arrays.items()
+    }
+    n_options = int(exp.base.get("n_options", 2))
+    save_point_paths(out / "deep_fig3_paths.png", base.grid, base.goal_state, panels, n_options)
+    maps = {
+        f"{arm}, seed 0 ({int(a['episodes'])} episodes per cell)": np.array(
+            [a["variance"][c] if c != base.goal_cell else 0.0 for c in cells]
+        )
+        for arm, a in arrays.items()
+    }
+    label = "variance of the discounted return (Monte Carlo from each cell's centre)"
+    save_value_maps(out / "deep_fig4_variance.png", base.grid, maps, label, base.goal_state)
 
 
 def fourrooms_figures(exp: Experiment, out: Path, summary: dict[str, Any]) -> None:
@@ -1734,6 +1805,8 @@ def reproduce(
     if exp.data.get("exact", False):
         evaluate_exactly(exp, out, tuned, psi, echo)
     run_checks(exp, out, workers, echo, psi)
+    if "point_fourrooms" in exp.figures:
+        file_point_maps(exp, out, echo)
     return report(exp, out)
 
 

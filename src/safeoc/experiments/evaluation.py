@@ -321,3 +321,68 @@ def deep_exact_lines(summary: dict[str, Any]) -> list[str]:
         f"wrote {summary['folder']}/exact.json, exact.npz"
         + (" and heat maps" if Path(summary["folder"], "variance_map.png").is_file() else ""),
     ]
+
+
+POINT_FILE = "point_fourrooms.npz"
+
+
+def episode_from(
+    agent: Any, env: gym.Env, heads: Any, position: np.ndarray, rng: np.random.Generator
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """One stochastic episode of a Safe-PPOC agent in the continuous four rooms from
+    ``position`` at rest (``deep.evaluate.choose``): its discounted return, the positions
+    (T + 1, 2) and the option of every step (T,)."""
+    from safeoc.deep.evaluate import choose
+
+    env.reset(seed=int(rng.integers(2**31)))
+    base = env.unwrapped
+    base.state = np.concatenate([position, np.zeros(2)])
+    obs = base.observation()
+    option, ret, discount, done = None, 0.0, 1.0, False
+    positions, options = [base.state[:2].copy()], []
+    while not done:
+        action, option = choose(agent, heads, obs, option, False, rng, env.action_space)
+        obs, reward, term, trunc, _ = env.step(action)
+        ret += discount * reward
+        discount *= agent.cfg.gamma
+        positions.append(base.state[:2].copy())
+        options.append(option)
+        done = term or trunc
+    return ret, np.array(positions), np.array(options)
+
+
+def point_fourrooms_maps(
+    run_dir: str | Path, episodes: int = 30, paths: int = 3, seed: int = 0
+) -> Path:
+    """Monte Carlo maps of a deep run on ``safeoc/PointFourRooms-v0``, filed as
+    ``RUN/eval/point_fourrooms.npz``: the mean and sample variance of the discounted return of
+    ``episodes`` stochastic episodes from the centre of every free cell other than the goal
+    (NaN at walls and the goal), and ``paths`` episodes from cell (2, 2) (positions and options,
+    padded with NaN and -1)."""
+    from safeoc.deep.envs import make_env
+    from safeoc.deep.evaluate import load_agent
+    from safeoc.deep.networks import NumpyHeads
+    from safeoc.runs import RunFolder
+
+    run = Path(run_dir)
+    agent = load_agent(run)
+    env, heads = make_env(agent.cfg.env, agent.cfg.env_kwargs), NumpyHeads(agent.net)
+    rng = np.random.default_rng(seed)
+    grid = env.unwrapped.grid
+    mean, var = np.full(grid.shape, np.nan), np.full(grid.shape, np.nan)
+    for cell in env.unwrapped.start_cells:
+        g = [episode_from(agent, env, heads, np.array(cell) + 0.5, rng)[0] for _ in range(episodes)]
+        mean[cell], var[cell] = np.mean(g), np.var(g, ddof=1)
+    sampled = [episode_from(agent, env, heads, np.array([2.5, 2.5]), rng) for _ in range(paths)]
+    env.close()
+    longest = max(len(o) for _, _, o in sampled)
+    positions = np.full((paths, longest + 1, 2), np.nan)
+    options = np.full((paths, longest), -1)
+    for k, (_, p, o) in enumerate(sampled):
+        positions[k, : len(p)], options[k, : len(o)] = p, o
+    folder = RunFolder(run).eval_folder
+    folder.mkdir(exist_ok=True)
+    arrays = {"mean": mean, "variance": var, "positions": positions, "options": options}
+    arrays["episodes"] = np.array(episodes)
+    save_arrays(folder / POINT_FILE, arrays, "safeoc-point-fourrooms-v1")
+    return folder / POINT_FILE

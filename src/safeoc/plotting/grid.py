@@ -199,17 +199,35 @@ def save_point_paths(
     path: str | os.PathLike[str],
     grid: GridLayout,
     goal_state: int,
-    paths: list[np.ndarray],
-    title: str,
+    panels: dict[str, list[tuple[np.ndarray, np.ndarray | None]]],
+    n_options: int = 0,
 ) -> Path:
-    """Paths of the continuous four rooms' robot on the map: each (T, 2) array of positions
-    (row, column) in cells, where cell (r, c) spans [r, r + 1) x [c, c + 1); a dot at each
-    path's start."""
-    fig, ax = plt.subplots(figsize=(4.2, 4.4), dpi=110, layout="constrained")
-    draw_grid(ax, grid, goal_state)
-    for k, p in enumerate(paths):
-        colour = plt.get_cmap("tab10")(k % 10)
-        ax.plot(p[:, 1] - 0.5, p[:, 0] - 0.5, color=colour, lw=1.2)
-        ax.plot(p[0, 1] - 0.5, p[0, 0] - 0.5, "o", color=colour, ms=4)
-    ax.set_title(title, fontsize=9)
+    """Paths of the continuous four rooms' robot on the map, one panel per entry of ``panels``
+    (a title and its (positions, options) pairs): positions (T + 1, 2) as (row, column) in cells,
+    cell (r, c) spanning [r, r + 1) x [c, c + 1); each step coloured by its option (options
+    (T,)), or each path by its own colour where options is None; a dot at each start."""
+    colours = plt.get_cmap("tab10")
+    fig, axes = plt.subplots(
+        1, len(panels), figsize=(3.6 * len(panels), 4.0), dpi=110, squeeze=False
+    )
+    for ax, (title, paths) in zip(axes[0], panels.items(), strict=True):
+        draw_grid(ax, grid, goal_state, letters=False)
+        for k, (p, options) in enumerate(paths):
+            x, y = p[:, 1] - 0.5, p[:, 0] - 0.5
+            if options is None:
+                ax.plot(x, y, color=colours(k % 10), lw=1.2)
+            else:
+                for t, w in enumerate(options):
+                    if w >= 0:
+                        ax.plot(x[t : t + 2], y[t : t + 2], color=colours(int(w) % 10), lw=1.2)
+            ax.plot(x[0], y[0], "o", color="black", ms=4, zorder=4)
+        label_cells(ax, grid, goal_state, size=6, goal_size=9, zorder=5)
+        ax.set_title(title, fontsize=9)
+    if n_options:
+        handles = [
+            plt.Line2D([], [], color=colours(w % 10), lw=2, label=f"option {w}")
+            for w in range(n_options)
+        ]
+        fig.legend(handles=handles, loc="lower center", ncol=n_options, frameon=False, fontsize=8)
+    fig.tight_layout(rect=(0, 0.06 if n_options else 0, 1, 1))
     return save_png(fig, path)
