@@ -438,3 +438,12 @@ def test_every_deep_preset_pins_the_compiler_of_its_committed_runs(tmp_path: Pat
                 assert compilers == {None} and not any(r.config["compile"] for r in sweep.runs)
                 continue
             assert compilers == {trained_with.get(name, "torch")}, name
+
+
+def test_exact_eval_is_a_flag_of_deep_sweeps(tmp_path: Path) -> None:
+    deep = 'trainer = "deep"\nexact_eval = true\n[base]\nenv = "safeoc/FrozenFourRooms-v0"\n'
+    sweep = load_sweep(write(tmp_path, deep, "a.toml"), tmp_path / "x")
+    assert all(r.exact_eval for r in sweep.runs)
+    for bad in ('trainer = "deep"\nexact_eval = 1\n', 'trainer = "tabular"\nexact_eval = true\n'):
+        with pytest.raises(SweepError, match="exact_eval"):
+            load_sweep(write(tmp_path, bad, "b.toml"), tmp_path / "x")

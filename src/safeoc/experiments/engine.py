@@ -721,6 +721,7 @@ def stage_text(exp: Experiment, stage: int, runs: list[PlannedRun], base: dict[s
         'trainer = "deep"',
         f"name = {json.dumps(exp.name)}",
         f"eval_episodes = {exp.eval_episodes}",
+        *(["exact_eval = true"] if exp.data.get("exact", False) else []),
         "",
         "[base]",
         *toml_lines(base),
@@ -1131,16 +1132,21 @@ def evaluate_exactly(
     exp: Experiment, out: Path, tuned: dict[str, float] | None, psi: dict[str, float], echo: Echo
 ) -> None:
     """``safeoc evaluate RUN --exact`` of every finished run of the plan that has no exact
-    evaluation yet (an experiment with ``exact = true``)."""
-    from safeoc.experiments.evaluation import evaluate_deep_exact
+    evaluation yet and still has its checkpoint (an experiment with ``exact = true``; its
+    stage files ask the sweep runner to evaluate each run as it finishes, so this finds the
+    runs finished before that)."""
+    from safeoc.experiments.sweeps import evaluate_exactly_once
 
     base = stage_base(exp, tuned)
     runs = planned(exp, None) + (planned(exp, psi) if exp.psi_rule else [])
     for run in runs:
         folder = run_folder(out / "runs", base, dict(run.entry), run.seed)
         if RunFolder(folder).is_finished() and not (folder / "eval_exact" / "exact.json").is_file():
-            evaluate_deep_exact(folder)
-            echo(f"evaluated exactly: {folder.name}")
+            evaluate_exactly_once(folder)
+            if (folder / "eval_exact" / "exact.json").is_file():
+                echo(f"evaluated exactly: {folder.name}")
+            else:
+                echo(f"cannot evaluate {folder.name} exactly: its checkpoint is gone")
 
 
 def run_checks(exp: Experiment, out: Path, workers: int, echo: Echo, psi: dict) -> None:

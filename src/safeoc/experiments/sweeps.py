@@ -16,7 +16,9 @@ the seeds::
 
 A deep sweep may also set ``eval_episodes = N`` (top level): each run's final policy is then
 evaluated over N episodes (``safeoc evaluate``'s ``RUN/eval/evaluation.json``, both modes) as
-soon as the run finishes, by the worker that trained it, while its checkpoint is there.
+soon as the run finishes, by the worker that trained it, while its checkpoint is there; and
+``exact_eval = true``: each run is also evaluated exactly on its environment's model then
+(``safeoc evaluate RUN --exact``'s ``RUN/eval_exact/``; the four rooms and other finite MDPs).
 
 Any field of the trainer's configuration can be set (tabular: ``TabularRunConfig`` and
 ``SOCConfig`` fields, e.g. ``psi``, ``temperature``, ``bootstrap``, ``alpha_theta``; deep:
@@ -71,7 +73,7 @@ from safeoc.io import (
 from safeoc.runs import TRAINERS, RunFolder, deep_final_return
 
 MAX_RUNS = 100_000
-TOP_KEYS = {"trainer", "name", "seeds", "base", "grid", "runs", "eval_episodes"}
+TOP_KEYS = {"trainer", "name", "seeds", "base", "grid", "runs", "eval_episodes", "exact_eval"}
 
 
 class SweepError(ValueError):
@@ -128,6 +130,7 @@ class RunSpec:
     config: dict[str, Any]
     folder: str
     eval_episodes: int = 0  # deep: evaluate the final policy over this many episodes
+    exact_eval: bool = False  # deep: evaluate the final policy exactly (a finite MDP)
 
 
 @dataclass(frozen=True)
@@ -182,6 +185,9 @@ def load_sweep(path: str | os.PathLike[str], out: str | os.PathLike[str] | None 
         )
     if eval_episodes and trainer != "deep":
         raise SweepError(f"{p}: eval_episodes is for the deep trainer, not {trainer!r}")
+    exact_eval = data.get("exact_eval", False)
+    if type(exact_eval) is not bool or (exact_eval and trainer != "deep"):
+        raise SweepError(f"{p}: exact_eval must be true or false, for the deep trainer")
     types = field_types(trainer)
 
     def check(table: dict[str, Any], where: str, is_grid: bool = False) -> None:
@@ -240,6 +246,7 @@ def load_sweep(path: str | os.PathLike[str], out: str | os.PathLike[str] | None 
                         config,
                         str(folder.resolve() / run_name(settings, run_identity(trainer, config))),
                         eval_episodes,
+                        exact_eval,
                     )
                 )
     folders = [spec.folder for spec in runs]
@@ -287,9 +294,13 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
         # evaluated is resumed (its checkpoint is final) and evaluated again.
         if spec.eval_episodes:
             evaluate_finished_run(folder, spec.eval_episodes)
+        if spec.exact_eval:
+            evaluate_exactly_once(folder)
         run.write_result(row)
     if spec.eval_episodes:
         evaluate_finished_run(folder, spec.eval_episodes)  # finished before the key was set
+    if spec.exact_eval:
+        evaluate_exactly_once(folder)
     return row
 
 
@@ -301,6 +312,16 @@ def evaluate_finished_run(folder: Path, episodes: int) -> None:
     run = RunFolder(folder)
     if run.read_evaluation() is None and run.has_checkpoint(TRAINER):
         evaluate_deep(folder, episodes=episodes)
+
+
+def evaluate_exactly_once(folder: Path) -> None:
+    """Evaluate a finished deep run exactly once (while its checkpoint is there)."""
+    from safeoc.deep.training import TRAINER
+    from safeoc.experiments.evaluation import evaluate_deep_exact
+
+    done = folder / "eval_exact" / "exact.json"
+    if not done.is_file() and RunFolder(folder).has_checkpoint(TRAINER):
+        evaluate_deep_exact(folder)
 
 
 def check_run_settings(folder: Path, trainer: str, cfg: Any) -> None:
