@@ -447,3 +447,21 @@ def test_exact_eval_is_a_flag_of_deep_sweeps(tmp_path: Path) -> None:
     for bad in ('trainer = "deep"\nexact_eval = 1\n', 'trainer = "tabular"\nexact_eval = true\n'):
         with pytest.raises(SweepError, match="exact_eval"):
             load_sweep(write(tmp_path, bad, "b.toml"), tmp_path / "x")
+
+
+def test_a_finished_run_without_its_exact_evaluation_gets_it_when_the_sweep_runs_again(
+    tmp_path: Path,
+) -> None:
+    text = (
+        'trainer = "deep"\n[base]\nenv = "safeoc/FrozenFourRooms-v0"\ntotal_steps = 256\n'
+        "n_steps = 128\nnum_envs = 2\nn_minibatches = 4\nn_epochs = 1\ncompile = false\n"
+    )
+    first = run_sweep(write(tmp_path, text, "a.toml"), tmp_path / "out", echo=lambda x: None)
+    folder = tmp_path / "out" / first.rows[0]["folder"]
+    assert not (folder / "eval_exact").exists()
+    again = run_sweep(
+        write(tmp_path, "exact_eval = true\n" + text, "b.toml"),
+        tmp_path / "out",
+        echo=lambda x: None,
+    )
+    assert again.skipped == 1 and (folder / "eval_exact" / "exact.json").is_file()

@@ -549,6 +549,9 @@ def run_sweep(
             {"name": sweep.name, "trainer": sweep.trainer, "settings": list(sweep.setting_names)},
         )
     todo = [s for s in sweep.runs if not RunFolder(s.folder).is_finished()]
+    for spec in sweep.runs:  # finished before exact_eval was set: evaluated here, once
+        if spec.exact_eval and spec not in todo:
+            evaluate_exactly_once(Path(spec.folder))
     echo(
         f"sweep {sweep.name}: {len(sweep.runs)} runs, {len(sweep.runs) - len(todo)} already "
         f"finished, {len(todo)} to run on the {backend} backend"
