@@ -74,6 +74,17 @@ def column(progress: Any, key: str) -> np.ndarray:
     return np.full(len(progress), np.nan)
 
 
+def filed(file: str, key: str, within: str | None = None) -> Callable[[dict[str, Any]], float]:
+    """A metric read from one of a run's files (``eval``: the stochastic evaluation; ``exact``:
+    the exact one): ``key``, inside ``within`` where given; NaN where the file lacks it."""
+
+    def read(r: dict[str, Any]) -> float:
+        table = r[file].get(within, {}) if within else r[file]
+        return float(table.get(key, math.nan))
+
+    return read
+
+
 # Each metric: (label in tables, how a finished run's files give it). NaN where a run lacks it.
 RUN_METRICS: dict[str, tuple[str, Callable[[dict[str, Any]], float]]] = {
     "final_return": (
@@ -92,46 +103,30 @@ RUN_METRICS: dict[str, tuple[str, Callable[[dict[str, Any]], float]]] = {
         "std(psi A_sigma) / std(A_Q), all updates",
         lambda r: logged_mean(column(r["progress"], "psi_adv_ratio")),
     ),
-    "eval_mean": ("eval return", lambda r: float(r["eval"].get("mean_return", math.nan))),
-    "eval_std": ("per-episode std", lambda r: float(r["eval"].get("std_return", math.nan))),
-    "eval_cvar": ("CVaR_10%", lambda r: float(r["eval"].get("cvar_10", math.nan))),
-    "penalties": (
-        "penalties / episode",
-        lambda r: float(r["eval"].get("penalty_events", {}).get("per_episode", math.nan)),
-    ),
-    "eval_discounted_mean": (
-        "eval discounted return",
-        lambda r: float(r["eval"].get("discounted_mean", math.nan)),
-    ),
+    "eval_mean": ("eval return", filed("eval", "mean_return")),
+    "eval_std": ("per-episode std", filed("eval", "std_return")),
+    "eval_cvar": ("CVaR_10%", filed("eval", "cvar_10")),
+    "penalties": ("penalties / episode", filed("eval", "per_episode", "penalty_events")),
+    "eval_discounted_mean": ("eval discounted return", filed("eval", "discounted_mean")),
     "eval_discounted_variance": (
         "eval variance of the discounted return",
-        lambda r: float(r["eval"].get("discounted_var", math.nan)),
+        filed("eval", "discounted_var"),
     ),
     "eval_frozen_steps": (
         "eval steps in the frozen patch / episode",
-        lambda r: float(r["eval"].get("frozen_steps_per_episode", math.nan)),
+        filed("eval", "frozen_steps_per_episode"),
     ),
     # From ``safeoc evaluate RUN --exact`` (an experiment with ``exact = true``):
-    "exact_mean": ("exact mean return", lambda r: float(r["exact"].get("mean_return", math.nan))),
-    "exact_variance": (
-        "exact variance of return",
-        lambda r: float(r["exact"].get("variance_of_return", math.nan)),
-    ),
+    "exact_mean": ("exact mean return", filed("exact", "mean_return")),
+    "exact_variance": ("exact variance of return", filed("exact", "variance_of_return")),
     "frozen_steps": (
         "steps in the frozen patch / episode",
-        lambda r: float(r["exact"].get("frozen_steps_per_episode", math.nan)),
+        filed("exact", "frozen_steps_per_episode"),
     ),
-    "q_error": (
-        "Q's exact relative error",
-        lambda r: float(r["exact"].get("critic_relative_error", {}).get("q", math.nan)),
-    ),
+    "q_error": ("Q's exact relative error", filed("exact", "q", "critic_relative_error")),
     "sigma_error": (
         "sigma's exact relative error",
-        lambda r: float(
-            r["exact"]
-            .get("critic_relative_error", {})
-            .get(r["exact"].get("variance_head"), math.nan)
-        ),
+        lambda r: filed("exact", r["exact"].get("variance_head", ""), "critic_relative_error")(r),
     ),
 }
 
