@@ -833,6 +833,13 @@ def test_a_continuous_four_rooms_experiment_files_its_maps_and_draws_them(tmp_pa
     again: list[str] = []
     reproduce(exp, out, echo=again.append)
     assert files[0].stat().st_mtime_ns == stamp and not any("Monte Carlo maps" in x for x in again)
+    # A run whose checkpoint is gone (a fresh clone) is trained again, its maps filed in it.
+    run = files[1].parents[1]
+    (run / "checkpoint.pt").unlink()
+    files[1].unlink()
+    reproduce(exp, out, echo=again.append)
+    assert files[1].is_file() and (out / "retrained" / run.name / "checkpoint.pt").is_file()
+    assert any("Monte Carlo maps" in x and "equal to the run's bit for bit" in x for x in again)
 
 
 def test_a_stage_file_writes_every_setting_as_toml_reads_it_back() -> None:

@@ -1583,14 +1583,16 @@ def seed_zero_runs(exp: Experiment, out: Path, summary: dict[str, Any]) -> dict[
 def file_point_maps(exp: Experiment, out: Path, echo: Echo) -> None:
     """The continuous four rooms' Monte Carlo maps and paths of seed 0 of each arm
     (``evaluation.point_fourrooms_maps``, ``episodes`` per cell: the figure's setting, 30 by
-    default), filed in each run's ``eval/`` once."""
+    default), filed in each run's ``eval/`` once; a run whose checkpoint is gone is trained again
+    into ``OUT/retrained/`` first, as the oracle's checks do."""
     from safeoc.experiments.evaluation import POINT_FILE, point_fourrooms_maps
 
     episodes = int(exp.figures["point_fourrooms"].get("episodes", 30))
     for arm, run in seed_zero_runs(exp, out, summarise(exp, out)).items():
         if not (run / "eval" / POINT_FILE).is_file():
-            point_fourrooms_maps(run, episodes=episodes)
-            echo(f"Monte Carlo maps and paths of {arm}, seed 0: {run.name}")
+            source, how = arm_check.checkpoint_source(run, out / arm_check.RETRAINED_DIR)
+            point_fourrooms_maps(source, episodes=episodes, into=run)
+            echo(f"Monte Carlo maps and paths of {arm}, seed 0 ({how}): {run.name}")
 
 
 def point_fourrooms_figures(exp: Experiment, out: Path, summary: dict[str, Any]) -> None:

@@ -352,13 +352,18 @@ def episode_from(
 
 
 def point_fourrooms_maps(
-    run_dir: str | Path, episodes: int = 30, paths: int = 3, seed: int = 0
+    run_dir: str | Path,
+    episodes: int = 30,
+    paths: int = 3,
+    seed: int = 0,
+    into: str | Path | None = None,
 ) -> Path:
     """Monte Carlo maps of a deep run on ``safeoc/PointFourRooms-v0``, filed as
     ``RUN/eval/point_fourrooms.npz``: the mean and sample variance of the discounted return of
     ``episodes`` stochastic episodes from the centre of every free cell other than the goal
     (NaN at walls and the goal), and ``paths`` episodes from cell (2, 2) (positions and options,
-    padded with NaN and -1)."""
+    padded with NaN and -1). ``into``: the run folder to file them in, where ``run_dir`` is a
+    copy of it trained again (its checkpoint gone)."""
     from safeoc.deep.envs import make_env
     from safeoc.deep.evaluate import load_agent
     from safeoc.deep.networks import NumpyHeads
@@ -380,7 +385,7 @@ def point_fourrooms_maps(
     options = np.full((paths, longest), -1)
     for k, (_, p, o) in enumerate(sampled):
         positions[k, : len(p)], options[k, : len(o)] = p, o
-    folder = RunFolder(run).eval_folder
+    folder = RunFolder(into if into is not None else run).eval_folder
     folder.mkdir(exist_ok=True)
     arrays = {"mean": mean, "variance": var, "positions": positions, "options": options}
     arrays["episodes"] = np.array(episodes)
