@@ -760,6 +760,15 @@ def test_an_exact_experiment_tunes_on_its_own_seeds_and_reads_every_runs_exact_e
     again: list[str] = []
     reproduce(exp, out, echo=again.append)
     assert not any(line.startswith("evaluated exactly") for line in again)
+    # An exact evaluation lost with its checkpoint (a fresh clone) comes from a retrained copy.
+    run = next(p for p in (out / "runs").iterdir() if p.is_dir())
+    before = json.loads((run / "eval_exact" / "exact.json").read_text())
+    shutil.rmtree(run / "eval_exact")
+    (run / "checkpoint.pt").unlink()
+    reproduce(exp, out, echo=again.append)
+    after = json.loads((run / "eval_exact" / "exact.json").read_text())
+    assert after["variance_of_return"] == before["variance_of_return"]
+    assert any(x.startswith("evaluated exactly (a retrained copy") for x in again)
 
 
 def test_the_tabular_four_rooms_claims_stand_beside_the_deep_ones(tmp_path: Path) -> None:

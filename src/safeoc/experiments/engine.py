@@ -1127,21 +1127,19 @@ def evaluate_exactly(
     exp: Experiment, out: Path, tuned: dict[str, float] | None, psi: dict[str, float], echo: Echo
 ) -> None:
     """``safeoc evaluate RUN --exact`` of every finished run of the plan that has no exact
-    evaluation yet and still has its checkpoint (an experiment with ``exact = true``; its
-    stage files ask the sweep runner to evaluate each run as it finishes, so this finds the
-    runs finished before that)."""
-    from safeoc.experiments.sweeps import evaluate_exactly_once
+    evaluation yet (an experiment with ``exact = true``; its stage files ask the sweep runner
+    to evaluate each run as it finishes, so this finds the runs finished before that); a run
+    whose checkpoint is gone is trained again into ``OUT/retrained/`` first."""
+    from safeoc.experiments.evaluation import evaluate_deep_exact
 
     base = stage_base(exp, tuned)
     runs = planned(exp, None) + (planned(exp, psi) if exp.psi_rule else [])
     for run in runs:
         folder = run_folder(out / "runs", base, dict(run.entry), run.seed)
         if RunFolder(folder).is_finished() and not (folder / "eval_exact" / "exact.json").is_file():
-            evaluate_exactly_once(folder)
-            if (folder / "eval_exact" / "exact.json").is_file():
-                echo(f"evaluated exactly: {folder.name}")
-            else:
-                echo(f"cannot evaluate {folder.name} exactly: its checkpoint is gone")
+            source, how = arm_check.checkpoint_source(folder, out / arm_check.RETRAINED_DIR)
+            evaluate_deep_exact(source, out=folder / "eval_exact")
+            echo(f"evaluated exactly ({how}): {folder.name}")
 
 
 def run_checks(exp: Experiment, out: Path, workers: int, echo: Echo, psi: dict) -> None:
