@@ -389,7 +389,9 @@ def test_cartpole_learns() -> None:
     assert np.mean(agent.recent_returns[-20:]) > 195
 
 
-@pytest.mark.parametrize("env", ["CartPole-v1", "Hopper-v5", "FrozenLake-v1"])
+@pytest.mark.parametrize(
+    "env", ["CartPole-v1", "Hopper-v5", "FrozenLake-v1", "safeoc/PointFourRooms-v0"]
+)
 def test_resume_equals_uninterrupted(tmp_path: Path, env: str) -> None:
     cfg = PPOCConfig(
         env=env,
