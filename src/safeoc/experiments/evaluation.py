@@ -161,11 +161,13 @@ def start_moments(model: TabularModel, mean: np.ndarray, var: np.ndarray) -> tup
     return m, float(p @ var + p @ (mean - m) ** 2)
 
 
-def network_tables(agent: Any) -> tuple[TabularModel, OptionPolicy, dict[str, np.ndarray]]:
+def network_tables(
+    agent: Any,
+) -> tuple[TabularModel, OptionPolicy, dict[str, np.ndarray], np.ndarray | None]:
     """The exact model of a Safe-PPOC agent's environment, the network's pi, beta and mu at
-    every model state, and its critics there (in the critics' units): ``q`` and one variance
-    per head (the acting head's name, then the side heads'); ``frozen``, the mask of the
-    environment's ``frozen_states`` where it has them."""
+    every model state, its critics there (in the critics' units): ``q`` and one variance per
+    head (the acting head's name, then the side heads'), and the mask of the environment's
+    ``frozen_states`` (None where it has none)."""
     import torch
 
     from safeoc.deep.networks import NumpyHeads
@@ -192,9 +194,7 @@ def network_tables(agent: Any) -> tuple[TabularModel, OptionPolicy, dict[str, np
         side = agent.net.side_sigma(torch.as_tensor(obs, dtype=torch.float32)).double().numpy()
     critics = {"q": h["q"], cfg.variance_head: h["sigma"]}
     critics |= {name: side[:, k] for k, name in enumerate(cfg.side_targets)}
-    if frozen is not None:
-        critics["frozen"] = np.asarray(frozen, dtype=bool)
-    return model, policy, critics
+    return model, policy, critics, None if frozen is None else np.asarray(frozen, dtype=bool)
 
 
 def steps_per_episode(policy: OptionPolicy, model: TabularModel) -> np.ndarray:
@@ -220,8 +220,7 @@ def reward_scale(agent: Any) -> float:
 def exact_agent(agent: Any) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """The exact evaluation of a Safe-PPOC agent (``evaluate_deep_exact``): its summary and
     its arrays per state and option."""
-    model, policy, critics = network_tables(agent)
-    frozen = critics.pop("frozen", None)
+    model, policy, critics, frozen = network_tables(agent)
     gamma = agent.cfg.gamma
     exact = evaluate(policy, model, gamma)
     c = reward_scale(agent)
