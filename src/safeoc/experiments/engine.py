@@ -1607,7 +1607,7 @@ def point_fourrooms_figures(exp: Experiment, out: Path, summary: dict[str, Any])
     files = {a: f for a, f in files.items() if f.is_file()}
     if not files:
         return
-    base = gym.make(exp.tasks[0]).unwrapped
+    base = gym.make(exp.tasks[0], **exp.base.get("env_kwargs", {})).unwrapped
     kind, keys = "safeoc-point-fourrooms-v1", ("variance", "positions", "options", "episodes")
     arrays = {a: load_arrays(f, kind, keys) for a, f in files.items()}
     cells = base.grid.cells
@@ -1651,10 +1651,9 @@ def fourrooms_figures(exp: Experiment, out: Path, summary: dict[str, Any]) -> No
         arm: [out / "runs" / r["name"] / "eval_exact" / "exact.npz" for r in g]
         for arm, g in groups.items()
     }
-    exact = {arm: [p for p in paths if p.is_file()] for arm, paths in exact.items()}
-    if not all(exact.values()) or not exact:
-        return
-    env = gym.make(task).unwrapped
+    if not exact or not all(p.is_file() for paths in exact.values() for p in paths):
+        return  # every run's exact evaluation, or no figure
+    env = gym.make(task, **exp.base.get("env_kwargs", {})).unwrapped
     model = tabular_model(env)
     for key, label, name in (
         ("returns", "logged return (mean of the last 100 episodes)", "deep_fig2_return.png"),
