@@ -170,9 +170,11 @@ def evaluate_deep(
     Per mode: ``mean_return``, ``std_return``, ``returns``, ``option_share``,
     ``first_episode_option_segments``, ``cvar_10`` (``cvar`` at alpha 0.1) and
     ``penalty_events``: ``total``, ``per_episode`` (the mean) and ``episodes`` (the count of
-    each episode), from ``info["penalty"] != 0``; ``discounted_mean`` and ``discounted_var``
-    (the sample variance) of the discounted return from the start distribution, and
-    ``frozen_steps_per_episode`` (steps arriving where ``info["frozen"]``, the mean)."""
+    each episode), from ``info["penalty"] != 0``; ``discounted_returns`` (each
+    episode's, with the run's gamma), their mean ``discounted_mean`` and sample variance
+    ``discounted_var`` (of the discounted return from the start distribution), and
+    ``frozen_steps`` (each episode's steps arriving where ``info["frozen"]``) with their mean
+    ``frozen_steps_per_episode``."""
     folder = Path(run)
     agent = load_agent(folder)
     heads = NumpyHeads(agent.net)
