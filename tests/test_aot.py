@@ -383,17 +383,27 @@ def test_a_probed_vector_isa_is_trusted_only_where_the_marker_matches(
     if not pick_vec_isa():
         pytest.skip("this CPU has no vector instruction set the compiler uses")
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
-    monkeypatch.setattr(inductor_config.cpp, "vec_isa_ok", None)
+    # Restored by assignment: monkeypatch's undo removed the setting from Inductor's config,
+    # and every later compilation in the process then failed.
+    original = inductor_config.cpp.vec_isa_ok
+    try:
+        check_the_trusted_isa(tmp_path, inductor_config, pick_vec_isa)
+    finally:
+        inductor_config.cpp.vec_isa_ok = original
+
+
+def check_the_trusted_isa(tmp_path: Path, inductor_config: object, pick_vec_isa: object) -> None:
+    inductor_config.cpp.vec_isa_ok = None  # type: ignore[attr-defined]
     assert not trust_probed_vector_isa()  # nothing remembered in this cache
     remember_vector_isa()
     saved = json.loads((tmp_path / ISA_MARKER).read_text())
-    assert saved["isa"] == str(pick_vec_isa()) and saved["torch"] == torch.__version__
-    assert trust_probed_vector_isa() and inductor_config.cpp.vec_isa_ok is True
+    assert saved["isa"] == str(pick_vec_isa()) and saved["torch"] == torch.__version__  # type: ignore[operator]
+    assert trust_probed_vector_isa() and inductor_config.cpp.vec_isa_ok is True  # type: ignore[attr-defined]
     for key in ("torch", "cpu", "isa"):
-        inductor_config.cpp.vec_isa_ok = None
+        inductor_config.cpp.vec_isa_ok = None  # type: ignore[attr-defined]
         (tmp_path / ISA_MARKER).write_text(json.dumps({**saved, key: "another"}))
         assert not trust_probed_vector_isa(), key
-        assert inductor_config.cpp.vec_isa_ok is None, key
+        assert inductor_config.cpp.vec_isa_ok is None, key  # type: ignore[attr-defined]
 
 
 def test_a_run_says_when_it_builds_its_package_and_when_it_switches(

@@ -343,6 +343,10 @@ def train_deep_cmd(
     ] = None,
     progress: Annotated[bool, Opt(help="Show a progress bar.")] = True,
     tensorboard: Annotated[bool, Opt(help="Write TensorBoard logs to OUT/tb.")] = True,
+    seeds: Annotated[
+        str | None,
+        Opt(help="Train one agent per seed in one process (0-9, 0,3,7): runs OUT/seed_K."),
+    ] = None,
     settings: dict[str, Any] | None = None,
 ) -> None:
     """Train Safe-PPOC (psi > 0), PPOC (psi = 0) or PPO (--options 1)."""
@@ -350,11 +354,15 @@ def train_deep_cmd(
     if max_updates is not None and max_updates < 1:
         raise UserError(f"--max-updates must be >= 1, got {max_updates}")
     try:
-        from safeoc.deep.training import train_deep
+        from safeoc.deep.training import BATCH_FILE, train_deep
     except ImportError as err:
         raise UserError(
             f"the deep trainer needs the 'deep' extra: pip install -e '.[deep]' ({err})"
         ) from None
+    if seeds is not None or (resume and (out / BATCH_FILE).is_file()):
+        given = (max_updates, progress, tensorboard, settings)
+        train_seed_batch(out, seeds, resume, overwrite, *given)
+        return
     if resume:
         extend = resumed_settings(settings, DEEP_OPTIONS, "total_steps", overwrite)
         with stopped_by_ctrl_c(lambda: deep_stop(out)):
@@ -386,6 +394,65 @@ def train_deep_cmd(
         f"{agent.global_step} steps; mean undiscounted return of the last {len(recent)} "
         f"episodes {mean:.1f}; run in {out}"
     )
+
+
+def train_seed_batch(
+    out: Path,
+    seeds: str | None,
+    resume: bool,
+    overwrite: bool,
+    max_updates: int | None,
+    progress: bool,
+    tensorboard: bool,
+    settings: dict[str, Any],
+) -> None:
+    """``safeoc train deep --seeds``: one agent per seed in one process (``train_deep_seeds``)."""
+    from safeoc.deep.seeds import parse_seeds
+    from safeoc.deep.training import seed_folder, train_deep_seeds
+
+    def stopped() -> str:
+        resume_with = f"safeoc train deep --out {out} --resume"
+        return f"{out} keeps its last checkpoint; continue with: {resume_with}"
+
+    if resume:
+        if seeds is not None:
+            raise UserError("a resumed seed batch keeps its seeds; drop --seeds")
+        extend = resumed_settings(settings, DEEP_OPTIONS, "total_steps", overwrite)
+        with stopped_by_ctrl_c(stopped):
+            batch = train_deep_seeds(
+                out,
+                resume=True,
+                total_steps=extend,
+                progress=progress,
+                tensorboard=tensorboard,
+                max_updates=max_updates,
+                echo=note,
+            )
+    else:
+        if "seed" in settings:
+            raise UserError("--seed and --seeds exclude each other")
+        try:
+            chosen = parse_seeds(seeds or "")
+        except ValueError as err:
+            raise UserError(str(err)) from None
+        with stopped_by_ctrl_c(stopped):
+            batch = train_deep_seeds(
+                out,
+                PPOCConfig(**settings),
+                chosen,
+                overwrite=overwrite,
+                progress=progress,
+                tensorboard=tensorboard,
+                max_updates=max_updates,
+                echo=note,
+            )
+    for seed, agent in zip(batch.seeds, batch.agents, strict=True):
+        recent = agent.recent_returns
+        mean = sum(recent) / len(recent) if recent else float("nan")
+        typer.echo(
+            f"seed {seed}: {agent.global_step} steps; mean undiscounted return of the last "
+            f"{len(recent)} episodes {mean:.1f}; run in {seed_folder(out, seed)}"
+        )
 
 
 @bench_app.command("tabular")

@@ -28,7 +28,7 @@ from typing import Any, NamedTuple
 
 import torch
 from torch import nn
-from torch.func import functional_call, grad
+from torch.func import functional_call, grad, vmap
 
 from safeoc.deep.aot import AheadOfTime, LoadedStep, build_is_alive, building_marker
 
@@ -183,14 +183,18 @@ class FusedAdamUpdate:
         self, theta: torch.Tensor, mb: Batch
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """total + variance loss at the flat parameters ``theta``, and every loss term."""
+        terms = self.loss_terms(theta, mb)
+        stacked = torch.stack([terms[k].detach() for k in self.term_names])
+        return terms["total"] + terms["variance"], stacked
+
+    def loss_terms(self, theta: torch.Tensor, mb: Batch) -> dict[str, torch.Tensor]:
+        """Every loss term at the flat parameters ``theta``."""
         parts = torch.split(theta, self.sizes)
         params = {
             name: x.view(shape)
             for name, x, shape in zip(self.names, parts, self.shapes, strict=True)
         }
-        terms = functional_call(self.module, params, (mb,))
-        stacked = torch.stack([terms[k].detach() for k in self.term_names])
-        return terms["total"] + terms["variance"], stacked
+        return functional_call(self.module, params, (mb,))
 
     def fused_step(
         self,
@@ -305,14 +309,26 @@ class FusedAdamUpdate:
         for part, c in zip(torch.split(g, self.group_sizes), self.clip_norms, strict=True):
             norm = torch.linalg.vector_norm(part)
             clipped.append(part * torch.clamp(c / (norm + 1e-6), max=1.0))
-        g = torch.cat(clipped)
+        self.adam_step(torch.cat(clipped), theta, m, v, t, lr)
+        if frozen is not None:
+            theta.copy_(torch.where(frozen, before, theta))
+
+    def adam_step(
+        self,
+        g: torch.Tensor,
+        theta: torch.Tensor,
+        m: torch.Tensor,
+        v: torch.Tensor,
+        t: torch.Tensor,
+        lr: torch.Tensor,
+    ) -> None:
+        """Adam's step of the module docstring after the clipped gradient g, in place on theta,
+        m, v and t; element by element, so the same on a leading seed axis (``SeedAxisUpdate``)."""
         t.add_(1.0)
         m.mul_(self.beta1).add_(g, alpha=1.0 - self.beta1)
         v.mul_(self.beta2).addcmul_(g, g, value=1.0 - self.beta2)
         denom = v.sqrt() / torch.sqrt(1.0 - self.beta2**t) + self.eps
         theta.sub_(lr / (1.0 - self.beta1**t) * m / denom)
-        if frozen is not None:
-            theta.copy_(torch.where(frozen, before, theta))
 
     def __call__(self, packed: PackedRows, lr: torch.Tensor) -> torch.Tensor:
         """Update on a minibatch of ``pack``'s rows."""
@@ -390,6 +406,121 @@ class FusedAdamUpdate:
                     "exp_avg": m.view(p.shape).clone(),
                     "exp_avg_sq": v.view(p.shape).clone(),
                 }
+
+
+class SeedAxisUpdate:
+    """The minibatch update of S independent agents at once (one per seed, the same settings):
+    ``FusedAdamUpdate``'s equations on flat parameters with a leading seed axis, theta, m and v
+    of shape (S, n), each seed's gradient taken at its own parameters on its own minibatch by
+    ``torch.func.vmap``, clipped by its own group norms; eager, or compiled by
+    ``torch.compile`` (``compiled``). Seeds never mix: a seed's numbers do not depend on the
+    other seeds' data. ``updates`` are the agents' own ``FusedAdamUpdate``s: their flat state
+    is read before an update and written back after it, so each agent's network and Adam
+    state stay its own (checkpoints, acting)."""
+
+    def __init__(self, updates: list[FusedAdamUpdate], compiled: bool) -> None:
+        lead = updates[0]
+        for other in updates[1:]:
+            if (other.names, other.sizes, other.clip_norms) != (
+                lead.names,
+                lead.sizes,
+                lead.clip_norms,
+            ):
+                raise ValueError("the agents of a seed batch must have the same network")
+        self.updates, self.lead = updates, lead
+        n = sum(lead.sizes)
+        self.theta, self.m = torch.zeros(len(updates), n), torch.zeros(len(updates), n)
+        self.v, self.t = torch.zeros(len(updates), n), torch.zeros(())
+        self.step: Callable[..., torch.Tensor] = self.run_eager
+        self.kind = "eager"
+        if compiled:
+            self.step = self.first_compiled_step
+
+    def seed_terms(self, theta: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+        """One seed's loss terms (``term_names`` order) at its flat parameters on its minibatch
+        (a packed table)."""
+        terms = self.lead.loss_terms(theta, self.lead.unpack(PackedRows(table)))
+        return torch.stack([terms[k] for k in self.lead.term_names])
+
+    def seed_loss(self, theta: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+        """One seed's loss, total + variance, at its flat parameters on its minibatch."""
+        terms = self.lead.loss_terms(theta, self.lead.unpack(PackedRows(table)))
+        return terms["total"] + terms["variance"]
+
+    def batched_step(
+        self,
+        theta: torch.Tensor,
+        m: torch.Tensor,
+        v: torch.Tensor,
+        t: torch.Tensor,
+        lr: torch.Tensor,
+        tables: torch.Tensor,
+    ) -> None:
+        """One minibatch of every seed, ``tables`` (S, rows, columns): per seed the gradient,
+        the clipping of each group by its own norm, then Adam, in place."""
+        g = vmap(grad(self.seed_loss))(theta, tables)
+        clipped = []
+        for part, c in zip(
+            torch.split(g, self.lead.group_sizes, dim=1), self.lead.clip_norms, strict=True
+        ):
+            norm = torch.linalg.vector_norm(part, dim=1, keepdim=True)
+            clipped.append(part * torch.clamp(c / (norm + 1e-6), max=1.0))
+        self.lead.adam_step(torch.cat(clipped, dim=1), theta, m, v, t, lr)
+
+    def batched_terms(self, theta: torch.Tensor, tables: torch.Tensor) -> torch.Tensor:
+        """Every seed's loss terms (S, K) on its minibatch, before the step."""
+        with torch.no_grad():
+            return vmap(self.seed_terms)(theta, tables)
+
+    def first_compiled_step(self, tables: torch.Tensor, lr: torch.Tensor) -> torch.Tensor:
+        """Compile the step and the terms at the first minibatch, as two graphs: in one graph
+        with the step, the terms' forward pass (or ``grad``'s auxiliary output) made some
+        compiled graphs lose the termination heads' gradient (torch 2.13, vmap of grad;
+        tests/test_seed_batch.py holds the compiled batch to the eager separate runs)."""
+        self.compiled_step = torch.compile(self.batched_step, dynamic=False)
+        self.compiled_terms = torch.compile(self.batched_terms, dynamic=False)
+        self.kind = "torch"
+        self.step = self.run_compiled
+        return self.step(tables, lr)
+
+    def run_compiled(self, tables: torch.Tensor, lr: torch.Tensor) -> torch.Tensor:
+        terms = self.compiled_terms(self.theta, tables)
+        self.compiled_step(self.theta, self.m, self.v, self.t, lr, tables)
+        return terms
+
+    def run_eager(self, tables: torch.Tensor, lr: torch.Tensor) -> torch.Tensor:
+        terms = self.batched_terms(self.theta, tables)
+        self.batched_step(self.theta, self.m, self.v, self.t, lr, tables)
+        return terms
+
+    def __call__(self, tables: torch.Tensor, lr: torch.Tensor) -> torch.Tensor:
+        """Update every seed on its minibatch of ``tables``; the loss terms (S, K) before it."""
+        return self.step(tables, lr)
+
+    def pack(self, data: list[Batch]) -> torch.Tensor:
+        """Every seed's rollout as one packed table each, stacked: (S, rows, columns)."""
+        return torch.stack([u.pack(d).table for u, d in zip(self.updates, data, strict=True)])
+
+    def read(self) -> None:
+        """Load the seeds' flat states (``FusedAdamUpdate.read``) onto the seed axis."""
+        for s, u in enumerate(self.updates):
+            u.read()
+            if u.frozen is not None:
+                raise ValueError("a seed batch trains every parameter (none may be frozen)")
+            self.theta[s], self.m[s], self.v[s] = u.theta, u.m, u.v
+        steps = {float(u.t) for u in self.updates}
+        if len(steps) != 1:
+            raise ValueError(f"the seeds of a batch are at different Adam steps: {sorted(steps)}")
+        self.t.copy_(self.updates[0].t)
+
+    def write(self) -> None:
+        """Store each seed's row back into its agent (``FusedAdamUpdate.write``)."""
+        for s, u in enumerate(self.updates):
+            u.theta.copy_(self.theta[s])
+            u.m.copy_(self.m[s])
+            u.v.copy_(self.v[s])
+            u.t.copy_(self.t)
+            u.write()
 
 
 def warn_failed_build(path: Path) -> None:

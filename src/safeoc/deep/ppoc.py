@@ -480,22 +480,39 @@ class SafePPOC:
         """``n_epochs`` epochs of minibatch updates on one rollout; returns the loss terms
         averaged over all minibatches and the rollout's diagnostics."""
         cfg = self.cfg
+        extra, data, lr = self.prepare_update(ro)
+        size = cfg.batch_size // cfg.n_minibatches
+        self.fused.read()
+        packed = self.fused.pack(data)
+        sums = torch.zeros(len(TERM_NAMES))
+        for _ in range(cfg.n_epochs):
+            shuffled = packed.rows(self.epoch_order())  # minibatches are then views
+            for start in range(0, cfg.batch_size, size):
+                sums += self.fused(shuffled.rows(slice(start, start + size)), lr)
+        self.fused.write()
+        return self.finish_update(ro, extra, sums)
+
+    def prepare_update(self, ro: Rollout) -> tuple[dict[str, np.ndarray], Minibatch, torch.Tensor]:
+        """Before an update: the learning rate of this update, lr0 (1 - update / n_updates)
+        when annealed (set and returned), the advantages and the rollout as one batch."""
+        cfg = self.cfg
         if cfg.anneal_lr:
             for group in self.optimizer.param_groups:
                 group["lr"] = cfg.learning_rate * (1.0 - self.update / cfg.n_updates)
         extra = self.advantages(ro)
-        data = self.batch(ro, extra)
-        size = cfg.batch_size // cfg.n_minibatches
-        self.fused.read()
-        packed = self.fused.pack(data)
         lr = torch.tensor(self.optimizer.param_groups[0]["lr"])
-        sums = torch.zeros(len(TERM_NAMES))
-        for _ in range(cfg.n_epochs):
-            order = torch.randperm(cfg.batch_size, generator=self.generator)
-            shuffled = packed.rows(order)  # minibatches are then views
-            for start in range(0, cfg.batch_size, size):
-                sums += self.fused(shuffled.rows(slice(start, start + size)), lr)
-        self.fused.write()
+        return extra, self.batch(ro, extra), lr
+
+    def epoch_order(self) -> torch.Tensor:
+        """The order of the rollout's rows in one epoch: a permutation from the run's generator."""
+        return torch.randperm(self.cfg.batch_size, generator=self.generator)
+
+    def finish_update(
+        self, ro: Rollout, extra: dict[str, np.ndarray], sums: torch.Tensor
+    ) -> dict[str, float]:
+        """After an update: count it; the loss terms averaged over its minibatches (``sums``,
+        in ``TERM_NAMES`` order) and the rollout's diagnostics."""
+        cfg = self.cfg
         self.update += 1
         count = cfg.n_epochs * cfg.n_minibatches
         stats = dict(zip(TERM_NAMES, (sums / count).tolist(), strict=True))

@@ -25,7 +25,16 @@ from safeoc.checkpoint import CheckpointError
 from safeoc.checks import Diverged, first_non_finite, note_risk_seeking
 from safeoc.deep.config import OPERATIONAL_FIELDS, PPOCConfig
 from safeoc.deep.ppoc import CHECKPOINT_KIND, SafePPOC
-from safeoc.io import atomic_write, check_same_settings, removed_on_failure, run_lock
+from safeoc.deep.seeds import SeedBatch
+from safeoc.io import (
+    atomic_write,
+    check_same_settings,
+    prepare_output_folder,
+    read_json,
+    removed_on_failure,
+    run_lock,
+    write_json,
+)
 from safeoc.runs import RunFolder
 
 TRAINER = "deep"
@@ -157,28 +166,47 @@ def run_updates(
             if echo is not None and message is not None:
                 write_above(bar, echo, message)
             check_finite(folder, agent, stats, saved)
-            recent = float(np.mean(agent.recent_returns)) if agent.recent_returns else float("nan")
-            row = {
-                "update": agent.update,
-                "global_step": agent.global_step,
-                "episodic_return": recent,
-                "steps_per_second": cfg.batch_size / (end - start),
-                "rollout_seconds": middle - start,
-                "update_seconds": end - middle,
-                **stats,
-            }
-            append_progress(run.progress_file, row)
-            if writer is not None:
-                for key, value in row.items():
-                    writer.add_scalar(f"{metric_group(key)}/{key}", value, agent.global_step)
+            row = progress_row(agent, stats, (start, middle, end))
+            log_update(run, writer, row)
             if agent.update % cfg.checkpoint_every == 0 or agent.update == stop:
                 save_checkpoint(run.checkpoint_file(TRAINER), agent)
                 saved = agent.update
+            recent = row["episodic_return"]
             bar.set_postfix_str(f"return {recent:.1f}, {row['steps_per_second']:.0f} steps/s")
             bar.update(cfg.batch_size)
     if writer is not None:
         writer.close()
     return agent
+
+
+def progress_row(
+    agent: SafePPOC, stats: dict[str, float], times: tuple[float, float, float], seeds: int = 1
+) -> dict[str, Any]:
+    """progress.csv's row of the update just done: the step count, the mean undiscounted return
+    of the last 100 episodes, speed (``times``: the clock before the rollout, after it and after
+    the update; ``seeds`` agents shared them, each stepping ``batch_size`` of its own) and
+    ``stats``."""
+    start, middle, end = times
+    recent = agent.recent_returns
+    row = {
+        "update": agent.update,
+        "global_step": agent.global_step,
+        "episodic_return": float(np.mean(recent)) if recent else float("nan"),
+        "steps_per_second": agent.cfg.batch_size / (end - start),
+        "rollout_seconds": middle - start,
+        "update_seconds": end - middle,
+    }
+    if seeds > 1:
+        row["seeds_in_batch"] = seeds
+    return row | stats
+
+
+def log_update(run: RunFolder, writer: Any, row: dict[str, Any]) -> None:
+    """Append ``row`` to the run's progress.csv and to TensorBoard (``writer``, or None)."""
+    append_progress(run.progress_file, row)
+    if writer is not None:
+        for key, value in row.items():
+            writer.add_scalar(f"{metric_group(key)}/{key}", value, row["global_step"])
 
 
 def write_above(bar: tqdm, echo: Callable[[str], None], note: str) -> None:
@@ -293,3 +321,176 @@ def check_run_config(folder: Path, cfg: PPOCConfig) -> None:
     if run.has_config():
         saved = asdict(run.load_config(PPOCConfig))
         check_same_settings(folder, saved, asdict(cfg), OPERATIONAL_FIELDS)
+
+
+# -- many seeds in one process -----------------------------------------------------------------
+
+BATCH_FILE = "batch.json"
+BATCH_CHECKPOINT_KIND = "safeoc-ppoc-seeds-v1"
+
+
+def seed_folder(out: Path, seed: int) -> Path:
+    """The run folder of ``seed`` in a seed batch's folder ``out``: ``out/seed_K``."""
+    return out / f"seed_{seed}"
+
+
+def batch_settings(cfg: PPOCConfig, seeds: tuple[int, ...]) -> dict[str, Any]:
+    """What ``out/batch.json`` holds: the seeds and the settings they share (the seed aside)."""
+    settings = asdict(cfg)
+    del settings["seed"]
+    return {"trainer": TRAINER, "seeds": list(seeds), "settings": settings}
+
+
+def read_batch(out: Path) -> tuple[PPOCConfig, tuple[int, ...]]:
+    """The shared settings and the seeds of the seed batch in ``out``."""
+    path = out / BATCH_FILE
+    if not path.is_file():
+        raise CheckpointError(f"{out} holds no seed batch (no {BATCH_FILE})")
+    data = read_json(path)
+    seeds = tuple(int(k) for k in data["seeds"])
+    return PPOCConfig.from_dict({**data["settings"], "seed": seeds[0]}), seeds
+
+
+def save_batch_checkpoint(out: Path, batch: SeedBatch) -> None:
+    """The batch's checkpoint (every agent's ``state_dict``, one file, written atomically), then
+    a copy of each agent's in its seed's folder, where ``safeoc evaluate`` and ``check-critic``
+    read it. A kill between the two leaves the batch file the one a resume reads."""
+    state = {
+        "format": BATCH_CHECKPOINT_KIND,
+        "seeds": torch.tensor(batch.seeds),
+        "agents": [agent.state_dict() for agent in batch.agents],
+    }
+    atomic_write(out / "checkpoint.pt", lambda tmp: torch.save(state, tmp))
+    for seed, agent_state in zip(batch.seeds, state["agents"], strict=True):
+        path = RunFolder(seed_folder(out, seed)).checkpoint_file(TRAINER)
+        atomic_write(path, lambda tmp, s=agent_state: torch.save(s, tmp))
+
+
+def load_batch_checkpoint(out: Path, seeds: tuple[int, ...]) -> list[dict[str, Any]]:
+    path = out / "checkpoint.pt"
+    if not path.is_file():
+        raise CheckpointError(f"no checkpoint at {path}")
+    try:
+        state = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as err:  # torch raises several types for damaged or foreign files
+        raise CheckpointError(
+            f"{path} is not a readable safeoc checkpoint ({type(err).__name__})"
+        ) from None
+    if not isinstance(state, dict) or state.get("format") != BATCH_CHECKPOINT_KIND:
+        raise CheckpointError(f"{path} is not a {BATCH_CHECKPOINT_KIND} checkpoint")
+    if tuple(state["seeds"].tolist()) != seeds:
+        raise CheckpointError(f"{path} holds seeds {state['seeds'].tolist()}, not {list(seeds)}")
+    return list(state["agents"])
+
+
+def train_deep_seeds(
+    out: str | os.PathLike[str],
+    cfg: PPOCConfig | None = None,
+    seeds: tuple[int, ...] = (),
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: bool = True,
+    tensorboard: bool = True,
+    max_updates: int | None = None,
+    echo: Callable[[str], None] | None = None,
+    total_steps: int | None = None,
+) -> SeedBatch:
+    """Train (or resume) one agent per seed of ``seeds`` in one process (``seeds.SeedBatch``),
+    each in its own run folder ``out/seed_K`` (config.json with its seed, progress.csv, tb/,
+    a copy of its checkpoint, and batch.json naming the batch), as ``train_deep`` trains one.
+    ``out`` holds the batch's settings (batch.json) and its checkpoint; ``resume=True`` resumes
+    every seed from it. The other arguments are ``train_deep``'s."""
+    folder = Path(out)
+    if resume:
+        cfg, seeds = read_batch(folder)
+        states = load_batch_checkpoint(folder, seeds)
+        done = int(states[0]["global_step"])
+        if total_steps is not None:
+            if total_steps < done:
+                raise ValueError(f"--steps {total_steps} is below the {done} steps done")
+            cfg = replace(cfg, total_steps=total_steps)
+        batch = SeedBatch(cfg, seeds)
+        for agent, state in zip(batch.agents, states, strict=True):
+            agent.load_state_dict(state)
+    else:
+        if cfg is None or not seeds:
+            raise ValueError("a new seed batch needs a configuration and seeds")
+        batch = SeedBatch(cfg, seeds)
+        note_risk_seeking(cfg.psi, echo)
+    try:
+        if not resume:
+            prepare_output_folder(
+                folder, "seed batch", overwrite, "pass --resume to continue it or --overwrite"
+            )
+        with run_lock(folder):
+            if resume:
+                for seed, agent in zip(seeds, batch.agents, strict=True):
+                    progress_file = RunFolder(seed_folder(folder, seed)).progress_file
+                    truncate_progress(progress_file, agent.update)
+                if total_steps is not None:
+                    write_batch_files(folder, batch)
+            else:
+                with removed_on_failure(folder):
+                    write_batch_files(folder, batch)
+                    save_batch_checkpoint(folder, batch)  # resumable from its start
+            return run_batch_updates(folder, batch, progress, tensorboard, max_updates)
+    finally:
+        batch.close()
+
+
+def write_batch_files(out: Path, batch: SeedBatch) -> None:
+    """batch.json in ``out``, and in each seed's folder its config.json and a batch.json that
+    says it was trained in this batch."""
+    write_json(out / BATCH_FILE, batch_settings(batch.cfg, batch.seeds))
+    for seed, agent in zip(batch.seeds, batch.agents, strict=True):
+        run = RunFolder(seed_folder(out, seed))
+        run.path.mkdir(parents=True, exist_ok=True)
+        run.write_config(asdict(agent.cfg), TRAINER)
+        write_json(run.path / BATCH_FILE, {"batch": "..", "seeds": list(batch.seeds)})
+
+
+def run_batch_updates(
+    out: Path, batch: SeedBatch, progress: bool, tensorboard: bool, max_updates: int | None
+) -> SeedBatch:
+    """``run_updates`` for a seed batch: every update, each seed's row in its own progress.csv
+    and TensorBoard; a checkpoint of the whole batch every ``checkpoint_every`` updates."""
+    cfg, lead = batch.cfg, batch.agents[0]
+    runs = [RunFolder(seed_folder(out, seed)) for seed in batch.seeds]
+    writers: list[Any] = [None] * len(runs)
+    if tensorboard:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writers = [SummaryWriter(str(run.tensorboard_folder)) for run in runs]
+    S = len(batch.seeds)
+    bar = tqdm(
+        total=cfg.n_updates * cfg.batch_size * S,
+        initial=lead.global_step * S,
+        unit="step",
+        disable=not progress,
+        file=sys.stderr,
+        desc=f"{cfg.env} psi={cfg.psi} W={cfg.n_options} x{S} seeds",
+        leave=False,
+    )
+    with bar:
+        stop = cfg.n_updates if max_updates is None else lead.update + max_updates
+        stop = min(cfg.n_updates, stop)
+        saved = lead.update
+        while lead.update < stop:
+            start = time.perf_counter()
+            rollouts = batch.collect()
+            middle = time.perf_counter()
+            stats = batch.learn(rollouts)
+            times = (start, middle, time.perf_counter())
+            for s, (run, agent) in enumerate(zip(runs, batch.agents, strict=True)):
+                check_finite(run.path, agent, stats[s], saved)
+                log_update(run, writers[s], progress_row(agent, stats[s], times, S))
+            if lead.update % cfg.checkpoint_every == 0 or lead.update == stop:
+                save_batch_checkpoint(out, batch)
+                saved = lead.update
+            bar.set_postfix_str(f"{S * cfg.batch_size / (times[2] - start):.0f} steps/s")
+            bar.update(cfg.batch_size * S)
+    for writer in writers:
+        if writer is not None:
+            writer.close()
+    return batch
