@@ -23,8 +23,10 @@ from safeoc.deep.config import PPOCConfig
 from safeoc.deep.ppoc import SafePPOC
 from safeoc.deep.seeds import SeedBatch, parse_seeds
 from safeoc.deep.training import seed_folder, train_deep, train_deep_seeds
+from test_aot import TIMING_COLUMNS as TIMING
+from test_aot import assert_equal_state
 
-TIMING_COLUMNS = ["steps_per_second", "rollout_seconds", "update_seconds"]
+TIMING_COLUMNS = list(TIMING)
 SMALL = dict(n_steps=64, num_envs=2, n_minibatches=4, n_epochs=2, total_steps=5 * 64 * 2)
 TASKS = {
     "box": dict(env="Pendulum-v1", psi=0.1, max_grad_norm=0.05),
@@ -173,21 +175,6 @@ def batch_numbers(out: Path, seeds: tuple[int, ...]) -> list[tuple[pd.DataFrame,
         )
         for s in seeds
     ]
-
-
-def assert_equal_state(a: object, b: object, where: str = "checkpoint") -> None:
-    if isinstance(a, torch.Tensor):
-        assert isinstance(b, torch.Tensor) and torch.equal(a, b), where
-    elif isinstance(a, dict):
-        assert isinstance(b, dict) and a.keys() == b.keys(), where
-        for key in a:
-            assert_equal_state(a[key], b[key], f"{where}[{key!r}]")
-    elif isinstance(a, list | tuple):
-        assert len(a) == len(b), where  # type: ignore[arg-type]
-        for i, (x, y) in enumerate(zip(a, b, strict=True)):  # type: ignore[call-overload]
-            assert_equal_state(x, y, f"{where}[{i}]")
-    else:
-        assert a == b, where
 
 
 def test_a_killed_batch_resumed_equals_the_uninterrupted_one(tmp_path: Path) -> None:

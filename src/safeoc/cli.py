@@ -193,11 +193,21 @@ def tabular_stop(out: Path) -> str:
 
 
 def deep_stop(out: Path) -> str:
-    from safeoc.deep.training import TRAINER, load_checkpoint
+    from safeoc.deep.training import (
+        BATCH_CHECKPOINT_FILE,
+        BATCH_CHECKPOINT_KIND,
+        BATCH_FILE,
+        TRAINER,
+        load_checkpoint,
+    )
     from safeoc.runs import RunFolder
 
     try:
-        update = int(load_checkpoint(RunFolder(out).checkpoint_file(TRAINER))["update"])
+        if (out / BATCH_FILE).is_file():  # a seed batch: its seeds are at one update
+            state = load_checkpoint(out / BATCH_CHECKPOINT_FILE, BATCH_CHECKPOINT_KIND)
+            update = int(state["agents"][0]["update"])
+        else:
+            update = int(load_checkpoint(RunFolder(out).checkpoint_file(TRAINER))["update"])
     except Exception:  # no checkpoint yet
         return f"{out} holds no checkpoint yet; start it again"
     return (
@@ -359,100 +369,51 @@ def train_deep_cmd(
         raise UserError(
             f"the deep trainer needs the 'deep' extra: pip install -e '.[deep]' ({err})"
         ) from None
-    if seeds is not None or (resume and (out / BATCH_FILE).is_file()):
-        given = (max_updates, progress, tensorboard, settings)
-        train_seed_batch(out, seeds, resume, overwrite, *given)
-        return
-    if resume:
-        extend = resumed_settings(settings, DEEP_OPTIONS, "total_steps", overwrite)
-        with stopped_by_ctrl_c(lambda: deep_stop(out)):
-            agent = train_deep(
-                out,
-                resume=True,
-                total_steps=extend,
-                progress=progress,
-                tensorboard=tensorboard,
-                max_updates=max_updates,
-                echo=note,
-            )
-    else:
-        cfg = PPOCConfig(**settings)
-        with stopped_by_ctrl_c(lambda: deep_stop(out)):
-            agent = train_deep(
-                out,
-                cfg,
-                overwrite=overwrite,
-                progress=progress,
-                tensorboard=tensorboard,
-                max_updates=max_updates,
-                echo=note,
-            )
-    recent = agent.recent_returns
-    mean = sum(recent) / len(recent) if recent else float("nan")
-    typer.echo(
-        f"{agent.cfg.env} psi={agent.cfg.psi} options={agent.cfg.n_options}: "
-        f"{agent.global_step} steps; mean undiscounted return of the last {len(recent)} "
-        f"episodes {mean:.1f}; run in {out}"
-    )
-
-
-def train_seed_batch(
-    out: Path,
-    seeds: str | None,
-    resume: bool,
-    overwrite: bool,
-    max_updates: int | None,
-    progress: bool,
-    tensorboard: bool,
-    settings: dict[str, Any],
-) -> None:
-    """``safeoc train deep --seeds``: one agent per seed in one process (``train_deep_seeds``)."""
-    from safeoc.deep.seeds import parse_seeds
-    from safeoc.deep.training import seed_folder, train_deep_seeds
-
-    def stopped() -> str:
-        resume_with = f"safeoc train deep --out {out} --resume"
-        return f"{out} keeps its last checkpoint; continue with: {resume_with}"
-
+    batch = seeds is not None or (resume and (out / BATCH_FILE).is_file())
+    given: dict[str, Any] = {
+        "progress": progress,
+        "tensorboard": tensorboard,
+        "max_updates": max_updates,
+        "echo": note,
+    }
     if resume:
         if seeds is not None:
-            raise UserError("a resumed seed batch keeps its seeds; drop --seeds")
+            raise UserError("a resumed run keeps its seeds; drop --seeds")
         extend = resumed_settings(settings, DEEP_OPTIONS, "total_steps", overwrite)
-        with stopped_by_ctrl_c(stopped):
-            batch = train_deep_seeds(
-                out,
-                resume=True,
-                total_steps=extend,
-                progress=progress,
-                tensorboard=tensorboard,
-                max_updates=max_updates,
-                echo=note,
-            )
+        given |= {"resume": True, "total_steps": extend}
     else:
-        if "seed" in settings:
-            raise UserError("--seed and --seeds exclude each other")
-        try:
-            chosen = parse_seeds(seeds or "")
-        except ValueError as err:
-            raise UserError(str(err)) from None
-        with stopped_by_ctrl_c(stopped):
-            batch = train_deep_seeds(
-                out,
-                PPOCConfig(**settings),
-                chosen,
-                overwrite=overwrite,
-                progress=progress,
-                tensorboard=tensorboard,
-                max_updates=max_updates,
-                echo=note,
-            )
-    for seed, agent in zip(batch.seeds, batch.agents, strict=True):
+        if batch:  # the seeds are checked first, the settings then
+            given["seeds"] = chosen_seeds(seeds or "", settings)
+        given |= {"cfg": PPOCConfig(**settings), "overwrite": overwrite}
+    with stopped_by_ctrl_c(lambda: deep_stop(out)):
+        if batch:
+            from safeoc.deep.training import seed_folder, train_deep_seeds
+
+            trained = train_deep_seeds(out, **given)
+            folders = [seed_folder(out, k) for k in trained.seeds]
+            runs = list(zip(folders, trained.agents, strict=True))
+        else:
+            runs = [(out, train_deep(out, **given))]
+    for folder, agent in runs:
         recent = agent.recent_returns
         mean = sum(recent) / len(recent) if recent else float("nan")
         typer.echo(
-            f"seed {seed}: {agent.global_step} steps; mean undiscounted return of the last "
-            f"{len(recent)} episodes {mean:.1f}; run in {seed_folder(out, seed)}"
+            f"{agent.cfg.env} psi={agent.cfg.psi} options={agent.cfg.n_options}: "
+            f"{agent.global_step} steps; mean undiscounted return of the last {len(recent)} "
+            f"episodes {mean:.1f}; run in {folder}"
         )
+
+
+def chosen_seeds(text: str, settings: dict[str, Any]) -> tuple[int, ...]:
+    """The seeds of ``--seeds`` (``seeds.parse_seeds``); ``--seed`` beside it is refused."""
+    from safeoc.deep.seeds import parse_seeds
+
+    if "seed" in settings:
+        raise UserError("--seed and --seeds exclude each other")
+    try:
+        return parse_seeds(text)
+    except ValueError as err:
+        raise UserError(str(err)) from None
 
 
 @bench_app.command("tabular")

@@ -122,6 +122,16 @@ class AdamState:
         self.param_groups[0].update({k: v for k, v in group.items() if k != "params"})
 
 
+def clipped_by_group(g: torch.Tensor, sizes: list[int], norms: tuple[float, ...]) -> torch.Tensor:
+    """g_k * min(1, c_k / (||g_k|| + 1e-6)) for each group k of the last axis (``sizes``
+    entries each, clip norms ``norms``): one gradient (n,), or one per seed (S, n)."""
+    clipped = []
+    for part, c in zip(torch.split(g, sizes, dim=-1), norms, strict=True):
+        norm = torch.linalg.vector_norm(part, dim=-1, keepdim=True)
+        clipped.append(part * torch.clamp(c / (norm + 1e-6), max=1.0))
+    return torch.cat(clipped, dim=-1)
+
+
 class FusedAdamUpdate:
     """Gradient, per-group clipping and the Adam step of one minibatch on the flat parameters:
     by autograd, eagerly, or compiled together (``compiled``).
@@ -305,11 +315,7 @@ class FusedAdamUpdate:
         if frozen is not None:
             g = g.masked_fill(frozen, 0.0)
             before = theta.clone()
-        clipped = []
-        for part, c in zip(torch.split(g, self.group_sizes), self.clip_norms, strict=True):
-            norm = torch.linalg.vector_norm(part)
-            clipped.append(part * torch.clamp(c / (norm + 1e-6), max=1.0))
-        self.adam_step(torch.cat(clipped), theta, m, v, t, lr)
+        self.adam_step(clipped_by_group(g, self.group_sizes, self.clip_norms), theta, m, v, t, lr)
         if frozen is not None:
             theta.copy_(torch.where(frozen, before, theta))
 
@@ -436,16 +442,31 @@ class SeedAxisUpdate:
         if compiled:
             self.step = self.first_compiled_step
 
-    def seed_terms(self, theta: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
-        """One seed's loss terms (``term_names`` order) at its flat parameters on its minibatch
-        (a packed table)."""
-        terms = self.lead.loss_terms(theta, self.lead.unpack(PackedRows(table)))
-        return torch.stack([terms[k] for k in self.lead.term_names])
+    def seed_loss_and_terms(
+        self, theta: torch.Tensor, table: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One seed's loss, total + variance, at its flat parameters on its minibatch (a packed
+        table), and its loss terms in ``term_names`` order."""
+        return self.lead.total_loss(theta, self.lead.unpack(PackedRows(table)))
 
     def seed_loss(self, theta: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
-        """One seed's loss, total + variance, at its flat parameters on its minibatch."""
-        terms = self.lead.loss_terms(theta, self.lead.unpack(PackedRows(table)))
-        return terms["total"] + terms["variance"]
+        return self.seed_loss_and_terms(theta, table)[0]
+
+    def seed_terms(self, theta: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
+        return self.seed_loss_and_terms(theta, table)[1]
+
+    def descend(
+        self,
+        g: torch.Tensor,
+        theta: torch.Tensor,
+        m: torch.Tensor,
+        v: torch.Tensor,
+        t: torch.Tensor,
+        lr: torch.Tensor,
+    ) -> None:
+        """Every seed's gradient g (S, n) clipped by its own group norms, then Adam, in place."""
+        g = clipped_by_group(g, self.lead.group_sizes, self.lead.clip_norms)
+        self.lead.adam_step(g, theta, m, v, t, lr)
 
     def batched_step(
         self,
@@ -457,15 +478,8 @@ class SeedAxisUpdate:
         tables: torch.Tensor,
     ) -> None:
         """One minibatch of every seed, ``tables`` (S, rows, columns): per seed the gradient,
-        the clipping of each group by its own norm, then Adam, in place."""
-        g = vmap(grad(self.seed_loss))(theta, tables)
-        clipped = []
-        for part, c in zip(
-            torch.split(g, self.lead.group_sizes, dim=1), self.lead.clip_norms, strict=True
-        ):
-            norm = torch.linalg.vector_norm(part, dim=1, keepdim=True)
-            clipped.append(part * torch.clamp(c / (norm + 1e-6), max=1.0))
-        self.lead.adam_step(torch.cat(clipped, dim=1), theta, m, v, t, lr)
+        then ``descend``; the compiled path's step (its loss terms: ``batched_terms``)."""
+        self.descend(vmap(grad(self.seed_loss))(theta, tables), theta, m, v, t, lr)
 
     def batched_terms(self, theta: torch.Tensor, tables: torch.Tensor) -> torch.Tensor:
         """Every seed's loss terms (S, K) on its minibatch, before the step."""
@@ -473,10 +487,11 @@ class SeedAxisUpdate:
             return vmap(self.seed_terms)(theta, tables)
 
     def first_compiled_step(self, tables: torch.Tensor, lr: torch.Tensor) -> torch.Tensor:
-        """Compile the step and the terms at the first minibatch, as two graphs: in one graph
-        with the step, the terms' forward pass (or ``grad``'s auxiliary output) made some
-        compiled graphs lose the termination heads' gradient (torch 2.13, vmap of grad;
-        tests/test_seed_batch.py holds the compiled batch to the eager separate runs)."""
+        """Compile the step and the terms at the first minibatch, as two graphs (two forward
+        passes, where the eager path takes one): in one graph with the step, the terms'
+        forward pass (or ``grad``'s auxiliary output) made some compiled graphs lose the
+        termination heads' gradient (torch 2.13, vmap of grad; tests/test_seed_batch.py holds
+        the compiled batch to the eager separate runs)."""
         self.compiled_step = torch.compile(self.batched_step, dynamic=False)
         self.compiled_terms = torch.compile(self.batched_terms, dynamic=False)
         self.kind = "torch"
@@ -489,8 +504,10 @@ class SeedAxisUpdate:
         return terms
 
     def run_eager(self, tables: torch.Tensor, lr: torch.Tensor) -> torch.Tensor:
-        terms = self.batched_terms(self.theta, tables)
-        self.batched_step(self.theta, self.m, self.v, self.t, lr, tables)
+        """The eager path: the gradient and the loss terms from one forward pass."""
+        g, terms = vmap(grad(self.seed_loss_and_terms, has_aux=True))(self.theta, tables)
+        with torch.no_grad():
+            self.descend(g, self.theta, self.m, self.v, self.t, lr)
         return terms
 
     def __call__(self, tables: torch.Tensor, lr: torch.Tensor) -> torch.Tensor:

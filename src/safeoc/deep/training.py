@@ -44,8 +44,9 @@ def save_checkpoint(path: Path, agent: SafePPOC) -> None:
     atomic_write(path, lambda tmp: torch.save(agent.state_dict(), tmp))
 
 
-def load_checkpoint(path: Path) -> dict[str, Any]:
-    """Load a Safe-PPOC checkpoint with ``weights_only=True``; refuse foreign or damaged files."""
+def load_checkpoint(path: Path, kind: str = CHECKPOINT_KIND) -> dict[str, Any]:
+    """Load a Safe-PPOC checkpoint (of ``kind``: one run's, or a seed batch's) with
+    ``weights_only=True``; refuse foreign or damaged files."""
     if not path.is_file():
         raise CheckpointError(f"no checkpoint at {path}")
     try:
@@ -54,8 +55,8 @@ def load_checkpoint(path: Path) -> dict[str, Any]:
         raise CheckpointError(
             f"{path} is not a readable safeoc checkpoint ({type(err).__name__})"
         ) from None
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_KIND:
-        raise CheckpointError(f"{path} is not a {CHECKPOINT_KIND} checkpoint")
+    if not isinstance(state, dict) or state.get("format") != kind:
+        raise CheckpointError(f"{path} is not a {kind} checkpoint")
     return state
 
 
@@ -84,13 +85,7 @@ def train_deep(
     if resume:
         cfg = run.load_config(PPOCConfig)
         state = load_checkpoint(run.checkpoint_file(TRAINER))
-        if total_steps is not None:
-            done = int(state["global_step"])
-            if total_steps < done:
-                raise ValueError(
-                    f"--steps {total_steps} is below the {done} steps the run has done"
-                )
-            cfg = replace(cfg, total_steps=total_steps)
+        cfg = extended(cfg, total_steps, int(state["global_step"]))
         agent = SafePPOC(cfg)
         agent.load_state_dict(state)
         if total_steps is not None:
@@ -101,11 +96,7 @@ def train_deep(
             raise ValueError("a new run needs a configuration")
         agent = SafePPOC(cfg)  # checks the environment before anything is written
         note_risk_seeking(cfg.psi, echo)
-    if echo is not None and not agent.envs.exact_snapshots():
-        echo(
-            f"note: {cfg.env} cannot be snapshotted: checkpoints keep everything but the "
-            "running episodes, which a resumed run starts anew"
-        )
+    note_snapshots(agent, echo)
     try:
         if not resume:
             run.prepare(overwrite)
@@ -119,6 +110,25 @@ def train_deep(
             return run_updates(folder, agent, progress, tensorboard, max_updates, echo)
     finally:
         agent.envs.close()
+
+
+def extended(cfg: PPOCConfig, total_steps: int | None, done: int) -> PPOCConfig:
+    """A resumed run's settings with its new length ``total_steps`` (None: as it was); one
+    shorter than the ``done`` steps is refused."""
+    if total_steps is None:
+        return cfg
+    if total_steps < done:
+        raise ValueError(f"--steps {total_steps} is below the {done} steps the run has done")
+    return replace(cfg, total_steps=total_steps)
+
+
+def note_snapshots(agent: SafePPOC, echo: Callable[[str], None] | None) -> None:
+    """``echo`` a note when the agent's environments cannot be snapshotted."""
+    if echo is not None and not agent.envs.exact_snapshots():
+        echo(
+            f"note: {agent.cfg.env} cannot be snapshotted: checkpoints keep everything but the "
+            "running episodes, which a resumed run starts anew"
+        )
 
 
 def run_updates(
@@ -327,6 +337,7 @@ def check_run_config(folder: Path, cfg: PPOCConfig) -> None:
 
 BATCH_FILE = "batch.json"
 BATCH_CHECKPOINT_KIND = "safeoc-ppoc-seeds-v1"
+BATCH_CHECKPOINT_FILE = "checkpoint.pt"  # in the batch's folder, beside batch.json
 
 
 def seed_folder(out: Path, seed: int) -> Path:
@@ -360,24 +371,16 @@ def save_batch_checkpoint(out: Path, batch: SeedBatch) -> None:
         "seeds": torch.tensor(batch.seeds),
         "agents": [agent.state_dict() for agent in batch.agents],
     }
-    atomic_write(out / "checkpoint.pt", lambda tmp: torch.save(state, tmp))
+    atomic_write(out / BATCH_CHECKPOINT_FILE, lambda tmp: torch.save(state, tmp))
     for seed, agent_state in zip(batch.seeds, state["agents"], strict=True):
         path = RunFolder(seed_folder(out, seed)).checkpoint_file(TRAINER)
         atomic_write(path, lambda tmp, s=agent_state: torch.save(s, tmp))
 
 
 def load_batch_checkpoint(out: Path, seeds: tuple[int, ...]) -> list[dict[str, Any]]:
-    path = out / "checkpoint.pt"
-    if not path.is_file():
-        raise CheckpointError(f"no checkpoint at {path}")
-    try:
-        state = torch.load(path, weights_only=True, map_location="cpu")
-    except Exception as err:  # torch raises several types for damaged or foreign files
-        raise CheckpointError(
-            f"{path} is not a readable safeoc checkpoint ({type(err).__name__})"
-        ) from None
-    if not isinstance(state, dict) or state.get("format") != BATCH_CHECKPOINT_KIND:
-        raise CheckpointError(f"{path} is not a {BATCH_CHECKPOINT_KIND} checkpoint")
+    """Every agent's state from the seed batch's checkpoint in ``out`` (of ``seeds``)."""
+    path = out / BATCH_CHECKPOINT_FILE
+    state = load_checkpoint(path, BATCH_CHECKPOINT_KIND)
     if tuple(state["seeds"].tolist()) != seeds:
         raise CheckpointError(f"{path} holds seeds {state['seeds'].tolist()}, not {list(seeds)}")
     return list(state["agents"])
@@ -405,11 +408,7 @@ def train_deep_seeds(
     if resume:
         cfg, seeds = read_batch(folder)
         states = load_batch_checkpoint(folder, seeds)
-        done = int(states[0]["global_step"])
-        if total_steps is not None:
-            if total_steps < done:
-                raise ValueError(f"--steps {total_steps} is below the {done} steps done")
-            cfg = replace(cfg, total_steps=total_steps)
+        cfg = extended(cfg, total_steps, int(states[0]["global_step"]))
         batch = SeedBatch(cfg, seeds)
         for agent, state in zip(batch.agents, states, strict=True):
             agent.load_state_dict(state)
@@ -418,6 +417,7 @@ def train_deep_seeds(
             raise ValueError("a new seed batch needs a configuration and seeds")
         batch = SeedBatch(cfg, seeds)
         note_risk_seeking(cfg.psi, echo)
+    note_snapshots(batch.agents[0], echo)
     try:
         if not resume:
             prepare_output_folder(
