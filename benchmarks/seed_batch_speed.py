@@ -8,9 +8,12 @@ Run: ``python benchmarks/seed_batch_speed.py [--task fourrooms] [--seeds 10] [--
 - separate: ``safeoc train deep --seed K --max-updates U`` for K = 0 .. S-1, one after another.
 
 Each is run for two lengths U1 < U2 updates; the marginal time of one update of all S seeds is
-(t(U2) - t(U1)) / (U2 - U1), so start-up, environment creation and any compilation cancel (as in
-``benchmarks/deep_speed.py``). Prints both marginal rates in environment steps per second (all
-seeds together), their ratio (batched / separate), and each process's peak memory (RSS). Tasks:
+(t(U2) - t(U1)) / (U2 - U1), so start-up and environment creation cancel (as in
+``benchmarks/deep_speed.py``); a one-update run of each kind first fills the compile caches (the
+batch's torch.compile graph, of the same number of seeds; the separate runs' package), so no
+timed run compiles more than the other of its kind. Prints both marginal rates in environment
+steps per second (all seeds together), their ratio (batched / separate), and each process's
+peak memory (RSS). Tasks:
 ``fourrooms`` (safeoc/FrozenFourRooms-v0 with the settings of
 src/safeoc/experiments/fourrooms_deep.toml) and ``hopper`` (Hopper-v5, the project defaults).
 ``--compile``: ``on``, ``off`` or ``auto`` (the task's own setting). The last line is JSON.
@@ -103,8 +106,12 @@ def main() -> None:
     result: dict[str, object] = {"task": a.task, "seeds": a.seeds, "compile": compile_}
     with tempfile.TemporaryDirectory() as tmp:
         for name, how in (("batched", batched), ("separate", separate)):
+            warm_seeds = a.seeds if name == "batched" else 1  # the batch's graph has S in it
+            how(base, warm_seeds, 1, Path(tmp) / f"{name}_warm-up")  # fills the compile caches
             t_short, _ = how(base, a.seeds, short, Path(tmp) / f"{name}_short")
             t_long, peak = how(base, a.seeds, long, Path(tmp) / f"{name}_long")
+            if t_long <= t_short:
+                raise SystemExit(f"{name}: {long} updates took no longer than {short}; rerun")
             per_update = (t_long - t_short) / (long - short)
             rate = steps_per_update / per_update
             result[name] = {"seconds": [t_short, t_long], "steps_per_s": rate, "peak_mib": peak}
