@@ -862,3 +862,17 @@ def test_a_stage_file_writes_every_setting_as_toml_reads_it_back() -> None:
         "grid": [1e-4, 3],
     }
     assert tomllib.loads("\n".join(engine.toml_lines(table))) == table
+
+
+def test_an_experiments_stages_pack_seeds_only_when_its_file_says_so(tmp_path: Path) -> None:
+    for extra, packed in (("", 0), ("pack_seeds = 2\n", 2), ("pack_seeds = true\n", 100_000)):
+        path = tmp_path / f"small{packed}.toml"
+        path.write_text(extra + SMALL)
+        exp = engine.load_experiment(str(path))
+        tuned, psi = engine.some_choice(exp)
+        base = engine.stage_base(exp, tuned)
+        texts = [engine.tuning_text(exp), engine.stage_text(exp, 2, engine.planned(exp, psi), base)]
+        for k, text in enumerate(texts):
+            stage = tmp_path / f"stage{packed}_{k}.toml"
+            stage.write_text(text)
+            assert load_sweep(stage, tmp_path / "runs").pack_seeds == packed

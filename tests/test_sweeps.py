@@ -262,7 +262,7 @@ def test_killed_worker_does_not_lose_runs(ray_cluster: str, tmp_path: Path) -> N
     while time.monotonic() < deadline and proc.poll() is None and not killed:
         started = [p for p in out.glob("*/checkpoint.npz")] if out.exists() else []
         pids = subprocess.run(
-            ["pgrep", "-f", "ray::run_one"], capture_output=True, text=True
+            ["pgrep", "-f", "ray::run_task"], capture_output=True, text=True
         ).stdout.split()
         if started and pids:
             time.sleep(0.5)
@@ -281,6 +281,21 @@ def test_killed_worker_does_not_lose_runs(ray_cluster: str, tmp_path: Path) -> N
     pd.testing.assert_frame_equal(
         numeric(frame), numeric(pd.read_parquet(reference / "results.parquet")), rtol=1e-9
     )
+
+
+@pytest.mark.xdist_group("ray")
+def test_a_packed_deep_sweep_on_ray_equals_it_locally(ray_cluster: str, tmp_path: Path) -> None:
+    # The two seeds train as one seed batch, a Ray task, into their own run folders.
+    text = TINY_DEEP_SWEEP.replace("seeds = [0]", "seeds = [0, 1]") + "compile = false\n"
+    path, local, out = write(tmp_path, text), tmp_path / "local", tmp_path / "ray"
+    assert main(["sweep", str(path), "--out", str(local)]) == 0
+    ray_args = ["--backend", "ray", "--address", ray_cluster]
+    assert main(["sweep", str(path), "--out", str(out), *ray_args]) == 0
+    assert len(list((out / "batches").iterdir())) == 1
+    a = numeric(pd.read_parquet(local / "results.parquet"))
+    b = numeric(pd.read_parquet(out / "results.parquet"))
+    assert list(b["seeds_in_batch"]) == [2, 2]
+    pd.testing.assert_frame_equal(a, b, rtol=1e-9)
 
 
 TINY_DEEP_SWEEP = """
@@ -434,6 +449,7 @@ def test_every_deep_preset_pins_the_compiler_of_its_committed_runs(tmp_path: Pat
         for i, text in enumerate(texts):
             sweep = load_sweep(write(tmp_path, text, f"{name}{i}.toml"), tmp_path / "x")
             compilers = {r.config.get("compiler") for r in sweep.runs}
+            assert sweep.pack_seeds == 0, name  # separate runs, as committed
             if exp.base.get("compile") is False:  # eager runs: no compiler to pin
                 assert compilers == {None} and not any(r.config["compile"] for r in sweep.runs)
                 continue

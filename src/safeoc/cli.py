@@ -387,10 +387,10 @@ def train_deep_cmd(
         given |= {"cfg": PPOCConfig(**settings), "overwrite": overwrite}
     with stopped_by_ctrl_c(lambda: deep_stop(out)):
         if batch:
-            from safeoc.deep.training import seed_folder, train_deep_seeds
+            from safeoc.deep.training import read_batch, train_deep_seeds
 
             trained = train_deep_seeds(out, **given)
-            folders = [seed_folder(out, k) for k in trained.seeds]
+            folders = read_batch(out)[2]
             runs = list(zip(folders, trained.agents, strict=True))
         else:
             runs = [(out, train_deep(out, **given))]

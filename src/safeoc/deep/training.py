@@ -12,7 +12,7 @@ import csv
 import os
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
@@ -345,35 +345,50 @@ def seed_folder(out: Path, seed: int) -> Path:
     return out / f"seed_{seed}"
 
 
-def batch_settings(cfg: PPOCConfig, seeds: tuple[int, ...]) -> dict[str, Any]:
-    """What ``out/batch.json`` holds: the seeds and the settings they share (the seed aside)."""
+def batch_settings(
+    out: Path, cfg: PPOCConfig, seeds: tuple[int, ...], folders: Sequence[Path]
+) -> dict[str, Any]:
+    """What ``out/batch.json`` holds: the seeds, the settings they share (the seed aside) and
+    each seed's run folder, relative to ``out``."""
     settings = asdict(cfg)
     del settings["seed"]
-    return {"trainer": TRAINER, "seeds": list(seeds), "settings": settings}
+    places = [os.path.relpath(f, out) for f in folders]
+    return {"trainer": TRAINER, "seeds": list(seeds), "settings": settings, "folders": places}
 
 
-def read_batch(out: Path) -> tuple[PPOCConfig, tuple[int, ...]]:
-    """The shared settings and the seeds of the seed batch in ``out``."""
+def read_batch(out: Path) -> tuple[PPOCConfig, tuple[int, ...], list[Path]]:
+    """The shared settings, the seeds and the seeds' run folders of the seed batch in ``out``."""
     path = out / BATCH_FILE
     if not path.is_file():
         raise CheckpointError(f"{out} holds no seed batch (no {BATCH_FILE})")
     data = read_json(path)
     seeds = tuple(int(k) for k in data["seeds"])
-    return PPOCConfig.from_dict({**data["settings"], "seed": seeds[0]}), seeds
+    folders = [out / f for f in data.get("folders", [f"seed_{k}" for k in seeds])]
+    return PPOCConfig.from_dict({**data["settings"], "seed": seeds[0]}), seeds, folders
 
 
-def save_batch_checkpoint(out: Path, batch: SeedBatch) -> None:
+def batch_of(run_folder: Path) -> Path | None:
+    """The folder of the seed batch that trains the run in ``run_folder`` (its batch.json), or
+    None for a run trained on its own."""
+    path = run_folder / BATCH_FILE
+    if not path.is_file():
+        return None
+    return (run_folder / read_json(path)["batch"]).resolve()
+
+
+def save_batch_checkpoint(out: Path, batch: SeedBatch, folders: Sequence[Path]) -> None:
     """The batch's checkpoint (every agent's ``state_dict``, one file, written atomically), then
-    a copy of each agent's in its seed's folder, where ``safeoc evaluate`` and ``check-critic``
-    read it. A kill between the two leaves the batch file the one a resume reads."""
+    a copy of each agent's in its seed's run folder, where ``safeoc evaluate`` and
+    ``check-critic`` read it. A kill between the two leaves the batch file the one a resume
+    reads."""
     state = {
         "format": BATCH_CHECKPOINT_KIND,
         "seeds": torch.tensor(batch.seeds),
         "agents": [agent.state_dict() for agent in batch.agents],
     }
     atomic_write(out / BATCH_CHECKPOINT_FILE, lambda tmp: torch.save(state, tmp))
-    for seed, agent_state in zip(batch.seeds, state["agents"], strict=True):
-        path = RunFolder(seed_folder(out, seed)).checkpoint_file(TRAINER)
+    for folder, agent_state in zip(folders, state["agents"], strict=True):
+        path = RunFolder(folder).checkpoint_file(TRAINER)
         atomic_write(path, lambda tmp, s=agent_state: torch.save(s, tmp))
 
 
@@ -391,6 +406,7 @@ def train_deep_seeds(
     cfg: PPOCConfig | None = None,
     seeds: tuple[int, ...] = (),
     *,
+    folders: Sequence[str | os.PathLike[str]] | None = None,
     resume: bool = False,
     overwrite: bool = False,
     progress: bool = True,
@@ -400,13 +416,15 @@ def train_deep_seeds(
     total_steps: int | None = None,
 ) -> SeedBatch:
     """Train (or resume) one agent per seed of ``seeds`` in one process (``seeds.SeedBatch``),
-    each in its own run folder ``out/seed_K`` (config.json with its seed, progress.csv, tb/,
-    a copy of its checkpoint, and batch.json naming the batch), as ``train_deep`` trains one.
-    ``out`` holds the batch's settings (batch.json) and its checkpoint; ``resume=True`` resumes
-    every seed from it. The other arguments are ``train_deep``'s."""
+    each in its own run folder (config.json with its seed, progress.csv, tb/, a copy of its
+    checkpoint, and batch.json naming the batch), as ``train_deep`` trains one.
+
+    ``out`` holds the batch's settings (batch.json) and its checkpoint; the run folders are
+    ``folders`` (one per seed; a sweep's own run folders) or ``out/seed_K``. ``resume=True``
+    resumes every seed from ``out``. The other arguments are ``train_deep``'s."""
     folder = Path(out)
     if resume:
-        cfg, seeds = read_batch(folder)
+        cfg, seeds, places = read_batch(folder)
         states = load_batch_checkpoint(folder, seeds)
         cfg = extended(cfg, total_steps, int(states[0]["global_step"]))
         batch = SeedBatch(cfg, seeds)
@@ -415,6 +433,11 @@ def train_deep_seeds(
     else:
         if cfg is None or not seeds:
             raise ValueError("a new seed batch needs a configuration and seeds")
+        places = (
+            [seed_folder(folder, k) for k in seeds] if folders is None else list(map(Path, folders))
+        )
+        if len(places) != len(seeds):
+            raise ValueError(f"{len(seeds)} seeds need as many run folders, got {len(places)}")
         batch = SeedBatch(cfg, seeds)
         note_risk_seeking(cfg.psi, echo)
     note_snapshots(batch.agents[0], echo)
@@ -423,40 +446,47 @@ def train_deep_seeds(
             prepare_output_folder(
                 folder, "seed batch", overwrite, "pass --resume to continue it or --overwrite"
             )
+            for place in places:
+                RunFolder(place).prepare(overwrite)
         with run_lock(folder):
             if resume:
-                for seed, agent in zip(seeds, batch.agents, strict=True):
-                    progress_file = RunFolder(seed_folder(folder, seed)).progress_file
-                    truncate_progress(progress_file, agent.update)
+                for place, agent in zip(places, batch.agents, strict=True):
+                    truncate_progress(RunFolder(place).progress_file, agent.update)
                 if total_steps is not None:
-                    write_batch_files(folder, batch)
+                    write_batch_files(folder, batch, places)
             else:
                 with removed_on_failure(folder):
-                    write_batch_files(folder, batch)
-                    save_batch_checkpoint(folder, batch)  # resumable from its start
-            return run_batch_updates(folder, batch, progress, tensorboard, max_updates)
+                    write_batch_files(folder, batch, places)
+                    save_batch_checkpoint(folder, batch, places)  # resumable from its start
+            return run_batch_updates(folder, batch, places, progress, tensorboard, max_updates)
     finally:
         batch.close()
 
 
-def write_batch_files(out: Path, batch: SeedBatch) -> None:
-    """batch.json in ``out``, and in each seed's folder its config.json and a batch.json that
-    says it was trained in this batch."""
-    write_json(out / BATCH_FILE, batch_settings(batch.cfg, batch.seeds))
-    for seed, agent in zip(batch.seeds, batch.agents, strict=True):
-        run = RunFolder(seed_folder(out, seed))
+def write_batch_files(out: Path, batch: SeedBatch, folders: Sequence[Path]) -> None:
+    """batch.json in ``out``, and in each seed's run folder its config.json and a batch.json
+    that says it was trained in this batch (the batch's folder, relative, and its seeds)."""
+    write_json(out / BATCH_FILE, batch_settings(out, batch.cfg, batch.seeds, folders))
+    for place, agent in zip(folders, batch.agents, strict=True):
+        run = RunFolder(place)
         run.path.mkdir(parents=True, exist_ok=True)
         run.write_config(asdict(agent.cfg), TRAINER)
-        write_json(run.path / BATCH_FILE, {"batch": "..", "seeds": list(batch.seeds)})
+        batch_place = os.path.relpath(out, place)
+        write_json(run.path / BATCH_FILE, {"batch": batch_place, "seeds": list(batch.seeds)})
 
 
 def run_batch_updates(
-    out: Path, batch: SeedBatch, progress: bool, tensorboard: bool, max_updates: int | None
+    out: Path,
+    batch: SeedBatch,
+    folders: Sequence[Path],
+    progress: bool,
+    tensorboard: bool,
+    max_updates: int | None,
 ) -> SeedBatch:
     """``run_updates`` for a seed batch: every update, each seed's row in its own progress.csv
     and TensorBoard; a checkpoint of the whole batch every ``checkpoint_every`` updates."""
     cfg, lead = batch.cfg, batch.agents[0]
-    runs = [RunFolder(seed_folder(out, seed)) for seed in batch.seeds]
+    runs = [RunFolder(place) for place in folders]
     writers: list[Any] = [None] * len(runs)
     if tensorboard:
         from torch.utils.tensorboard import SummaryWriter
@@ -486,7 +516,7 @@ def run_batch_updates(
                 check_finite(run.path, agent, stats[s], saved)
                 log_update(run, writers[s], progress_row(agent, stats[s], times, S))
             if lead.update % cfg.checkpoint_every == 0 or lead.update == stop:
-                save_batch_checkpoint(out, batch)
+                save_batch_checkpoint(out, batch, folders)
                 saved = lead.update
             bar.set_postfix_str(f"{S * cfg.batch_size / (times[2] - start):.0f} steps/s")
             bar.update(cfg.batch_size * S)

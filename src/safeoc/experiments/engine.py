@@ -360,6 +360,7 @@ TOP_KEYS = frozenset(
         "stage_prefix",
         "study",
         "exact",
+        "pack_seeds",
     ]
 )
 
@@ -717,6 +718,7 @@ def stage_text(exp: Experiment, stage: int, runs: list[PlannedRun], base: dict[s
         f"name = {json.dumps(exp.name)}",
         f"eval_episodes = {exp.eval_episodes}",
         *(["exact_eval = true"] if exp.data.get("exact", False) else []),
+        packing_line(exp),
         "",
         "[base]",
         *toml_lines(base),
@@ -730,6 +732,12 @@ def stage_text(exp: Experiment, stage: int, runs: list[PlannedRun], base: dict[s
     for entry, seeds in groups:
         lines += ["", "[[runs]]", *toml_lines(dict(entry)), f"seeds = {seeds}"]
     return "\n".join(lines) + "\n"
+
+
+def packing_line(exp: Experiment) -> str:
+    """A stage's ``pack_seeds``: the experiment file's, else off, so that an experiment's runs
+    are separate runs unless its file asks for seed batches."""
+    return f"pack_seeds = {toml_value(exp.data.get('pack_seeds', False))}"
 
 
 def tuning_base(exp: Experiment) -> dict[str, Any]:
@@ -750,6 +758,7 @@ def tuning_text(exp: Experiment) -> str:
                 f"name = {json.dumps(exp.name + '_tuning')}",
                 f"seeds = {list(range(t.seeds))}",
                 "eval_episodes = 0",
+                packing_line(exp),
                 "",
                 "[base]",
                 *toml_lines(tuning_base(exp)),

@@ -20,6 +20,13 @@ soon as the run finishes, by the worker that trained it, while its checkpoint is
 ``exact_eval = true``: each run is also evaluated exactly on its environment's model then
 (``safeoc evaluate RUN --exact``'s ``RUN/eval_exact/``; the four rooms and other finite MDPs).
 
+A deep sweep trains the runs that differ only in their seed as one process, a seed batch
+(``safeoc train deep --seeds``: one agent per seed, the update over a seed axis), unless it sets
+``pack_seeds = false``; ``pack_seeds = N`` makes batches of at most N seeds (in the file's
+order: set it to seeds / workers when a sweep has fewer settings than workers). Each seed keeps
+its own run folder; the batch's checkpoint is in ``batches/`` of the sweep folder. A resumed
+sweep resumes each batch under way and packs only the runs not started.
+
 Any field of the trainer's configuration can be set (tabular: ``TabularRunConfig`` and
 ``SOCConfig`` fields, e.g. ``psi``, ``temperature``, ``bootstrap``, ``alpha_theta``; deep:
 ``PPOCConfig`` fields, e.g. ``psi``, ``n_options``, ``env``). Every run gets a folder named
@@ -73,7 +80,17 @@ from safeoc.io import (
 from safeoc.runs import TRAINERS, RunFolder, deep_final_return
 
 MAX_RUNS = 100_000
-TOP_KEYS = {"trainer", "name", "seeds", "base", "grid", "runs", "eval_episodes", "exact_eval"}
+TOP_KEYS = {
+    "trainer",
+    "name",
+    "seeds",
+    "base",
+    "grid",
+    "runs",
+    "eval_episodes",
+    "exact_eval",
+    "pack_seeds",
+}
 
 
 class SweepError(ValueError):
@@ -134,11 +151,21 @@ class RunSpec:
 
 
 @dataclass(frozen=True)
+class BatchSpec:
+    """Runs of a deep sweep that differ only in their seed, trained as one seed batch whose
+    checkpoint and batch.json are in ``folder``."""
+
+    folder: str
+    runs: tuple[RunSpec, ...]
+
+
+@dataclass(frozen=True)
 class Sweep:
     name: str
     trainer: str
     setting_names: tuple[str, ...]
     runs: tuple[RunSpec, ...]
+    pack_seeds: int = 0  # the most seeds per batch; 0: every run on its own
 
 
 def run_identity(trainer: str, config: dict[str, Any]) -> dict[str, Any]:
@@ -188,6 +215,7 @@ def load_sweep(path: str | os.PathLike[str], out: str | os.PathLike[str] | None 
     exact_eval = data.get("exact_eval", False)
     if type(exact_eval) is not bool or (exact_eval and trainer != "deep"):
         raise SweepError(f"{p}: exact_eval must be true or false, for the deep trainer")
+    pack_seeds = checked_packing(data.get("pack_seeds", trainer == "deep"), trainer, str(p))
     types = field_types(trainer)
 
     def check(table: dict[str, Any], where: str, is_grid: bool = False) -> None:
@@ -253,7 +281,21 @@ def load_sweep(path: str | os.PathLike[str], out: str | os.PathLike[str] | None 
     for spec in runs:
         if folders.count(spec.folder) > 1:
             raise SweepError(f"{p}: the run {spec.settings} is listed more than once")
-    return Sweep(name, trainer, tuple(names), tuple(runs))
+    return Sweep(name, trainer, tuple(names), tuple(runs), pack_seeds)
+
+
+def checked_packing(value: Any, trainer: str, where: str) -> int:
+    """``pack_seeds`` as the most seeds per batch: true (all of a setting's seeds), false (0:
+    every run on its own) or an int >= 1; the deep trainer's key, or ``SweepError``."""
+    if type(value) is bool:
+        count = MAX_RUNS if value else 0
+    elif type(value) is int and value >= 1:
+        count = value
+    else:
+        raise SweepError(f"{where}: pack_seeds must be true, false or an int >= 1, got {value!r}")
+    if count and trainer != "deep":
+        raise SweepError(f"{where}: pack_seeds is for the deep trainer, not {trainer!r}")
+    return count
 
 
 def checked_seeds(seeds: Any, where: str) -> list[int]:
@@ -278,30 +320,118 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
     folder, run = Path(spec.folder), RunFolder(spec.folder)
     cfg = build_config(spec.trainer, spec.config)
     check_run_settings(folder, spec.trainer, cfg)
-    if run.is_finished():
-        row = run.read_result()
-    else:
+    if not run.is_finished():
         start = time.perf_counter()
         trained = train_tabular_run if spec.trainer == "tabular" else train_deep_run
         metrics = trained(folder, cfg)
-        row = {
-            **spec.settings,
-            **metrics,
-            "seconds": time.perf_counter() - start,
-            "folder": folder.name,
-        }
-        # Evaluated before the result marks the run finished: a run stopped while it is being
-        # evaluated is resumed (its checkpoint is final) and evaluated again.
-        if spec.eval_episodes:
-            evaluate_finished_run(folder, spec.eval_episodes)
-        if spec.exact_eval:
-            evaluate_exactly_once(folder)
-        run.write_result(row)
+        finish_run(spec, metrics, time.perf_counter() - start)
+    return evaluated_row(spec)
+
+
+def run_batch(batch: BatchSpec) -> list[dict[str, Any]]:
+    """Train (or resume) one seed batch (``deep.training.train_deep_seeds``) into its runs'
+    own folders, then finish each run as ``run_one`` does; the result rows, in order."""
+    from safeoc.deep.training import BATCH_CHECKPOINT_FILE, train_deep_seeds
+
+    out = Path(batch.folder)
+    todo = [spec for spec in batch.runs if not RunFolder(spec.folder).is_finished()]
+    if todo:
+        start = time.perf_counter()
+        if (out / BATCH_CHECKPOINT_FILE).is_file():
+            train_deep_seeds(out, resume=True, progress=False, tensorboard=False)
+        else:
+            first = batch.runs[0]
+            train_deep_seeds(
+                out,
+                build_config("deep", first.config),
+                tuple(spec.settings["seed"] for spec in batch.runs),
+                folders=[spec.folder for spec in batch.runs],
+                overwrite=True,
+                progress=False,
+                tensorboard=False,
+            )
+        seconds = time.perf_counter() - start
+        for spec in todo:
+            metrics = deep_metrics(Path(spec.folder)) | {"seeds_in_batch": len(batch.runs)}
+            finish_run(spec, metrics, seconds)
+    return [evaluated_row(spec) for spec in batch.runs]
+
+
+def run_task(task: RunSpec | BatchSpec) -> list[dict[str, Any]]:
+    """The result rows of one task of a sweep: a run on its own or a seed batch."""
+    return run_batch(task) if isinstance(task, BatchSpec) else [run_one(task)]
+
+
+def finish_run(spec: RunSpec, metrics: dict[str, Any], seconds: float) -> None:
+    """Evaluate a trained run as its sweep asks, then write its result row (which marks it
+    finished). Evaluated first: a run stopped while it is being evaluated is resumed (its
+    checkpoint is final) and evaluated again."""
+    folder = Path(spec.folder)
+    row = {**spec.settings, **metrics, "seconds": seconds, "folder": folder.name}
     if spec.eval_episodes:
-        evaluate_finished_run(folder, spec.eval_episodes)  # finished before the key was set
+        evaluate_finished_run(folder, spec.eval_episodes)
     if spec.exact_eval:
         evaluate_exactly_once(folder)
-    return row
+    RunFolder(folder).write_result(row)
+
+
+def evaluated_row(spec: RunSpec) -> dict[str, Any]:
+    """A finished run's result row, after the evaluations its sweep asks for (once: a run
+    finished before the key was set is evaluated here)."""
+    folder = Path(spec.folder)
+    if spec.eval_episodes:
+        evaluate_finished_run(folder, spec.eval_episodes)
+    if spec.exact_eval:
+        evaluate_exactly_once(folder)
+    return RunFolder(folder).read_result()
+
+
+def planned_tasks(runs: list[RunSpec], pack_seeds: int) -> list[RunSpec | BatchSpec]:
+    """The tasks that train ``runs`` (unfinished runs of one sweep): a run under way in a seed
+    batch resumes in that batch; runs not started that differ only in their seed are packed
+    into batches of at most ``pack_seeds`` (in order); any other run is trained on its own."""
+    from safeoc.deep.training import TRAINER, batch_of
+
+    resumed: dict[Path, list[RunSpec]] = {}
+    fresh: dict[str, list[RunSpec]] = {}
+    alone: list[RunSpec | BatchSpec] = []
+    for spec in runs:
+        folder = Path(spec.folder)
+        batch = batch_of(folder) if spec.trainer == "deep" and folder.is_dir() else None
+        if batch is not None:
+            resumed.setdefault(batch, []).append(spec)
+        elif pack_seeds > 1 and not RunFolder(folder).has_checkpoint(TRAINER):
+            shared = dict(run_identity(spec.trainer, spec.config))
+            del shared["seed"]
+            fresh.setdefault(json.dumps(shared, sort_keys=True), []).append(spec)
+        else:
+            alone.append(spec)
+    tasks: list[RunSpec | BatchSpec] = [BatchSpec(str(b), tuple(s)) for b, s in resumed.items()]
+    for key, specs in fresh.items():
+        for k in range(0, len(specs), pack_seeds):
+            chunk = specs[k : k + pack_seeds]
+            if len(chunk) == 1:
+                tasks.append(chunk[0])
+                continue
+            seeds = [spec.settings["seed"] for spec in chunk]
+            digest = hashlib.sha256(f"{key} {seeds}".encode()).hexdigest()[:8]
+            place = (
+                Path(chunk[0].folder).parent / "batches" / f"seeds={seeds[0]}-{seeds[-1]}_{digest}"
+            )
+            tasks.append(BatchSpec(str(place), tuple(chunk)))
+    return tasks + alone
+
+
+def task_runs(task: RunSpec | BatchSpec) -> tuple[RunSpec, ...]:
+    return task.runs if isinstance(task, BatchSpec) else (task,)
+
+
+def task_name(task: RunSpec | BatchSpec) -> str:
+    """A task in a progress line: the run's folder name, or a batch's seeds and first run."""
+    if isinstance(task, RunSpec):
+        return Path(task.folder).name
+    seeds = ",".join(str(spec.settings["seed"]) for spec in task.runs)
+    return f"seeds {seeds} in one batch ({Path(task.runs[0].folder).name}, ...)"
 
 
 def evaluate_finished_run(folder: Path, episodes: int) -> None:
@@ -363,8 +493,7 @@ def train_tabular_run(folder: Path, cfg: Any) -> dict[str, float]:
 def train_deep_run(folder: Path, cfg: Any) -> dict[str, float]:
     from safeoc.deep.training import TRAINER, train_deep
 
-    run = RunFolder(folder)
-    resume = run.has_checkpoint(TRAINER)
+    resume = RunFolder(folder).has_checkpoint(TRAINER)
     train_deep(
         folder,
         None if resume else cfg,
@@ -373,7 +502,12 @@ def train_deep_run(folder: Path, cfg: Any) -> dict[str, float]:
         progress=False,
         tensorboard=False,
     )
-    progress = run.read_progress()
+    return deep_metrics(folder)
+
+
+def deep_metrics(folder: Path) -> dict[str, Any]:
+    """A trained deep run's result metrics, from its progress.csv."""
+    progress = RunFolder(folder).read_progress()
     return {
         "final_return": deep_final_return(progress["episodic_return"]),
         "steps": int(progress["global_step"].iloc[-1]),
@@ -397,21 +531,38 @@ class SweepOutcome:
 
 
 def run_local(
-    runs: list[RunSpec], workers: int, echo: Callable[[str], None]
+    tasks: list[RunSpec | BatchSpec], workers: int, echo: Callable[[str], None]
 ) -> tuple[list[dict[str, Any]], list[tuple[str, str]]]:
     rows, failures, started = [], [], time.monotonic()
+    tally = Tally(sum(len(task_runs(t)) for t in tasks), echo)
     with ProcessPoolExecutor(max_workers=workers, initializer=single_thread) as pool:
-        futures = {pool.submit(run_one, spec): spec for spec in runs}
-        for n, future in enumerate(as_completed(futures), start=1):
-            spec = futures[future]
-            clock = progress_clock(n, len(runs), time.monotonic() - started)
+        futures = {pool.submit(run_task, task): task for task in tasks}
+        for future in as_completed(futures):
+            task = futures[future]
             try:
-                rows.append(future.result())
-                echo(f"[{n}/{len(runs)}] done {Path(spec.folder).name} {clock}")
+                rows += future.result()
+                tally.done(task, time.monotonic() - started)
             except Exception as err:  # a failed run is reported, the others go on
-                failures.append((Path(spec.folder).name, f"{type(err).__name__}: {err}"))
-                echo(f"[{n}/{len(runs)}] FAILED {Path(spec.folder).name}: {err}")
+                failures += tally.failed(task, err)
     return rows, failures
+
+
+class Tally:
+    """Progress lines of a sweep, counted in runs: ``[done/total] done NAME (time)``."""
+
+    def __init__(self, total: int, echo: Callable[[str], None]) -> None:
+        self.total, self.count, self.echo = total, 0, echo
+
+    def done(self, task: RunSpec | BatchSpec, elapsed_s: float) -> None:
+        self.count += len(task_runs(task))
+        clock = progress_clock(self.count, self.total, elapsed_s)
+        self.echo(f"[{self.count}/{self.total}] done {task_name(task)} {clock}")
+
+    def failed(self, task: RunSpec | BatchSpec, err: Exception) -> list[tuple[str, str]]:
+        self.count += len(task_runs(task))
+        self.echo(f"[{self.count}/{self.total}] FAILED {task_name(task)}: {err}")
+        message = f"{type(err).__name__}: {err}"
+        return [(Path(spec.folder).name, message) for spec in task_runs(task)]
 
 
 def progress_clock(n: int, total: int, elapsed_s: float) -> str:
@@ -430,7 +581,7 @@ def duration_text(seconds: float) -> str:
 
 
 def run_ray(
-    runs: list[RunSpec], address: str, retries: int, echo: Callable[[str], None]
+    tasks: list[RunSpec | BatchSpec], address: str, retries: int, echo: Callable[[str], None]
 ) -> tuple[list[dict[str, Any]], list[tuple[str, str]]]:
     try:
         import ray
@@ -442,20 +593,18 @@ def run_ray(
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise SweepError(f"cannot connect to the Ray cluster at {address}: {first}") from None
     try:
-        task = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=True)(run_one)
-        pending = {task.remote(spec): spec for spec in runs}
-        rows, failures, n, started = [], [], 0, time.monotonic()
+        remote = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=True)(run_task)
+        pending = {remote.remote(task): task for task in tasks}
+        rows, failures, started = [], [], time.monotonic()
+        tally = Tally(sum(len(task_runs(t)) for t in tasks), echo)
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)
-            spec = pending.pop(done[0])
-            n += 1
-            clock = progress_clock(n, len(runs), time.monotonic() - started)
+            task = pending.pop(done[0])
             try:
-                rows.append(ray.get(done[0]))
-                echo(f"[{n}/{len(runs)}] done {Path(spec.folder).name} {clock}")
+                rows += ray.get(done[0])
+                tally.done(task, time.monotonic() - started)
             except Exception as err:  # raised after the retries are spent
-                failures.append((Path(spec.folder).name, f"{type(err).__name__}: {err}"))
-                echo(f"[{n}/{len(runs)}] FAILED {Path(spec.folder).name}: {err}")
+                failures += tally.failed(task, err)
         return rows, failures
     finally:
         ray.shutdown()
@@ -552,18 +701,29 @@ def run_sweep(
     for spec in sweep.runs:  # finished before exact_eval was set: evaluated here, once
         if spec.exact_eval and spec not in todo:
             evaluate_exactly_once(Path(spec.folder))
+    tasks = planned_tasks(todo, sweep.pack_seeds)
+    batches = sum(isinstance(t, BatchSpec) for t in tasks)
     echo(
         f"sweep {sweep.name}: {len(sweep.runs)} runs, {len(sweep.runs) - len(todo)} already "
         f"finished, {len(todo)} to run on the {backend} backend"
+        + (
+            f" ({batches} seed batches, {len(tasks) - batches} runs on their own)"
+            if batches
+            else ""
+        )
     )
+    if batches and backend == "local" and len(tasks) < workers:
+        echo(
+            f"note: {len(tasks)} tasks for {workers} workers; pack_seeds = N (seeds per batch) "
+            "in the sweep file spreads a setting's seeds over more of them"
+        )
     failures: list[tuple[str, str]] = []
     if todo:
-        runner = run_local if backend == "local" else None
         try:
             _, failures = (
-                runner(todo, workers, echo)
-                if runner is not None
-                else run_ray(todo, address or "", retries, echo)
+                run_local(tasks, workers, echo)
+                if backend == "local"
+                else run_ray(tasks, address or "", retries, echo)
             )
         except KeyboardInterrupt:
             raise Interrupted(
