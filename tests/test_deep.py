@@ -17,7 +17,7 @@ import torch
 from safeoc.checkpoint import CheckpointError
 from safeoc.cli import main
 from safeoc.deep.acting import act_compiled, act_reference
-from safeoc.deep.envs import SubprocessEnvBatch
+from safeoc.deep.envs import EnvBatch, SubprocessEnvBatch, make_env, step_and_reset
 from safeoc.deep.fused import AdamState, FusedAdamUpdate
 from safeoc.deep.networks import NumpyHeads, OptionCriticNet
 from safeoc.deep.ppoc import (
@@ -856,6 +856,58 @@ def test_subprocess_environments_equal_in_process_ones(tmp_path: Path) -> None:
             torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
         assert resumed.recent_returns == inside.recent_returns
         assert (folder / "progress.csv").read_text().count("\n") == 4
+
+
+@pytest.mark.parametrize(
+    ("env_id", "kwargs"),
+    [("Hopper-v5", {}), ("safeoc/FrozenFourRooms-v0", {"max_episode_steps": 15})],
+)
+def test_the_lean_environment_path_steps_as_gymnasium_make_does(
+    env_id: str, kwargs: dict[str, object]
+) -> None:
+    # After the first step Gymnasium's checking wrappers are gone and the time limit stays:
+    # the same observations, rewards, terminations and truncations as the environment with
+    # every wrapper of gym.make stepped by hand (Hopper terminates, the short four rooms
+    # truncates), over many episodes.
+    batch = EnvBatch(env_id, 2, kwargs)
+    made = [make_env(env_id, kwargs) for _ in range(2)]
+    rng = np.random.default_rng(0)
+    space = batch.single_action_space
+    ends = {"term": 0, "trunc": 0}
+    try:
+        obs = batch.reset([3, 4])
+        for i, (env, seed) in enumerate(zip(made, [3, 4], strict=True)):
+            np.testing.assert_array_equal(obs[i], env.reset(seed=seed)[0])
+        for _ in range(400):
+            if isinstance(space, gym.spaces.Box):
+                actions = rng.uniform(space.low, space.high, size=(2, *space.shape))
+            else:
+                actions = rng.integers(space.n, size=2)
+            o, r, te, tr, final = batch.step(actions)
+            for i, env in enumerate(made):
+                o2, r2, te2, tr2, last = step_and_reset(env, actions[i])
+                np.testing.assert_array_equal(o[i], o2)
+                np.testing.assert_array_equal(final[i], o2 if last is None else last)
+                assert (r[i], te[i], tr[i]) == (r2, te2, tr2)
+                if te2 or tr2:
+                    ends["term" if te2 else "trunc"] += 1
+        assert ends["term" if env_id.startswith("Hopper") else "trunc"] > 3, ends
+        for env in batch.envs:
+            chain = [type(w) for w in wrapper_chain(env)]
+            assert gym.wrappers.TimeLimit in chain
+            assert not set(chain) & {gym.wrappers.PassiveEnvChecker, gym.wrappers.OrderEnforcing}
+        assert gym.wrappers.PassiveEnvChecker in [type(w) for w in wrapper_chain(made[0])]
+    finally:
+        batch.close()
+        for env in made:
+            env.close()
+
+
+def wrapper_chain(env: gym.Env) -> list[gym.Env]:
+    chain = [env]
+    while isinstance(chain[-1], gym.Wrapper):
+        chain.append(chain[-1].env)
+    return chain
 
 
 def test_subprocess_environments_close_and_report_a_dead_child() -> None:

@@ -123,6 +123,26 @@ def make_env(env_id: str, env_kwargs: dict[str, Any], **extra: Any) -> gym.Env:
     return env
 
 
+CHECK_WRAPPERS = (gym.wrappers.PassiveEnvChecker, gym.wrappers.OrderEnforcing)
+
+
+def without_step_checks(env: gym.Env) -> gym.Env:
+    """``env`` without Gymnasium's per-step checking wrappers, for an environment already reset
+    and stepped: ``PassiveEnvChecker`` (its checks run at the first reset and the first step
+    only) and ``OrderEnforcing`` (it refuses a step before the first reset). Every other wrapper
+    (the time limit, observation transforms) stays where it was, so the steps are the same."""
+    while isinstance(env, CHECK_WRAPPERS):
+        env = env.env
+    outer = env
+    while isinstance(outer, gym.Wrapper):
+        inner = outer.env
+        if isinstance(inner, CHECK_WRAPPERS):
+            outer.env = inner.env
+        else:
+            outer = inner
+    return env
+
+
 def step_and_reset(env: gym.Env, action: Any) -> tuple[Any, float, bool, bool, Any]:
     """One step; an episode that ends is reset at once. Returns the next observation (after
     any reset), reward, terminated, truncated and the final observation (None if it went on)."""
@@ -160,6 +180,7 @@ class EnvBatch:
         self.single_observation_space = self.envs[0].observation_space
         self.single_action_space = self.envs[0].action_space
         self.image = image_of(self.envs[0])
+        self.lean = False  # whether Gymnasium's step checks are gone (``without_step_checks``)
 
     def reset(self, seed: list[int]) -> np.ndarray:
         return np.stack([env.reset(seed=s)[0] for env, s in zip(self.envs, seed, strict=True)])
@@ -172,12 +193,16 @@ class EnvBatch:
             o, r, te, tr, last = step_and_reset(self.envs[0], actions[0])
             obs = np.array(o, dtype=np.float64)[None]
             final = obs if last is None else np.array(last, dtype=np.float64)[None]
-            return obs, np.array([r]), np.array([te]), np.array([tr]), final
-        return gather(
-            len(self.envs),
-            shape,
-            [step_and_reset(env, a) for env, a in zip(self.envs, actions, strict=True)],
-        )
+            step: Step = (obs, np.array([r]), np.array([te]), np.array([tr]), final)
+        else:
+            step = gather(
+                len(self.envs),
+                shape,
+                [step_and_reset(env, a) for env, a in zip(self.envs, actions, strict=True)],
+            )
+        if not self.lean:  # checked at the first reset and step: the checks go
+            self.envs, self.lean = [without_step_checks(env) for env in self.envs], True
+        return step
 
     def snapshots(self) -> list[dict[str, np.ndarray]]:
         return [snapshot(env) for env in self.envs]
@@ -205,6 +230,7 @@ def serve(env_id: str, fd: int, env_kwargs_json: str = "{}") -> None:
             command, arg = pipe.recv()
             if command == "step":
                 pipe.send(step_and_reset(env, arg))
+                env = without_step_checks(env)
             elif command == "reset":
                 pipe.send(env.reset(seed=arg)[0])
             elif command == "snapshot":
@@ -268,6 +294,7 @@ class SubprocessEnvBatch:
     def step(self, actions: np.ndarray) -> Step:
         self.send("step", list(actions[1:]))
         o, r, te, tr, last = step_and_reset(self.local.envs[0], actions[0])
+        self.local.envs[0] = without_step_checks(self.local.envs[0])
         shape = self.single_observation_space.shape or ()
         return gather(len(self.pipes) + 1, shape, [(o, r, te, tr, last), *self.answers()])
 
