@@ -31,6 +31,7 @@ SMALL = dict(n_steps=64, num_envs=2, n_minibatches=4, n_epochs=2, total_steps=5 
 TASKS = {
     "box": dict(env="Pendulum-v1", psi=0.1, max_grad_norm=0.05),
     "discrete": dict(env="safeoc/FrozenFourRooms-v0", n_options=4, psi=0.3, normalize_obs=False),
+    "image": dict(env="MinAtar/Breakout-v1", n_options=2, psi=0.1),  # the CNN trunks
 }
 
 
@@ -124,16 +125,23 @@ def test_a_seeds_numbers_do_not_depend_on_the_other_seeds(
     assert not all(torch.equal(a, b) for a, b in zip(first[1], second[1], strict=True))
 
 
-@pytest.mark.parametrize("compiler", ["torch", "aot"])  # a batch compiles with torch.compile
+@pytest.mark.parametrize(
+    ("compiler", "task"),
+    [
+        ("torch", "box"),
+        ("aot", "box"),  # a batch compiles with torch.compile
+        pytest.param("torch", "image", marks=pytest.mark.slow),  # the CNN trunks: ~70 s
+    ],
+)
 def test_a_compiled_batch_matches_the_separate_runs(
-    compiler: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    compiler: str, task: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # Against separate eager runs, to the compiled path's tolerances (tests/test_aot.py); the
     # learning rate anneals over the updates compared.
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
-    cfg = small_config(compile=True, compiler=compiler)
+    cfg = small_config(task, compile=True, compiler=compiler)
     batch = SeedBatch(cfg, (0, 3))
-    alone = [separate(small_config(), 0), separate(small_config(), 3)]
+    alone = [separate(small_config(task), 0), separate(small_config(task), 3)]
     try:
         for _ in range(3):
             stats = batch.learn(batch.collect())
