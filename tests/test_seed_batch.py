@@ -98,6 +98,20 @@ def test_each_seed_of_an_eager_batch_is_its_separate_run(task: str) -> None:
         batch.close()
 
 
+def test_a_batch_of_one_seed_is_its_separate_run_bit_for_bit() -> None:
+    # One seed learns as its separate run does (no seed axis).
+    cfg = small_config()
+    batch, alone = SeedBatch(cfg, (4,)), separate(cfg, 4)
+    try:
+        for _ in range(2):
+            stats = batch.learn(batch.collect())
+            assert stats == [alone.learn(alone.collect())]
+        assert_same_agent(batch.agents[0], alone)
+    finally:
+        batch.close()
+        alone.envs.close()
+
+
 def batch_weights(
     cfg: PPOCConfig, seeds: tuple[int, ...], updates: int
 ) -> list[list[torch.Tensor]]:
@@ -129,30 +143,30 @@ def test_a_seeds_numbers_do_not_depend_on_the_other_seeds(
     ("compiler", "task"),
     [
         ("torch", "box"),
-        ("aot", "box"),  # a batch compiles with torch.compile
-        pytest.param("torch", "image", marks=pytest.mark.slow),  # the CNN trunks: ~70 s
+        pytest.param("aot", "box", marks=pytest.mark.slow),  # builds a package
+        pytest.param("torch", "image", marks=pytest.mark.slow),  # the CNN trunks
     ],
 )
-def test_a_compiled_batch_matches_the_separate_runs(
+def test_a_compiled_batch_is_its_separate_compiled_runs_bit_for_bit(
     compiler: str, task: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    # Against separate eager runs, to the compiled path's tolerances (tests/test_aot.py); the
-    # learning rate anneals over the updates compared.
+    # Compiled, each seed runs its own compiled update (no seed axis): its losses, weights and
+    # Adam moments are its separate compiled run's, bit for bit, as the learning rate anneals.
     monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
     cfg = small_config(task, compile=True, compiler=compiler)
     batch = SeedBatch(cfg, (0, 3))
-    alone = [separate(small_config(task), 0), separate(small_config(task), 3)]
+    alone = [separate(cfg, 0), separate(cfg, 3)]
     try:
         for _ in range(3):
             stats = batch.learn(batch.collect())
             for k, agent in enumerate(alone):
-                own = agent.learn(agent.collect())
-                for key in ("total", "variance", "policy", "value", "termination", "approx_kl"):
-                    assert stats[k][key] == pytest.approx(own[key], rel=1e-4, abs=1e-6), key
-                assert_same_agent(batch.agents[k], agent, rtol=1e-4, atol=1e-6)
-        assert batch.update.kind == "torch"
+                assert stats[k] == agent.learn(agent.collect())
+                assert_same_agent(batch.agents[k], agent)
+        assert batch.update is None and batch.agents[0].fused.kind == compiler
     finally:
         batch.close()
+        for agent in alone:
+            agent.envs.close()
 
 
 def test_each_seed_folder_is_an_ordinary_run(tmp_path: Path) -> None:

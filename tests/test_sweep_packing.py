@@ -70,11 +70,22 @@ def test_runs_that_differ_only_in_their_seed_are_packed(tmp_path: Path) -> None:
     assert all(isinstance(t, RunSpec) for t in planned_tasks(list(off.runs), off.pack_seeds))
 
 
+def test_runs_with_a_compiled_update_are_packed_only_when_the_file_asks(tmp_path: Path) -> None:
+    # A compiled batch is slower than compiled separate runs (benchmarks/RESULTS.md): by
+    # default only eager runs are packed.
+    for extra, packed in (("", False), ("pack_seeds = true", True), ("pack_seeds = 3", True)):
+        path = sweep_file(tmp_path, extra, name=f"c{packed}{len(extra)}.toml")
+        path.write_text(path.read_text().replace("compile = false", "compile = true"))
+        sweep = load_sweep(path, tmp_path / "out")
+        tasks = planned_tasks(list(sweep.runs), sweep.pack_seeds, sweep.pack_compiled)
+        assert all(isinstance(t, BatchSpec if packed else RunSpec) for t in tasks), extra
+
+
 @pytest.mark.parametrize(
     ("extra", "message"),
     [
-        ("pack_seeds = 0", "pack_seeds must be true, false or an int >= 1, got 0"),
-        ('pack_seeds = "yes"', "pack_seeds must be true, false or an int >= 1, got 'yes'"),
+        ("pack_seeds = 0", "pack_seeds must be true, false, an int >= 1 or 'auto', got 0"),
+        ('pack_seeds = "yes"', "pack_seeds must be true, false, an int >= 1 or 'auto', got 'yes'"),
     ],
 )
 def test_a_bad_pack_seeds_is_refused_in_one_line(

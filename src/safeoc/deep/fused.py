@@ -415,16 +415,19 @@ class FusedAdamUpdate:
 
 
 class SeedAxisUpdate:
-    """The minibatch update of S independent agents at once (one per seed, the same settings):
-    ``FusedAdamUpdate``'s equations on flat parameters with a leading seed axis, theta, m and v
-    of shape (S, n), each seed's gradient taken at its own parameters on its own minibatch by
-    ``torch.func.vmap``, clipped by its own group norms; eager, or compiled by
-    ``torch.compile`` (``compiled``). Seeds never mix: a seed's numbers do not depend on the
-    other seeds' data. ``updates`` are the agents' own ``FusedAdamUpdate``s: their flat state
-    is read before an update and written back after it, so each agent's network and Adam
-    state stay its own (checkpoints, acting)."""
+    """The eager minibatch update of S independent agents at once (one per seed, the same
+    settings): ``FusedAdamUpdate``'s equations on flat parameters with a leading seed axis,
+    theta, m and v of shape (S, n), each seed's gradient taken at its own parameters on its own
+    minibatch by ``torch.func.vmap``, clipped by its own group norms. Seeds never mix: a seed's
+    numbers do not depend on the other seeds' data. ``updates`` are the agents' own
+    ``FusedAdamUpdate``s: their flat state is read before an update and written back after it,
+    so each agent's network and Adam state stay its own (checkpoints, acting).
 
-    def __init__(self, updates: list[FusedAdamUpdate], compiled: bool) -> None:
+    Eager only: compiled, this graph ran slower than the seeds' own compiled updates one after
+    another (torch.compile of the vmapped gradient, 0.27x on the four rooms; benchmarks/
+    RESULTS.md), so a compiled batch uses those (``seeds.SeedBatch``)."""
+
+    def __init__(self, updates: list[FusedAdamUpdate]) -> None:
         lead = updates[0]
         for other in updates[1:]:
             if (other.names, other.sizes, other.clip_norms) != (
@@ -437,10 +440,6 @@ class SeedAxisUpdate:
         n = sum(lead.sizes)
         self.theta, self.m = torch.zeros(len(updates), n), torch.zeros(len(updates), n)
         self.v, self.t = torch.zeros(len(updates), n), torch.zeros(())
-        self.step: Callable[..., torch.Tensor] = self.run_eager
-        self.kind = "eager"
-        if compiled:
-            self.step = self.first_compiled_step
 
     def seed_loss_and_terms(
         self, theta: torch.Tensor, table: torch.Tensor
@@ -449,70 +448,15 @@ class SeedAxisUpdate:
         table), and its loss terms in ``term_names`` order."""
         return self.lead.total_loss(theta, self.lead.unpack(PackedRows(table)))
 
-    def seed_loss(self, theta: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
-        return self.seed_loss_and_terms(theta, table)[0]
-
-    def seed_terms(self, theta: torch.Tensor, table: torch.Tensor) -> torch.Tensor:
-        return self.seed_loss_and_terms(theta, table)[1]
-
-    def descend(
-        self,
-        g: torch.Tensor,
-        theta: torch.Tensor,
-        m: torch.Tensor,
-        v: torch.Tensor,
-        t: torch.Tensor,
-        lr: torch.Tensor,
-    ) -> None:
-        """Every seed's gradient g (S, n) clipped by its own group norms, then Adam, in place."""
-        g = clipped_by_group(g, self.lead.group_sizes, self.lead.clip_norms)
-        self.lead.adam_step(g, theta, m, v, t, lr)
-
-    def batched_step(
-        self,
-        theta: torch.Tensor,
-        m: torch.Tensor,
-        v: torch.Tensor,
-        t: torch.Tensor,
-        lr: torch.Tensor,
-        tables: torch.Tensor,
-    ) -> None:
-        """One minibatch of every seed, ``tables`` (S, rows, columns): per seed the gradient,
-        then ``descend``; the compiled path's step (its loss terms: ``batched_terms``)."""
-        self.descend(vmap(grad(self.seed_loss))(theta, tables), theta, m, v, t, lr)
-
-    def batched_terms(self, theta: torch.Tensor, tables: torch.Tensor) -> torch.Tensor:
-        """Every seed's loss terms (S, K) on its minibatch, before the step."""
-        with torch.no_grad():
-            return vmap(self.seed_terms)(theta, tables)
-
-    def first_compiled_step(self, tables: torch.Tensor, lr: torch.Tensor) -> torch.Tensor:
-        """Compile the step and the terms at the first minibatch, as two graphs (two forward
-        passes, where the eager path takes one): in one graph with the step, the terms'
-        forward pass (or ``grad``'s auxiliary output) made some compiled graphs lose the
-        termination heads' gradient (torch 2.13, vmap of grad; tests/test_seed_batch.py holds
-        the compiled batch to the eager separate runs)."""
-        self.compiled_step = torch.compile(self.batched_step, dynamic=False)
-        self.compiled_terms = torch.compile(self.batched_terms, dynamic=False)
-        self.kind = "torch"
-        self.step = self.run_compiled
-        return self.step(tables, lr)
-
-    def run_compiled(self, tables: torch.Tensor, lr: torch.Tensor) -> torch.Tensor:
-        terms = self.compiled_terms(self.theta, tables)
-        self.compiled_step(self.theta, self.m, self.v, self.t, lr, tables)
-        return terms
-
-    def run_eager(self, tables: torch.Tensor, lr: torch.Tensor) -> torch.Tensor:
-        """The eager path: the gradient and the loss terms from one forward pass."""
+    def __call__(self, tables: torch.Tensor, lr: torch.Tensor) -> torch.Tensor:
+        """Update every seed on its minibatch of ``tables`` (S, rows, columns): the gradients
+        and the loss terms (S, K) before the step from one forward pass, then every seed's
+        gradient clipped by its own group norms and Adam, in place."""
         g, terms = vmap(grad(self.seed_loss_and_terms, has_aux=True))(self.theta, tables)
         with torch.no_grad():
-            self.descend(g, self.theta, self.m, self.v, self.t, lr)
+            g = clipped_by_group(g, self.lead.group_sizes, self.lead.clip_norms)
+            self.lead.adam_step(g, self.theta, self.m, self.v, self.t, lr)
         return terms
-
-    def __call__(self, tables: torch.Tensor, lr: torch.Tensor) -> torch.Tensor:
-        """Update every seed on its minibatch of ``tables``; the loss terms (S, K) before it."""
-        return self.step(tables, lr)
 
     def pack(self, data: list[Batch]) -> torch.Tensor:
         """Every seed's rollout as one packed table each, stacked: (S, rows, columns)."""

@@ -1,14 +1,17 @@
 """Many seeds of one setting in one process: S independent Safe-PPOC agents, one per seed,
-whose minibatch updates run as one update over a leading seed axis (``fused.SeedAxisUpdate``).
+trained in lockstep, their eager minibatch updates one update over a leading seed axis
+(``fused.SeedAxisUpdate``).
 
 Each agent is an ordinary ``SafePPOC`` of its seed: its own network, Adam state, normalisers,
 option state, episode bookkeeping, generators and environments, built as a separate run of that
-seed builds them, so its first rollout is a separate run's first rollout bit for bit. What is
-shared is the work: every minibatch of every seed is one call of the update (one gradient by
+seed builds them, so its first rollout is a separate run's first rollout bit for bit. Eagerly,
+what is shared is the update: every minibatch of every seed is one call (one gradient by
 ``torch.func.vmap`` over the seeds, one Adam step on the (S, n) parameters), so the per-operation
-cost of the small networks' update is paid once per batch instead of once per seed. Updates
-match a separate run's to float tolerance (batched matrix products round differently); seeds
-never mix.
+cost of the small networks' update is paid once per batch instead of once per seed; the updates
+match a separate run's to float tolerance (batched matrix products may round differently).
+Compiled (either compiler), each agent runs its own compiled update, as its separate run does,
+so its numbers are that run's bit for bit: measured, that is faster than one compiled graph over
+the seed axis. Seeds never mix.
 """
 
 from __future__ import annotations
@@ -52,8 +55,11 @@ class SeedBatch:
         self.cfg = cfg
         self.seeds = tuple(seeds)
         self.agents = [SafePPOC(replace(cfg, seed=seed)) for seed in self.seeds]
-        # Compiled settings (either compiler) compile the batch's update with torch.compile.
-        self.update = SeedAxisUpdate([a.fused for a in self.agents], cfg.compiled)
+        # The seed axis where the update is eager and there are seeds to share it; otherwise
+        # each agent learns as its separate run does (benchmarks/RESULTS.md: compiled, the
+        # seeds' own updates beat a compiled seed-axis graph; vmap of one seed costs ~3x).
+        eager_axis = len(self.agents) > 1 and not cfg.compiled
+        self.update = SeedAxisUpdate([a.fused for a in self.agents]) if eager_axis else None
 
     def collect(self) -> list[Rollout]:
         """One rollout of every agent (each its own environments and generators)."""
@@ -64,6 +70,8 @@ class SeedBatch:
         rate (the same schedule) and minibatch permutations; per minibatch one update of all
         seeds. Returns each seed's logged values, as its own ``learn`` would."""
         cfg, agents = self.cfg, self.agents
+        if self.update is None:
+            return [a.learn(ro) for a, ro in zip(agents, rollouts, strict=True)]
         prepared = [a.prepare_update(ro) for a, ro in zip(agents, rollouts, strict=True)]
         lr = prepared[0][2]
         size = cfg.batch_size // cfg.n_minibatches

@@ -21,11 +21,14 @@ soon as the run finishes, by the worker that trained it, while its checkpoint is
 (``safeoc evaluate RUN --exact``'s ``RUN/eval_exact/``; the four rooms and other finite MDPs).
 
 A deep sweep trains the runs that differ only in their seed as one process, a seed batch
-(``safeoc train deep --seeds``: one agent per seed, the update over a seed axis), unless it sets
-``pack_seeds = false``; ``pack_seeds = N`` makes batches of at most N seeds (in the file's
-order: set it to seeds / workers when a sweep has fewer settings than workers). Each seed keeps
-its own run folder; the batch's checkpoint is in ``batches/`` of the sweep folder. A resumed
-sweep resumes each batch under way and packs only the runs not started.
+(``safeoc train deep --seeds``: one agent per seed, the update over a seed axis), where their
+update is eager (``compile = false``, or runs shorter than the compile threshold): there a batch
+is faster than separate runs, while a compiled batch is slower than compiled separate runs
+(benchmarks/RESULTS.md). ``pack_seeds = true`` packs compiled runs too, ``pack_seeds = N``
+makes batches of at most N seeds (in the file's order: set it to seeds / workers when a sweep
+has fewer settings than workers), ``pack_seeds = false`` trains every run on its own. Each seed
+keeps its own run folder; the batch's checkpoint is in ``batches/`` of the sweep folder. A
+resumed sweep resumes each batch under way and packs only the runs not started.
 
 Any field of the trainer's configuration can be set (tabular: ``TabularRunConfig`` and
 ``SOCConfig`` fields, e.g. ``psi``, ``temperature``, ``bootstrap``, ``alpha_theta``; deep:
@@ -166,6 +169,7 @@ class Sweep:
     setting_names: tuple[str, ...]
     runs: tuple[RunSpec, ...]
     pack_seeds: int = 0  # the most seeds per batch; 0: every run on its own
+    pack_compiled: bool = False  # whether runs with a compiled update are packed too
 
 
 def run_identity(trainer: str, config: dict[str, Any]) -> dict[str, Any]:
@@ -215,7 +219,7 @@ def load_sweep(path: str | os.PathLike[str], out: str | os.PathLike[str] | None 
     exact_eval = data.get("exact_eval", False)
     if type(exact_eval) is not bool or (exact_eval and trainer != "deep"):
         raise SweepError(f"{p}: exact_eval must be true or false, for the deep trainer")
-    pack_seeds = checked_packing(data.get("pack_seeds", trainer == "deep"), trainer, str(p))
+    pack_seeds = checked_packing(data.get("pack_seeds", "auto"), trainer, str(p))
     types = field_types(trainer)
 
     def check(table: dict[str, Any], where: str, is_grid: bool = False) -> None:
@@ -281,21 +285,27 @@ def load_sweep(path: str | os.PathLike[str], out: str | os.PathLike[str] | None 
     for spec in runs:
         if folders.count(spec.folder) > 1:
             raise SweepError(f"{p}: the run {spec.settings} is listed more than once")
-    return Sweep(name, trainer, tuple(names), tuple(runs), pack_seeds)
+    return Sweep(name, trainer, tuple(names), tuple(runs), *pack_seeds)
 
 
-def checked_packing(value: Any, trainer: str, where: str) -> int:
-    """``pack_seeds`` as the most seeds per batch: true (all of a setting's seeds), false (0:
-    every run on its own) or an int >= 1; the deep trainer's key, or ``SweepError``."""
+def checked_packing(value: Any, trainer: str, where: str) -> tuple[int, bool]:
+    """``pack_seeds`` as the most seeds per batch and whether compiled runs are packed: absent
+    ("auto": all of a setting's seeds where the update is eager), true (all, compiled too),
+    false (0: every run on its own) or an int >= 1 (at most that many, compiled too); the deep
+    trainer's key, or ``SweepError``."""
+    if value == "auto":
+        return (MAX_RUNS, False) if trainer == "deep" else (0, False)
     if type(value) is bool:
         count = MAX_RUNS if value else 0
     elif type(value) is int and value >= 1:
         count = value
     else:
-        raise SweepError(f"{where}: pack_seeds must be true, false or an int >= 1, got {value!r}")
+        raise SweepError(
+            f"{where}: pack_seeds must be true, false, an int >= 1 or 'auto', got {value!r}"
+        )
     if count and trainer != "deep":
         raise SweepError(f"{where}: pack_seeds is for the deep trainer, not {trainer!r}")
-    return count
+    return count, True
 
 
 def checked_seeds(seeds: Any, where: str) -> list[int]:
@@ -331,7 +341,7 @@ def run_one(spec: RunSpec) -> dict[str, Any]:
 def run_batch(batch: BatchSpec) -> list[dict[str, Any]]:
     """Train (or resume) one seed batch (``deep.training.train_deep_seeds``) into its runs'
     own folders, then finish each run as ``run_one`` does; the result rows, in order."""
-    from safeoc.deep.training import BATCH_CHECKPOINT_FILE, train_deep_seeds
+    from safeoc.deep.training import BATCH_CHECKPOINT_FILE, read_batch, train_deep_seeds
 
     out = Path(batch.folder)
     todo = [spec for spec in batch.runs if not RunFolder(spec.folder).is_finished()]
@@ -351,8 +361,9 @@ def run_batch(batch: BatchSpec) -> list[dict[str, Any]]:
                 tensorboard=False,
             )
         seconds = time.perf_counter() - start
+        seeds = len(read_batch(out)[1])
         for spec in todo:
-            metrics = deep_metrics(Path(spec.folder)) | {"seeds_in_batch": len(batch.runs)}
+            metrics = deep_metrics(Path(spec.folder)) | {"seeds_in_batch": seeds}
             finish_run(spec, metrics, seconds)
     return [evaluated_row(spec) for spec in batch.runs]
 
@@ -386,10 +397,15 @@ def evaluated_row(spec: RunSpec) -> dict[str, Any]:
     return RunFolder(folder).read_result()
 
 
-def planned_tasks(runs: list[RunSpec], pack_seeds: int) -> list[RunSpec | BatchSpec]:
+def planned_tasks(
+    runs: list[RunSpec], pack_seeds: int, pack_compiled: bool = True
+) -> list[RunSpec | BatchSpec]:
     """The tasks that train ``runs`` (unfinished runs of one sweep): a run under way in a seed
     batch resumes in that batch; runs not started that differ only in their seed are packed
-    into batches of at most ``pack_seeds`` (in order); any other run is trained on its own."""
+    into batches of at most ``pack_seeds`` (in order), those with a compiled update only if
+    ``pack_compiled``; any other run is trained on its own."""
+    if not any(spec.trainer == "deep" for spec in runs):
+        return list(runs)
     from safeoc.deep.training import TRAINER, batch_of
 
     resumed: dict[Path, list[RunSpec]] = {}
@@ -400,7 +416,11 @@ def planned_tasks(runs: list[RunSpec], pack_seeds: int) -> list[RunSpec | BatchS
         batch = batch_of(folder) if spec.trainer == "deep" and folder.is_dir() else None
         if batch is not None:
             resumed.setdefault(batch, []).append(spec)
-        elif pack_seeds > 1 and not RunFolder(folder).has_checkpoint(TRAINER):
+        elif (
+            pack_seeds > 1
+            and (pack_compiled or not build_config("deep", spec.config).compiled)
+            and not RunFolder(folder).has_checkpoint(TRAINER)
+        ):
             shared = dict(run_identity(spec.trainer, spec.config))
             del shared["seed"]
             fresh.setdefault(json.dumps(shared, sort_keys=True), []).append(spec)
@@ -701,7 +721,7 @@ def run_sweep(
     for spec in sweep.runs:  # finished before exact_eval was set: evaluated here, once
         if spec.exact_eval and spec not in todo:
             evaluate_exactly_once(Path(spec.folder))
-    tasks = planned_tasks(todo, sweep.pack_seeds)
+    tasks = planned_tasks(todo, sweep.pack_seeds, sweep.pack_compiled)
     batches = sum(isinstance(t, BatchSpec) for t in tasks)
     echo(
         f"sweep {sweep.name}: {len(sweep.runs)} runs, {len(sweep.runs) - len(todo)} already "
