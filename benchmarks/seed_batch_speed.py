@@ -29,6 +29,7 @@ both against S). The last line is JSON.
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import os
 import subprocess
@@ -38,6 +39,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Any
 
 TASKS = {
     "fourrooms": [
@@ -141,7 +143,8 @@ def marginal(
     workers: int = 1,
 ) -> dict[str, object]:
     """The marginal rate (environment steps per second, all seeds) of ``how`` from two run
-    lengths, after a one-update warm-up of the same shape (it fills the compile caches)."""
+    lengths, after a one-update warm-up of the same shape (it fills the compile caches), and the
+    steady rate from the long run's logs (``steady_rate``)."""
     warm_seeds = seeds if how is batched else min(seeds, workers)
     how(base, warm_seeds, 1, out / "warm-up", workers)
     short, long = updates
@@ -150,12 +153,32 @@ def marginal(
     if t_long <= t_short:
         raise SystemExit(f"{long} updates took no longer than {short}; rerun on a quieter machine")
     rate = 2048 * seeds * (long - short) / (t_long - t_short)
-    return {"seconds": [t_short, t_long], "steps_per_s": rate, "peak_mib": peak}
+    return {
+        "seconds": [t_short, t_long],
+        "steps_per_s": rate,
+        "steady_steps_per_s": steady_rate(out / "long", workers),
+        "peak_mib": peak,
+    }
+
+
+def steady_rate(out: Path, workers: int) -> float:
+    """Steps per second of all seeds from the training logs of the runs in ``out``: per
+    process, the steps of every update after the first over their logged rollout and update
+    seconds (start-up, the first update and teardown left out); the mean rate of a process
+    times ``workers`` (the processes that ran at once)."""
+    steps = seconds = 0.0
+    for process in sorted(p for p in out.iterdir() if p.is_dir()):
+        logs = sorted(process.glob("seed_*/progress.csv")) or [process / "progress.csv"]
+        with logs[0].open() as handle:
+            rows = list(csv.DictReader(handle))[1:]
+        steps += 2048 * len(logs) * len(rows)
+        seconds += sum(float(r["rollout_seconds"]) + float(r["update_seconds"]) for r in rows)
+    return workers * steps / seconds
 
 
 def compare(a: argparse.Namespace, base: list[str], tmp: Path) -> dict[str, object]:
     """Batched against separate runs, ``a.workers`` processes at a time."""
-    result: dict[str, object] = {"workers": a.workers}
+    result: dict[str, Any] = {"workers": a.workers}
     for name, how in (("batched", batched), ("separate", separate)):
         row = marginal(how, base, a.seeds, a.updates, tmp / name, a.workers)
         result[name] = row
@@ -163,55 +186,62 @@ def compare(a: argparse.Namespace, base: list[str], tmp: Path) -> dict[str, obje
         print(
             f"{name} ({a.workers} at a time): {t_short:.1f} s ({a.updates[0]} updates), "
             f"{t_long:.1f} s ({a.updates[1]}); marginal {row['steps_per_s']:,.0f} steps/s of "
-            f"all {a.seeds} seeds; peak RSS {row['peak_mib']:.0f} MiB a process"
+            f"all {a.seeds} seeds (steady, from the logs: {row['steady_steps_per_s']:,.0f}); "
+            f"peak RSS {row['peak_mib']:.0f} MiB a process"
         )
-    ratio = result["batched"]["steps_per_s"] / result["separate"]["steps_per_s"]  # type: ignore[index]
-    result["ratio"] = ratio
-    print(f"batched / separate: {ratio:.2f}x")
+    batch, alone = result["batched"], result["separate"]
+    result["ratio"] = batch["steps_per_s"] / alone["steps_per_s"]
+    result["steady_ratio"] = batch["steady_steps_per_s"] / alone["steady_steps_per_s"]
+    print(
+        f"batched / separate: {result['ratio']:.2f}x marginal, {result['steady_ratio']:.2f}x steady"
+    )
     return result
 
 
 def scaling(a: argparse.Namespace, base: list[str], tmp: Path) -> dict[str, object]:
     """Throughput and memory of one batch of S seeds for each S of ``a.scaling``, against one
     separate run of one seed; a markdown table and, with ``--plot``, a figure."""
-    alone = marginal(separate, base, 1, a.updates, tmp / "alone")
+    alone: dict[str, Any] = marginal(separate, base, 1, a.updates, tmp / "alone")
     rows = []
     print(
-        "| seeds | steps/s (all seeds) | x one separate run | peak RSS MiB | MiB per extra seed |"
+        "| seeds | steps/s of all seeds, marginal (steady) | x one separate run, marginal "
+        "(steady) | peak RSS MiB | (peak - one run's) / seeds, MiB |"
     )
     print("|---|---|---|---|---|")
     for seeds in a.scaling:
-        row = marginal(batched, base, seeds, a.updates, tmp / f"batch_{seeds}")
-        rate, peak = float(row["steps_per_s"]), float(row["peak_mib"])  # type: ignore[arg-type]
-        extra = (peak - float(alone["peak_mib"])) / seeds  # type: ignore[arg-type]
-        rows.append({"seeds": seeds, **row, "per_seed_mib": extra})
-        speed = rate / float(alone["steps_per_s"])  # type: ignore[arg-type]
-        print(f"| {seeds} | {rate:,.0f} | {speed:.2f} | {peak:.0f} | {extra:.0f} |")
+        row: dict[str, Any] = marginal(batched, base, seeds, a.updates, tmp / f"batch_{seeds}")
+        row["per_seed_mib"] = (row["peak_mib"] - alone["peak_mib"]) / seeds
+        rows.append({"seeds": seeds, **row})
+        speed = row["steps_per_s"] / alone["steps_per_s"]
+        steady = row["steady_steps_per_s"] / alone["steady_steps_per_s"]
+        print(
+            f"| {seeds} | {row['steps_per_s']:,.0f} ({row['steady_steps_per_s']:,.0f}) | "
+            f"{speed:.2f} ({steady:.2f}) | {row['peak_mib']:.0f} | {row['per_seed_mib']:.0f} |"
+        )
     print(
-        f"one separate run: {alone['steps_per_s']:,.0f} steps/s, peak RSS "
-        f"{alone['peak_mib']:.0f} MiB"
+        f"one separate run: {alone['steps_per_s']:,.0f} steps/s marginal "
+        f"({alone['steady_steps_per_s']:,.0f} steady), peak RSS {alone['peak_mib']:.0f} MiB"
     )
     if a.plot:
         plot_scaling(Path(a.plot), a.task, rows, alone)
     return {"alone": alone, "scaling": rows}
 
 
-def plot_scaling(
-    path: Path, task: str, rows: list[dict[str, object]], alone: dict[str, object]
-) -> None:
+def plot_scaling(path: Path, task: str, rows: list[dict[str, Any]], alone: dict[str, Any]) -> None:
+    """Steady throughput and peak memory of a batch against S, one separate run beside."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    seeds = [int(r["seeds"]) for r in rows]  # type: ignore[call-overload]
+    seeds = [r["seeds"] for r in rows]
     fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.4))
-    left.plot(seeds, [r["steps_per_s"] for r in rows], "o-", label="one batch of S seeds")
-    left.plot(seeds, [float(alone["steps_per_s"])] * len(seeds), "--", label="separate runs")  # type: ignore[arg-type]
-    left.set(xlabel="seeds S", ylabel="steps/s, all seeds", title=f"{task}: throughput")
+    left.plot(seeds, [r["steady_steps_per_s"] for r in rows], "o-", label="one batch of S seeds")
+    left.plot(seeds, [alone["steady_steps_per_s"]] * len(seeds), "--", label="separate runs")
+    left.set(xlabel="seeds S", ylabel="steps/s, all seeds", title=f"{task}: steady throughput")
     left.legend()
     right.plot(seeds, [r["peak_mib"] for r in rows], "o-", label="one batch of S seeds")
-    right.plot(seeds, [float(alone["peak_mib"])] * len(seeds), "--", label="one separate run")  # type: ignore[arg-type]
+    right.plot(seeds, [alone["peak_mib"]] * len(seeds), "--", label="one separate run")
     right.set(xlabel="seeds S", ylabel="peak RSS (MiB)", title="memory of the process")
     right.legend()
     fig.tight_layout()
