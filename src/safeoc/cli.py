@@ -717,6 +717,42 @@ def experiment_command(name: str) -> Any:
     return command
 
 
+@app.command("power")
+def power_cmd(
+    name: Annotated[str, typer.Argument(help="An experiment (a shipped name or a .toml file).")],
+    out: Annotated[
+        Path | None, Opt(help="The experiment's folder, with its summary.json [results/NAME].")
+    ] = None,
+    effect: Annotated[float, Opt(help="Relative change of the compared statistic.")] = 0.2,
+    power: Annotated[float, Opt(help="Target power.")] = 0.8,
+    max_seeds: Annotated[int, Opt(help="The most seeds per arm looked at.")] = 100,
+    experiments: Annotated[int, Opt(help="Simulated experiments per seed count.")] = 500,
+    resamples: Annotated[int, Opt(help="Bootstrap resamples of each interval.")] = 1000,
+    seed: Annotated[int, Opt(help="Seed of the simulation.")] = 0,
+) -> None:
+    """Seeds per arm each undecided claim of an experiment needs (a power analysis on its
+    committed runs): writes OUT/power.json and OUT/power.md."""
+    check_seed(seed)
+    from safeoc.experiments.engine import ExperimentError, load_experiment
+    from safeoc.experiments.power import PowerSettings, power_analysis
+
+    settings = PowerSettings(effect, power, max_seeds, experiments, resamples, seed)
+    try:
+        settings.check()
+        exp = load_experiment(name)
+        folder = out if out is not None else Path("results") / exp.name
+        result = power_analysis(exp, folder, settings)
+    except (ExperimentError, ValueError) as err:
+        raise UserError(str(err)) from None
+    for r in result["claims"]:
+        needed = r.get("seeds_needed")
+        text = r.get("why") or (
+            f"{needed} seeds per arm" if needed is not None else f"more than {max_seeds} seeds"
+        )
+        typer.echo(f"{r['task']} {r['pair']}: {r['claim']}: {text}")
+    typer.echo(f"wrote {folder}/power.md and power.json")
+
+
 @app.command("sweep")
 def sweep_cmd(
     sweep_file: Annotated[Path, typer.Argument(help="Sweep file (TOML); see docs/sweeps.md.")],

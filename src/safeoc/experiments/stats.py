@@ -85,3 +85,92 @@ def iqm_stat(x: np.ndarray, axis: int = -1) -> np.ndarray:
 def iqm(x: np.ndarray) -> float:
     """Interquartile mean: the mean of the middle 50% of the values."""
     return float(stats.trim_mean(np.asarray(x, dtype=float), 0.25))
+
+
+# -- power analysis ------------------------------------------------------------------------------
+
+
+def percentile_intervals(
+    x: np.ndarray, y: np.ndarray, statistic: Callable[..., Any], resamples: int, rng: Any
+) -> np.ndarray:
+    """95% percentile bootstrap intervals of ``statistic(x, y)`` for many experiments at once:
+    ``x`` (E, n) and ``y`` (E, m), each experiment's seeds resampled within each arm; (E, 2)."""
+    experiments, n = x.shape
+    m = y.shape[1]
+    rows = np.arange(experiments)[:, None, None]
+    xs = x[rows, rng.integers(n, size=(experiments, resamples, n))]
+    ys = y[rows, rng.integers(m, size=(experiments, resamples, m))]
+    values = statistic(xs, ys, axis=-1)
+    return np.nanpercentile(values, [2.5, 97.5], axis=1).T
+
+
+def decided_share(
+    a: np.ndarray,
+    b: np.ndarray,
+    n: int,
+    statistic: Callable[..., Any],
+    side: str,
+    bound: float,
+    experiments: int,
+    resamples: int,
+    seed: int,
+) -> float:
+    """The share of simulated experiments, ``n`` seeds per arm drawn with replacement from the
+    values ``a`` and ``b``, whose 95% percentile bootstrap interval of ``statistic`` lies wholly
+    ``side`` ("below" or "above") ``bound``: the power of that test where ``a`` and ``b`` carry
+    an effect, its false-positive rate where they carry none."""
+    rng = np.random.default_rng(seed)
+    x = rng.choice(np.asarray(a, dtype=float), size=(experiments, n))
+    y = rng.choice(np.asarray(b, dtype=float), size=(experiments, n))
+    chunk = max(1, SIMULATED_VALUES // (resamples * n))  # experiments resampled at once
+    decided = 0
+    for start in range(0, experiments, chunk):
+        part = slice(start, start + chunk)
+        low, high = percentile_intervals(x[part], y[part], statistic, resamples, rng).T
+        decided += int(np.sum(high < bound if side == "below" else low > bound))
+    return decided / experiments
+
+
+SIMULATED_VALUES = 4_000_000  # resampled values per arm held at once (32 MB)
+
+
+def with_effect(
+    a: np.ndarray, b: np.ndarray, statistic: str, side: str, effect: float
+) -> np.ndarray:
+    """Arm a's pilot values changed so that the statistic against arm b's equals the stated
+    effect, a relative change ``effect`` in the claimed direction (``side`` of 1 for a ratio, of
+    0 for a difference): for ``mean_ratio`` a scaled to mean (1 -/+ effect) mean(b); for
+    ``mean_difference`` a shifted to mean mean(b) -/+ effect |mean(b)|; for ``std_ratio`` a's
+    deviations from its mean scaled to sample std (1 -/+ effect) std(b). Arm a's own shape is
+    kept."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    sign = -1.0 if side == "below" else 1.0
+    if statistic == "mean_ratio":
+        return a * ((1 + sign * effect) * b.mean() / a.mean())
+    if statistic == "mean_difference":
+        return a + (b.mean() + sign * effect * abs(b.mean()) - a.mean())
+    if statistic == "std_ratio":
+        return a.mean() + (a - a.mean()) * ((1 + sign * effect) * sample_std(b) / sample_std(a))
+    raise ValueError(f"no effect size for the statistic {statistic!r}")
+
+
+def seeds_for_power(
+    power_at: Callable[[int], float], target: float, max_seeds: int
+) -> tuple[int | None, float]:
+    """The fewest seeds n in [2, ``max_seeds``] with ``power_at(n) >= target`` (power taken to
+    grow with n: a bisection), and the power there; (None, power at ``max_seeds``) when even
+    that falls short."""
+    top = power_at(max_seeds)
+    if top < target:
+        return None, top
+    low, high, at_high = 2, max_seeds, top  # power_at(high) >= target
+    if power_at(low) >= target:
+        return low, power_at(low)
+    while high - low > 1:
+        middle = (low + high) // 2
+        value = power_at(middle)
+        if value >= target:
+            high, at_high = middle, value
+        else:
+            low = middle
+    return high, at_high

@@ -1,0 +1,171 @@
+"""How many seeds an undecided claim needs: a power analysis on an experiment's pilot runs.
+
+For each claim of an experiment whose verdict is "inconclusive", from the per-seed values of its
+two arms in the experiment's ``summary.json`` (the pilot): arm a's values are changed to carry
+an effect stated in advance (``stats.with_effect``: a relative change of the compared
+statistic, 20% by default, in the claimed direction), and experiments of n seeds per arm are
+simulated by drawing seeds with replacement from the two arms' values and applying the claim's
+own test (its 95% percentile bootstrap interval wholly on the claimed side of its bound,
+``stats.decided_share``; the rules "holds" and "reproduced", whose p-value condition, where a
+claim names one, is not simulated). The power at n is the share of simulated experiments the test
+decides; the seeds needed are the fewest n with the target power (80% by default); the
+false-positive rate at that n is the share decided when both arms are drawn from arm b's values
+(no effect). Only the interval's side is simulated: a "holds" verdict's return condition is
+a separate point condition, reported by the experiment itself (Colas, Sigaud and Oudeyer, 2018,
+"How Many Random Seeds?", for the method).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from safeoc.experiments.engine import STATISTICS
+from safeoc.experiments.stats import decided_share, seeds_for_power, with_effect
+from safeoc.io import write_json, write_text
+
+EFFECT_STATISTICS = ("mean_ratio", "mean_difference", "std_ratio")
+# The verdict rules that decide by the side of the bound the interval lies on. "comparable"
+# (the ratio at least a bound and its interval reaching 1) is an equivalence claim that more
+# seeds do not decide by narrowing the interval; it is reported, not analysed.
+SIDE_RULES = ("holds", "reproduced")
+
+
+@dataclass(frozen=True)
+class PowerSettings:
+    """What the analysis assumes, stated before new runs: the effect (a relative change of the
+    compared statistic), the target power, the most seeds per arm looked at, the simulated
+    experiments per seed count and the bootstrap resamples of each one's interval."""
+
+    effect: float = 0.2
+    power: float = 0.8
+    max_seeds: int = 100
+    experiments: int = 500
+    resamples: int = 1000
+    seed: int = 0
+
+    def check(self) -> None:
+        if not 0 < self.effect < 1:
+            raise ValueError(f"--effect must be in (0, 1), got {self.effect}")
+        if not 0 < self.power < 1:
+            raise ValueError(f"--power must be in (0, 1), got {self.power}")
+        if self.max_seeds < 2 or self.experiments < 10 or self.resamples < 100:
+            raise ValueError(
+                "--max-seeds must be >= 2, --experiments >= 10 and --resamples >= 100, got "
+                f"{self.max_seeds}, {self.experiments}, {self.resamples}"
+            )
+
+
+def undecided(exp: Any, summary: dict[str, Any]) -> list[dict[str, Any]]:
+    """Every inconclusive claim of ``summary``, with its task, pair, statistic and the two
+    arms' finite per-seed values of the compared metric."""
+    claims = {c.name: c for c in exp.claims}
+    found = []
+    for task, t in summary["tasks"].items():
+        for pair, c in t["pairs"].items():
+            a, b = pair.split(" vs ")
+            for name, verdict in c.get("verdicts", {}).items():
+                if verdict != "inconclusive":
+                    continue
+                claim = claims[name]
+                metric, statistic, _ = exp.comparisons[claim.comparison]
+                values = [
+                    np.array(t["arms"][arm][metric]["per_seed"], dtype=float) for arm in (a, b)
+                ]
+                found.append(
+                    {
+                        "task": task,
+                        "pair": pair,
+                        "claim": name,
+                        "statistic": statistic,
+                        "side": claim.side,
+                        "bound": claim.bound,
+                        "rule": claim.rule,
+                        "pilot": [v[np.isfinite(v)] for v in values],
+                    }
+                )
+    return found
+
+
+def claim_power(claim: dict[str, Any], settings: PowerSettings) -> dict[str, Any]:
+    """The seeds one undecided claim needs (``seeds_for_power``), the power at them and at the
+    pilot's seeds, and the false-positive rate at the seeds needed (or at ``max_seeds``)."""
+    a, b = claim["pilot"]
+    row = {k: claim[k] for k in ("task", "pair", "claim", "statistic", "side", "bound")}
+    row["pilot_seeds"] = [len(a), len(b)]
+    if claim["rule"] not in SIDE_RULES:
+        return row | {"seeds_needed": None, "why": f"the {claim['rule']} rule is not analysed"}
+    if claim["statistic"] not in EFFECT_STATISTICS or min(len(a), len(b)) < 2:
+        return row | {"seeds_needed": None, "why": "no effect size for this statistic or pilot"}
+    function = STATISTICS[claim["statistic"]][0]
+    shifted = with_effect(a, b, claim["statistic"], claim["side"], settings.effect)
+    s = settings
+
+    def share(x: np.ndarray, n: int) -> float:
+        return decided_share(
+            x, b, n, function, claim["side"], claim["bound"], s.experiments, s.resamples, s.seed
+        )
+
+    needed, power = seeds_for_power(lambda n: share(shifted, n), s.power, s.max_seeds)
+    at = needed if needed is not None else s.max_seeds
+    return row | {
+        "seeds_needed": needed,
+        "power_at_needed": power,
+        "power_at_pilot": share(shifted, min(len(a), len(b))),
+        "false_positive_rate": share(b, at),
+        "false_positive_at": at,
+    }
+
+
+def power_analysis(exp: Any, out: Path, settings: PowerSettings) -> dict[str, Any]:
+    """The analysis of every undecided claim of the experiment whose report is in ``out``
+    (``summary.json``); written to ``out/power.json`` and ``out/power.md``."""
+    settings.check()
+    path = out / "summary.json"
+    if not path.is_file():
+        raise ValueError(f"{out} holds no summary.json: run safeoc reproduce {exp.name} first")
+    summary = json.loads(path.read_text())
+    rows = [claim_power(c, settings) for c in undecided(exp, summary)]
+    result = {"experiment": exp.name, "settings": asdict(settings), "claims": rows}
+    write_json(out / "power.json", result)
+    write_text(out / "power.md", power_markdown(exp.name, settings, rows))
+    return result
+
+
+def power_markdown(name: str, settings: PowerSettings, rows: list[dict[str, Any]]) -> str:
+    """The analysis as a report: the assumptions, then one table row per undecided claim."""
+    s = settings
+    lines = [
+        f"# Power analysis of {name}'s undecided claims",
+        "",
+        f"Effect stated in advance: a {s.effect:.0%} change of the compared statistic in the "
+        f"claimed direction; target power {s.power:.0%}; each seed count judged by "
+        f"{s.experiments} simulated experiments, each interval from {s.resamples} bootstrap "
+        f"resamples (seed {s.seed}); at most {s.max_seeds} seeds per arm "
+        "(`safeoc power`, docs/experiments.md).",
+        "",
+        "| task | pair | claim | pilot seeds (a, b) | power at the pilot's seeds | seeds per arm "
+        "needed | power there | false-positive rate there |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        if "why" in r:
+            lines.append(
+                f"| {r['task']} | {r['pair']} | {r['claim']} | - | - | {r['why']} | - | - |"
+            )
+            continue
+        needed = r["seeds_needed"]
+        need_text = str(needed) if needed is not None else f"more than {s.max_seeds}"
+        lines.append(
+            f"| {r['task']} | {r['pair']} | {r['claim']} | {r['pilot_seeds'][0]}, "
+            f"{r['pilot_seeds'][1]} | {r['power_at_pilot']:.2f} | {need_text} | "
+            f"{r['power_at_needed']:.2f} | {r['false_positive_rate']:.3f} "
+            f"(at {r['false_positive_at']}) |"
+        )
+    if not rows:
+        lines.append("| - | - | no undecided claim | - | - | - | - | - |")
+    return "\n".join(lines) + "\n"

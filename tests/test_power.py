@@ -1,0 +1,122 @@
+"""The power analysis (``safeoc power``): against Welch's closed form on normal data, a case
+solved by hand, and the command on a committed experiment's summary."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from safeoc.cli import main
+from safeoc.experiments.stats import (
+    decided_share,
+    mean_ratio,
+    sample_std,
+    seeds_for_power,
+    std_ratio,
+    with_effect,
+)
+
+ROOT = Path(__file__).parents[1]
+
+
+def difference(x: np.ndarray, y: np.ndarray, axis: int = -1) -> np.ndarray:
+    return np.mean(x, axis) - np.mean(y, axis)
+
+
+def test_the_power_of_the_bootstrap_test_is_welchs_on_normal_data() -> None:
+    # Two arms N(10, 2^2), arm a shifted by -1 (10% of arm b's mean): Welch's test (normal
+    # approximation) has 80% power at n = 2 (z_0.975 + z_0.8)^2 sigma^2 / delta^2 = 62.8 seeds
+    # per arm; the simulated test with n = 63 must be within sampling error of it (800
+    # experiments: a standard error of 0.014), and its false-positive rate near 2.5%.
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(10, 2, 4000), rng.normal(10, 2, 4000)
+    shifted = with_effect(a, b, "mean_difference", "below", 0.1)
+    assert shifted.mean() - b.mean() == pytest.approx(-0.1 * abs(b.mean()))
+    n = 2 * (stats.norm.ppf(0.975) + stats.norm.ppf(0.8)) ** 2 * 4 / (0.1 * b.mean()) ** 2
+    assert 61 < n < 65
+    power = decided_share(shifted, b, round(n), difference, "below", 0.0, 800, 500, 0)
+    assert 0.74 <= power <= 0.86, power
+    false_positives = decided_share(b, b, round(n), difference, "below", 0.0, 800, 500, 1)
+    assert 0.005 <= false_positives <= 0.042, false_positives
+    # Half the seeds: Welch's power 1 - Phi(1.96 - delta / (sigma sqrt(2 / n))) = 0.51.
+    half = decided_share(shifted, b, round(n / 2), difference, "below", 0.0, 800, 500, 2)
+    assert abs(half - 0.51) < 0.07, half
+
+
+def test_a_case_solved_by_hand() -> None:
+    # Arms without spread: arm a at 8, arm b at 10. Every interval of the mean ratio is the
+    # point 0.8 (below 1: decided in every experiment, so 2 seeds suffice); drawn from arm b
+    # alone it is the point 1 (never below 1: no false positives).
+    a, b = np.full(6, 8.0), np.full(6, 10.0)
+    shifted = with_effect(a, b, "mean_ratio", "below", 0.2)
+    np.testing.assert_allclose(shifted, 8.0)
+    assert decided_share(shifted, b, 2, mean_ratio, "below", 1.0, 50, 200, 0) == 1.0
+    assert decided_share(b, b, 30, mean_ratio, "below", 1.0, 50, 200, 0) == 0.0
+    assert decided_share(shifted, b, 5, mean_ratio, "above", 1.0, 50, 200, 0) == 0.0
+    power_at = lambda n: decided_share(shifted, b, n, mean_ratio, "below", 1.0, 50, 200, 0)  # noqa: E731
+    assert seeds_for_power(power_at, 0.8, 40) == (2, 1.0)
+
+
+def test_the_fewest_seeds_with_the_power_are_found() -> None:
+    assert seeds_for_power(lambda n: n / 100, 0.8, 100) == (80, 0.8)
+    assert seeds_for_power(lambda n: n / 100, 0.8, 50) == (None, 0.5)
+    assert seeds_for_power(lambda n: 0.9, 0.8, 30) == (2, 0.9)
+
+
+def test_the_effect_changes_arm_as_statistic_by_the_stated_amount() -> None:
+    rng = np.random.default_rng(0)
+    a, b = rng.gamma(2.0, 3.0, 40), rng.gamma(2.0, 5.0, 40)
+    assert mean_ratio(with_effect(a, b, "mean_ratio", "below", 0.2), b) == pytest.approx(0.8)
+    assert mean_ratio(with_effect(a, b, "mean_ratio", "above", 0.3), b) == pytest.approx(1.3)
+    spread = with_effect(a, b, "std_ratio", "below", 0.25)
+    assert std_ratio(spread, b) == pytest.approx(0.75)
+    assert spread.mean() == pytest.approx(a.mean())
+    assert sample_std(spread) == pytest.approx(0.75 * sample_std(b))
+    with pytest.raises(ValueError, match="no effect size"):
+        with_effect(a, b, "first_mean", "below", 0.2)
+
+
+def test_the_command_analyses_a_committed_experiments_undecided_claims(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    shutil.copy(ROOT / "results" / "fourrooms_deep" / "summary.json", tmp_path)
+    args = ["power", "fourrooms_deep", "--out", str(tmp_path), "--experiments", "20"]
+    assert main([*args, "--resamples", "100", "--max-seeds", "8"]) == 0
+    said = capsys.readouterr().out
+    result = json.loads((tmp_path / "power.json").read_text())
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    inconclusive = [
+        (task, pair, claim)
+        for task, t in summary["tasks"].items()
+        for pair, c in t["pairs"].items()
+        for claim, verdict in c["verdicts"].items()
+        if verdict == "inconclusive"
+    ]
+    assert [(r["task"], r["pair"], r["claim"]) for r in result["claims"]] == inconclusive
+    assert result["settings"]["effect"] == 0.2 and (tmp_path / "power.md").is_file()
+    for r in result["claims"]:
+        assert r["claim"] in said
+        if r.get("why") is None:
+            assert r["pilot_seeds"] == [20, 20] and 0 <= r["false_positive_rate"] <= 1
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--effect", "1.5"], "--effect must be in (0, 1), got 1.5"),
+        (["--max-seeds", "1"], "--max-seeds must be >= 2"),
+        ([], "holds no summary.json"),
+    ],
+)
+def test_bad_power_options_are_refused_in_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str], message: str
+) -> None:
+    assert main(["power", "fourrooms_deep", "--out", str(tmp_path), *extra]) != 0
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "power.json").exists()
