@@ -100,7 +100,7 @@ def test_the_command_analyses_a_committed_experiments_undecided_claims(
     assert [(r["task"], r["pair"], r["claim"]) for r in result["claims"]] == inconclusive
     assert result["settings"]["effect"] == 0.2 and (tmp_path / "power.md").is_file()
     for r in result["claims"]:
-        assert r["claim"] in said
+        assert r["claim"] in said and r.get("why", r.get("reading")) in said
         if r.get("why") is None:
             assert r["pilot_seeds"] == [20, 20] and 0 <= r["false_positive_rate"] <= 1
 
@@ -120,3 +120,12 @@ def test_bad_power_options_are_refused_in_one_line(
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1, err
     assert not (tmp_path / "power.json").exists()
+
+
+def test_each_claims_reading_follows_from_its_power() -> None:
+    from safeoc.experiments.power import PowerSettings, reading
+
+    s = PowerSettings(effect=0.2, power=0.8, max_seeds=50)
+    assert reading(0.85, 4, s) == "the pilot had the power for a 20% effect: any effect is smaller"
+    assert reading(0.3, 30, s) == "undecidable below 30 seeds per arm"
+    assert reading(0.3, None, s) == "undecidable with up to 50 seeds per arm"

@@ -745,10 +745,7 @@ def power_cmd(
     except (ExperimentError, ValueError) as err:
         raise UserError(str(err)) from None
     for r in result["claims"]:
-        needed = r.get("seeds_needed")
-        text = r.get("why") or (
-            f"{needed} seeds per arm" if needed is not None else f"more than {max_seeds} seeds"
-        )
+        text = r.get("why") or r["reading"]
         typer.echo(f"{r['task']} {r['pair']}: {r['claim']}: {text}")
     typer.echo(f"wrote {folder}/power.md and power.json")
 

@@ -112,13 +112,25 @@ def claim_power(claim: dict[str, Any], settings: PowerSettings) -> dict[str, Any
 
     needed, power = seeds_for_power(lambda n: share(shifted, n), s.power, s.max_seeds)
     at = needed if needed is not None else s.max_seeds
+    pilot = share(shifted, min(len(a), len(b)))
     return row | {
         "seeds_needed": needed,
         "power_at_needed": power,
-        "power_at_pilot": share(shifted, min(len(a), len(b))),
+        "power_at_pilot": pilot,
         "false_positive_rate": share(b, at),
         "false_positive_at": at,
+        "reading": reading(pilot, needed, s),
     }
+
+
+def reading(pilot_power: float, needed: int | None, s: PowerSettings) -> str:
+    """What an undecided claim's analysis says: the pilot had the power for the stated effect
+    (so any effect is smaller), or the seeds per arm below which the claim stays undecidable."""
+    if pilot_power >= s.power:
+        return f"the pilot had the power for a {s.effect:.0%} effect: any effect is smaller"
+    if needed is None:
+        return f"undecidable with up to {s.max_seeds} seeds per arm"
+    return f"undecidable below {needed} seeds per arm"
 
 
 def power_analysis(exp: Any, out: Path, settings: PowerSettings) -> dict[str, Any]:
@@ -149,23 +161,21 @@ def power_markdown(name: str, settings: PowerSettings, rows: list[dict[str, Any]
         "(`safeoc power`, docs/experiments.md).",
         "",
         "| task | pair | claim | pilot seeds (a, b) | power at the pilot's seeds | seeds per arm "
-        "needed | power there | false-positive rate there |",
-        "|---|---|---|---|---|---|---|---|",
+        "needed | power there | false-positive rate there | reading |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
+        head = f"| {r['task']} | {r['pair']} | {r['claim']} |"
         if "why" in r:
-            lines.append(
-                f"| {r['task']} | {r['pair']} | {r['claim']} | - | - | {r['why']} | - | - |"
-            )
+            lines.append(f"{head} - | - | - | - | - | {r['why']} |")
             continue
         needed = r["seeds_needed"]
         need_text = str(needed) if needed is not None else f"more than {s.max_seeds}"
         lines.append(
-            f"| {r['task']} | {r['pair']} | {r['claim']} | {r['pilot_seeds'][0]}, "
-            f"{r['pilot_seeds'][1]} | {r['power_at_pilot']:.2f} | {need_text} | "
-            f"{r['power_at_needed']:.2f} | {r['false_positive_rate']:.3f} "
-            f"(at {r['false_positive_at']}) |"
+            f"{head} {r['pilot_seeds'][0]}, {r['pilot_seeds'][1]} | {r['power_at_pilot']:.2f} | "
+            f"{need_text} | {r['power_at_needed']:.2f} | {r['false_positive_rate']:.3f} "
+            f"(at {r['false_positive_at']}) | {r['reading']} |"
         )
     if not rows:
-        lines.append("| - | - | no undecided claim | - | - | - | - | - |")
+        lines.append("| - | - | no undecided claim | - | - | - | - | - | - |")
     return "\n".join(lines) + "\n"
