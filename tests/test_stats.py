@@ -51,3 +51,48 @@ def test_the_ratios_and_spreads_against_hand_computed_values() -> None:
     values = np.array([400.0, 1.0, 300.0, 2.0, 200.0, 3.0, 100.0, 4.0])
     assert iqm(values) == pytest.approx(76.75)
     assert iqm_stat(np.stack([values, values + 1.0]), axis=-1) == pytest.approx([76.75, 77.75])
+
+
+# -- aggregates across tasks ---------------------------------------------------------------------
+
+
+def test_the_interquartile_mean_across_tasks_pools_every_run() -> None:
+    from safeoc.experiments.stats import iqm_across_tasks
+
+    # 1..8 pooled: the middle half is 3, 4, 5, 6.
+    assert iqm_across_tasks([np.array([1.0, 8.0, 2.0, 7.0]), np.array([3.0, 6.0, 4.0, 5.0])]) == 4.5
+
+
+def test_the_probability_of_improvement_solved_by_hand() -> None:
+    from safeoc.experiments.stats import probability_of_improvement
+
+    # Task 1: x = 1, 2, 3 against y = 2, 2: pairs 0, 0, 1/2, 1/2, 1, 1 -> 1/2. Task 2: x = 5
+    # against y = 1, 9: 1 and 0 -> 1/2. Task 3: x = 4 against y = 3: 1. Mean over tasks: 2/3.
+    x = [np.array([1.0, 2.0, 3.0]), np.array([5.0]), np.array([4.0])]
+    y = [np.array([2.0, 2.0]), np.array([1.0, 9.0]), np.array([3.0])]
+    assert probability_of_improvement(x, y) == pytest.approx(2 / 3)
+    assert probability_of_improvement(y, x) == pytest.approx(1 / 3)
+
+
+def test_the_stratified_bootstrap_resamples_within_each_task() -> None:
+    from safeoc.experiments.stats import iqm_across_tasks, stratified_interval
+
+    # Task 1's runs all score 0, task 2's all 1: resampling within tasks keeps four of each,
+    # so every resample's IQM is the same (an unstratified bootstrap would move it).
+    tasks = [np.zeros(4), np.ones(4)]
+    low, high = stratified_interval([tasks], iqm_across_tasks, 200, 0)
+    assert low == high == iqm_across_tasks(tasks) == 0.5
+    # With spread, the interval holds the estimate and has width.
+    rng = np.random.default_rng(3)
+    spread = [rng.normal(0, 1, 10), rng.normal(2, 1, 10)]
+    low, high = stratified_interval([spread], iqm_across_tasks, 500, 0)
+    assert low < iqm_across_tasks(spread) < high
+
+
+def test_the_performance_profile_counts_runs_above_each_threshold() -> None:
+    from safeoc.experiments.stats import performance_profile
+
+    scores = [np.array([0.1, 0.5]), np.array([0.9, 1.5])]
+    np.testing.assert_allclose(
+        performance_profile(scores, np.array([0.0, 0.5, 1.0, 2.0])), [1, 0.5, 0.25, 0]
+    )

@@ -174,3 +174,50 @@ def seeds_for_power(
         else:
             low = middle
     return high, at_high
+
+
+# -- aggregates across tasks (Agarwal et al., 2021: rliable's definitions) -----------------------
+
+
+def iqm_across_tasks(scores: list[np.ndarray]) -> float:
+    """The interquartile mean of every run's score of every task, pooled (``scores``: one array
+    of per-run scores per task): rliable's IQM of a (runs x tasks) score matrix."""
+    return iqm(np.concatenate([np.asarray(s, dtype=float) for s in scores]))
+
+
+def probability_of_improvement(x: list[np.ndarray], y: list[np.ndarray]) -> float:
+    """P(X > Y) averaged over tasks: per task, over every pair of a run of x and a run of y,
+    1 where x's score is larger, 1/2 where they tie (the Mann-Whitney U over n m), then the
+    mean over tasks; rliable's ``probability_of_improvement``."""
+    per_task = []
+    for xt, yt in zip(x, y, strict=True):
+        xt, yt = np.asarray(xt, dtype=float)[:, None], np.asarray(yt, dtype=float)[None, :]
+        per_task.append(float(np.mean((xt > yt) + 0.5 * (xt == yt))))
+    return float(np.mean(per_task))
+
+
+def stratified_interval(
+    groups: list[list[np.ndarray]],
+    statistic: Callable[..., float],
+    resamples: int,
+    seed: int,
+) -> tuple[float, float]:
+    """95% percentile interval of ``statistic(*groups)`` by the stratified bootstrap: each
+    group (an algorithm: one array of per-run scores per task) has its runs resampled within
+    each task, independently, ``resamples`` times."""
+    rng = np.random.default_rng(seed)
+    values = np.empty(resamples)
+    arrays = [[np.asarray(t, dtype=float) for t in group] for group in groups]
+    for k in range(resamples):
+        drawn = [[t[rng.integers(len(t), size=len(t))] for t in group] for group in arrays]
+        values[k] = statistic(*drawn)
+    low, high = np.percentile(values, [2.5, 97.5])
+    return float(low), float(high)
+
+
+def performance_profile(scores: list[np.ndarray], taus: np.ndarray) -> np.ndarray:
+    """The share of all runs of all tasks whose score exceeds each threshold of ``taus``: the
+    run-score distribution of rliable's performance profiles (every task weighted by its runs,
+    equal when every task has the same number)."""
+    pooled = np.concatenate([np.asarray(s, dtype=float) for s in scores])
+    return np.mean(pooled[None, :] > np.asarray(taus, dtype=float)[:, None], axis=1)
