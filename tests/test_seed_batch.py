@@ -32,6 +32,7 @@ TASKS = {
     "box": dict(env="Pendulum-v1", psi=0.1, max_grad_norm=0.05),
     "discrete": dict(env="safeoc/FrozenFourRooms-v0", n_options=4, psi=0.3, normalize_obs=False),
     "image": dict(env="MinAtar/Breakout-v1", n_options=2, psi=0.1),  # the CNN trunks
+    "ppo": dict(env="CartPole-v1", n_options=1, psi=0.0),  # PPO: one option, no penalty
 }
 
 
