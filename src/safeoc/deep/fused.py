@@ -424,7 +424,7 @@ class SeedAxisUpdate:
     so each agent's network and Adam state stay its own (checkpoints, acting).
 
     Eager only: compiled, this graph ran slower than the seeds' own compiled updates one after
-    another (torch.compile of the vmapped gradient, 0.27x on the four rooms; benchmarks/
+    another (torch.compile of the vmapped gradient, 0.3-0.8x on three tasks; benchmarks/
     RESULTS.md), so a compiled batch uses those (``seeds.SeedBatch``)."""
 
     def __init__(self, updates: list[FusedAdamUpdate]) -> None:
