@@ -225,12 +225,14 @@ def serve(env_id: str, fd: int, env_kwargs_json: str = "{}") -> None:
     ``fd`` (``python -c "from safeoc.deep.envs import serve; serve(ENV_ID, FD, KWARGS)"``)."""
     pipe = Connection(fd)
     env = make_env(env_id, json.loads(env_kwargs_json))
+    lean = False
     try:
         while True:
             command, arg = pipe.recv()
             if command == "step":
                 pipe.send(step_and_reset(env, arg))
-                env = without_step_checks(env)
+                if not lean:  # checked at the first reset and step: the checks go
+                    env, lean = without_step_checks(env), True
             elif command == "reset":
                 pipe.send(env.reset(seed=arg)[0])
             elif command == "snapshot":
@@ -294,7 +296,8 @@ class SubprocessEnvBatch:
     def step(self, actions: np.ndarray) -> Step:
         self.send("step", list(actions[1:]))
         o, r, te, tr, last = step_and_reset(self.local.envs[0], actions[0])
-        self.local.envs[0] = without_step_checks(self.local.envs[0])
+        if not self.local.lean:
+            self.local.envs[0], self.local.lean = without_step_checks(self.local.envs[0]), True
         shape = self.single_observation_space.shape or ()
         return gather(len(self.pipes) + 1, shape, [(o, r, te, tr, last), *self.answers()])
 
