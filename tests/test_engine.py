@@ -24,6 +24,7 @@ from safeoc.runs import RunFolder
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMITTED = ("mujoco", "risky_mujoco", "minatar")
+FOUR_ROOMS = ("fourrooms_deep",)  # written by the engine from the start: nothing "before" it
 STUDIES = ("critic_study", "critic_loss_study")
 BEFORE = ROOT / "tests" / "data" / "summary_numbers_before.json.gz"
 FILED = ("arm_checks", "arm_rechecks", "critic_calibration.json", "provenance.json")
@@ -37,8 +38,11 @@ def rebuilt(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, d
     """Each committed experiment's report rebuilt by the engine from its committed run folders
     (linked, not copied) and filed checks, into a fresh folder."""
     found = {}
-    for name in COMMITTED + STUDIES:
+    for name in COMMITTED + FOUR_ROOMS + STUDIES:
         committed, out = ROOT / "results" / name, tmp_path_factory.mktemp(name)
+        tabular = out.parent / "fourrooms"  # the tabular report the four-rooms ones stand beside
+        if not tabular.exists():
+            tabular.symlink_to(ROOT / "results" / "fourrooms")
         for folder in ("runs", "tuning"):
             if (committed / folder).is_dir():
                 (out / folder).symlink_to(committed / folder)
@@ -95,7 +99,7 @@ def test_every_number_and_verdict_of_the_reports_before_the_engine_is_kept(
     )
 
 
-@pytest.mark.parametrize("name", COMMITTED + STUDIES)
+@pytest.mark.parametrize("name", COMMITTED + FOUR_ROOMS + STUDIES)
 def test_report_only_rebuilds_the_committed_report_byte_for_byte(
     rebuilt: dict[str, tuple[Path, dict[str, Any]]], name: str
 ) -> None:
@@ -104,7 +108,7 @@ def test_report_only_rebuilds_the_committed_report_byte_for_byte(
         assert (out / file).read_bytes() == (ROOT / "results" / name / file).read_bytes(), file
 
 
-@pytest.mark.parametrize("name", COMMITTED)
+@pytest.mark.parametrize("name", COMMITTED + FOUR_ROOMS)
 def test_the_plan_is_exactly_the_committed_runs(
     rebuilt: dict[str, tuple[Path, dict[str, Any]]], name: str
 ) -> None:
@@ -781,7 +785,7 @@ def test_the_tabular_four_rooms_claims_stand_beside_the_deep_ones(tmp_path: Path
     row = f"{exact['ratio_safe_over_oc']:.3f} [{low:.3f}, {high:.3f}] | True |"
     assert row in text and text.count("| True |") == len(claims)
     assert "not beside" in "\n".join(
-        engine.tabular_fourrooms_lines(engine.read_tabular_fourrooms(tmp_path))
+        engine.tabular_fourrooms_lines(engine.read_tabular_fourrooms(tmp_path / "deep"))
     )
 
 

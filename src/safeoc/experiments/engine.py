@@ -32,7 +32,7 @@ import numpy as np
 import tomllib
 from scipy import stats
 
-from safeoc.experiments import arm_check
+from safeoc.experiments import aggregates, arm_check
 from safeoc.experiments.arm_check import number
 from safeoc.experiments.stats import (
     bootstrap_interval,
@@ -1097,6 +1097,8 @@ def summarise(exp: Experiment, out: Path) -> dict[str, Any]:
     summary |= {"tuning": tuning, "psi_rule": rule}
     summary["psi_sweep"] = sweep_summary(exp, runs)
     summary["tasks"] = {t: task_summary(exp, runs, t, k, psi) for k, t in enumerate(exp.tasks)}
+    if exp.pairs:
+        summary["aggregates"] = aggregates.summarise_aggregates(exp, summary)
     summary["runs_finished"], summary["runs_planned"] = run_count(exp, out, runs, psi)
     summary["unplanned"] = unplanned(exp, runs, psi)
     summary["checks"] = [check_rows(exp, out, check, runs, psi) for check in exp.checks]
@@ -1208,10 +1210,15 @@ def cell(g: dict[str, Any], column_name: str) -> str:
     return number(m[stat], digits)
 
 
+def metric_label(metric: str) -> str:
+    """A run metric in words: "per-episode std"."""
+    return RUN_METRICS[metric][0]
+
+
 def column_label(spec: str) -> str:
     """A column "metric:stat" in words: "final return: std over seeds"."""
     metric, _, stat = spec.partition(":")
-    return RUN_METRICS[metric][0] + COLUMN_STATS[stat]
+    return metric_label(metric) + COLUMN_STATS[stat]
 
 
 def table_lines(exp: Experiment, rows: list[tuple[str, dict[str, Any]]]) -> list[str]:
@@ -1450,6 +1457,9 @@ def render_report(exp: Experiment, summary: dict[str, Any], provenance: str) -> 
     for section in exp.sections:
         lines += SECTIONS[section][1](summary.get(section))
     lines += check_lines(exp, summary)
+    lines += aggregates.aggregate_lines(
+        exp, summary.get("aggregates", {}), metric_label, aggregates.has_profiles(exp, summary)
+    )
     lines += closing_lines(exp, summary)
     return "\n".join(lines)
 
@@ -1483,6 +1493,8 @@ def save_figures(exp: Experiment, out: Path, summary: dict[str, Any]) -> None:
         fourrooms_figures(exp, out, summary)
     if "point_fourrooms" in exp.figures:
         point_fourrooms_figures(exp, out, summary)
+    if exp.pairs and aggregates.has_profiles(exp, summary):
+        aggregates.save_profiles(exp, summary, out / aggregates.PROFILE_FIGURE, metric_label)
     if "arms_risk_return" in exp.figures and any(t["arms"] for t in summary["tasks"].values()):
         plots.save_arms_risk_return(
             out / ARMS_FIGURE, {k: t["arms"] for k, t in summary["tasks"].items()}

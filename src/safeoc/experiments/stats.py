@@ -177,40 +177,54 @@ def seeds_for_power(
 
 
 # -- aggregates across tasks (Agarwal et al., 2021: rliable's definitions) -----------------------
+# Each function takes one array of per-run scores per task; an array may carry leading axes (the
+# stratified bootstrap's resamples), the runs being the last axis.
 
 
-def iqm_across_tasks(scores: list[np.ndarray]) -> float:
-    """The interquartile mean of every run's score of every task, pooled (``scores``: one array
-    of per-run scores per task): rliable's IQM of a (runs x tasks) score matrix."""
-    return iqm(np.concatenate([np.asarray(s, dtype=float) for s in scores]))
+def iqm_across_tasks(scores: list[np.ndarray]) -> Any:
+    """The interquartile mean of every run's score of every task, pooled: rliable's IQM of a
+    (runs x tasks) score matrix, ``scipy.stats.trim_mean(scores, 0.25)`` over all of it."""
+    pooled = np.concatenate([np.asarray(s, dtype=float) for s in scores], axis=-1)
+    return stats.trim_mean(pooled, 0.25, axis=-1)[()]
 
 
-def probability_of_improvement(x: list[np.ndarray], y: list[np.ndarray]) -> float:
+def probability_of_improvement(x: list[np.ndarray], y: list[np.ndarray]) -> Any:
     """P(X > Y) averaged over tasks: per task, over every pair of a run of x and a run of y,
     1 where x's score is larger, 1/2 where they tie (the Mann-Whitney U over n m), then the
     mean over tasks; rliable's ``probability_of_improvement``."""
     per_task = []
     for xt, yt in zip(x, y, strict=True):
-        xt, yt = np.asarray(xt, dtype=float)[:, None], np.asarray(yt, dtype=float)[None, :]
-        per_task.append(float(np.mean((xt > yt) + 0.5 * (xt == yt))))
-    return float(np.mean(per_task))
+        xt = np.asarray(xt, dtype=float)[..., :, None]
+        yt = np.asarray(yt, dtype=float)[..., None, :]
+        per_task.append(np.mean((xt > yt) + 0.5 * (xt == yt), axis=(-2, -1)))
+    return np.mean(per_task, axis=0)[()]
+
+
+def stratified_draws(
+    groups: list[list[np.ndarray]], resamples: int, rng: np.random.Generator
+) -> list[list[np.ndarray]]:
+    """``resamples`` stratified bootstrap samples of each group (an algorithm: one array of
+    per-run scores per task): each task's runs drawn with replacement within that task,
+    independently per group and task; each array (resamples, runs)."""
+    out = []
+    for group in groups:
+        drawn = []
+        for task in group:
+            task = np.asarray(task, dtype=float)
+            drawn.append(task[rng.integers(len(task), size=(resamples, len(task)))])
+        out.append(drawn)
+    return out
 
 
 def stratified_interval(
     groups: list[list[np.ndarray]],
-    statistic: Callable[..., float],
+    statistic: Callable[..., Any],
     resamples: int,
     seed: int,
 ) -> tuple[float, float]:
-    """95% percentile interval of ``statistic(*groups)`` by the stratified bootstrap: each
-    group (an algorithm: one array of per-run scores per task) has its runs resampled within
-    each task, independently, ``resamples`` times."""
-    rng = np.random.default_rng(seed)
-    values = np.empty(resamples)
-    arrays = [[np.asarray(t, dtype=float) for t in group] for group in groups]
-    for k in range(resamples):
-        drawn = [[t[rng.integers(len(t), size=len(t))] for t in group] for group in arrays]
-        values[k] = statistic(*drawn)
+    """95% percentile interval of ``statistic(*groups)`` by the stratified bootstrap
+    (``stratified_draws``; ``statistic`` maps arrays (resamples, runs) to (resamples,))."""
+    values = statistic(*stratified_draws(groups, resamples, np.random.default_rng(seed)))
     low, high = np.percentile(values, [2.5, 97.5])
     return float(low), float(high)
 
@@ -218,6 +232,16 @@ def stratified_interval(
 def performance_profile(scores: list[np.ndarray], taus: np.ndarray) -> np.ndarray:
     """The share of all runs of all tasks whose score exceeds each threshold of ``taus``: the
     run-score distribution of rliable's performance profiles (every task weighted by its runs,
-    equal when every task has the same number)."""
-    pooled = np.concatenate([np.asarray(s, dtype=float) for s in scores])
-    return np.mean(pooled[None, :] > np.asarray(taus, dtype=float)[:, None], axis=1)
+    equal when every task has the same number); leading axes of the scores are kept."""
+    pooled = np.concatenate([np.asarray(s, dtype=float) for s in scores], axis=-1)
+    taus = np.asarray(taus, dtype=float)
+    return np.mean(pooled[..., None, :] > taus[:, None], axis=-1)
+
+
+def profile_band(
+    scores: list[np.ndarray], taus: np.ndarray, resamples: int, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """95% stratified bootstrap band of ``performance_profile`` at every threshold."""
+    (drawn,) = stratified_draws([scores], resamples, np.random.default_rng(seed))
+    low, high = np.percentile(performance_profile(drawn, taus), [2.5, 97.5], axis=0)
+    return low, high

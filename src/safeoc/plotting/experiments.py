@@ -140,3 +140,31 @@ def arms_risk_return_figure(tasks: dict[str, dict[str, Any]]) -> Any:
 def save_arms_risk_return(path: Path, tasks: dict[str, dict[str, Any]]) -> Path:
     """``arms_risk_return_figure`` written to ``path``."""
     return save_png(arms_risk_return_figure(tasks), path)
+
+
+def save_performance_profiles(
+    path: Path,
+    panels: dict[str, tuple[str, np.ndarray, dict[str, tuple[np.ndarray, ...]]]],
+    reference: str,
+    label: Callable[[str], str] = str,
+) -> Path:
+    """One panel per metric (``panels``: metric -> (which is better, thresholds, arm ->
+    (profile, band low, band high))): each arm's share of runs above each threshold."""
+    n = len(panels)
+    cols = min(n, 2)
+    rows = -(-n // cols)
+    fig, grid = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.4 * rows), dpi=100, squeeze=False)
+    axes = grid.ravel()
+    for ax in axes[n:]:
+        ax.set_visible(False)
+    for ax, (metric, (better, taus, curves)) in zip(axes, panels.items(), strict=False):
+        for k, (arm, (profile, low, high)) in enumerate(curves.items()):
+            ax.plot(taus, profile, color=colour(arm, k), lw=1.2, label=arm)
+            ax.fill_between(taus, low, high, color=colour(arm, k), alpha=0.2, lw=0)
+        ax.axvline(1.0, color="grey", lw=0.6, ls=":")
+        ax.set_xlabel(f"score (1 = {reference}'s mean per task)")
+        ax.set_title(f"{label(metric)} ({better} is better)", fontsize=9)
+        ax.set_ylabel("share of runs with score > threshold")
+    axes[0].legend(frameon=False, fontsize=8)
+    fig.tight_layout()
+    return save_png(fig, path)
