@@ -414,6 +414,44 @@ def test_a_folder_outside_the_plan_is_named_not_counted(
     )
 
 
+def test_an_arm_may_have_more_seeds_on_one_task(
+    small: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import safeoc.experiments.sweeps as sweeps
+
+    text = small.read_text().replace(
+        "[arms.PPOC]\nn_options = 2\n",
+        '[arms.PPOC]\nn_options = 2\nseeds = { "Acrobot-v1" = 5 }\n',
+    )
+    text = text.replace("[arms.Safe]\n", '[arms.Safe]\nseeds = { "Acrobot-v1" = 5 }\n')
+    small.write_text(text)
+    exp = load_experiment(str(small))
+    assert exp.arms["PPOC"].seeds_on("Acrobot-v1") == 5
+    assert exp.arms["PPOC"].seeds_on("CartPole-v1") == 3
+    monkeypatch.setattr(sweeps, "run_sweep", fake_sweeps([], [-1]))
+    monkeypatch.setattr("safeoc.experiments.arm_check.check_arms", lambda *a, **k: [])
+    out = tmp_path / "o"
+    summary = reproduce(exp, out, echo=lambda line: None)
+    plan = {}
+    for run in engine.planned(exp, engine.psi_used(summary["psi_rule"])):
+        if run.psi == 0.0 or run.arm == "Safe":
+            plan.setdefault((run.arm, run.task), []).append(run.seed)
+    assert plan[("PPOC", "Acrobot-v1")] == [0, 1, 2, 3, 4]
+    assert plan[("PPOC", "CartPole-v1")][-1] == 2
+    assert plan[("Safe", "Acrobot-v1")] == [0, 1, 2, 3, 4]
+    for task, n in (("Acrobot-v1", 5), ("CartPole-v1", 3)):
+        t = summary["tasks"][task]
+        assert t["arms"]["Safe"]["seeds"] == list(range(n))
+        assert "verdicts" in t["pairs"]["Safe vs PPOC"]
+    assert "on 3 (5 on Acrobot-v1) seeds" in (out / "report.md").read_text()
+    small.write_text(text.replace('"Acrobot-v1" = 5', '"Pendulum-v1" = 5', 1))
+    with pytest.raises(ExperimentError, match=r"seeds names tasks \['Pendulum-v1'\]"):
+        load_experiment(str(small))
+    small.write_text(text.replace('"Acrobot-v1" = 5', '"Acrobot-v1" = 0', 1))
+    with pytest.raises(ExperimentError, match="seeds: Acrobot-v1 must be >= 1, got 0"):
+        load_experiment(str(small))
+
+
 # -- verdicts and statistics -------------------------------------------------------------------
 
 

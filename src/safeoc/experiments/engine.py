@@ -233,13 +233,23 @@ VERDICT_RULES = {
 
 @dataclass(frozen=True)
 class Arm:
-    """One arm: the settings it adds to ``[base]``, on ``seeds`` seeds of every task (psi
-    omitted when the psi rule chooses it)."""
+    """One arm: the settings it adds to ``[base]``, on ``seeds`` seeds of every task but those
+    ``seeds_by_task`` names (psi omitted when the psi rule chooses it)."""
 
     name: str
     settings: dict[str, Any]
     seeds: int
     swept: bool
+    seeds_by_task: tuple[tuple[str, int], ...] = ()
+
+    def seeds_on(self, task: str) -> int:
+        """The arm's seeds on ``task``: seeds 0 to this count minus one."""
+        return dict(self.seeds_by_task).get(task, self.seeds)
+
+    def seeds_text(self) -> str:
+        """ "10" or "5 (45 on MinAtar/Breakout-v1)"."""
+        more = ", ".join(f"{n} on {task}" for task, n in self.seeds_by_task)
+        return f"{self.seeds} ({more})" if more else str(self.seeds)
 
 
 @dataclass(frozen=True)
@@ -408,14 +418,29 @@ def only_keys(table: dict[str, Any], allowed: set[str], where: str) -> None:
         raise ExperimentError(f"{where}: unknown keys {unknown} (allowed: {sorted(allowed)})")
 
 
+def read_arm_seeds(table: dict[str, Any], seeds: int, tasks: list[str], spot: str) -> tuple:
+    """An arm's ``seeds``: a count for every task, or a table task -> count (the tasks it does
+    not name keep the experiment's ``seeds``); (count, ((task, count), ...))."""
+    value = table.get("seeds", seeds)
+    if not isinstance(value, dict):
+        return positive(table, "seeds", spot, seeds), ()
+    unknown = sorted(set(value) - set(tasks))
+    if unknown:
+        raise ExperimentError(f"{spot}: seeds names tasks {unknown} that are not in {tasks}")
+    by_task = tuple((task, positive(value, task, f"{spot} seeds")) for task in value)
+    return seeds, by_task
+
+
 def read_arms(data: dict[str, Any], seeds: int, where: str) -> dict[str, Arm]:
     arms = {}
+    tasks = data.get("tasks", [])
     for name, table in need(data, "arms", dict, where).items():
         spot = f"{where} [arms.{name!r}]"
         if not isinstance(table, dict):
             raise ExperimentError(f"{spot} must be a table")
         settings = {k: v for k, v in table.items() if k != "seeds"}
-        arms[name] = Arm(name, settings, positive(table, "seeds", spot, seeds), "psi" not in table)
+        count, by_task = read_arm_seeds(table, seeds, list(tasks), spot)
+        arms[name] = Arm(name, settings, count, "psi" not in table, by_task)
     if not arms:
         raise ExperimentError(f"{where}: [arms] is empty")
     return arms
@@ -618,7 +643,7 @@ def check_consistency(exp: Experiment, where: str) -> None:
         if set(rule.trained_with) - set(swept):
             raise ExperimentError(f"{where}: trained_with must name swept arms {swept}")
         if rule.first_seed == 0 and rule.seeds > min(
-            exp.arms[a].seeds for a in [rule.baseline, *swept]
+            exp.arms[a].seeds_on(rule.task) for a in [rule.baseline, *swept]
         ):
             raise ExperimentError(f"{where}: [psi_rule] seeds exceed an arm's seeds")
     if exp.tuning is not None and exp.tuning.arm not in exp.arms:
@@ -677,7 +702,7 @@ def planned(exp: Experiment, psi_used: dict[str, float] | None) -> list[PlannedR
         if arm.swept and psi_used is None:
             continue
         psi = psi_used[arm.name] if arm.swept else np.nan  # type: ignore[index]
-        order += [(arm.name, task, psi, range(arm.seeds)) for task in exp.tasks]
+        order += [(arm.name, task, psi, range(arm.seeds_on(task))) for task in exp.tasks]
     runs, seen = [], set()
     for arm, task, psi, seeds in order:
         entry = arm_entry(exp, arm, task, None if np.isnan(psi) else psi)
@@ -1029,7 +1054,7 @@ def task_summary(exp: Experiment, runs: Runs, task: str, k: int, psi: dict | Non
         if arm.swept and psi is None:
             continue
         chosen = psi[arm.name] if arm.swept else None  # type: ignore[index]
-        found = runs.group(arm.name, task, chosen, range(arm.seeds))
+        found = runs.group(arm.name, task, chosen, range(arm.seeds_on(task)))
         if found:
             groups[arm.name] = found
     out: dict[str, Any] = {
@@ -1040,7 +1065,7 @@ def task_summary(exp: Experiment, runs: Runs, task: str, k: int, psi: dict | Non
     for a, b in exp.pairs:
         done = {n: complete(exp, groups.get(n, [])) for n in (a, b)}
         counts = {n: len(done[n]) for n in (a, b)}
-        if any(counts[n] != exp.arms[n].seeds for n in (a, b)):
+        if any(counts[n] != exp.arms[n].seeds_on(task) for n in (a, b)):
             out["pairs"][f"{a} vs {b}"] = {"unfinished": counts}
         else:
             out["pairs"][f"{a} vs {b}"] = compare(exp, done[a], done[b], seed=k)
@@ -1416,7 +1441,8 @@ def unplanned_lines(names: list[str]) -> list[str]:
 
 def render_report(exp: Experiment, summary: dict[str, Any], provenance: str) -> str:
     arms = "; ".join(
-        f"{a.name} ({', '.join(f'{k} {v}' for k, v in a.settings.items())}) on {a.seeds} seeds"
+        f"{a.name} ({', '.join(f'{k} {v}' for k, v in a.settings.items())}) on "
+        f"{a.seeds_text()} seeds"
         for a in exp.arms.values()
     )
     lines = [
@@ -1587,7 +1613,7 @@ def main_groups(exp: Experiment, out: Path, summary: dict[str, Any], task: str) 
     for arm in exp.arms.values():
         if arm.swept and arm.name not in psi:
             continue
-        found = runs.group(arm.name, task, psi.get(arm.name), range(arm.seeds))
+        found = runs.group(arm.name, task, psi.get(arm.name), range(arm.seeds_on(task)))
         if found:
             groups[arm.name] = found
     return groups
