@@ -24,7 +24,13 @@ from safeoc.runs import RunFolder
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMITTED = ("mujoco", "risky_mujoco", "minatar")
-FOUR_ROOMS = ("fourrooms_deep",)  # written by the engine from the start: nothing "before" it
+FOUR_ROOMS = ("fourrooms_deep",)
+# Experiments whose seeds grow by results/power_plan.md, and each one's pilot: its file's text
+# before the extension (the old text, the pilot's), for the numbers the engine must keep.
+GROWING = {
+    "risky_mujoco": ("seeds = 15\n", "seeds = 10\n"),
+    "minatar": ('seeds = { "MinAtar/Breakout-v1" = 45 }\n', ""),
+}  # written by the engine from the start: nothing "before" it
 STUDIES = ("critic_study", "critic_loss_study")
 BEFORE = ROOT / "tests" / "data" / "summary_numbers_before.json.gz"
 FILED = ("arm_checks", "arm_rechecks", "critic_calibration.json", "provenance.json")
@@ -33,27 +39,42 @@ FILED = ("arm_checks", "arm_rechecks", "critic_calibration.json", "provenance.js
 # -- the committed experiments -----------------------------------------------------------------
 
 
+def rebuild(name: str, experiment: str, out: Path) -> dict[str, Any]:
+    """The committed experiment ``name``'s report rebuilt by the engine, with the experiment
+    file ``experiment``, from its committed run folders (linked, not copied) and filed checks,
+    into the fresh folder ``out``."""
+    committed = ROOT / "results" / name
+    tabular = out.parent / "fourrooms"  # the tabular report the four-rooms ones stand beside
+    if not tabular.exists():
+        tabular.symlink_to(ROOT / "results" / "fourrooms")
+    for folder in ("runs", "tuning"):
+        if (committed / folder).is_dir():
+            (out / folder).symlink_to(committed / folder)
+    for filed in FILED:
+        source = committed / filed
+        if source.is_dir():
+            shutil.copytree(source, out / filed)
+        elif source.is_file():
+            shutil.copy(source, out / filed)
+    return reproduce(load_experiment(experiment), out, report_only=True, echo=lambda line: None)
+
+
 @pytest.fixture(scope="module")
 def rebuilt(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, dict[str, Any]]]:
-    """Each committed experiment's report rebuilt by the engine from its committed run folders
-    (linked, not copied) and filed checks, into a fresh folder."""
+    """Each committed experiment's report rebuilt from its committed runs; for a growing one
+    also its pilot's (``NAME pilot``: the file before the extension, over the same runs)."""
     found = {}
     for name in COMMITTED + FOUR_ROOMS + STUDIES:
-        committed, out = ROOT / "results" / name, tmp_path_factory.mktemp(name)
-        tabular = out.parent / "fourrooms"  # the tabular report the four-rooms ones stand beside
-        if not tabular.exists():
-            tabular.symlink_to(ROOT / "results" / "fourrooms")
-        for folder in ("runs", "tuning"):
-            if (committed / folder).is_dir():
-                (out / folder).symlink_to(committed / folder)
-        for filed in FILED:
-            source = committed / filed
-            if source.is_dir():
-                shutil.copytree(source, out / filed)
-            elif source.is_file():
-                shutil.copy(source, out / filed)
-        exp = load_experiment(name)
-        found[name] = (out, reproduce(exp, out, report_only=True, echo=lambda line: None))
+        out = tmp_path_factory.mktemp(name)
+        found[name] = (out, rebuild(name, name, out))
+        if name in GROWING:
+            old, new = GROWING[name]
+            text = engine.experiment_path(name).read_text()
+            assert old in text, f"{name}'s file no longer grows by {old!r}"
+            pilot = tmp_path_factory.mktemp("pilots") / f"{name}.toml"
+            pilot.write_text(text.replace(old, new))
+            out = tmp_path_factory.mktemp(name + "_pilot")
+            found[name + " pilot"] = (out, rebuild(name, str(pilot), out))
     return found
 
 
@@ -82,9 +103,10 @@ def test_every_number_and_verdict_of_the_reports_before_the_engine_is_kept(
     rebuilt: dict[str, tuple[Path, dict[str, Any]]], name: str
 ) -> None:
     # BEFORE holds every number and verdict of the three summary.json files as the experiments'
-    # own modules wrote them (commit fc53cd7), before one engine replaced them.
+    # own modules wrote them (commit fc53cd7), before one engine replaced them; a growing
+    # experiment's are its pilot's.
     before = json.loads(gzip.decompress(BEFORE.read_bytes()))["experiments"][name]
-    out, _ = rebuilt[name]
+    out, _ = rebuilt[name + " pilot" if name in GROWING else name]
     summary = json.loads((out / "summary.json").read_text())
     found = numbers(summary, set())
     missing = [x for x in before["numbers"] if x not in found]
@@ -113,7 +135,8 @@ def test_the_plan_is_exactly_the_committed_runs(
     rebuilt: dict[str, tuple[Path, dict[str, Any]]], name: str
 ) -> None:
     # Every run folder committed is a run of the file's plan (with the psi its rules give), each
-    # with the settings the plan names, and every planned run is there, finished.
+    # finished one with the settings the plan names; every planned run is there, finished,
+    # unless the experiment is growing (results/power_plan.md), when the report counts the rest.
     out, summary = rebuilt[name]
     exp = load_experiment(name)
     tuned = engine.tuned_settings(summary["tuning"], exp)
@@ -127,14 +150,17 @@ def test_the_plan_is_exactly_the_committed_runs(
             "seed": run.seed,
         }
     committed = sorted(p.name for p in (out / "runs").iterdir() if p.is_dir())
-    assert committed == sorted(plan)
-    for folder, settings in plan.items():
-        run = RunFolder(out / "runs" / folder)
-        assert run.is_finished()
-        config = run.read_settings()
-        assert {k: config[k] for k in settings} == settings
+    assert set(committed) <= set(plan)
+    finished = [f for f in committed if RunFolder(out / "runs" / f).is_finished()]
+    for folder in finished:
+        config = RunFolder(out / "runs" / folder).read_settings()
+        assert {k: config[k] for k in plan[folder]} == plan[folder]
         assert config["total_steps"] == base["total_steps"]
-    assert summary["runs_finished"] == summary["runs_planned"]
+    if name in GROWING:
+        assert summary["runs_finished"] < summary["runs_planned"]
+    else:
+        assert finished == sorted(plan)
+        assert summary["runs_finished"] == summary["runs_planned"]
     assert summary["unplanned"] == []
 
 

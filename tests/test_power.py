@@ -122,6 +122,22 @@ def test_bad_power_options_are_refused_in_one_line(
     assert not (tmp_path / "power.json").exists()
 
 
+def test_an_experiment_with_unfinished_pairs_is_refused_and_its_analysis_kept(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    summary = json.loads((ROOT / "results" / "fourrooms_deep" / "summary.json").read_text())
+    pair = next(iter(summary["tasks"]["safeoc/FrozenFourRooms-v0"]["pairs"]))
+    summary["tasks"]["safeoc/FrozenFourRooms-v0"]["pairs"][pair] = {"unfinished": {"PPOC": 3}}
+    (tmp_path / "summary.json").write_text(json.dumps(summary))
+    (tmp_path / "power.md").write_text("the pilot's analysis")
+    assert main(["power", "fourrooms_deep", "--out", str(tmp_path)]) != 0
+    err = capsys.readouterr().err.strip()
+    assert "has unfinished pairs (safeoc/FrozenFourRooms-v0: " + pair in err
+    assert len(err.splitlines()) == 1
+    assert (tmp_path / "power.md").read_text() == "the pilot's analysis"
+    assert not (tmp_path / "power.json").exists()
+
+
 def test_each_claims_reading_follows_from_its_power() -> None:
     from safeoc.experiments.power import PowerSettings, reading
 

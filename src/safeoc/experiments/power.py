@@ -141,6 +141,17 @@ def power_analysis(exp: Any, out: Path, settings: PowerSettings) -> dict[str, An
     if not path.is_file():
         raise ValueError(f"{out} holds no summary.json: run safeoc reproduce {exp.name} first")
     summary = json.loads(path.read_text())
+    unfinished = [
+        f"{task}: {pair}"
+        for task, t in summary["tasks"].items()
+        for pair, c in t["pairs"].items()
+        if "unfinished" in c
+    ]
+    if unfinished:
+        raise ValueError(
+            f"{exp.name} has unfinished pairs ({'; '.join(unfinished)}): nothing is analysed "
+            f"until every seed has finished, and {out / 'power.md'} is left as it is"
+        )
     rows = [claim_power(c, settings) for c in undecided(exp, summary)]
     result = {"experiment": exp.name, "settings": asdict(settings), "claims": rows}
     write_json(out / "power.json", result)
