@@ -102,7 +102,8 @@ def test_the_command_analyses_a_committed_experiments_undecided_claims(
     for r in result["claims"]:
         assert r["claim"] in said and r.get("why", r.get("reading")) in said
         if r.get("why") is None:
-            assert r["pilot_seeds"] == [20, 20] and 0 <= r["false_positive_rate"] <= 1
+            assert r["pilot_seeds"] == [20, 20] and 0 <= r["power_at_pilot"] <= 1
+            assert r.get("equivalence") or 0 <= r["false_positive_rate"] <= 1
 
 
 @pytest.mark.parametrize(
@@ -145,3 +146,76 @@ def test_each_claims_reading_follows_from_its_power() -> None:
     assert reading(0.85, 4, s) == "the pilot had the power for a 20% effect: any effect is smaller"
     assert reading(0.3, 30, s) == "undecidable below 30 seeds per arm"
     assert reading(0.3, None, s) == "undecidable with up to 50 seeds per arm"
+
+
+def test_every_claim_ends_with_a_reading_by_the_plans_rules() -> None:
+    from safeoc.experiments.power import PowerSettings, every_claim, final_reading
+
+    s = PowerSettings(effect=0.2, power=0.8, max_seeds=50)
+    analysed = {"power_at_pilot": 0.3, "seeds_needed": 30}
+    assert final_reading("holds at a return cost", None, s) == "holds"
+    assert final_reading("reproduced", None, s) == "holds"
+    assert final_reading("is contradicted", None, s) == "does not hold"
+    assert final_reading("not reproduced", None, s) == "does not hold"
+    assert final_reading("inconclusive", analysed, s) == "undecidable below 30 seeds per arm"
+    unreachable = {"power_at_pilot": 0.3, "seeds_needed": None}
+    assert final_reading("inconclusive", unreachable, s) == (
+        "undecidable with up to 50 seeds per arm"
+    )
+    powered = {"power_at_pilot": 0.85, "seeds_needed": 4}
+    assert final_reading("inconclusive", powered, s) == "does not hold at a 20% effect"
+    why = {"seeds_needed": None, "why": "the comparable rule is not analysed"}
+    assert (
+        final_reading("inconclusive", why, s) == "undecided (the comparable rule is not analysed)"
+    )
+    # The committed four-rooms experiment: every claim of every pair, decided ones included.
+    summary = json.loads((ROOT / "results" / "fourrooms_deep" / "summary.json").read_text())
+    task = "safeoc/FrozenFourRooms-v0"
+    rows = [{"task": task, "pair": "Safe-PPOC vs PPOC", "claim": "lower variance of return"}]
+    readings = every_claim(summary, [rows[0] | powered], s)
+    pairs = summary["tasks"][task]["pairs"]
+    assert len(readings) == sum(len(c["verdicts"]) for c in pairs.values())
+    for r in readings:
+        verdict = pairs[r["pair"]]["verdicts"][r["claim"]]
+        assert r["verdict"] == verdict and r["seeds"] == [20, 20]
+        if verdict == "reproduced":
+            assert r["reading"] == "holds"
+
+
+def test_a_comparable_claim_is_analysed_only_where_more_seeds_can_decide_it() -> None:
+    from safeoc.experiments.power import PowerSettings, claim_power
+
+    s = PowerSettings(experiments=100, resamples=200, max_seeds=40)
+    rng = np.random.default_rng(0)
+    b = rng.normal(100.0, 10.0, 10)
+    base = {"task": "t", "pair": "a vs b", "claim": "comparable return", "side": "above"}
+    base |= {"statistic": "mean_ratio", "bound": 0.9, "rule": "comparable"}
+    # A ratio of 0.95, between the bound and 1: narrower intervals reach 1 less often.
+    between = claim_power(base | {"value": 0.95, "pilot": [0.95 * b, b]}, s)
+    assert between["seeds_needed"] is None and "more seeds do not" in between["why"]
+    # A ratio of 0.6 (arm a's values 60% of b's, with b's spread): the interval falls wholly
+    # below 0.9 within a few seeds, so the rule decides ("not reproduced") early.
+    below = claim_power(base | {"value": 0.6, "pilot": [0.6 * b, b]}, s)
+    assert below["equivalence"] and below["seeds_needed"] is not None
+    assert below["seeds_needed"] <= 5 and below["power_at_needed"] >= 0.8
+
+
+def test_the_comparable_rule_decides_by_hand_on_constant_arms() -> None:
+    from safeoc.experiments.engine import STATISTICS
+    from safeoc.experiments.stats import comparable_decided_share
+
+    ratio = STATISTICS["mean_ratio"][0]
+    b = np.full(6, 10.0)  # every resample's ratio is exactly a / b
+
+    def share(a: np.ndarray) -> float:
+        return comparable_decided_share(a, b, 4, ratio, 0.9, 50, 100, 0)
+
+    assert share(np.full(6, 10.0)) == 1.0  # ratio 1: at the bound and reaching 1: reproduced
+    assert share(np.full(6, 5.0)) == 1.0  # ratio 0.5, wholly below 0.9: not reproduced
+    assert share(np.full(6, 9.5)) == 0.0  # ratio 0.95: above 0.9, never reaching 1
+    # A ratio of 0.88 whose interval (n = 40) reaches about 0.905: decided ("not reproduced")
+    # only in the experiments whose whole interval falls below 0.9, about a third; an interval
+    # merely starting below 0.9 decides nothing.
+    mixed = np.array([8.0, 9.6] * 3)
+    found = comparable_decided_share(mixed, b, 40, ratio, 0.9, 200, 400, 0)
+    assert 0.1 < found < 0.7

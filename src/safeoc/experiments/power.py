@@ -12,7 +12,9 @@ decides; the seeds needed are the fewest n with the target power (80% by default
 false-positive rate at that n is the share decided when both arms are drawn from arm b's values
 (no effect). Only the interval's side is simulated: a "holds" verdict's return condition is
 a separate point condition, reported by the experiment itself (Colas, Sigaud and Oudeyer, 2018,
-"How Many Random Seeds?", for the method).
+"How Many Random Seeds?", for the method). A "comparable" claim states no effect: the pilot's
+values are taken as true and the seeds counted with which its rule decides (``comparable_power``).
+Then every claim's final reading (``final_reading``, results/power_plan.md).
 """
 
 from __future__ import annotations
@@ -25,7 +27,12 @@ from typing import Any
 import numpy as np
 
 from safeoc.experiments.engine import STATISTICS
-from safeoc.experiments.stats import decided_share, seeds_for_power, with_effect
+from safeoc.experiments.stats import (
+    comparable_decided_share,
+    decided_share,
+    seeds_for_power,
+    with_effect,
+)
 from safeoc.io import write_json, write_text
 
 EFFECT_STATISTICS = ("mean_ratio", "mean_difference", "std_ratio")
@@ -85,10 +92,27 @@ def undecided(exp: Any, summary: dict[str, Any]) -> list[dict[str, Any]]:
                         "side": claim.side,
                         "bound": claim.bound,
                         "rule": claim.rule,
+                        "value": c.get(claim.comparison),
                         "pilot": [v[np.isfinite(v)] for v in values],
                     }
                 )
     return found
+
+
+def unanalysed_why(claim: dict[str, Any]) -> str | None:
+    """Why a claim has no analysis of seeds: its rule does not decide by the side of a bound,
+    or, for a comparable claim whose ratio lies between its bound and 1, that more seeds do
+    not decide it (its interval reaches 1 less often as it narrows; the rule's "reproduced"
+    needs it to); None for a claim that is analysed."""
+    value = claim.get("value")
+    if claim["rule"] == "comparable" and value is not None and claim["bound"] <= value < 1:
+        return (
+            f"its ratio {value:.3f} lies between {claim['bound']:g} and 1: the comparable rule "
+            "decides it only while its interval still reaches 1, so more seeds do not"
+        )
+    if claim["rule"] == "comparable" or claim["rule"] in SIDE_RULES:
+        return None
+    return f"the {claim['rule']} rule is not analysed"
 
 
 def claim_power(claim: dict[str, Any], settings: PowerSettings) -> dict[str, Any]:
@@ -97,8 +121,11 @@ def claim_power(claim: dict[str, Any], settings: PowerSettings) -> dict[str, Any
     a, b = claim["pilot"]
     row = {k: claim[k] for k in ("task", "pair", "claim", "statistic", "side", "bound")}
     row["pilot_seeds"] = [len(a), len(b)]
-    if claim["rule"] not in SIDE_RULES:
-        return row | {"seeds_needed": None, "why": f"the {claim['rule']} rule is not analysed"}
+    why = unanalysed_why(claim)
+    if why is not None:
+        return row | {"seeds_needed": None, "why": why}
+    if claim["rule"] == "comparable":
+        return row | comparable_power(claim, settings)
     if claim["statistic"] not in EFFECT_STATISTICS or min(len(a), len(b)) < 2:
         return row | {"seeds_needed": None, "why": "no effect size for this statistic or pilot"}
     function = STATISTICS[claim["statistic"]][0]
@@ -123,6 +150,38 @@ def claim_power(claim: dict[str, Any], settings: PowerSettings) -> dict[str, Any
     }
 
 
+def comparable_power(claim: dict[str, Any], s: PowerSettings) -> dict[str, Any]:
+    """An inconclusive comparable claim whose ratio lies below its bound (its interval reaching
+    above it): no effect is stated (the rule asks whether the arms are alike), so the pilot's
+    own values are taken as the truth, and the seeds needed are the fewest with which its rule
+    decides, either way, with probability ``s.power`` (its interval falling wholly below the
+    bound as it narrows)."""
+    a, b = claim["pilot"]
+    if claim["statistic"] != "mean_ratio" or min(len(a), len(b)) < 2:
+        return {"seeds_needed": None, "why": "no analysis for this statistic or pilot"}
+    function = STATISTICS["mean_ratio"][0]
+
+    def share(n: int) -> float:
+        return comparable_decided_share(
+            a, b, n, function, claim["bound"], s.experiments, s.resamples, s.seed
+        )
+
+    needed, power = seeds_for_power(share, s.power, s.max_seeds)
+    pilot = share(min(len(a), len(b)))
+    return {
+        "seeds_needed": needed,
+        "power_at_needed": power,
+        "power_at_pilot": pilot,
+        "equivalence": True,
+        "reading": "the pilot's values taken as true: "
+        + (
+            f"its rule decides with {s.power:.0%} probability from {needed} seeds per arm"
+            if needed is not None
+            else f"its rule decides in {power:.0%} of experiments at {s.max_seeds} seeds per arm"
+        ),
+    }
+
+
 def reading(pilot_power: float, needed: int | None, s: PowerSettings) -> str:
     """What an undecided claim's analysis says: the pilot had the power for the stated effect
     (so any effect is smaller), or the seeds per arm below which the claim stays undecidable."""
@@ -131,6 +190,53 @@ def reading(pilot_power: float, needed: int | None, s: PowerSettings) -> str:
     if needed is None:
         return f"undecidable with up to {s.max_seeds} seeds per arm"
     return f"undecidable below {needed} seeds per arm"
+
+
+HOLDS = ("holds", "holds at a return cost", "reproduced")
+DOES_NOT_HOLD = ("is contradicted", "not reproduced")
+
+
+def final_reading(verdict: str, row: dict[str, Any] | None, s: PowerSettings) -> str:
+    """A claim's reading (results/power_plan.md): a deciding verdict as "holds" or "does not
+    hold"; an inconclusive claim "does not hold at a 20% effect" where its seeds had the target
+    power for the stated effect, else "undecidable below N seeds per arm" (N from ``row``, its
+    analysis), or "undecided (why)" where its analysis gives no power (e.g. its rule)."""
+    if verdict in HOLDS:
+        return "holds"
+    if verdict in DOES_NOT_HOLD:
+        return "does not hold"
+    if row is None or "why" in row:
+        return f"undecided ({row['why'] if row else 'not analysed'})"
+    if row["power_at_pilot"] >= s.power and not row.get("equivalence"):
+        return f"does not hold at a {s.effect:.0%} effect"
+    if row["seeds_needed"] is None:
+        return f"undecidable with up to {s.max_seeds} seeds per arm"
+    return f"undecidable below {row['seeds_needed']} seeds per arm"
+
+
+def every_claim(
+    summary: dict[str, Any], rows: list[dict[str, Any]], s: PowerSettings
+) -> list[dict[str, Any]]:
+    """Every claim of every finished pair: its task, pair, seeds, verdict and final reading."""
+    analysed = {(r["task"], r["pair"], r["claim"]): r for r in rows}
+    out = []
+    for task, t in summary["tasks"].items():
+        for pair, c in t["pairs"].items():
+            seeds = [len(t["arms"][arm]["seeds"]) for arm in pair.split(" vs ")]
+            for claim, verdict in c.get("verdicts", {}).items():
+                row = analysed.get((task, pair, claim))
+                reading = final_reading(verdict, row, s)
+                out.append(
+                    {
+                        "task": task,
+                        "pair": pair,
+                        "claim": claim,
+                        "seeds": seeds,
+                        "verdict": verdict,
+                        "reading": reading,
+                    }
+                )
+    return out
 
 
 def power_analysis(exp: Any, out: Path, settings: PowerSettings) -> dict[str, Any]:
@@ -153,14 +259,23 @@ def power_analysis(exp: Any, out: Path, settings: PowerSettings) -> dict[str, An
             f"until every seed has finished, and {out / 'power.md'} is left as it is"
         )
     rows = [claim_power(c, settings) for c in undecided(exp, summary)]
-    result = {"experiment": exp.name, "settings": asdict(settings), "claims": rows}
+    readings = every_claim(summary, rows, settings)
+    result = {
+        "experiment": exp.name,
+        "settings": asdict(settings),
+        "claims": rows,
+        "readings": readings,
+    }
     write_json(out / "power.json", result)
-    write_text(out / "power.md", power_markdown(exp.name, settings, rows))
+    write_text(out / "power.md", power_markdown(exp.name, settings, rows, readings))
     return result
 
 
-def power_markdown(name: str, settings: PowerSettings, rows: list[dict[str, Any]]) -> str:
-    """The analysis as a report: the assumptions, then one table row per undecided claim."""
+def power_markdown(
+    name: str, settings: PowerSettings, rows: list[dict[str, Any]], readings: list[dict[str, Any]]
+) -> str:
+    """The analysis as a report: the assumptions, one table row per undecided claim, then
+    every claim's final reading."""
     s = settings
     lines = [
         f"# Power analysis of {name}'s undecided claims",
@@ -182,11 +297,32 @@ def power_markdown(name: str, settings: PowerSettings, rows: list[dict[str, Any]
             continue
         needed = r["seeds_needed"]
         need_text = str(needed) if needed is not None else f"more than {s.max_seeds}"
+        false_positives = (
+            "- (no effect is stated)"
+            if r.get("equivalence")
+            else f"{r['false_positive_rate']:.3f} (at {r['false_positive_at']})"
+        )
         lines.append(
             f"{head} {r['pilot_seeds'][0]}, {r['pilot_seeds'][1]} | {r['power_at_pilot']:.2f} | "
-            f"{need_text} | {r['power_at_needed']:.2f} | {r['false_positive_rate']:.3f} "
-            f"(at {r['false_positive_at']}) | {r['reading']} |"
+            f"{need_text} | {r['power_at_needed']:.2f} | {false_positives} | {r['reading']} |"
         )
     if not rows:
         lines.append("| - | - | no undecided claim | - | - | - | - | - | - |")
+    lines += [
+        "",
+        "## Every claim's reading",
+        "",
+        "A deciding verdict reads *holds* or *does not hold*; an inconclusive claim *does not "
+        f"hold at a {s.effect:.0%} effect* where its seeds had {s.power:.0%} power for that "
+        "effect (a smaller one is not excluded), else *undecidable below N seeds per arm* "
+        "(results/power_plan.md).",
+        "",
+        "| task | pair | claim | seeds (a, b) | verdict | reading |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in readings:
+        lines.append(
+            f"| {r['task']} | {r['pair']} | {r['claim']} | {r['seeds'][0]}, {r['seeds'][1]} | "
+            f"{r['verdict']} | **{r['reading']}** |"
+        )
     return "\n".join(lines) + "\n"

@@ -119,6 +119,47 @@ def decided_share(
     values ``a`` and ``b``, whose 95% percentile bootstrap interval of ``statistic`` lies wholly
     ``side`` ("below" or "above") ``bound``: the power of that test where ``a`` and ``b`` carry
     an effect, its false-positive rate where they carry none."""
+    decides = (
+        (lambda v, low, high: high < bound)
+        if side == "below"
+        else (lambda v, low, high: low > bound)
+    )
+    return share_decided(a, b, n, statistic, decides, experiments, resamples, seed)
+
+
+def comparable_decided_share(
+    a: np.ndarray,
+    b: np.ndarray,
+    n: int,
+    statistic: Callable[..., Any],
+    bound: float,
+    experiments: int,
+    resamples: int,
+    seed: int,
+) -> float:
+    """The share of simulated experiments (as ``decided_share``) that the comparable rule
+    decides: the ratio at least ``bound`` with its 95% interval reaching 1 ("reproduced"), or
+    the interval wholly below ``bound`` ("not reproduced")."""
+
+    def decides(value: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+        return ((value >= bound) & (high >= 1)) | (high < bound)
+
+    return share_decided(a, b, n, statistic, decides, experiments, resamples, seed)
+
+
+def share_decided(
+    a: np.ndarray,
+    b: np.ndarray,
+    n: int,
+    statistic: Callable[..., Any],
+    decides: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
+    experiments: int,
+    resamples: int,
+    seed: int,
+) -> float:
+    """The share of ``experiments`` simulated experiments, ``n`` seeds per arm drawn with
+    replacement from ``a`` and ``b``, for which ``decides(value, low, high)`` (the statistic and
+    its 95% percentile bootstrap interval) is true."""
     rng = np.random.default_rng(seed)
     x = rng.choice(np.asarray(a, dtype=float), size=(experiments, n))
     y = rng.choice(np.asarray(b, dtype=float), size=(experiments, n))
@@ -127,7 +168,8 @@ def decided_share(
     for start in range(0, experiments, chunk):
         part = slice(start, start + chunk)
         low, high = percentile_intervals(x[part], y[part], statistic, resamples, rng).T
-        decided += int(np.sum(high < bound if side == "below" else low > bound))
+        value = statistic(x[part], y[part], axis=-1)
+        decided += int(np.sum(decides(value, low, high)))
     return decided / experiments
 
 
