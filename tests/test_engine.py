@@ -470,6 +470,11 @@ def test_an_arm_may_have_more_seeds_on_one_task(
         assert t["arms"]["Safe"]["seeds"] == list(range(n))
         assert "verdicts" in t["pairs"]["Safe vs PPOC"]
     assert "on 3 (5 on Acrobot-v1) seeds" in (out / "report.md").read_text()
+    ppoc_4 = "env=Acrobot-v1_n_options=2_psi=0.0_seed=4_"
+    shutil.rmtree(next(p for p in (out / "runs").iterdir() if p.name.startswith(ppoc_4)))
+    engine.report(exp, out)  # one run of the five gone: the pair waits, and says for what
+    report = (out / "report.md").read_text()
+    assert "unfinished (Safe 5 of its 5 seeds, PPOC 4 of its 5 seeds)" in report
     small.write_text(text.replace('"Acrobot-v1" = 5', '"Pendulum-v1" = 5', 1))
     with pytest.raises(ExperimentError, match=r"seeds names tasks \['Pendulum-v1'\]"):
         load_experiment(str(small))

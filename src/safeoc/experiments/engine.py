@@ -1265,9 +1265,11 @@ def comparison_text(exp: Experiment, c: dict[str, Any]) -> str:
     return "; ".join(parts)
 
 
-def pair_lines(exp: Experiment, pair: str, c: dict[str, Any]) -> list[str]:
+def pair_lines(exp: Experiment, task: str, pair: str, c: dict[str, Any]) -> list[str]:
     if "unfinished" in c:
-        counts = ", ".join(f"{k} {v} of its seeds" for k, v in c["unfinished"].items())
+        counts = ", ".join(
+            f"{k} {v} of its {exp.arms[k].seeds_on(task)} seeds" for k, v in c["unfinished"].items()
+        )
         return [f"**{pair}**: unfinished ({counts}).", ""]
     verdicts = [f"| {claim} | {v} |" for claim, v in c["verdicts"].items()]
     return [
@@ -1417,7 +1419,7 @@ def task_lines(exp: Experiment, task: str, t: dict[str, Any]) -> list[str]:
         lines += [f"![{task}]({figure_name(exp, task)})", ""]
     lines += table_lines(exp, list(t["arms"].items()))
     for pair, c in t["pairs"].items():
-        lines += pair_lines(exp, pair, c)
+        lines += pair_lines(exp, task, pair, c)
     if task in exp.notes:
         lines += [exp.notes[task].strip(), ""]
     return lines
