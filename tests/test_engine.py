@@ -24,7 +24,7 @@ from safeoc.runs import RunFolder
 
 ROOT = Path(__file__).resolve().parents[1]
 COMMITTED = ("mujoco", "risky_mujoco", "minatar")
-FOUR_ROOMS = ("fourrooms_deep",)
+FOUR_ROOMS = ("fourrooms_deep", "pointfourrooms_deep")
 # Experiments whose seeds grow by results/power_plan.md, and each one's pilot: its file's text
 # before the extension (the old text, the pilot's), for the numbers the engine must keep.
 GROWING = {
@@ -670,6 +670,21 @@ def test_provenance_keeps_the_first_commit_and_lists_later_ones(
     assert engine.provenance_line(tmp_path) == (
         "Trained by safeoc commit `aaa`; launched again (resuming runs or adding new ones) by "
         "`bbb`, `ccc`."
+    )
+
+
+def test_runs_finished_before_the_first_record_are_said_to_be_of_an_unknown_commit(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(engine, "code_commit", lambda: "bbb")
+    (tmp_path / "runs" / "a_run").mkdir(parents=True)
+    (tmp_path / "runs" / "a_run" / "result.json").write_text("{}")
+    engine.record_provenance(tmp_path)
+    saved = json.loads((tmp_path / "provenance.json").read_text())
+    assert saved["commit"] is None and [r["commit"] for r in saved["resumed_by"]] == ["bbb"]
+    assert engine.provenance_line(tmp_path) == (
+        "The commit that trained the first runs is not recorded; launched again (resuming runs "
+        "or adding new ones) by `bbb`."
     )
 
 

@@ -1670,12 +1670,12 @@ def point_fourrooms_figures(exp: Experiment, out: Path, summary: dict[str, Any])
     n_options = int(exp.base.get("n_options", 2))
     save_point_paths(out / "deep_fig3_paths.png", base.grid, base.goal_state, panels, n_options)
     maps = {
-        f"{arm}, seed 0 ({int(a['episodes'])} episodes per cell)": np.array(
+        f"{arm}, seed 0\n({int(a['episodes'])} episodes per cell)": np.array(
             [a["variance"][c] if c != base.goal_cell else 0.0 for c in cells]
         )
         for arm, a in arrays.items()
     }
-    label = "variance of the discounted return (Monte Carlo from each cell's centre)"
+    label = "variance of the discounted return\n(Monte Carlo from each cell's centre)"
     save_value_maps(out / "deep_fig4_variance.png", base.grid, maps, label, base.goal_state)
 
 
@@ -1779,7 +1779,10 @@ def record_provenance(out: Path) -> None:
     path = out / PROVENANCE_FILE
     now = {"commit": code_commit(), "safeoc_version": safeoc.__version__}
     if not path.is_file():
-        write_json(path, now)
+        runs = out / "runs"
+        earlier = runs.is_dir() and any(runs.glob("*/result.json"))
+        # Runs finished before the record began were trained by a commit nobody wrote down.
+        write_json(path, {"commit": None, "resumed_by": [now]} if earlier else now)
         return
     saved = read_json(path)
     if saved.get("commit") != now["commit"] and now not in saved.get("resumed_by", []):
@@ -1791,7 +1794,10 @@ def provenance_line(out: Path) -> str:
     if not path.is_file():
         return "The commit that trained these runs is not recorded (no provenance.json)."
     saved = read_json(path)
-    line = f"Trained by safeoc commit `{saved.get('commit') or 'unknown'}`"
+    if saved.get("commit"):
+        line = f"Trained by safeoc commit `{saved['commit']}`"
+    else:
+        line = "The commit that trained the first runs is not recorded"
     later = [r.get("commit") or "unknown" for r in saved.get("resumed_by", [])]
     if not later:
         return line + "."

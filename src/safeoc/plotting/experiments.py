@@ -3,6 +3,7 @@ learning curves per task, the psi sweep's risk and return, and each seed's final
 
 from __future__ import annotations
 
+import textwrap
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -69,7 +70,7 @@ def save_curves(
             color=[colour(n, k) for k, n in enumerate(names)],
         )
         axes[0][1].set_xticks(range(len(names)), names, rotation=45, fontsize=8)
-        axes[0][1].set_title(label(bars).replace(": ", ":\n"), fontsize=9)
+        axes[0][1].set_title(textwrap.fill(label(bars), 24), fontsize=9)
     fig.tight_layout()
     return save_png(fig, path)
 
