@@ -924,8 +924,10 @@ def test_a_continuous_four_rooms_experiment_files_its_maps_and_draws_them(tmp_pa
     assert np.allclose(first, 2.5)  # the paths start at the centre of cell (2, 2)
     steps = (a["options"] >= 0).sum(axis=1)
     assert (steps >= 1).all() and (steps <= 40).all()  # the time limit of env_kwargs
-    for figure in ("deep_fig3_paths.png", "deep_fig4_variance.png"):
+    figures = ("deep_fig2_return.png", "deep_fig2_td_error.png", "deep_fig3_paths.png")
+    for figure in (*figures, "deep_fig4_variance.png"):
         assert (out / figure).stat().st_size > 10_000
+        assert f"]({figure})" in (out / "report.md").read_text()
     stamp = files[0].stat().st_mtime_ns
     again: list[str] = []
     reproduce(exp, out, echo=again.append)

@@ -1484,6 +1484,7 @@ def render_report(exp: Experiment, summary: dict[str, Any], provenance: str) -> 
         lines += task_lines(exp, task, t)
     for section in exp.sections:
         lines += SECTIONS[section][1](summary.get(section))
+    lines += deep_figure_lines(exp, summary)
     lines += check_lines(exp, summary)
     lines += aggregates.aggregate_lines(
         exp, summary.get("aggregates", {}), metric_label, aggregates.has_profiles(exp, summary)
@@ -1643,15 +1644,20 @@ def file_point_maps(exp: Experiment, out: Path, echo: Echo) -> None:
 
 
 def point_fourrooms_figures(exp: Experiment, out: Path, summary: dict[str, Any]) -> None:
-    """``deep_fig3_paths.png`` (three episodes of seed 0 of each arm from cell (2, 2), options
-    coloured) and ``deep_fig4_variance.png`` (the Monte Carlo variance of the discounted return
-    from each cell's centre, seed 0 of each arm, on one scale), from the filed maps."""
+    """``deep_fig2_return.png`` and ``deep_fig2_td_error.png`` once every arm has every seed
+    (``save_deep_fig2``), ``deep_fig3_paths.png`` (three episodes of seed 0 of each arm from
+    cell (2, 2), options coloured) and ``deep_fig4_variance.png`` (the Monte Carlo variance of
+    the discounted return from each cell's centre, seed 0 of each arm, on one scale), from the
+    filed maps."""
     import gymnasium as gym
 
     from safeoc.checkpoint import load_arrays
     from safeoc.experiments.evaluation import POINT_FILE
     from safeoc.plotting.grid import save_point_paths, save_value_maps
 
+    groups = main_groups(exp, out, summary, exp.tasks[0])
+    if groups and all(len(g) == exp.arms[a].seeds_on(exp.tasks[0]) for a, g in groups.items()):
+        save_deep_fig2(out, groups)
     files = {a: r / "eval" / POINT_FILE for a, r in seed_zero_runs(exp, out, summary).items()}
     files = {a: f for a, f in files.items() if f.is_file()}
     if not files:
@@ -1679,31 +1685,49 @@ def point_fourrooms_figures(exp: Experiment, out: Path, summary: dict[str, Any])
     save_value_maps(out / "deep_fig4_variance.png", base.grid, maps, label, base.goal_state)
 
 
-def fourrooms_figures(exp: Experiment, out: Path, summary: dict[str, Any]) -> None:
-    """The deep Figs. 2-4 on a four-rooms task, from the run folders' logs and exact
-    evaluations: ``deep_fig2_return.png`` and ``deep_fig2_td_error.png`` (the logged return and
-    mean |TD error| per update, mean +- std over seeds), ``deep_fig3_trajectories.png`` (three
-    episodes of seed 0's tabulated policy of each arm from cell ``FOURROOMS_START``, sampled on
-    the exact model, options coloured) and ``deep_fig4_variance.png`` (the exact variance of
-    return per start cell, the mean over seeds, every arm on one scale)."""
-    import gymnasium as gym
+def deep_figure_lines(exp: Experiment, summary: dict[str, Any]) -> list[str]:
+    """The report's section of the deep Figs. 2-4 of a four-rooms experiment, once every
+    planned run has finished (the figures are drawn from all of them)."""
+    kind = next((k for k in ("fourrooms", "point_fourrooms") if k in exp.figures), None)
+    if kind is None or summary["runs_finished"] != summary["runs_planned"]:
+        return []
+    if kind == "fourrooms":
+        fig3 = (
+            "deep_fig3_trajectories.png",
+            "three episodes of seed 0's tabulated policy of "
+            f"each arm from cell {FOURROOMS_START}, sampled on the exact model",
+        )
+        fig4 = "the exact variance of return from each start cell, the mean over seeds"
+    else:
+        fig3 = (
+            "deep_fig3_paths.png",
+            f"three episodes of seed 0 of each arm from cell {FOURROOMS_START}",
+        )
+        fig4 = "the Monte Carlo variance of the discounted return from each cell's centre, seed 0"
+    return [
+        "## The deep Figs. 2-4",
+        "",
+        "![the logged return](deep_fig2_return.png) ![the mean |TD error|](deep_fig2_td_error.png)",
+        "",
+        "Fig. 2: each arm's logged return and mean |TD error| per update, mean +- std over its "
+        "seeds.",
+        "",
+        f"![Fig. 3]({fig3[0]})",
+        "",
+        f"Fig. 3: {fig3[1]}, the options coloured.",
+        "",
+        "![Fig. 4](deep_fig4_variance.png)",
+        "",
+        f"Fig. 4: {fig4}, every arm on one colour scale.",
+        "",
+    ]
 
-    from safeoc.envs.model import tabular_model
+
+def save_deep_fig2(out: Path, groups: dict[str, list[dict[str, Any]]]) -> None:
+    """``deep_fig2_return.png`` and ``deep_fig2_td_error.png``: each arm's logged return and
+    mean |TD error| per update, mean +- std over its seeds (``groups``: arm -> runs)."""
     from safeoc.plotting.curves import save_learning_curves
-    from safeoc.plotting.grid import save_trajectories, save_value_maps
-    from safeoc.tabular.exact import OptionPolicy
-    from safeoc.tabular.montecarlo import sample_trajectory
 
-    task = exp.tasks[0]
-    groups = main_groups(exp, out, summary, task)
-    exact = {
-        arm: [out / "runs" / r["name"] / "eval_exact" / "exact.npz" for r in g]
-        for arm, g in groups.items()
-    }
-    if not exact or not all(p.is_file() for paths in exact.values() for p in paths):
-        return  # every run's exact evaluation, or no figure
-    env = gym.make(task, **exp.base.get("env_kwargs", {})).unwrapped
-    model = tabular_model(env)
     for key, label, name in (
         ("returns", "logged return (mean of the last 100 episodes)", "deep_fig2_return.png"),
         ("abs_td_mean", "mean |TD error| per update", "deep_fig2_td_error.png"),
@@ -1721,6 +1745,33 @@ def fourrooms_figures(exp: Experiment, out: Path, summary: dict[str, Any]) -> No
         save_learning_curves(
             out / name, curves, label, window=1, xlabel="update", runs_label="seeds"
         )
+
+
+def fourrooms_figures(exp: Experiment, out: Path, summary: dict[str, Any]) -> None:
+    """The deep Figs. 2-4 on a four-rooms task, from the run folders' logs and exact
+    evaluations: ``deep_fig2_return.png`` and ``deep_fig2_td_error.png`` (the logged return and
+    mean |TD error| per update, mean +- std over seeds), ``deep_fig3_trajectories.png`` (three
+    episodes of seed 0's tabulated policy of each arm from cell ``FOURROOMS_START``, sampled on
+    the exact model, options coloured) and ``deep_fig4_variance.png`` (the exact variance of
+    return per start cell, the mean over seeds, every arm on one scale)."""
+    import gymnasium as gym
+
+    from safeoc.envs.model import tabular_model
+    from safeoc.plotting.grid import save_trajectories, save_value_maps
+    from safeoc.tabular.exact import OptionPolicy
+    from safeoc.tabular.montecarlo import sample_trajectory
+
+    task = exp.tasks[0]
+    groups = main_groups(exp, out, summary, task)
+    exact = {
+        arm: [out / "runs" / r["name"] / "eval_exact" / "exact.npz" for r in g]
+        for arm, g in groups.items()
+    }
+    if not exact or not all(p.is_file() for paths in exact.values() for p in paths):
+        return  # every run's exact evaluation, or no figure
+    env = gym.make(task, **exp.base.get("env_kwargs", {})).unwrapped
+    model = tabular_model(env)
+    save_deep_fig2(out, groups)
     rng, panels = np.random.default_rng(11), {}
     start = env.grid.state_of(FOURROOMS_START)
     for arm, paths in exact.items():
