@@ -233,7 +233,8 @@ def arm_check_lines(
         low, high = e["ratio_iqr"]
         within = None if e["within_factor_2"] is None else 100 * e["within_factor_2"]
         ratios = f"{fixed(e['median_ratio'], 2)} [{fixed(low, 2)}, {fixed(high, 2)}]"
-        return f"{ratios}, {fixed(within, 0)}%" + (" ok" if e["calibrated"] else "")
+        of = f" of {e['states']}" if e.get("states") is not None else ""
+        return f"{ratios}, {fixed(within, 0)}%{of}" + (" ok" if e["calibrated"] else "")
 
     lines = [
         heading,
@@ -243,7 +244,8 @@ def arm_check_lines(
         f"({rows[0]['states']} states x {rows[0]['rollouts']} roll-outs from restored states; "
         f"`{checks_dir}/RUN/critic_check.json` and `calibration.png`): median sigma / Monte Carlo "
         "variance of the head psi acts through [interquartile range], the share of states "
-        "within a factor 2 (ok: median in [0.67, 1.5] and at least 70% within a factor 2), the "
+        "within a factor 2 of the states whose Monte Carlo variance is not zero (ok: median in "
+        "[0.67, 1.5] and at least 70% within a factor 2), the "
         "constant predictor (the mean MC variance everywhere) beside it, and the median of "
         "(Q - MC mean)^2 / MC variance. A checkpoint no longer kept was made again by training "
         "the run again from its config.json; the column says so, and whether the retrained "
