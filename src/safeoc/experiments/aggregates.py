@@ -13,7 +13,7 @@ return's is higher. A run's score is its value normalised by arm b's mean on the
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -25,8 +25,9 @@ from safeoc.experiments.stats import (
     stratified_interval,
 )
 
-if TYPE_CHECKING:
-    from safeoc.experiments.engine import Experiment
+# An experiment (``engine.Experiment``, whose module imports this one): its claims,
+# comparisons, pairs, tasks and resamples.
+Experiment = Any
 
 MEAN_STATISTICS = ("mean_ratio", "mean_difference")
 AGGREGATE_SEED = 0
