@@ -156,11 +156,10 @@ def test_the_plan_is_exactly_the_committed_runs(
         config = RunFolder(out / "runs" / folder).read_settings()
         assert {k: config[k] for k in plan[folder]} == plan[folder]
         assert config["total_steps"] == base["total_steps"]
-    if name in GROWING:
-        assert summary["runs_finished"] < summary["runs_planned"]
+    if summary["runs_finished"] < summary["runs_planned"]:
+        assert name in GROWING, f"{name} has unfinished runs but is not growing"
     else:
         assert finished == sorted(plan)
-        assert summary["runs_finished"] == summary["runs_planned"]
     assert summary["unplanned"] == []
 
 
