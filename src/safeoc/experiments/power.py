@@ -225,7 +225,6 @@ def every_claim(
             seeds = [len(t["arms"][arm]["seeds"]) for arm in pair.split(" vs ")]
             for claim, verdict in c.get("verdicts", {}).items():
                 row = analysed.get((task, pair, claim))
-                reading = final_reading(verdict, row, s)
                 out.append(
                     {
                         "task": task,
@@ -233,7 +232,7 @@ def every_claim(
                         "claim": claim,
                         "seeds": seeds,
                         "verdict": verdict,
-                        "reading": reading,
+                        "reading": final_reading(verdict, row, s),
                     }
                 )
     return out
