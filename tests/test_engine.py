@@ -503,6 +503,14 @@ def claim(rule: str, side: str = "below", bound: float = 1.0, test: str | None =
         ("reproduced", "below", 0.8, [0.7, 1.1], {}, "inconclusive"),
         ("reproduced", "below", 0.8, [0.7, 0.9], {"p": 0.2}, "inconclusive"),  # the test fails
         ("reproduced", "below", 0.8, [0.7, 0.9], {"p": 0.01}, "reproduced"),
+        # At the edges: a CI touching the bound decides nothing; a return ratio of exactly the
+        # bar holds; a value at the bound is not on its side; p = 0.05 is not below 0.05.
+        ("holds", "below", 0.8, [0.7, 1.0], {"return_ratio": 1.0}, "inconclusive"),
+        ("holds", "above", 5.0, [0.0, 9.0], {"return_ratio": 1.0}, "inconclusive"),
+        ("holds", "below", 1.2, [1.0, 1.3], {"return_ratio": 1.0}, "inconclusive"),
+        ("holds", "below", 0.8, [0.7, 0.9], {"return_ratio": 0.9}, "holds"),
+        ("reproduced", "below", 1.0, [0.5, 0.95], {}, "not reproduced"),
+        ("reproduced", "below", 0.8, [0.7, 0.9], {"p": 0.05}, "inconclusive"),
     ],
 )
 def test_a_verdict_follows_its_stated_rule(
@@ -522,6 +530,8 @@ def test_a_verdict_follows_its_stated_rule(
         (0.95, 0.99, "inconclusive"),
         (0.85, 1.1, "inconclusive"),
         (0.8, 0.89, "not reproduced"),
+        (0.9, 1.0, "reproduced"),  # at the bound, reaching 1 exactly: both "at least"
+        (0.85, 0.9, "inconclusive"),  # a CI ending at the bound is not below it
     ],
 )
 def test_comparable_return_needs_the_ratio_at_the_bound_and_its_ci_reaching_one(

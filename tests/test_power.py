@@ -13,6 +13,7 @@ from scipy import stats
 
 from safeoc.cli import main
 from safeoc.experiments.stats import (
+    as_population,
     decided_share,
     mean_ratio,
     sample_std,
@@ -46,6 +47,31 @@ def test_the_power_of_the_bootstrap_test_is_welchs_on_normal_data() -> None:
     # Half the seeds: Welch's power 1 - Phi(1.96 - delta / (sigma sqrt(2 / n))) = 0.51.
     half = decided_share(shifted, b, round(n / 2), difference, "below", 0.0, 800, 500, 2)
     assert abs(half - 0.51) < 0.07, half
+
+
+def test_a_pilot_is_drawn_from_with_its_sample_variance() -> None:
+    # Two values 0 and 1: sample variance 1/2 (ddof 1), but draws from {0, 1} vary by 1/4.
+    # Scaled by sqrt(2), the deviations +-1/2 become +-sqrt(2)/2, whose variance is 1/2.
+    expected = 0.5 + np.array([-1.0, 1.0]) / 2**0.5
+    np.testing.assert_allclose(as_population(np.array([0.0, 1.0])), expected)
+    rng = np.random.default_rng(3)
+    pilot = rng.gamma(2.0, 3.0, 7)
+    population = as_population(pilot)
+    assert population.var() == pytest.approx(pilot.var(ddof=1))
+    assert population.mean() == pytest.approx(pilot.mean())
+    np.testing.assert_array_equal(np.argsort(population), np.argsort(pilot))  # shape kept
+    np.testing.assert_array_equal(as_population(np.array([4.0])), [4.0])
+
+
+def test_a_small_pilots_power_is_welchs_at_its_sample_variance() -> None:
+    # A 3-seed pilot per arm, sample std 2 (values 10 - 2, 10, 10 + 2), arm a 1 lower: Welch's
+    # test (normal approximation) at the pilot's sample variance has 80% power at 63 seeds
+    # per arm, as on the large sample above. Seeds drawn from the three values themselves would
+    # vary by 2/3 of it and give power 1 - Phi(1.96 - 1 / sqrt(2 (8/3) / 63)) = 0.93.
+    b = np.array([8.0, 10.0, 12.0])
+    a = with_effect(b, b, "mean_difference", "below", 0.1)
+    power = decided_share(a, b, 63, difference, "below", 0.0, 800, 500, 0)
+    assert 0.74 <= power <= 0.86, power
 
 
 def test_a_case_solved_by_hand() -> None:
@@ -143,9 +169,13 @@ def test_each_claims_reading_follows_from_its_power() -> None:
     from safeoc.experiments.power import PowerSettings, reading
 
     s = PowerSettings(effect=0.2, power=0.8, max_seeds=50)
-    assert reading(0.85, 4, s) == "the pilot had the power for a 20% effect: any effect is smaller"
+    assert reading(0.85, 4, s) == (
+        "its seeds had 80% power for a 20% effect (a smaller one is not excluded)"
+    )
     assert reading(0.3, 30, s) == "undecidable below 30 seeds per arm"
     assert reading(0.3, None, s) == "undecidable with up to 50 seeds per arm"
+    # Power at the pilot's seeds that is lost at max_seeds (see seeds_for_power) is no power.
+    assert reading(0.85, None, s) == "undecidable with up to 50 seeds per arm"
 
 
 def test_every_claim_ends_with_a_reading_by_the_plans_rules() -> None:
@@ -153,7 +183,8 @@ def test_every_claim_ends_with_a_reading_by_the_plans_rules() -> None:
 
     s = PowerSettings(effect=0.2, power=0.8, max_seeds=50)
     analysed = {"power_at_pilot": 0.3, "seeds_needed": 30}
-    assert final_reading("holds at a return cost", None, s) == "holds"
+    assert final_reading("holds", None, s) == "holds"
+    assert final_reading("holds at a return cost", None, s) == "holds at a return cost"
     assert final_reading("reproduced", None, s) == "holds"
     assert final_reading("is contradicted", None, s) == "does not hold"
     assert final_reading("not reproduced", None, s) == "does not hold"
@@ -164,6 +195,17 @@ def test_every_claim_ends_with_a_reading_by_the_plans_rules() -> None:
     )
     powered = {"power_at_pilot": 0.85, "seeds_needed": 4}
     assert final_reading("inconclusive", powered, s) == "does not hold at a 20% effect"
+    at_target = {"power_at_pilot": 0.8, "seeds_needed": 30}  # "at least" the target power
+    assert final_reading("inconclusive", at_target, s) == "does not hold at a 20% effect"
+    # A comparable claim's power is of its rule deciding, not of an effect: never "does not hold".
+    equivalence = {"power_at_pilot": 0.9, "seeds_needed": 3, "equivalence": True}
+    assert final_reading("inconclusive", equivalence, s) == "undecidable below 3 seeds per arm"
+    reaching = powered | {"interval_reaches_effect": True}
+    assert final_reading("inconclusive", reaching, s) == (
+        "does not hold at a 20% effect (its 95% interval still reaches a 20% effect)"
+    )
+    lost = {"power_at_pilot": 0.85, "seeds_needed": None}
+    assert final_reading("inconclusive", lost, s) == "undecidable with up to 50 seeds per arm"
     why = {"seeds_needed": None, "why": "the comparable rule is not analysed"}
     assert (
         final_reading("inconclusive", why, s) == "undecided (the comparable rule is not analysed)"
@@ -207,15 +249,35 @@ def test_the_comparable_rule_decides_by_hand_on_constant_arms() -> None:
     ratio = STATISTICS["mean_ratio"][0]
     b = np.full(6, 10.0)  # every resample's ratio is exactly a / b
 
-    def share(a: np.ndarray) -> float:
-        return comparable_decided_share(a, b, 4, ratio, 0.9, 50, 100, 0)
+    def share(a: np.ndarray, below: bool) -> float:
+        return comparable_decided_share(a, b, 4, ratio, 0.9, 50, 100, 0, below)
 
-    assert share(np.full(6, 10.0)) == 1.0  # ratio 1: at the bound and reaching 1: reproduced
-    assert share(np.full(6, 5.0)) == 1.0  # ratio 0.5, wholly below 0.9: not reproduced
-    assert share(np.full(6, 9.5)) == 0.0  # ratio 0.95: above 0.9, never reaching 1
+    # Only the decision the truth calls for counts: "reproduced" where the true ratio is at
+    # least the bound, "not reproduced" where it is below.
+    assert share(np.full(6, 10.0), False) == 1.0  # ratio 1, at least 0.9 and reaching 1
+    assert share(np.full(6, 10.0), True) == 0.0  # reproduced: wrong where the truth is below
+    assert share(np.full(6, 5.0), True) == 1.0  # ratio 0.5, wholly below 0.9: not reproduced
+    assert share(np.full(6, 5.0), False) == 0.0
+    assert share(np.full(6, 9.5), False) == 0.0  # ratio 0.95: above 0.9, never reaching 1
     # A ratio of 0.88 whose interval (n = 40) reaches about 0.905: decided ("not reproduced")
     # only in the experiments whose whole interval falls below 0.9, about a third; an interval
     # merely starting below 0.9 decides nothing.
     mixed = np.array([8.0, 9.6] * 3)
-    found = comparable_decided_share(mixed, b, 40, ratio, 0.9, 200, 400, 0)
+    found = comparable_decided_share(mixed, b, 40, ratio, 0.9, 200, 400, 0, True)
     assert 0.1 < found < 0.7
+
+
+def test_the_effect_and_whether_an_interval_still_reaches_it() -> None:
+    from safeoc.experiments.power import effect_value, reaches
+
+    b = np.array([-10.0, -20.0])  # a difference's effect is sized by |mean(b)| = 15
+    assert effect_value("mean_ratio", "below", 0.2, b) == pytest.approx(0.8)
+    assert effect_value("std_ratio", "above", 0.2, b) == pytest.approx(1.2)
+    assert effect_value("mean_difference", "above", 0.2, b) == pytest.approx(3.0)
+    assert effect_value("mean_difference", "below", 0.2, b) == pytest.approx(-3.0)
+    # RiskyHopper's CVaR claim: +85 [-54, 219] against a 20% effect of 214.6: still reached.
+    assert reaches([-53.7, 218.9], "above", 214.6) is True
+    assert reaches([-53.7, 200.0], "above", 214.6) is False
+    assert reaches([0.47, 1.05], "below", 0.8) is True
+    assert reaches([0.85, 1.05], "below", 0.8) is False
+    assert reaches(None, "below", 0.8) is None

@@ -4,7 +4,8 @@ For each claim of an experiment whose verdict is "inconclusive", from the per-se
 two arms in the experiment's ``summary.json`` (the pilot): arm a's values are changed to carry
 an effect stated in advance (``stats.with_effect``: a relative change of the compared
 statistic, 20% by default, in the claimed direction), and experiments of n seeds per arm are
-simulated by drawing seeds with replacement from the two arms' values and applying the claim's
+simulated by drawing seeds with replacement from the two arms' values (their deviations scaled
+so that each arm varies by its sample variance: ``stats.as_population``) and applying the claim's
 own test (its 95% percentile bootstrap interval wholly on the claimed side of its bound,
 ``stats.decided_share``; the rules "holds" and "reproduced", whose p-value condition, where a
 claim names one, is not simulated). The power at n is the share of simulated experiments the test
@@ -93,6 +94,7 @@ def undecided(exp: Any, summary: dict[str, Any]) -> list[dict[str, Any]]:
                         "bound": claim.bound,
                         "rule": claim.rule,
                         "value": c.get(claim.comparison),
+                        "interval": c.get(claim.comparison + "_ci95"),
                         "pilot": [v[np.isfinite(v)] for v in values],
                     }
                 )
@@ -140,30 +142,53 @@ def claim_power(claim: dict[str, Any], settings: PowerSettings) -> dict[str, Any
     needed, power = seeds_for_power(lambda n: share(shifted, n), s.power, s.max_seeds)
     at = needed if needed is not None else s.max_seeds
     pilot = share(shifted, min(len(a), len(b)))
+    effect_at = effect_value(claim["statistic"], claim["side"], s.effect, b)
     return row | {
         "seeds_needed": needed,
         "power_at_needed": power,
         "power_at_pilot": pilot,
         "false_positive_rate": share(b, at),
         "false_positive_at": at,
+        "effect_at": effect_at,
+        "interval_reaches_effect": reaches(claim.get("interval"), claim["side"], effect_at),
         "reading": reading(pilot, needed, s),
     }
+
+
+def effect_value(statistic: str, side: str, effect: float, b: np.ndarray) -> float:
+    """The compared statistic's value at the stated effect (``stats.with_effect``): 1 -/+
+    ``effect`` for a ratio, -/+ ``effect`` |mean(b)| for a difference ("below"/"above")."""
+    sign = -1.0 if side == "below" else 1.0
+    if statistic == "mean_difference":
+        return sign * effect * abs(float(np.mean(b)))
+    return 1.0 + sign * effect
+
+
+def reaches(interval: list[float] | None, side: str, effect_at: float) -> bool | None:
+    """Whether a 95% interval still holds the stated effect (or one beyond it, on the claimed
+    side): then the data do not exclude an effect of that size; None without an interval."""
+    if interval is None:
+        return None
+    low, high = interval
+    return bool(low <= effect_at) if side == "below" else bool(high >= effect_at)
 
 
 def comparable_power(claim: dict[str, Any], s: PowerSettings) -> dict[str, Any]:
     """An inconclusive comparable claim whose ratio lies below its bound (its interval reaching
     above it): no effect is stated (the rule asks whether the arms are alike), so the pilot's
     own values are taken as the truth, and the seeds needed are the fewest with which its rule
-    decides, either way, with probability ``s.power`` (its interval falling wholly below the
-    bound as it narrows)."""
+    decides as that truth says ("not reproduced": its interval wholly below the bound) with
+    probability ``s.power``; a simulated "reproduced" is an error there, not power."""
     a, b = claim["pilot"]
     if claim["statistic"] != "mean_ratio" or min(len(a), len(b)) < 2:
         return {"seeds_needed": None, "why": "no analysis for this statistic or pilot"}
     function = STATISTICS["mean_ratio"][0]
 
+    below = function(a, b) < claim["bound"]
+
     def share(n: int) -> float:
         return comparable_decided_share(
-            a, b, n, function, claim["bound"], s.experiments, s.resamples, s.seed
+            a, b, n, function, claim["bound"], s.experiments, s.resamples, s.seed, below
         )
 
     needed, power = seeds_for_power(share, s.power, s.max_seeds)
@@ -175,40 +200,53 @@ def comparable_power(claim: dict[str, Any], s: PowerSettings) -> dict[str, Any]:
         "equivalence": True,
         "reading": "the pilot's values taken as true: "
         + (
-            f"its rule decides with {s.power:.0%} probability from {needed} seeds per arm"
+            f"its rule decides so with {s.power:.0%} probability from {needed} seeds per arm"
             if needed is not None
-            else f"its rule decides in {power:.0%} of experiments at {s.max_seeds} seeds per arm"
+            else f"its rule decides so in {power:.0%} of experiments at {s.max_seeds} seeds per arm"
         ),
     }
 
 
 def reading(pilot_power: float, needed: int | None, s: PowerSettings) -> str:
-    """What an undecided claim's analysis says: the pilot had the power for the stated effect
-    (so any effect is smaller), or the seeds per arm below which the claim stays undecidable."""
-    if pilot_power >= s.power:
-        return f"the pilot had the power for a {s.effect:.0%} effect: any effect is smaller"
+    """What an undecided claim's analysis says: its seeds had the target power for the stated
+    effect (which does not exclude a smaller one), or the seeds per arm below which the claim
+    stays undecidable."""
+    if pilot_power >= s.power and needed is not None:
+        return (
+            f"its seeds had {s.power:.0%} power for a {s.effect:.0%} effect (a smaller one is "
+            "not excluded)"
+        )
     if needed is None:
         return f"undecidable with up to {s.max_seeds} seeds per arm"
     return f"undecidable below {needed} seeds per arm"
 
 
-HOLDS = ("holds", "holds at a return cost", "reproduced")
+HOLDS = ("holds", "reproduced")
 DOES_NOT_HOLD = ("is contradicted", "not reproduced")
 
 
 def final_reading(verdict: str, row: dict[str, Any] | None, s: PowerSettings) -> str:
-    """A claim's reading (results/power_plan.md): a deciding verdict as "holds" or "does not
-    hold"; an inconclusive claim "does not hold at a 20% effect" where its seeds had the target
-    power for the stated effect, else "undecidable below N seeds per arm" (N from ``row``, its
-    analysis), or "undecided (why)" where its analysis gives no power (e.g. its rule)."""
+    """A claim's reading (results/power_plan.md): a deciding verdict as "holds" (kept as "holds
+    at a return cost" where the verdict says so) or "does not hold"; an inconclusive claim "does
+    not hold at a 20% effect" where its seeds had the target power for the stated effect (and
+    ``max_seeds`` have it too: see ``seeds_for_power``), said with a caveat where its interval
+    still reaches that effect, else
+    "undecidable below N seeds per arm" (N from ``row``, its analysis), or "undecided (why)"
+    where its analysis gives no power (e.g. its rule)."""
+    if verdict == "holds at a return cost":
+        return verdict
     if verdict in HOLDS:
         return "holds"
     if verdict in DOES_NOT_HOLD:
         return "does not hold"
     if row is None or "why" in row:
         return f"undecided ({row['why'] if row else 'not analysed'})"
-    if row["power_at_pilot"] >= s.power and not row.get("equivalence"):
-        return f"does not hold at a {s.effect:.0%} effect"
+    has_power = row["power_at_pilot"] >= s.power and row["seeds_needed"] is not None
+    if has_power and not row.get("equivalence"):
+        caveat = f" (its 95% interval still reaches a {s.effect:.0%} effect)"
+        return f"does not hold at a {s.effect:.0%} effect" + (
+            caveat if row.get("interval_reaches_effect") else ""
+        )
     if row["seeds_needed"] is None:
         return f"undecidable with up to {s.max_seeds} seeds per arm"
     return f"undecidable below {row['seeds_needed']} seeds per arm"
@@ -281,7 +319,9 @@ def power_markdown(
         "",
         f"Effect stated in advance: a {s.effect:.0%} change of the compared statistic in the "
         f"claimed direction; target power {s.power:.0%}; each seed count judged by "
-        f"{s.experiments} simulated experiments, each interval from {s.resamples} bootstrap "
+        f"{s.experiments} simulated experiments, their seeds drawn from the pilot's per-seed "
+        "values with each arm's spread scaled to its sample variance, each interval from "
+        f"{s.resamples} bootstrap "
         f"resamples (seed {s.seed}); at most {s.max_seeds} seeds per arm "
         "(`safeoc power`, docs/experiments.md).",
         "",
@@ -311,10 +351,11 @@ def power_markdown(
         "",
         "## Every claim's reading",
         "",
-        "A deciding verdict reads *holds* or *does not hold*; an inconclusive claim *does not "
-        f"hold at a {s.effect:.0%} effect* where its seeds had {s.power:.0%} power for that "
-        "effect (a smaller one is not excluded), else *undecidable below N seeds per arm* "
-        "(results/power_plan.md).",
+        "A deciding verdict reads *holds* (*holds at a return cost* where the verdict says so) "
+        f"or *does not hold*; an inconclusive claim *does not hold at a {s.effect:.0%} effect* "
+        f"where its seeds had {s.power:.0%} power for that effect (a smaller one is not "
+        "excluded; where its 95% interval still reaches the effect, the reading says so), else "
+        "*undecidable below N seeds per arm* (results/power_plan.md).",
         "",
         "| task | pair | claim | seeds (a, b) | verdict | reading |",
         "|---|---|---|---|---|---|",

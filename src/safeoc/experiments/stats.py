@@ -136,13 +136,15 @@ def comparable_decided_share(
     experiments: int,
     resamples: int,
     seed: int,
+    below: bool,
 ) -> float:
     """The share of simulated experiments (as ``decided_share``) that the comparable rule
-    decides: the ratio at least ``bound`` with its 95% interval reaching 1 ("reproduced"), or
-    the interval wholly below ``bound`` ("not reproduced")."""
+    decides the way the truth is: where the true ratio lies ``below`` ``bound``, its 95%
+    interval wholly below it ("not reproduced"); else the ratio at least ``bound`` with its
+    interval reaching 1 ("reproduced"). A decision the other way is an error, not power."""
 
     def decides(value: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
-        return ((value >= bound) & (high >= 1)) | (high < bound)
+        return high < bound if below else (value >= bound) & (high >= 1)
 
     return share_decided(a, b, n, statistic, decides, experiments, resamples, seed)
 
@@ -158,11 +160,12 @@ def share_decided(
     seed: int,
 ) -> float:
     """The share of ``experiments`` simulated experiments, ``n`` seeds per arm drawn with
-    replacement from ``a`` and ``b``, for which ``decides(value, low, high)`` (the statistic and
-    its 95% percentile bootstrap interval) is true."""
+    replacement from ``a`` and ``b`` (each as ``as_population``), for which
+    ``decides(value, low, high)`` (the statistic and its 95% percentile bootstrap interval) is
+    true."""
     rng = np.random.default_rng(seed)
-    x = rng.choice(np.asarray(a, dtype=float), size=(experiments, n))
-    y = rng.choice(np.asarray(b, dtype=float), size=(experiments, n))
+    x = rng.choice(as_population(a), size=(experiments, n))
+    y = rng.choice(as_population(b), size=(experiments, n))
     chunk = max(1, SIMULATED_VALUES // (resamples * n))  # experiments resampled at once
     decided = 0
     for start in range(0, experiments, chunk):
@@ -174,6 +177,20 @@ def share_decided(
 
 
 SIMULATED_VALUES = 4_000_000  # resampled values per arm held at once (32 MB)
+
+
+def as_population(values: np.ndarray) -> np.ndarray:
+    """A pilot's k values as a population to draw seeds from: their deviations from their mean
+    scaled by sqrt(k / (k - 1)), so that the population's variance (over its k values) is the
+    pilot's sample variance s^2 (ddof 1), the unbiased estimate of the seeds' variance. Drawn
+    from the values themselves, seeds would vary by (k - 1)/k s^2, and the seeds a claim needs
+    would come out too few by about that factor (20% for a 5-seed pilot). The mean and the
+    shape are kept; fewer than 2 values are returned as they are."""
+    values = np.asarray(values, dtype=float)
+    if values.size < 2:
+        return values
+    k = values.size
+    return values.mean() + (values - values.mean()) * np.sqrt(k / (k - 1))
 
 
 def with_effect(
@@ -201,7 +218,10 @@ def seeds_for_power(
 ) -> tuple[int | None, float]:
     """The fewest seeds n in [2, ``max_seeds``] with ``power_at(n) >= target`` (power taken to
     grow with n: a bisection), and the power there; (None, power at ``max_seeds``) when even
-    that falls short."""
+    that falls short. The bootstrap test's power need not grow with n where a small pilot's
+    values are mostly one value (at few seeds, draws of that value alone give degenerate
+    intervals that decide): a power reached only at few seeds and lost at ``max_seeds`` counts
+    as not reached."""
     top = power_at(max_seeds)
     if top < target:
         return None, top
