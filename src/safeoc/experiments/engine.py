@@ -1286,7 +1286,7 @@ def claim_rules_lines(exp: Experiment) -> list[str]:
     if not exp.claims:
         return []
     lines = [
-        "## The claims (fixed before any run)",
+        "## The claims",
         "",
         f"For each pair ({'; '.join(f'{a} against {b}' for a, b in exp.pairs)}) on each task, "
         f"over every seed of both arms, with 95% bootstrap CIs ({exp.resamples:,} resamples, seeds "
