@@ -246,3 +246,79 @@ def test_the_monte_carlo_evaluation_agrees_with_the_exact_one_on_the_four_rooms(
         ddof=1
     ) / np.sqrt(n)
     assert frozen.mean() > 0.5  # the patch is visited, so the count is tested
+
+
+def test_the_frozen_steps_and_the_length_count_as_the_episodes_do_within_a_time_limit(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # A barely trained agent started in a frozen cell (2, 4) with a time limit of 5 steps that
+    # cuts its episodes: the exact arrivals in the frozen patch (the steps that pay its random
+    # reward; the start is not one) and the expected length, both within the limit, against
+    # 2,000 stochastic episodes of `safeoc evaluate`, within 4 standard errors (about 0.1
+    # step). Counted uncut, or with the start as a visit (1 - Pr(S_5 frozen) more, about 0.5),
+    # the exact numbers miss.
+    run = tmp_path / "run"
+    kwargs = '{"start_cells": [[2, 4]], "max_episode_steps": 5}'
+    args = ["train", "deep", "--env", "safeoc/FrozenFourRooms-v0", "--env-kwargs", kwargs]
+    args += ["--options", "2", "--steps", "512", "--num-envs", "2", "--n-steps", "256"]
+    args += ["--no-compile", "--no-tensorboard", "--no-progress", "--out", str(run)]
+    assert main(args) == 0
+    assert main(["evaluate", str(run), "--exact"]) == 0
+    assert main(["evaluate", str(run), "--episodes", "2000"]) == 0
+    capsys.readouterr()
+    exact = json.loads((run / "eval_exact" / "exact.json").read_text())
+    mc = json.loads((run / "eval" / "evaluation.json").read_text())["stochastic"]
+    frozen = np.array(mc["frozen_steps"])
+    from safeoc.deep.evaluate import load_agent
+
+    _, _, lengths = discounted_returns(load_agent(run), 2000, seed=5)
+    assert exact["time_limit"] == 5 and (lengths == 5).mean() > 0.5  # the limit binds
+    se_frozen = frozen.std(ddof=1) / len(frozen) ** 0.5
+    assert abs(frozen.mean() - exact["frozen_steps_per_episode"]) < 4 * se_frozen
+    se_length = lengths.std(ddof=1) / len(lengths) ** 0.5
+    assert abs(lengths.mean() - exact["steps_per_episode"]) < 4 * se_length + 1e-9
+
+
+def test_an_exact_evaluation_is_evaluated_again_from_its_tables(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # `--from-tables` reads no checkpoint: the tables the first evaluation saved give the same
+    # summary and arrays again, bit for bit.
+    run = tmp_path / "run"
+    args = ["train", "deep", "--env", "safeoc/FrozenFourRooms-v0", "--options", "2"]
+    args += ["--steps", "256", "--num-envs", "1", "--n-steps", "256", "--no-compile"]
+    args += ["--no-tensorboard", "--no-progress", "--out", str(run)]
+    assert main(args) == 0
+    assert main(["evaluate", str(run), "--exact"]) == 0
+    first = json.loads((run / "eval_exact" / "exact.json").read_text())
+    with np.load(run / "eval_exact" / "exact.npz", allow_pickle=False) as a:
+        arrays = {k: a[k] for k in a.files}
+    for checkpoint in run.rglob("*.pt"):
+        checkpoint.unlink()
+    assert main(["evaluate", str(run), "--exact", "--from-tables"]) == 0
+    assert json.loads((run / "eval_exact" / "exact.json").read_text()) == first
+    with np.load(run / "eval_exact" / "exact.npz", allow_pickle=False) as a:
+        assert sorted(a.files) == sorted(arrays)
+        for k in a.files:
+            np.testing.assert_array_equal(a[k], arrays[k])
+    capsys.readouterr()
+    assert main(["evaluate", str(run), "--from-tables"]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--from-tables goes with --exact" in err[0]
+
+
+def test_a_moment_side_head_is_tabulated_as_its_variance() -> None:
+    # A side head of the "moment" target learns E[G^2 | s, w]; its variance is that minus
+    # q^2 (at least 0), as the agent itself reads it, not the raw output.
+    from safeoc.experiments.evaluation import network_tables
+
+    agent = random_policy_agent(seed=3, side_variance_heads=True)
+    assert "moment" in agent.cfg.side_targets
+    tables = network_tables(agent)
+    raw = gym.make("safeoc_test/NoisyChain-v0")
+    obs = agent.normalise(state_inputs(raw, deep_envs.noisy_chain_model()), update=False)
+    with torch.no_grad():
+        side = agent.net.side_sigma(torch.as_tensor(obs, dtype=torch.float32)).double().numpy()
+    k = agent.cfg.side_targets.index("moment")
+    q = NumpyHeads(agent.net)(obs)["q"]
+    np.testing.assert_allclose(tables.critics["moment"], np.maximum(side[:, k] - q**2, 0.0))

@@ -12,6 +12,7 @@ from safeoc.tabular.engine import CompiledModel, run_trials
 from safeoc.tabular.exact import (
     DELTA_FORMS,
     OptionPolicy,
+    episode_visits,
     evaluate,
     occupancy,
     variance_fixed_point,
@@ -93,6 +94,22 @@ def test_noisy_two_state_chain_by_hand() -> None:
         (p * (m * m + v) - (p * m) ** 2) / (1 - g * g * (1 - p))
     )
     assert lemma1[0, 0, 0] != pytest.approx(second - q * q)
+
+
+def test_the_visits_of_episodes_cut_by_a_time_limit_by_hand() -> None:
+    # The chain stays in state 0 with probability q = 1 - p each step: it is still running at
+    # step t with probability q^t, so T steps hold sum_{t<T} q^t = (1 - q^T) / p of them and
+    # sum_{t=1}^{T} q^t = q (1 - q^T) / p arrivals in state 0 (the start is not an arrival);
+    # uncut, 1 / p and q / p.
+    p, T = 0.3, 7
+    q = 1 - p
+    policy, model = one_option_policy(2, 1), noisy_chain(p, 5.0, 4.0)
+    arrivals, steps = episode_visits(policy, model, T)
+    assert steps == pytest.approx((1 - q**T) / p)
+    assert arrivals[0] == pytest.approx(q * (1 - q**T) / p) and arrivals[1] == 0.0
+    arrivals, steps = episode_visits(policy, model, None)
+    assert steps == pytest.approx(1 / p) and arrivals[0] == pytest.approx(q / p)
+    assert episode_visits(policy, model, 5000)[1] == pytest.approx(1 / p)
 
 
 def test_two_options_law_of_total_variance_by_hand() -> None:

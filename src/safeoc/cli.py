@@ -451,13 +451,24 @@ def evaluate_cmd(
     out: Annotated[
         Path | None, Opt(help="Output folder of --exact/--monte-carlo [RUN/eval_*].")
     ] = None,
+    from_tables: Annotated[
+        bool,
+        Opt(
+            "--from-tables",
+            help="Deep, with --exact: evaluate again the tables an earlier exact evaluation "
+            "saved in the output folder (no checkpoint needed).",
+        ),
+    ] = False,
 ) -> None:
     """Evaluate a run: tabular runs exactly or by Monte Carlo, deep runs by roll-outs or exactly."""
     check_seed(seed)
 
     from safeoc.runs import RunFolder
 
-    if RunFolder(run).trainer() == "deep":
+    is_deep = RunFolder(run).trainer() == "deep"
+    if from_tables and not (exact and is_deep):
+        raise UserError("--from-tables goes with --exact on a deep run")
+    if is_deep:
         if monte_carlo is not None:
             raise UserError("--monte-carlo is for tabular runs (deep runs: --episodes N)")
         if exact:
@@ -465,7 +476,7 @@ def evaluate_cmd(
 
             try:
                 with run_lock(run):
-                    summary = evaluate_deep_exact(run, out)
+                    summary = evaluate_deep_exact(run, out, from_tables)
             except ValueError as err:
                 raise UserError(str(err)) from None
             typer.echo("\n".join(deep_exact_lines(summary)))

@@ -18,6 +18,8 @@ Outputs in the evaluation folder (default ``RUN/eval_exact`` or ``RUN/eval_mc``)
 
 from __future__ import annotations
 
+import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -28,7 +30,7 @@ from safeoc.checkpoint import save_arrays
 from safeoc.checks import check_memory
 from safeoc.envs.model import TabularModel
 from safeoc.io import write_json, written_together
-from safeoc.tabular.exact import OptionPolicy, evaluate, occupancy, softmax
+from safeoc.tabular.exact import OptionPolicy, episode_visits, evaluate, occupancy, softmax
 from safeoc.tabular.montecarlo import default_horizon, monte_carlo
 from safeoc.tabular.train import load_run, make_problem
 
@@ -161,54 +163,59 @@ def start_moments(model: TabularModel, mean: np.ndarray, var: np.ndarray) -> tup
     return m, float(p @ var + p @ (mean - m) ** 2)
 
 
-def network_tables(
-    agent: Any,
-) -> tuple[TabularModel, OptionPolicy, dict[str, np.ndarray], np.ndarray | None]:
-    """The exact model of a Safe-PPOC agent's environment, the network's pi, beta and mu at
-    every model state, its critics there (in the critics' units): ``q`` and one variance per
-    head (the acting head's name, then the side heads'), and the mask of the environment's
-    ``frozen_states`` (None where it has none)."""
-    import torch
+@dataclass(frozen=True)
+class NetworkTables:
+    """A Safe-PPOC agent's networks tabulated on its environment's exact model: the option
+    policy (pi, beta, mu) at every model state, its critics there in the critics' units
+    (``q`` and one variance per head, the acting head's name first), the mask of the
+    environment's ``frozen_states`` (None where it has none) and its time limit (None where
+    it has none)."""
 
-    from safeoc.deep.networks import NumpyHeads
+    model: TabularModel
+    policy: OptionPolicy
+    critics: dict[str, np.ndarray]
+    frozen: np.ndarray | None
+    horizon: int | None
+
+
+def environment_model(
+    env_id: str, env_kwargs: dict[str, Any]
+) -> tuple[TabularModel, np.ndarray, np.ndarray | None, int | None]:
+    """The exact model of an environment, the network inputs of its states (``state_inputs``),
+    its ``frozen_states`` mask (or None) and its time limit (the spec's ``max_episode_steps``,
+    or None)."""
     from safeoc.envs.model import tabular_model
+
+    raw_env = gym.make(env_id, **env_kwargs)
+    try:
+        model = tabular_model(raw_env)
+        inputs = state_inputs(raw_env, model)
+        frozen = getattr(raw_env.unwrapped, "frozen_states", None)
+        horizon = raw_env.spec.max_episode_steps if raw_env.spec is not None else None
+    finally:
+        raw_env.close()
+    return model, inputs, None if frozen is None else np.asarray(frozen, dtype=bool), horizon
+
+
+def network_tables(agent: Any) -> NetworkTables:
+    """The agent's networks at every state of its environment's exact model (``NetworkTables``):
+    pi and mu at temperature 1 as the agent acts, beta, and its critics as
+    ``SafePPOC.variance_estimates`` gives them (a moment head as its variance)."""
+    from safeoc.deep.networks import NumpyHeads
 
     cfg = agent.cfg
     if cfg.signed_rewards or not agent.discrete:
         raise ValueError(
             f"{cfg.env}: an exact evaluation needs Discrete actions and rewards that are not signed"
         )
-    raw_env = gym.make(cfg.env, **cfg.env_kwargs)
-    try:
-        model = tabular_model(raw_env)
-        inputs = state_inputs(raw_env, model)
-        frozen = getattr(raw_env.unwrapped, "frozen_states", None)
-    finally:
-        raw_env.close()
+    model, inputs, frozen, horizon = environment_model(cfg.env, cfg.env_kwargs)
     obs = agent.normalise(inputs, update=False)
     h = NumpyHeads(agent.net)(obs)
     policy = OptionPolicy(
         pi=softmax(h["pi_out"], 1.0), beta=h["beta"], mu=softmax(h["option_logits"], 1.0)
     )
-    with torch.no_grad():
-        side = agent.net.side_sigma(torch.as_tensor(obs, dtype=torch.float32)).double().numpy()
-    critics = {"q": h["q"], cfg.variance_head: h["sigma"]}
-    critics |= {name: side[:, k] for k, name in enumerate(cfg.side_targets)}
-    return model, policy, critics, None if frozen is None else np.asarray(frozen, dtype=bool)
-
-
-def steps_per_episode(policy: OptionPolicy, model: TabularModel) -> np.ndarray:
-    """The expected number of steps per episode spent in each state (the undiscounted
-    occupancy, summed over options); NaN everywhere where the policy does not end its episodes
-    with probability 1 (the occupancy is then infinite)."""
-    with np.errstate(all="ignore"):
-        try:
-            visits = occupancy(policy, model, 1.0).sum(axis=1)
-        except np.linalg.LinAlgError:
-            return np.full(model.n_states, np.nan)
-    if not np.isfinite(visits).all() or (visits < -1e-9).any():
-        return np.full(model.n_states, np.nan)
-    return visits
+    critics = {"q": h["q"]} | agent.variance_estimates(obs)
+    return NetworkTables(model, policy, critics, frozen, horizon)
 
 
 def reward_scale(agent: Any) -> float:
@@ -217,17 +224,20 @@ def reward_scale(agent: Any) -> float:
     return float(np.sqrt(agent.ret_rms.var + 1e-8)) if agent.cfg.scale_rewards else 1.0
 
 
-def exact_agent(agent: Any) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    """The exact evaluation of a Safe-PPOC agent (``evaluate_deep_exact``): its summary and
-    its arrays per state and option."""
-    model, policy, critics, frozen = network_tables(agent)
-    gamma = agent.cfg.gamma
+def exact_tables(
+    tables: NetworkTables, gamma: float, c: float
+) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """The exact evaluation of tabulated networks: the policy's mean and variance of return
+    from the start distribution, its expected steps per episode and arrivals in the frozen
+    patch within the environment's time limit (``episode_visits``), and every critic's
+    visit-weighted relative error (Q / c and sigma / c^2); a summary and arrays per state and
+    option."""
+    model, policy, critics = tables.model, tables.policy, tables.critics
     exact = evaluate(policy, model, gamma)
-    c = reward_scale(agent)
     rho = occupancy(policy, model, gamma)
     live = ~model.terminal
     mean, var = start_moments(model, exact.start_mean, exact.start_var)
-    steps = steps_per_episode(policy, model)
+    arrivals, steps = capped_visits(policy, model, tables.horizon)
     errors = {"q": relative_error(critics["q"][live], exact.Q_sw[live] / c, rho[live])}
     errors |= {
         name: relative_error(values[live], exact.sigma_sw[live] / c**2, rho[live])
@@ -236,26 +246,24 @@ def exact_agent(agent: Any) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     }
     summary: dict[str, Any] = {
         "method": "exact",
-        "env": agent.cfg.env,
-        "global_step": int(agent.global_step),
         "gamma": gamma,
         "reward_scale": c,
-        "variance_head": agent.cfg.variance_head,
         "mean_return": mean,
         "variance_of_return": var,
         "mean_variance_over_starts": float(exact.start_var[model.start > 0].mean()),
-        "steps_per_episode": float(steps.sum()),
+        "time_limit": tables.horizon,
+        "steps_per_episode": steps,
         "critic_relative_error": errors,
     }
-    if frozen is not None:
-        summary["frozen_steps_per_episode"] = float(steps[frozen].sum())
+    if tables.frozen is not None:
+        summary["frozen_steps_per_episode"] = float(arrivals[tables.frozen].sum())
     arrays = {
         "start_mean": exact.start_mean,
         "start_var": exact.start_var,
         "Q_sw": exact.Q_sw,
         "sigma_sw": exact.sigma_sw,
         "visits": rho,
-        "steps_per_episode": steps,
+        "arrivals_per_episode": arrivals,
         "pi": policy.pi,
         "beta": policy.beta,
         "mu": policy.mu,
@@ -265,7 +273,37 @@ def exact_agent(agent: Any) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     return summary, arrays
 
 
-def evaluate_deep_exact(run_dir: str | Path, out: str | Path | None = None) -> dict[str, Any]:
+def capped_visits(
+    policy: OptionPolicy, model: TabularModel, horizon: int | None
+) -> tuple[np.ndarray, float]:
+    """``episode_visits``, NaN where the episodes are not cut and the policy does not end them
+    with probability 1 (the occupancy is then infinite)."""
+    if horizon is not None:
+        return episode_visits(policy, model, horizon)
+    with np.errstate(all="ignore"):
+        try:
+            arrivals, steps = episode_visits(policy, model, None)
+        except np.linalg.LinAlgError:
+            return np.full(model.n_states, np.nan), float("nan")
+    if not np.isfinite(arrivals).all() or (arrivals < -1e-9).any() or not np.isfinite(steps):
+        return np.full(model.n_states, np.nan), float("nan")
+    return arrivals, steps
+
+
+def exact_agent(agent: Any) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """The exact evaluation of a Safe-PPOC agent (``evaluate_deep_exact``): its summary and
+    its arrays per state and option."""
+    summary, arrays = exact_tables(network_tables(agent), agent.cfg.gamma, reward_scale(agent))
+    head = {"env": agent.cfg.env, "global_step": int(agent.global_step)}
+    return head | summary | {"variance_head": agent.cfg.variance_head}, arrays
+
+
+EXACT_KIND = "safeoc-deep-exact-v2"  # v2: arrivals within the time limit (v1: visits, uncut)
+
+
+def evaluate_deep_exact(
+    run_dir: str | Path, out: str | Path | None = None, from_tables: bool = False
+) -> dict[str, Any]:
     """Evaluate a deep run exactly on its environment's model (``safeoc evaluate RUN --exact``).
 
     The network's pi, beta and mu at every state make an option policy; the exact evaluator
@@ -275,21 +313,30 @@ def evaluate_deep_exact(run_dir: str | Path, out: str | Path | None = None) -> d
     clipping, which the model does not know, is ignored), each error weighted by the discounted
     visits rho(s, w) = sum_t gamma^t Pr(S_t = s, W_t = w) of the policy from the start
     distribution: ``relative_error`` of Q and of every variance head. The expected steps per
-    episode in each state (``steps_per_episode``; on the four rooms, those in the frozen patch
-    too) are the undiscounted occupancy. Writes ``exact.json`` and ``exact.npz`` in ``out``
-    (default ``RUN/eval_exact``), and the grid maps of the mean and variance per start cell on
-    a grid world.
+    episode and the arrivals in each state (on the four rooms, those in the frozen patch, the
+    steps that pay its random reward) are counted within the environment's time limit
+    (``episode_visits``), as its episodes are; the discounted mean and variance are those of
+    the uncut return (the time limit's tail, gamma^T of it, is left out). Writes ``exact.json``
+    and ``exact.npz`` in ``out`` (default ``RUN/eval_exact``), and the grid maps of the mean
+    and variance per start cell on a grid world. ``from_tables``: no checkpoint is read; the
+    tables an earlier exact evaluation saved in ``out`` (its ``exact.npz``) are evaluated again
+    with this code, and its files replaced.
     """
-    from safeoc.deep.evaluate import load_agent
-
     run = Path(run_dir)
-    agent = load_agent(run)
-    summary, arrays = exact_agent(agent)
     folder = Path(out) if out else run / "eval_exact"
+    if from_tables:
+        summary, arrays = exact_from_tables(run, folder)
+        env_id, env_kwargs = summary["env"], summary.pop("env_kwargs")
+    else:
+        from safeoc.deep.evaluate import load_agent
+
+        agent = load_agent(run)
+        summary, arrays = exact_agent(agent)
+        env_id, env_kwargs = agent.cfg.env, agent.cfg.env_kwargs
     with written_together(folder) as staging:
-        save_arrays(staging / "exact.npz", arrays, "safeoc-deep-exact-v1")
+        save_arrays(staging / "exact.npz", arrays, EXACT_KIND)
         write_json(staging / "exact.json", summary)
-        base = gym.make(agent.cfg.env, **agent.cfg.env_kwargs).unwrapped
+        base = gym.make(env_id, **env_kwargs).unwrapped
         if hasattr(base, "grid"):
             from safeoc.plotting.grid import save_value_maps
 
@@ -306,6 +353,38 @@ def evaluate_deep_exact(run_dir: str | Path, out: str | Path | None = None) -> d
                 )
     summary["folder"] = str(folder)
     return summary
+
+
+def exact_from_tables(run: Path, folder: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """``exact_tables`` of the tables (pi, beta, mu, the critics, c) an earlier exact
+    evaluation of ``run`` saved in ``folder``, on the model of the run's environment; its
+    summary keeps the earlier one's step and heads (and carries ``env_kwargs`` for the maps)."""
+    from safeoc.checkpoint import CheckpointError, load_arrays
+    from safeoc.deep.config import PPOCConfig
+    from safeoc.runs import RunFolder
+
+    earlier = folder / "exact.json"
+    if not (folder / "exact.npz").is_file() or not earlier.is_file():
+        raise ValueError(f"{folder} holds no exact evaluation to evaluate again")
+    cfg = RunFolder(run).load_config(PPOCConfig)
+    required = ("pi", "beta", "mu", "critic_q", "reward_scale")
+    try:
+        saved = load_arrays(folder / "exact.npz", EXACT_KIND, required)
+    except CheckpointError:
+        try:  # the tables of v1 are those of v2
+            saved = load_arrays(folder / "exact.npz", "safeoc-deep-exact-v1", required)
+        except CheckpointError as err:
+            raise ValueError(str(err)) from None
+    model, _, frozen, horizon = environment_model(cfg.env, cfg.env_kwargs)
+    policy = OptionPolicy(pi=saved["pi"], beta=saved["beta"], mu=saved["mu"])
+    critics = {k.removeprefix("critic_"): v for k, v in saved.items() if k.startswith("critic_")}
+    critics = {"q": critics.pop("q")} | critics
+    tables = NetworkTables(model, policy, critics, frozen, horizon)
+    summary, arrays = exact_tables(tables, cfg.gamma, float(saved["reward_scale"]))
+    old = json.loads(earlier.read_text())
+    head = {"env": cfg.env, "global_step": old["global_step"]}
+    tail = {"variance_head": old["variance_head"], "env_kwargs": cfg.env_kwargs}
+    return head | summary | tail, arrays
 
 
 def deep_exact_lines(summary: dict[str, Any]) -> list[str]:

@@ -193,6 +193,38 @@ def occupancy(policy: OptionPolicy, model: TabularModel, discount: float) -> np.
     return np.linalg.solve(A.T, d).reshape(n_s, n_w)
 
 
+def episode_visits(
+    policy: OptionPolicy, model: TabularModel, horizon: int | None
+) -> tuple[np.ndarray, float]:
+    """The expected arrivals per episode in each state, sum_{t=1}^{T} Pr(S_t = s) with the
+    episode still running at t (terminal states hold none), and the expected number of steps of
+    an episode, sum_{t=0}^{T-1} Pr(the episode runs at t), for episodes cut after ``horizon``
+    = T steps (a time limit), from d(s, w) = start(s) mu(w|s) (unbatched). With ``horizon``
+    None the episodes are not cut: the undiscounted occupancy (``occupancy`` at discount 1),
+    which needs a policy that ends its episodes.
+
+    Args:
+        policy: one option policy, without batch axes.
+        model: the exact model (start distribution and transitions).
+        horizon: the most steps of an episode, or None.
+
+    Returns:
+        (arrivals, shape (S,); steps, a float).
+    """
+    n_s, n_w = policy.beta.shape
+    d = (model.start[:, None] * policy.mu).reshape(-1)
+    if horizon is None:
+        visits = occupancy(policy, model, 1.0)
+        return visits.sum(axis=1) - d.reshape(n_s, n_w).sum(axis=1), float(visits.sum())
+    M = chain_matrix(policy, nonterminal_P(model)).reshape(n_s * n_w, n_s * n_w)
+    arrivals, steps = np.zeros(n_s * n_w), 0.0
+    for _ in range(horizon):
+        steps += d.sum()
+        d = d @ M
+        arrivals += d
+    return arrivals.reshape(n_s, n_w).sum(axis=1), float(steps)
+
+
 def evaluate(policy: OptionPolicy, model: TabularModel, gamma: float) -> ExactValues:
     """Exact Q, V, sigma and the per-start-state mean and variance of the return (see module).
 
