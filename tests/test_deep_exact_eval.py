@@ -24,9 +24,10 @@ from safeoc.tabular.exact import evaluate
 GAMMA = 0.9
 
 
-def random_policy_agent(seed: int = 0, **kw: object) -> SafePPOC:
+def random_policy_agent(seed: int = 0, beta_seed: int | None = None, **kw: object) -> SafePPOC:
     """An untrained agent whose actor heads are drawn far from uniform, rewards scaled by a
-    frozen return std of sqrt(3)."""
+    frozen return std of sqrt(3); ``beta_seed``: the termination head drawn again from a
+    generator of its own."""
     cfg = PPOCConfig(
         env="safeoc_test/NoisyChain-v0",
         n_options=2,
@@ -47,6 +48,11 @@ def random_policy_agent(seed: int = 0, **kw: object) -> SafePPOC:
         for lin, scale in heads:
             lin.weight.copy_(scale * torch.randn(lin.weight.shape, generator=g))
             lin.bias.zero_()
+    if beta_seed is not None:
+        g = torch.Generator().manual_seed(beta_seed)
+        with torch.no_grad():
+            weight = agent.net.beta_head.weight
+            weight.copy_(torch.randn(weight.shape, generator=g))
     agent.ret_rms.moments[1] = 3.0  # the variance row
     return agent
 
@@ -82,11 +88,12 @@ def test_the_exact_mean_and_variance_of_the_networks_policy_match_its_roll_outs(
     # z-scores must stay below 16.27 (chi-square, 3 degrees of freedom, p = 0.001); from the
     # start distribution, mean and variance within 4 standard errors (the variance's from the
     # fourth central moment), and so the expected steps per episode. Seed 8's options differ
-    # and its mu and beta are far from 0 and 1, so that with beta as 1 - beta, mu at
-    # temperature 2 or mu's options swapped, the sum is 505, 192 and 5,466 (by the exact
-    # evaluator; each fails it), and so does a policy tabulated one state off. (The law of
-    # total variance is checked by hand below.)
-    agent = random_policy_agent(seed=8)
+    # (its termination head drawn again: beta (0.12, 1.00) and (0.08, 0.97) in states 1 and 2)
+    # and its mu is far from 0 and 1, so that with beta as 1 - beta, mu at temperature 2, mu's
+    # or beta's options swapped, or the policy tabulated one state off, the sum is 3,688, 53,
+    # 1,282, 3,328 and 730 (by the exact evaluator; each fails it). (The law of total variance
+    # is checked by hand below.)
+    agent = random_policy_agent(seed=8, beta_seed=108)
     summary, arrays = exact_agent(agent)
     g, starts, lengths = discounted_returns(agent, 9000, seed=1)
     chi2 = 0.0
