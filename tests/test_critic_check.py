@@ -401,8 +401,8 @@ def test_folders_that_cannot_be_checked_are_refused_in_one_line(
         (write_config(tmp_path / "tabular", {"trainer": "tabular"}), "needs a deep run folder"),
         (
             write_config(tmp_path / "model", {**saved, "env": "safeoc_test/NoisyChain-v0"}),
-            "check-critic needs an environment whose state can be restored (MuJoCo, classic "
-            "control, toy text); safeoc_test/NoisyChain-v0 cannot",
+            "check-critic needs an environment whose state can be restored (MuJoCo, MinAtar, "
+            "classic control, toy text); safeoc_test/NoisyChain-v0 cannot",
         ),
     ]
     (tmp_path / "empty").mkdir()

@@ -106,7 +106,7 @@ def require_restorable(cfg: PPOCConfig) -> None:
         if not can_snapshot(env):
             raise ValueError(
                 "check-critic needs an environment whose state can be restored (MuJoCo, "
-                f"classic control, toy text); {cfg.env} cannot"
+                f"MinAtar, classic control, toy text); {cfg.env} cannot"
             )
     finally:
         env.close()
