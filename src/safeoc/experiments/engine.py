@@ -1369,9 +1369,18 @@ def verdict_count(summary: dict[str, Any], pair: str) -> str:
     return f"{len(found)} claims: " + ", ".join(counts)
 
 
+def compared_size(c: dict[str, Any], name: str, statistic: str) -> str:
+    """A comparison in words: a ratio as a relative size ("26% smaller"), a difference as its
+    value with its 95% interval ("+85 [-53.7, 219]")."""
+    if statistic.endswith("ratio"):
+        return relative_size(c[name])
+    low, high = c[name + "_ci95"]
+    return f"{c[name]:+.3g} [{low:.3g}, {high:.3g}]"
+
+
 def closing_lines(exp: Experiment, summary: dict[str, Any]) -> list[str]:
-    """Per task and pair the compared ratios in words with the claims' verdicts, then the
-    verdicts counted over the tasks."""
+    """Per task and pair the compared ratios in words and the differences with their
+    intervals, with the claims' verdicts, then the verdicts counted over the tasks."""
     parts = []
     for task, t in summary["tasks"].items():
         for pair, c in t["pairs"].items():
@@ -1379,9 +1388,9 @@ def closing_lines(exp: Experiment, summary: dict[str, Any]) -> list[str]:
                 continue
             a, b = pair.split(" vs ")
             sizes = [
-                f"{label} {relative_size(c[name])}"
+                f"{label} {compared_size(c, name, statistic)}"
                 for name, (_, statistic, label) in exp.comparisons.items()
-                if statistic.endswith("ratio")
+                if statistic.endswith(("ratio", "difference"))
             ]
             verdicts = ", ".join(f"{k}: {v}" for k, v in c["verdicts"].items())
             psi = t["arms"][a]["psi"]
