@@ -627,6 +627,17 @@ def test_a_curve_is_the_mean_and_sample_std_over_seeds_on_the_shortest_run() -> 
         ('arms = ["Safe"]', 'arms = ["Unsafe"]', "arms must name arms"),
         ("n_steps = 128", "n_steps = -5", "a stage: the run .* is invalid"),
         ("tolerance = 0.9", "tolerance = 1.5", r"tolerance must be in \(0, 1\]"),
+        (
+            "tolerance = 0.9",
+            "tolerance = 0.9\nfirst_seed = 1",
+            "seeds from 1 overlap the main seeds 0-2: start them at 0",
+        ),
+        ("tolerance = 0.9", "tolerance = 0.9\nfirst_seed = -1", "first_seed must be an integer"),
+        (
+            "[arms.Safe]",
+            "[arms.PPOC2]\nn_options = 2\npsi = 0.0\n\n[arms.Safe]",
+            "arms PPOC and PPOC2 have the same settings: they would read the same runs",
+        ),
     ],
 )
 def test_a_bad_experiment_file_is_one_clear_error(
@@ -637,6 +648,23 @@ def test_a_bad_experiment_file_is_one_clear_error(
     small.write_text(text.replace(old, new, 1))
     with pytest.raises(ExperimentError, match=message):
         load_experiment(str(small))
+
+
+def test_the_psi_rules_sweep_may_start_at_0_or_after_the_main_seeds(small: Path) -> None:
+    text = small.read_text()
+    for first in (0, 3):
+        small.write_text(text.replace("tolerance = 0.9", f"tolerance = 0.9\nfirst_seed = {first}"))
+        rule = load_experiment(str(small)).psi_rule
+        assert rule is not None and rule.first_seed == first
+
+
+def test_psi_star_is_the_largest_psi_at_the_bar_or_above_else_the_smallest() -> None:
+    assert engine.psi_bar(100.0, 0.9) == pytest.approx(90.0)
+    assert engine.psi_bar(-100.0, 0.9) == pytest.approx(-110.0)  # 10% of its size below it
+    means = {0.1: 95.0, 0.3: 92.0, 1.0: 50.0}
+    assert engine.psi_star(means, 90.0) == (0.3, False)  # the largest within the bar
+    assert engine.psi_star({0.1: 95.0, 0.3: 90.0, 1.0: 89.9}, 90.0) == (0.3, False)  # at it
+    assert engine.psi_star({0.3: 80.0, 0.1: 70.0}, 90.0) == (0.1, True)  # none: the smallest
 
 
 def test_the_command_says_a_bad_file_or_name_in_one_line(

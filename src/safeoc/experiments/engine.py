@@ -471,8 +471,16 @@ def read_psi_rule(data: dict[str, Any], exp_tasks: tuple[str, ...], where: str) 
         tolerance,
         {k: float(v) for k, v in table.get("trained_with", {}).items()},
         str(table.get("trained_with_why", "")),
-        positive(table, "first_seed", spot) if "first_seed" in table else 0,
+        first_seed(table, spot),
     )
+
+
+def first_seed(table: dict[str, Any], spot: str) -> int:
+    """The psi rule's first sweep seed: 0 (the main seeds' first) unless the table names one."""
+    value = table.get("first_seed", 0)
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ExperimentError(f"{spot}: first_seed must be an integer >= 0, got {value!r}")
+    return value
 
 
 def read_tuning(data: dict[str, Any], where: str) -> Tuning | None:
@@ -642,10 +650,24 @@ def check_consistency(exp: Experiment, where: str) -> None:
             raise ExperimentError(f"{where}: [psi_rule] baseline must be an arm with a psi")
         if set(rule.trained_with) - set(swept):
             raise ExperimentError(f"{where}: trained_with must name swept arms {swept}")
-        if rule.first_seed == 0 and rule.seeds > min(
-            exp.arms[a].seeds_on(rule.task) for a in [rule.baseline, *swept]
-        ):
+        main = min(exp.arms[a].seeds_on(rule.task) for a in [rule.baseline, *swept])
+        if rule.first_seed == 0 and rule.seeds > main:
             raise ExperimentError(f"{where}: [psi_rule] seeds exceed an arm's seeds")
+        if 0 < rule.first_seed < main:
+            raise ExperimentError(
+                f"{where}: [psi_rule] seeds from {rule.first_seed} overlap the main seeds 0-"
+                f"{main - 1}: start them at 0 (psi* chosen on main seeds) or at {main} or later"
+            )
+    same = [
+        f"{a.name} and {b.name}"
+        for i, a in enumerate(exp.arms.values())
+        for b in list(exp.arms.values())[i + 1 :]
+        if a.settings == b.settings
+    ]
+    if same:
+        raise ExperimentError(
+            f"{where}: arms {'; '.join(same)} have the same settings: they would read the same runs"
+        )
     if exp.tuning is not None and exp.tuning.arm not in exp.arms:
         raise ExperimentError(f"{where}: [tuning] arm {exp.tuning.arm!r} is not an arm")
     for col in exp.columns:
@@ -906,7 +928,7 @@ def choose_psi(exp: Experiment, runs: Runs) -> dict[str, Any]:
     seeds = rule.sweep_seeds
     baseline = runs.group(rule.baseline, rule.task, None, seeds)
     base_mean = mean_final_return(baseline, rule.seeds, rule.baseline)
-    bar = rule.tolerance * base_mean
+    bar = psi_bar(base_mean, rule.tolerance)
     out: dict[str, Any] = {"baseline_mean_final_return": base_mean, "bar": bar, "arms": {}}
     for arm in (a for a in exp.arms.values() if a.swept):
         means = {
@@ -915,16 +937,29 @@ def choose_psi(exp: Experiment, runs: Runs) -> dict[str, Any]:
             )
             for psi in rule.grid
         }
-        within = [psi for psi, m in means.items() if m >= bar]
+        star, none_within = psi_star(means, bar)
         chosen: dict[str, Any] = {
-            "psi_star": max(within) if within else min(rule.grid),
+            "psi_star": star,
             "mean_final_return_by_psi": {str(k): v for k, v in means.items()},
-            "no_psi_within_bar": not within,
+            "no_psi_within_bar": none_within,
         }
         if arm.name in rule.trained_with:
             chosen["trained_with"] = rule.trained_with[arm.name]
         out["arms"][arm.name] = chosen
     return out
+
+
+def psi_bar(baseline_mean: float, tolerance: float) -> float:
+    """The bar a psi's mean final return must reach: ``tolerance`` x the baseline's mean, i.e.
+    the mean less (1 - tolerance) of its size, which for a negative mean lies below it."""
+    return baseline_mean - (1 - tolerance) * abs(baseline_mean)
+
+
+def psi_star(means: dict[float, float], bar: float) -> tuple[float, bool]:
+    """The largest psi whose mean final return is at least ``bar``; with none, the smallest psi
+    (and True: no psi reached the bar)."""
+    within = [psi for psi, m in means.items() if m >= bar]
+    return (max(within), False) if within else (min(means), True)
 
 
 def psi_used(rule: dict[str, Any]) -> dict[str, float]:
@@ -1330,7 +1365,8 @@ def psi_rule_lines(exp: Experiment, summary: dict[str, Any]) -> list[str]:
         f"For each swept arm, the largest psi of {list(rule.grid)} whose mean final return (the "
         f"mean of the last {FINAL_UPDATES} logged returns of a run) over "
         f"{seeds_text(rule.seeds, rule.first_seed)} "
-        f"is at least {rule.tolerance:.0%} of {rule.baseline}'s on the same seeds; with none, "
+        f"is at least {rule.tolerance:.0%} of {rule.baseline}'s on the same seeds (for a "
+        f"negative mean: at most {1 - rule.tolerance:.0%} of its size below it); with none, "
         "the smallest psi of the grid.",
         "",
     ]
