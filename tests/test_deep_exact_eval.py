@@ -210,6 +210,22 @@ def test_evaluate_exact_on_a_deep_four_rooms_run(
         assert arrays["start_var"].shape == (104,) and arrays["critic_q"].shape == (104, 2)
         assert arrays["start_var"][62] == 0.0  # the goal
     assert (run / "eval_exact" / "variance_map.png").is_file()
+    # `--from-tables` reads no checkpoint: the tables the first evaluation saved give the same
+    # summary and arrays again, bit for bit.
+    with np.load(run / "eval_exact" / "exact.npz", allow_pickle=False) as a:
+        saved = {k: a[k] for k in a.files}
+    for checkpoint in run.rglob("*.pt"):
+        checkpoint.unlink()
+    assert main(["evaluate", str(run), "--exact", "--from-tables"]) == 0
+    assert json.loads((run / "eval_exact" / "exact.json").read_text()) == summary
+    with np.load(run / "eval_exact" / "exact.npz", allow_pickle=False) as a:
+        assert sorted(a.files) == sorted(saved)
+        for k in a.files:
+            np.testing.assert_array_equal(a[k], saved[k])
+    capsys.readouterr()
+    assert main(["evaluate", str(run), "--from-tables"]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--from-tables goes with --exact" in err[0]
 
 
 def test_evaluate_exact_refuses_a_deep_run_without_a_model(
@@ -226,6 +242,25 @@ def test_evaluate_exact_refuses_a_deep_run_without_a_model(
     assert not (run / "eval_exact").exists()
 
 
+def evaluated_four_rooms_run(
+    tmp_path: Path, start: list[int], time_limit: int, episodes: int
+) -> tuple[Path, dict, dict]:
+    """A barely trained two-option agent on the four rooms started at cell ``start`` with a
+    time limit, its exact evaluation and ``episodes`` stochastic episodes of `safeoc evaluate`:
+    (the run, exact.json, the stochastic part of evaluation.json)."""
+    run = tmp_path / "run"
+    kwargs = json.dumps({"start_cells": [start], "max_episode_steps": time_limit})
+    args = ["train", "deep", "--env", "safeoc/FrozenFourRooms-v0", "--env-kwargs", kwargs]
+    args += ["--options", "2", "--steps", "512", "--num-envs", "2", "--n-steps", "256"]
+    args += ["--no-compile", "--no-tensorboard", "--no-progress", "--out", str(run)]
+    assert main(args) == 0
+    assert main(["evaluate", str(run), "--exact"]) == 0
+    assert main(["evaluate", str(run), "--episodes", str(episodes)]) == 0
+    exact = json.loads((run / "eval_exact" / "exact.json").read_text())
+    mc = json.loads((run / "eval" / "evaluation.json").read_text())["stochastic"]
+    return run, exact, mc
+
+
 def test_the_monte_carlo_evaluation_agrees_with_the_exact_one_on_the_four_rooms(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -233,17 +268,8 @@ def test_the_monte_carlo_evaluation_agrees_with_the_exact_one_on_the_four_rooms(
     # steps: gamma^5000 ~ 1e-22): the discounted return's mean and the steps in the frozen
     # patch of 300 stochastic episodes of `safeoc evaluate` within 4 standard errors of the
     # exact evaluation's; the variance within 4 of its (from the fourth central moment).
-    run = tmp_path / "run"
-    kwargs = '{"start_cells": [[6, 9]], "max_episode_steps": 5000}'
-    args = ["train", "deep", "--env", "safeoc/FrozenFourRooms-v0", "--env-kwargs", kwargs]
-    args += ["--options", "2", "--steps", "512", "--num-envs", "2", "--n-steps", "256"]
-    args += ["--no-compile", "--no-tensorboard", "--no-progress", "--out", str(run)]
-    assert main(args) == 0
-    assert main(["evaluate", str(run), "--exact"]) == 0
-    assert main(["evaluate", str(run), "--episodes", "300"]) == 0
+    _, exact, mc = evaluated_four_rooms_run(tmp_path, [6, 9], 5000, 300)
     capsys.readouterr()
-    exact = json.loads((run / "eval_exact" / "exact.json").read_text())
-    mc = json.loads((run / "eval" / "evaluation.json").read_text())["stochastic"]
     g, frozen = np.array(mc["discounted_returns"]), np.array(mc["frozen_steps"])
     n = len(g)
     assert abs(g.mean() - exact["mean_return"]) < 4 * g.std(ddof=1) / np.sqrt(n)
@@ -264,17 +290,8 @@ def test_the_frozen_steps_and_the_length_count_as_the_episodes_do_within_a_time_
     # 2,000 stochastic episodes of `safeoc evaluate`, within 4 standard errors (about 0.1
     # step). Counted uncut, or with the start as a visit (1 - Pr(S_5 frozen) more, about 0.5),
     # the exact numbers miss.
-    run = tmp_path / "run"
-    kwargs = '{"start_cells": [[2, 4]], "max_episode_steps": 5}'
-    args = ["train", "deep", "--env", "safeoc/FrozenFourRooms-v0", "--env-kwargs", kwargs]
-    args += ["--options", "2", "--steps", "512", "--num-envs", "2", "--n-steps", "256"]
-    args += ["--no-compile", "--no-tensorboard", "--no-progress", "--out", str(run)]
-    assert main(args) == 0
-    assert main(["evaluate", str(run), "--exact"]) == 0
-    assert main(["evaluate", str(run), "--episodes", "2000"]) == 0
+    run, exact, mc = evaluated_four_rooms_run(tmp_path, [2, 4], 5, 2000)
     capsys.readouterr()
-    exact = json.loads((run / "eval_exact" / "exact.json").read_text())
-    mc = json.loads((run / "eval" / "evaluation.json").read_text())["stochastic"]
     frozen = np.array(mc["frozen_steps"])
     from safeoc.deep.evaluate import load_agent
 
@@ -284,34 +301,6 @@ def test_the_frozen_steps_and_the_length_count_as_the_episodes_do_within_a_time_
     assert abs(frozen.mean() - exact["frozen_steps_per_episode"]) < 4 * se_frozen
     se_length = lengths.std(ddof=1) / len(lengths) ** 0.5
     assert abs(lengths.mean() - exact["steps_per_episode"]) < 4 * se_length + 1e-9
-
-
-def test_an_exact_evaluation_is_evaluated_again_from_its_tables(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    # `--from-tables` reads no checkpoint: the tables the first evaluation saved give the same
-    # summary and arrays again, bit for bit.
-    run = tmp_path / "run"
-    args = ["train", "deep", "--env", "safeoc/FrozenFourRooms-v0", "--options", "2"]
-    args += ["--steps", "256", "--num-envs", "1", "--n-steps", "256", "--no-compile"]
-    args += ["--no-tensorboard", "--no-progress", "--out", str(run)]
-    assert main(args) == 0
-    assert main(["evaluate", str(run), "--exact"]) == 0
-    first = json.loads((run / "eval_exact" / "exact.json").read_text())
-    with np.load(run / "eval_exact" / "exact.npz", allow_pickle=False) as a:
-        arrays = {k: a[k] for k in a.files}
-    for checkpoint in run.rglob("*.pt"):
-        checkpoint.unlink()
-    assert main(["evaluate", str(run), "--exact", "--from-tables"]) == 0
-    assert json.loads((run / "eval_exact" / "exact.json").read_text()) == first
-    with np.load(run / "eval_exact" / "exact.npz", allow_pickle=False) as a:
-        assert sorted(a.files) == sorted(arrays)
-        for k in a.files:
-            np.testing.assert_array_equal(a[k], arrays[k])
-    capsys.readouterr()
-    assert main(["evaluate", str(run), "--from-tables"]) != 0
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "--from-tables goes with --exact" in err[0]
 
 
 def test_a_moment_side_head_is_tabulated_as_its_variance() -> None:
