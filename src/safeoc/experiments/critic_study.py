@@ -268,7 +268,14 @@ def study_report(out: Path, study: dict[str, Any] | None = None) -> dict[str, An
         "`floor` is the median of (Q - MC mean)^2 / MC variance, the bias above 1 that any "
         'target regressing (G - Q)^2 must carry (docs/deep.md, "Variance targets"); '
         "`length`: the mean length of the roll-outs (they end when the episode terminates); "
-        "`return`: the run's logged training return at the check (undiscounted, raw reward)."
+        "`return`: the run's logged training return at the check (undiscounted, raw reward). "
+        "`MC noise`: the oracle's own, the median over the states of the relative standard "
+        "error of the MC variance from M roll-outs; a head equal to the true variance is "
+        "within a factor 2 of a noisy MC variance at about 94% of the states at 0.35 and 87% "
+        "at 0.44 (were the MC variance Gamma-distributed), and the share within a factor 2 "
+        "over K states has a binomial standard error of sqrt(p (1 - p) / K), 8 points at 70% "
+        "over 30: an **ok** or its absence within about 10 points of the 70% bar is within "
+        "the oracle's noise."
         + (
             " `target` (checks that measured it): the median over the states of the head's own "
             "training target, its mean over the roll-outs, / MC variance: near 1 with a ratio "
@@ -279,8 +286,10 @@ def study_report(out: Path, study: dict[str, Any] | None = None) -> dict[str, An
             else ""
         ),
         "",
-        "| task | psi | step | return | length | K x M | " + " | ".join(targets) + " | Q | floor |",
-        "|---|---|---|---|---|---|" + "---|" * len(targets) + "---|---|",
+        "| task | psi | step | return | length | K x M | "
+        + " | ".join(targets)
+        + " | Q | floor | MC noise |",
+        "|---|---|---|---|---|---|" + "---|" * len(targets) + "---|---|---|",
     ]
     for r in rows:
         s = r["summary"]
@@ -293,10 +302,11 @@ def study_report(out: Path, study: dict[str, Any] | None = None) -> dict[str, An
             f"{r['mean_rollout_length']:.0f} | {r['states']} x {r['rollouts']} | "
             + " | ".join(cells)
             + f" | {fmt(s['q']['median_ratio'], '.3f')} | "
-            f"{fmt(s['q_squared_error_over_variance_median'])} |"
+            f"{fmt(s['q_squared_error_over_variance_median'])} | "
+            f"{fmt(s.get('mc_variance_relative_se_median'))} |"
         )
     if not rows:
-        lines.append("| no checks filed yet |" + " |" * (len(targets) + 7))
+        lines.append("| no checks filed yet |" + " |" * (len(targets) + 8))
     lines += ["", "Calibration scatter plots, one per check:", ""]
     lines += [f"- [{r['env']}, psi {r['psi']}, step {r['step']:,}]({r['figure']})" for r in rows]
     summary = {"targets": targets, "checks": rows}
