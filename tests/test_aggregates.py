@@ -154,3 +154,28 @@ def test_the_profile_band_holds_the_profile_and_is_tight_without_spread() -> Non
     low, high = profile_band(spread, taus, 500, 0)
     profile = performance_profile(spread, taus)
     assert np.all(low <= profile) and np.all(profile <= high) and np.any(low < high)
+
+
+def test_a_higher_profile_is_better_in_every_panel(monkeypatch: pytest.MonkeyPatch) -> None:
+    # One task, per-seed values 1, 2, 3, 4 for arm b (the reference, mean 2.5) and twice that
+    # for arm a: normalised, b's scores are 0.4, 0.8, 1.2, 1.6 and a's 0.8, 1.6, 2.4, 3.2. At
+    # the threshold 1.0, "higher is better" counts the share above it (b 1/2, a 3/4);
+    # "lower is better" the share at or below it (b 1/2, a 1/4): b's curve is the higher.
+    import safeoc.plotting.experiments as plots
+
+    panels: dict[str, Any] = {}
+    monkeypatch.setattr(plots, "save_performance_profiles", lambda path, p, *a: panels.update(p))
+    exp = load_experiment("risky_mujoco")
+    summary = fake_summary({"t1": {A: arm(2.0), B: arm(1.0), C: arm(1.0)}})
+    assert aggregates.save_profiles(exp, summary, "unused.png")
+    for metric, better in (("eval_cvar", "higher"), ("eval_std", "lower")):
+        side, taus, curves = panels[metric]
+        assert side == better
+        at_one = np.argmin(np.abs(taus - 1.0))
+        tau = taus[at_one]
+        a_scores, b_scores = np.array([0.8, 1.6, 2.4, 3.2]), np.array([0.4, 0.8, 1.2, 1.6])
+        for arm_name, scores in ((A, a_scores), (B, b_scores)):
+            share = np.mean(scores > tau) if better == "higher" else np.mean(scores <= tau)
+            profile, low, high = curves[arm_name]
+            assert profile[at_one] == pytest.approx(share)
+            assert low[at_one] <= profile[at_one] <= high[at_one]

@@ -151,7 +151,9 @@ def has_profiles(exp: Experiment, summary: dict[str, Any]) -> bool:
 
 def save_profiles(exp: Experiment, summary: dict[str, Any], path: Any, label: Any = str) -> bool:
     """The performance profiles of every aggregated metric (one panel each) with 95%
-    stratified bootstrap bands; False (nothing written) where no metric has them yet."""
+    stratified bootstrap bands: the share of runs whose score exceeds each threshold, or, for a
+    metric where lower is better, lies at or below it, so that a higher curve is better in
+    every panel; False (nothing written) where no metric has them yet."""
     from safeoc.plotting.experiments import save_performance_profiles
 
     panels = {}
@@ -164,7 +166,10 @@ def save_profiles(exp: Experiment, summary: dict[str, Any], path: Any, label: An
         curves = {}
         for k, (arm, s) in enumerate(scores.items()):
             low, high = profile_band(s, taus, exp.resamples, AGGREGATE_SEED + 10 * j + k)
-            curves[arm] = (performance_profile(s, taus), low, high)
+            profile = performance_profile(s, taus)
+            if better == "lower":  # the share at or below each threshold: higher is better
+                profile, low, high = 1 - profile, 1 - high, 1 - low
+            curves[arm] = (profile, low, high)
         panels[metric] = (better, taus, curves)
     if not panels:
         return False

@@ -11,6 +11,23 @@ import matplotlib
 
 matplotlib.use("Agg")
 
+# Every figure draws an arm or an algorithm in the same colour (``colour``).
+COLOURS = {
+    "option-critic": "black",
+    "Safe OC": "tab:red",
+    "PPO": "tab:green",
+    "PPOC": "black",
+    "Safe-PPOC": "tab:red",
+    "Safe-PPOC (td)": "tab:blue",
+    "Safe-PPOC (deviation)": "tab:orange",
+}
+SPARE = ("tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan")
+
+
+def colour(name: str, k: int = 0) -> str:
+    """An arm's or algorithm's colour: its own, else a spare one by its position ``k``."""
+    return COLOURS.get(name, SPARE[k % len(SPARE)])
+
 
 def save_png(fig: Any, path: str | os.PathLike[str]) -> Path:
     """Write the Matplotlib figure ``fig`` to ``path`` as PNG, atomically, then close it."""

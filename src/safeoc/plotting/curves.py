@@ -8,9 +8,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-from safeoc.plotting import save_png
-
-ALGORITHM_COLOURS = {"option-critic": "black", "Safe OC": "tab:red"}
+from safeoc.plotting import colour, save_png
 
 
 def moving_average(x: np.ndarray, window: int) -> np.ndarray:
@@ -45,16 +43,16 @@ def save_learning_curves(
         mean = smooth.mean(axis=0)
         std = smooth.std(axis=0, ddof=1) if len(smooth) > 1 else np.zeros_like(mean)
         episodes = np.arange(1, values.shape[1] + 1)
-        colour = ALGORITHM_COLOURS.get(name, f"C{k}")
+        shade = colour(name, k)
         ax.fill_between(
-            episodes, mean - std, mean + std, color=colour, alpha=0.15, lw=0, zorder=1 + k
+            episodes, mean - std, mean + std, color=shade, alpha=0.15, lw=0, zorder=1 + k
         )
         for edge in (mean - std, mean + std):
-            ax.plot(episodes, edge, color=colour, lw=0.5, alpha=0.6, zorder=1 + k)
+            ax.plot(episodes, edge, color=shade, lw=0.5, alpha=0.6, zorder=1 + k)
         ax.plot(
             episodes,
             mean,
-            color=colour,
+            color=shade,
             label=f"{name} ({values.shape[0]} {runs_label}; band: +- std)",
             lw=1.3,
             zorder=10 + k,

@@ -11,21 +11,7 @@ from typing import Any
 import matplotlib.pyplot as plt
 import numpy as np
 
-from safeoc.plotting import save_png
-
-COLOURS = {
-    "PPO": "tab:green",
-    "PPOC": "black",
-    "Safe-PPOC": "tab:red",
-    "Safe-PPOC (td)": "tab:blue",
-    "Safe-PPOC (deviation)": "tab:orange",
-}
-SPARE = ("tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan")
-
-
-def colour(name: str, k: int = 0) -> str:
-    """An arm's colour: its own, else a spare one by its position ``k``."""
-    return COLOURS.get(name, SPARE[k % len(SPARE)])
+from safeoc.plotting import colour, save_png
 
 
 def stat(group: dict[str, Any], spec: str) -> Any:
@@ -150,7 +136,8 @@ def save_performance_profiles(
     label: Callable[[str], str] = str,
 ) -> Path:
     """One panel per metric (``panels``: metric -> (which is better, thresholds, arm ->
-    (profile, band low, band high))): each arm's share of runs above each threshold."""
+    (profile, band low, band high))): each arm's share of runs above each threshold, or at or
+    below it where lower is better."""
     n = len(panels)
     cols = min(n, 2)
     rows = -(-n // cols)
@@ -165,7 +152,8 @@ def save_performance_profiles(
         ax.axvline(1.0, color="grey", lw=0.6, ls=":")
         ax.set_xlabel(f"score (1 = {reference}'s mean per task)")
         ax.set_title(f"{label(metric)} ({better} is better)", fontsize=9)
-        ax.set_ylabel("share of runs with score > threshold")
+        side = "<=" if better == "lower" else ">"
+        ax.set_ylabel(f"share of runs with score {side} threshold")
     axes[0].legend(frameon=False, fontsize=8)
     fig.tight_layout()
     return save_png(fig, path)
