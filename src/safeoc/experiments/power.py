@@ -183,8 +183,7 @@ def comparable_power(claim: dict[str, Any], s: PowerSettings) -> dict[str, Any]:
     if claim["statistic"] != "mean_ratio" or min(len(a), len(b)) < 2:
         return {"seeds_needed": None, "why": "no analysis for this statistic or pilot"}
     function = STATISTICS["mean_ratio"][0]
-
-    below = function(a, b) < claim["bound"]
+    below = function(a, b) < claim["bound"]  # the pilot's truth: "not reproduced" is right
 
     def share(n: int) -> float:
         return comparable_decided_share(
@@ -230,9 +229,8 @@ def final_reading(verdict: str, row: dict[str, Any] | None, s: PowerSettings) ->
     at a return cost" where the verdict says so) or "does not hold"; an inconclusive claim "does
     not hold at a 20% effect" where its seeds had the target power for the stated effect (and
     ``max_seeds`` have it too: see ``seeds_for_power``), said with a caveat where its interval
-    still reaches that effect, else
-    "undecidable below N seeds per arm" (N from ``row``, its analysis), or "undecided (why)"
-    where its analysis gives no power (e.g. its rule)."""
+    still reaches that effect, else "undecidable below N seeds per arm" (N from ``row``, its
+    analysis), or "undecided (why)" where its analysis gives no power (e.g. its rule)."""
     if verdict == "holds at a return cost":
         return verdict
     if verdict in HOLDS:
