@@ -123,6 +123,7 @@ def test_an_arm_check_with_undefined_values_is_a_row_of_na() -> None:
         "acting": {**empty, "calibrated": False},
         "constant": {**good, "calibrated": True},
         "floor": float("nan"),
+        "noise": 0.214,
         "checkpoint": "here",
         "states": 30,
         "rollouts": 50,
@@ -130,5 +131,10 @@ def test_an_arm_check_with_undefined_values_is_a_row_of_na() -> None:
     line = arm_check_lines([row])[-2]
     assert line == (
         "| Hopper-v5 | td | 1.0 | 1,000,000 | n/a [n/a, n/a], n/a% | 1.23 [0.50, 2.00], 75% ok | "
-        "n/a | here |"
+        "n/a | 0.21 | here |"
     )
+    # A check filed before the oracle's noise was kept: "n/a"; 30 states give a binomial
+    # standard error of sqrt(0.7 x 0.3 / 30) = 8 points at the 70% bar.
+    lines = arm_check_lines([{k: v for k, v in row.items() if k != "noise"}])
+    assert lines[-2].endswith("| n/a | n/a | here |")
+    assert "a binomial standard error of 8 points" in "\n".join(lines)

@@ -201,6 +201,7 @@ def arm_check_rows(
                 "acting": variance[run.target],
                 "constant": variance["constant"],
                 "floor": check["summary"]["q_squared_error_over_variance_median"],
+                "noise": check["summary"].get("mc_variance_relative_se_median"),
                 "states": check["settings"]["states"],
                 "rollouts": check["settings"]["rollouts"],
             }
@@ -246,18 +247,23 @@ def arm_check_lines(
         "variance of the head psi acts through [interquartile range], the share of states "
         "within a factor 2 of the states whose Monte Carlo variance is not zero (ok: median in "
         "[0.67, 1.5] and at least 70% within a factor 2), the "
-        "constant predictor (the mean MC variance everywhere) beside it, and the median of "
-        "(Q - MC mean)^2 / MC variance. A checkpoint no longer kept was made again by training "
-        "the run again from its config.json; the column says so, and whether the retrained "
-        "log equals the run's.",
+        "constant predictor (the mean MC variance everywhere) beside it, the median of "
+        "(Q - MC mean)^2 / MC variance, and the oracle's own noise (the median relative "
+        "standard error of the MC variance over the states; an ok or its absence within about "
+        "10 points of the 70% bar is within the noise of the check: the share over "
+        f"{rows[0]['states']} states has a binomial standard error of "
+        f"{100 * np.sqrt(0.21 / rows[0]['states']):.0f} points there). A checkpoint no longer "
+        "kept was made again by training the run again from its config.json; the column says "
+        "so, and whether the retrained log equals the run's.",
         "",
         "| task | target | psi | step | the acting head | constant | (Q - MC mean)^2 / MC "
-        "variance | checkpoint |",
-        "|---|---|---|---|---|---|---|---|",
+        "variance | MC noise | checkpoint |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['env']} | {r['target']} | {r['psi']} | {r['step']:,} | {cell(r['acting'])} | "
-            f"{cell(r['constant'])} | {fixed(r['floor'], 2)} | {r['checkpoint']} |"
+            f"{cell(r['constant'])} | {fixed(r['floor'], 2)} | {fixed(r.get('noise'), 2)} | "
+            f"{r['checkpoint']} |"
         )
     return [*lines, ""]
