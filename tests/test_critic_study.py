@@ -57,12 +57,23 @@ def test_fig5_report_quotes_the_calibration_of_the_papers_target(tmp_path: Path)
                 "step": 300_000,
                 "variance": {"td": summary, "deviation": summary, "constant": summary},
                 "floor": 2.5,
+                "noise": 0.21,
+                "states": 30,
             }
         ],
         "note": "Not checked yet: Walker2d-v5.",
     }
     lines = calibration_lines(calibration)
-    assert "| Hopper-v5 | 1.0 | 300,000 | 8.60 [5.40, 14.50], 0% |" in "\n".join(lines)
+    text = "\n".join(lines)
+    assert "| Hopper-v5 | 1.0 | 300,000 | 8.60 [5.40, 14.50], 0% |" in text
+    assert text.count("| 2.50 | 0.21 |") == 1
+    # sqrt(0.7 * 0.3 / 30) = 0.0837: 8 points; over 120 states 0.0418: 4 points
+    assert "over 30 states has a binomial standard error of 8 points at 70%" in text
+    calibration["checks"].append(dict(calibration["checks"][0], noise=None, states=120))
+    text = "\n".join(calibration_lines(calibration))
+    assert "| 2.50 | - |" in text and "over 30 states" in text
+    calibration["checks"] = calibration["checks"][1:]
+    assert "binomial standard error of 4 points" in "\n".join(calibration_lines(calibration))
     assert lines[-2] == "Not checked yet: Walker2d-v5." and calibration_lines(None) == []
     study = tmp_path / "study"
     (study / "runs").mkdir(parents=True)

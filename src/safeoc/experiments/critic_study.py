@@ -329,6 +329,8 @@ def fig5_calibration(out: Path, fig5_out: Path) -> dict[str, Any]:
             "step": r["step"],
             "variance": {k: r["summary"]["variance"][k] for k in ("td", "deviation", "constant")},
             "floor": r["summary"]["q_squared_error_over_variance_median"],
+            "noise": r["summary"].get("mc_variance_relative_se_median"),
+            "states": r["states"],
         }
         for r in collect_checks(out)
         if r["env"] in FIG5_ENVS

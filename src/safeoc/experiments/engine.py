@@ -1596,11 +1596,14 @@ def calibration_lines(calibration: dict[str, Any] | None) -> list[str]:
         f"every target trained side by side; [{calibration['source']}]({calibration['source']})):"
         " median sigma / Monte Carlo variance [interquartile range] and the share of states "
         "within a factor 2, against the constant predictor and the `deviation` target; a ratio "
-        "above 1 is an overestimate, which psi penalises as if it were risk.",
+        "above 1 is an overestimate, which psi penalises as if it were risk. `MC noise`: the "
+        "oracle's own, the median relative standard error of the MC variance over the states"
+        + share_noise([c["states"] for c in calibration["checks"] if "states" in c])
+        + ".",
         "",
         "| task | psi | step | paper's target (td) | deviation | constant | (Q - MC mean)^2 / "
-        "MC variance |",
-        "|---|---|---|---|---|---|---|",
+        "MC variance | MC noise |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for c in calibration["checks"]:
         cells = []
@@ -1608,10 +1611,26 @@ def calibration_lines(calibration: dict[str, Any] | None) -> list[str]:
             e = c["variance"][name]
             within = 100 * e["within_factor_2"]
             cells.append(f"{e['median_ratio']:.2f} {interval(e['ratio_iqr'])}, {within:.0f}%")
+        noise = "-" if c.get("noise") is None else f"{c['noise']:.2f}"
         lines.append(
-            f"| {c['env']} | {c['psi']} | {c['step']:,} | {' | '.join(cells)} | {c['floor']:.2f} |"
+            f"| {c['env']} | {c['psi']} | {c['step']:,} | {' | '.join(cells)} | {c['floor']:.2f} "
+            f"| {noise} |"
         )
     return [*lines, *(["", calibration["note"]] if calibration.get("note") else []), ""]
+
+
+def share_noise(states: list[int]) -> str:
+    """What the K states of a check make of its share within a factor 2: the binomial standard
+    error sqrt(0.7 * 0.3 / K) at the 70% bar, for the fewest states of the checks."""
+    if not states:
+        return ""
+    k = min(states)
+    se = 100 * math.sqrt(0.7 * 0.3 / k)
+    return (
+        f"; the share within a factor 2 over {k} states has a binomial standard error of "
+        f"{se:.0f} points at 70%, so a share within about {1.25 * se:.0f} points of the 70% "
+        "bar is within the check's noise"
+    )
 
 
 TABULAR_FOURROOMS = Path("fourrooms") / "summary.json"  # beside OUT: results/fourrooms
