@@ -14,7 +14,7 @@ from safeoc.envs import FourRoomsEnv
 from safeoc.experiments.fourrooms import FourRoomsSettings, claim_tests
 from safeoc.experiments.report import render_report
 from safeoc.plotting.curves import moving_average, save_learning_curves
-from safeoc.plotting.grid import save_trajectories, save_value_maps
+from safeoc.plotting.grid import colour_scale, save_trajectories, save_value_maps
 
 FIGURES = (
     "fig1_environment.png",
@@ -135,6 +135,21 @@ def test_grid_figures_on_synthetic_data(tmp_path: Path) -> None:
         n_options=2,
     )
     assert mpimg.imread(path).shape[2] in (3, 4)
+
+
+def test_a_value_map_with_negative_values_is_drawn_on_a_scale_around_zero(
+    tmp_path: Path,
+) -> None:
+    nan = np.nan
+    assert colour_scale([np.array([0.0, 2.0, nan])]) == (0.0, 2.0, "Reds")
+    assert colour_scale([np.array([0.0, nan]), np.array([0.0])]) == (0.0, 1.0, "Reds")
+    assert colour_scale([np.array([1.0, nan]), np.array([-3.0])]) == (-3.0, 3.0, "RdBu_r")
+    env = FourRoomsEnv()
+    values = np.linspace(-1, 0.5, 104)  # two thirds of the cells below zero
+    image = mpimg.imread(save_value_maps(tmp_path / "m.png", env.grid, {"mean": values}, "m"))
+    r, b = image[..., 0], image[..., 2]
+    blue = (b > r + 0.2).mean()
+    assert blue > 0.1, blue  # on [0, max] in reds they would be drawn white, not blue
 
 
 def fixed_summary() -> dict:

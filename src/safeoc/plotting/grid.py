@@ -91,6 +91,17 @@ def draw_value_map(
     return shown
 
 
+def colour_scale(values: list[np.ndarray]) -> tuple[float, float, str]:
+    """The colour range and map of heat maps of ``values`` (NaN ignored): [0, max] in reds
+    where no value is negative (max 1 where none is positive), else [-m, m] with m the largest
+    |value|, blue below zero and red above."""
+    finite = np.concatenate([np.ravel(v)[np.isfinite(np.ravel(v))] for v in values])
+    if finite.size and finite.min() < 0:
+        m = float(np.abs(finite).max())
+        return -m, m, "RdBu_r"
+    return 0.0, (float(finite.max()) if finite.size and finite.max() > 0 else 1.0), "Reds"
+
+
 def save_value_maps(
     path: str | os.PathLike[str],
     grid: GridLayout,
@@ -117,23 +128,18 @@ def save_value_maps(
         ax.set_visible(False)
     entries = list(maps.items())
 
-    def top(values: list[np.ndarray]) -> float:
-        finite = np.concatenate([v[np.isfinite(v)] for v in values])
-        return float(finite.max()) if finite.size and finite.max() > 0 else 1.0
-
     column_of = [i % cols for i in range(len(entries))]
     if shared_scale:
-        scale = [top([v for _, v in entries])] * cols
+        scale = [colour_scale([v for _, v in entries])] * cols
     else:
         scale = [
-            top([v for (_, v), c in zip(entries, column_of, strict=True) if c == k])
+            colour_scale([v for (_, v), c in zip(entries, column_of, strict=True) if c == k])
             for k in range(cols)
         ]
     shown: dict[int, matplotlib.image.AxesImage] = {}
     for i, (ax, (title, values)) in enumerate(zip(axes.ravel(), entries, strict=False)):
-        shown[column_of[i]] = draw_value_map(
-            ax, grid, values, 0.0, scale[column_of[i]], title=title
-        )
+        vmin, vmax, cmap = scale[column_of[i]]
+        shown[column_of[i]] = draw_value_map(ax, grid, values, vmin, vmax, cmap, title=title)
         if goal_state is not None:
             r, c = grid.cells[goal_state]
             ax.text(c, r, "G", ha="center", va="center", fontsize=8, weight="bold")
