@@ -133,23 +133,33 @@ def test_overwrite_replaces_a_run_safeoc_made(workspace: Path) -> None:
 
 
 def interrupted(
-    args: list[str], ready: Callable[[], bool], cwd: Path
+    args: list[str], ready: Callable[[], bool], cwd: Path, group: bool = False
 ) -> subprocess.CompletedProcess[str]:
-    """Run the command, press Ctrl-C (SIGINT) once ``ready()`` holds, return its outcome."""
+    """Run the command, send SIGINT once ``ready()`` holds (to the command only, or with
+    ``group`` to its process group, as a terminal's Ctrl-C does), return its outcome."""
+
+    def default_ctrl_c() -> None:
+        # A shell without job control starts background jobs with SIGINT ignored, and the
+        # children would inherit that: restore Ctrl-C's default as a terminal has it.
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        if group:
+            os.setpgid(0, 0)
+
     process = subprocess.Popen(
         [sys.executable, "-m", "safeoc.cli", *args],
         cwd=cwd,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        # A shell without job control starts background jobs with SIGINT ignored, and the
-        # children would inherit that: restore Ctrl-C's default as a terminal has it.
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        preexec_fn=default_ctrl_c,
     )
     deadline = time.monotonic() + 120
     while not ready() and time.monotonic() < deadline and process.poll() is None:
         time.sleep(0.2)
-    process.send_signal(signal.SIGINT)
+    if group:
+        os.killpg(process.pid, signal.SIGINT)
+    else:
+        process.send_signal(signal.SIGINT)
     out, err = process.communicate(timeout=120)
     return subprocess.CompletedProcess(process.args, process.returncode, out, err)
 
@@ -215,6 +225,34 @@ def test_ctrl_c_keeps_the_checkpoint_says_how_to_resume_and_exits_130(tmp_path: 
         tmp_path,
     )
     assert again.returncode == 0, again.stderr
+
+
+@pytest.mark.parametrize("group", [False, True], ids=["command", "process group"])
+def test_ctrl_c_stops_a_sweep_at_once_and_no_run_starts_after_it(
+    tmp_path: Path, group: bool
+) -> None:
+    # Eight runs of about a second each on one worker, Ctrl-C once the first has finished:
+    # the sweep exits 130 at once, and no run finishes after it (a pool's worker left to
+    # itself would train all eight).
+    sweep = tmp_path / "s.toml"
+    sweep.write_text(
+        'trainer = "tabular"\nseeds = [0, 1, 2, 3, 4, 5, 6, 7]\n[base]\ntrials = 2\n'
+        "episodes = 4000\n"
+    )
+    out = tmp_path / "out"
+
+    def finished() -> int:
+        return len(list(out.glob("*/result.json")))
+
+    args = ["sweep", str(sweep), "--out", str(out), "--workers", "1"]
+    result = interrupted(args, lambda: finished() >= 1, tmp_path, group=group)
+    assert result.returncode == 130, result.stderr
+    assert result.stderr.startswith("interrupted: ") and "Traceback" not in result.stderr
+    done = finished()
+    time.sleep(3)
+    assert finished() == done < 8
+    again = safeoc(["sweep", "--status", str(sweep), "--out", str(out)], tmp_path)
+    assert again.returncode == 0 and f"{done} finished" in again.stdout, again.stdout
 
 
 def test_a_sweep_with_a_failed_run_exits_1(tmp_path: Path) -> None:

@@ -41,12 +41,14 @@ checkpoint. Results are gathered in ``results.parquet``, one column per setting.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import itertools
 import json
 import math
 import os
 import re
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -555,8 +557,9 @@ def run_local(
 ) -> tuple[list[dict[str, Any]], list[tuple[str, str]]]:
     rows, failures, started = [], [], time.monotonic()
     tally = Tally(sum(len(task_runs(t)) for t in tasks), echo)
-    with ProcessPoolExecutor(max_workers=workers, initializer=single_thread) as pool:
-        futures = {pool.submit(run_task, task): task for task in tasks}
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=single_thread)
+    try:
+        futures = {pool.submit(run_task_in_worker, task): task for task in tasks}
         for future in as_completed(futures):
             task = futures[future]
             try:
@@ -564,7 +567,38 @@ def run_local(
                 tally.done(task, time.monotonic() - started)
             except Exception as err:  # a failed run is reported, the others go on
                 failures += tally.failed(task, err)
+    except BaseException:  # Ctrl-C, or a worker's: no run starts after it
+        stop_workers(pool)
+        raise
+    pool.shutdown()
     return rows, failures
+
+
+def run_task_in_worker(task: RunSpec | BatchSpec) -> list[dict[str, Any]]:
+    """``run_task`` in a pool's worker, which Ctrl-C ends (exit status 130) once the run has
+    cleaned up, so that the worker never goes on to the next run, as a pool's worker would."""
+    try:
+        return run_task(task)
+    except KeyboardInterrupt:
+        os._exit(130)
+
+
+def stop_workers(pool: ProcessPoolExecutor, grace_s: float = 10.0) -> None:
+    """Cancel the runs not started and stop the workers' runs under way: each worker is sent
+    Ctrl-C (its run keeps its last checkpoint, every file being written atomically), then
+    terminated if it has not exited within ``grace_s``."""
+    workers = list(getattr(pool, "_processes", {}).values())  # the pool has no public handle
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in workers:
+        if process.is_alive() and process.pid is not None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(process.pid, signal.SIGINT)
+    deadline = time.monotonic() + grace_s
+    for process in workers:
+        process.join(max(0.0, deadline - time.monotonic()))
+        if process.is_alive():
+            process.terminate()
+            process.join()
 
 
 class Tally:
