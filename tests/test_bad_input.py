@@ -7,6 +7,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -687,6 +688,17 @@ def test_plot_curves_with_a_runs_metrics_deleted_is_one_line(tmp_path: Path) -> 
         (["train", "deep", "--compile-start", "later", "--out", "new"], "'later' is not one of"),
         (["reproduce", "no_such_experiment", "--out", "new"], "no experiment 'no_such_experiment'"),
         (["reproduce", "mujoco", "--out", "new", "--workers", "0"], "--workers must be at least 1"),
+        (["reproduce", "nosuch"], "known: critic_loss_study"),
+        (
+            ["train", "tabular", "--env-kwargs", '{"nosuch": 1}', "--out", "new"],
+            "(FourRoomsEnv.__init__() got an unexpected keyword argument 'nosuch')",
+        ),
+        (["train", "tabular", "--trials", "abc", "--out", "new"], "integer (got 'abc')"),
+        (["power", "fourrooms_deep", "--effect=big"], "number (got 'big')"),
+        (
+            ["reproduce", "fourrooms", "--quick", "--out", "notes.txt/new"],
+            "Not a directory (notes.txt/new)",
+        ),
     ],
 )
 def test_the_last_bad_inputs_name_their_value(
@@ -695,6 +707,79 @@ def test_the_last_bad_inputs_name_their_value(
     before = hashes(workspace)
     assert_refused(safeoc(args, workspace), message)
     assert hashes(workspace) == before and not (workspace / "new").exists()
+
+
+TINY_SWEEP = str(Path(__file__).parents[1] / "examples/sweeps/tiny.toml")
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["reproduce", "critic-study", "--out", "report"], "another report than a critic study"),
+        (["reproduce", "critic-study", "--out", "precious"], "not a critic study"),
+        (["reproduce", "critic-study", "--out", "exp"], "another report than a critic study"),
+        (["sweep", TINY_SWEEP, "--out", "precious"], "not the runs of sweep 'tiny'"),
+        (["sweep", TINY_SWEEP, "--out", "report"], "not the runs of sweep 'tiny'"),
+        (
+            ["sweep", TINY_SWEEP, "--out", "sw"],
+            "holds runs of sweep 'other' (1) that 'tiny' has not",
+        ),
+        (["reproduce", "fourrooms_deep", "--out", "report"], "experiment 'fourrooms_deep'"),
+        (["reproduce", "fourrooms_deep", "--out", "exp"], "holds experiment 'mujoco', not"),
+        (["reproduce", "critic_study", "--out", "exp"], "holds experiment 'mujoco', not"),
+        (["evaluate", "run", "--exact", "--out", "precious"], "not an evaluation"),
+        (["evaluate", "run", "--monte-carlo", "20", "--out", "report"], "not an evaluation"),
+        (["check-critic", "run", "--out", "precious"], "not a critic check"),
+        (["env", "show", "--render", "png", "--out", "notes.txt"], "a path ending in .png"),
+        (["power", "fourrooms_deep", "--out", "report"], "not the report of experiment"),
+        (["power", "fourrooms_deep", "--out", "exp"], "but of experiment 'mujoco'"),
+        (["bench", "tabular", "--trials", "0"], "--trials must be >= 1, got 0"),
+    ],
+)
+def test_no_command_writes_into_a_folder_that_holds_something_else(
+    workspace: Path, args: list[str], message: str
+) -> None:
+    (workspace / "report").mkdir()  # another command's report
+    (workspace / "report" / "summary.json").write_text('{"claims": {}}')
+    (workspace / "report" / "report.md").write_text("# the four rooms")
+    (workspace / "sw").mkdir()  # another sweep's folder
+    (workspace / "sw" / "sweep.json").write_text('{"name": "other"}')
+    shutil.copytree(workspace / "run", workspace / "sw" / "run")
+    (workspace / "exp").mkdir()  # another experiment's folder
+    (workspace / "exp" / "summary.json").write_text('{"experiment": "mujoco", "checks": []}')
+    before = hashes(workspace)
+    assert_refused(safeoc(args, workspace), message)
+    assert hashes(workspace) == before
+
+
+def test_a_sweep_on_a_ray_cluster_it_cannot_reach_writes_nothing(tmp_path: Path) -> None:
+    args = ["sweep", TINY_SWEEP, "--backend", "ray", "--address", "127.0.0.1:9", "--out", "new"]
+    result = safeoc(args, tmp_path)
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+    assert result.stderr.splitlines()[-1].startswith("error: ") and not (tmp_path / "new").exists()
+
+
+def test_own_earlier_output_is_resumed_or_replaced(workspace: Path) -> None:
+    # The same sweep into its folder resumes it; an evaluation into its own earlier folder and
+    # a critic study's report into its own folder are replaced.
+    assert safeoc(["sweep", TINY_SWEEP, "--out", "sw2"], workspace).returncode == 0
+    again = safeoc(["sweep", TINY_SWEEP, "--out", "sw2"], workspace)
+    assert again.returncode == 0 and "(4 were already)" in again.stdout, again.stdout
+    for _ in range(2):
+        result = safeoc(["evaluate", "run", "--exact", "--out", "ev"], workspace)
+        assert result.returncode == 0, result.stderr
+    for _ in range(2):
+        result = safeoc(["reproduce", "critic-study", "--out", "study"], workspace)
+        assert result.returncode == 0, result.stderr
+
+
+def test_a_critic_study_of_one_run_folder_checks_that_run(tmp_path: Path) -> None:
+    from safeoc.experiments.critic_study import study_runs
+
+    run = tmp_path / "runs" / "r"
+    args = ["train", "deep", *DEEP_TINY, "--no-progress", "--no-tensorboard", "--out", str(run)]
+    assert safeoc(args, tmp_path).returncode == 0
+    assert study_runs(run) == [run] and study_runs(run.parent) == [run]
 
 
 def test_version_names_safeoc_and_its_dependencies(tmp_path: Path) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import atexit
 import errno
+import math
 import os
 import sys
 import time
@@ -19,7 +20,7 @@ from typer.core import TyperGroup
 import safeoc  # registers the environments; its version for --version
 from safeoc.checks import Diverged
 from safeoc.deep.config import PPOCConfig
-from safeoc.io import Interrupted, run_lock
+from safeoc.io import Interrupted, check_own_output, run_lock
 from safeoc.options import ConfigOption, config_options, with_config_options
 from safeoc.tabular.config import TabularRunConfig
 from safeoc.tabular.soc import SOCConfig
@@ -91,8 +92,10 @@ def reproduce_cb(
     list_: Annotated[bool, Opt("--list", help="List the experiment files that ship.")] = False,
 ) -> None:
     if list_:
-        for name in shipped_experiments():
-            typer.echo(f"{name:16s} {experiment_title(name)}")
+        names = shipped_experiments()
+        width = max(map(len, names), default=0)
+        for name in names:
+            typer.echo(f"{name:{width}s}  {experiment_title(name)}")
         raise typer.Exit(0)
     if ctx.invoked_subcommand is None:
         typer.echo(ctx.get_help())
@@ -176,6 +179,33 @@ def check_seed(seed: int | None, flag: str = "--seed") -> None:
         raise UserError(f"{flag} must be >= 0, got {seed}")
 
 
+def check_out_folder(out: Path | None, own: str | tuple[str, ...], what: str) -> None:
+    """An ``--out`` folder may be new, empty or hold this command's own earlier output (one
+    of the files or folders ``own`` there), which is added to or replaced; anything else is
+    refused in one line."""
+    names = (own,) if isinstance(own, str) else own
+    if out is not None:
+        try:
+            check_own_output(out, lambda f: any((f / n).exists() for n in names), what)
+        except ValueError as err:
+            raise UserError(str(err)) from None
+
+
+def is_study_summary(summary: dict) -> bool:
+    """Whether a ``summary.json`` is a critic study's (its heads and filed checks), not an
+    experiment's or another command's."""
+    return "targets" in summary and "checks" in summary and "experiment" not in summary
+
+
+def read_summary(out: Path) -> dict:
+    from safeoc.io import read_table
+
+    try:
+        return read_table(out / "summary.json")
+    except ValueError as err:
+        raise UserError(str(err)) from None
+
+
 def tabular_stop(out: Path) -> str:
     from safeoc.checkpoint import load_arrays
     from safeoc.runs import RunFolder
@@ -241,6 +271,9 @@ def env_show(
         raise UserError(f"env show draws grid worlds only; {env!r} is not one")
     if render is RenderKind.png:
         from safeoc.plotting.grid import save_environment_figure
+
+        if out is not None and out.suffix.lower() != ".png":
+            raise UserError(f"--out {out}: a PNG is written to a path ending in .png")
 
         path = save_environment_figure(
             out or Path("fig1_environment.png"), base.grid, base.goal_state, title=env
@@ -426,6 +459,12 @@ def bench_tabular_cmd(
     """Agent steps per second: compiled engine vs the plain Python loop (last line JSON)."""
     from safeoc.experiments.bench import tabular_speed
 
+    for flag, value in (("--trials", trials), ("--episodes", episodes), ("--workers", workers)):
+        if value is not None and value < 1:
+            raise UserError(f"{flag} must be >= 1, got {value}")
+    if not plain_seconds > 0 or not math.isfinite(plain_seconds):
+        raise UserError(f"--plain-seconds must be a positive number, got {plain_seconds}")
+
     tabular_speed(
         trials=trials,
         episodes=episodes,
@@ -474,6 +513,9 @@ def evaluate_cmd(
         if exact:
             from safeoc.experiments.evaluation import deep_exact_lines, evaluate_deep_exact
 
+            if not from_tables:
+                check_out_folder(out, "exact.json", "an exact evaluation")
+
             try:
                 with run_lock(run):
                     summary = evaluate_deep_exact(run, out, from_tables)
@@ -507,6 +549,7 @@ def evaluate_cmd(
         raise UserError(f"--monte-carlo must be >= 2, got {monte_carlo}")
     if horizon is not None and horizon < 1:
         raise UserError(f"--horizon must be >= 1, got {horizon}")
+    check_out_folder(out, "variance_map.json", "an evaluation")
     with run_lock(run):
         summary = evaluate_run(
             run,
@@ -541,6 +584,7 @@ def check_critic_cmd(
         ) from None
     check_settings(states, rollouts, horizon, prefix="--")
     check_seed(seed)
+    check_out_folder(out, "critic_check.json", "a critic check")
     with stopped_by_ctrl_c(lambda: "stopped: nothing written"):
         result = check_critic(run, states, rollouts, seed, horizon, out, progress=progress)
     typer.echo(summary_table(result))
@@ -654,7 +698,14 @@ def reproduce_critic_study_cmd(
         from safeoc.experiments.critic_study import check_study, study_report
     except ImportError as err:
         raise UserError(f"needs the 'deep' extra: pip install -e '.[deep]' ({err})") from None
-    if runs is None and fig5_out is not None and not report_only:
+    writes_out = not (runs is None and fig5_out is not None and not report_only)
+    if writes_out:
+        check_out_folder(out, ("summary.json", "runs"), "a critic study")
+        if (out / "summary.json").is_file() and not is_study_summary(read_summary(out)):
+            raise UserError(
+                f"{out} holds another report than a critic study's; choose another --out"
+            )
+    if not writes_out:
         summary = {"checks": []}  # only the calibration below
     elif report_only or runs is None:
         summary = study_report(out)
@@ -694,6 +745,10 @@ def experiment_cmd(
         raise UserError(f"--workers must be at least 1, got {workers}")
     try:
         exp = load_experiment(name)
+    except ExperimentError as err:
+        also = " (and the commands fourrooms, critic-study)" if "known: " in str(err) else ""
+        raise UserError(f"{err}{also}") from None
+    try:
         folder = out if out is not None else Path("results") / exp.name
         with stopped_by_ctrl_c(lambda: SWEEP_STOP):
             summary = reproduce(
@@ -819,6 +874,24 @@ def plot_curves_cmd(
         typer.echo(f"wrote {path}")
 
 
+def given_value(message: str, argv: list[str]) -> str:
+    """`` (got 'VALUE')`` for a parser's "Invalid value for '--FLAG'" that does not quote what
+    was given on the command line; else nothing."""
+    import re
+
+    found = re.search(r"Invalid value for '(--[\w-]+)'", message)
+    if not found:
+        return ""
+    flag = found.group(1)
+    for k, arg in enumerate(argv):
+        value = arg.partition("=")[2] if arg.startswith(flag + "=") else None
+        if arg == flag and k + 1 < len(argv):
+            value = argv[k + 1]
+        if value is not None and repr(value) not in message:
+            return f" (got {value!r})"
+    return ""
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the app; a bad value prints one line ``error: ...`` and returns 2."""
     try:
@@ -828,7 +901,8 @@ def main(argv: list[str] | None = None) -> int:
         if type(err).__name__ == "NoArgsIsHelpError":  # a bare group: its help, not an error
             typer.echo(err.format_message())
             return 0
-        typer.echo(f"error: {err.format_message()}".replace("\n", " "), err=True)
+        message = err.format_message() + given_value(err.format_message(), argv or sys.argv[1:])
+        typer.echo(f"error: {message}".replace("\n", " "), err=True)
         return err.exit_code
     except typer.Exit as ex:
         return int(ex.exit_code or 0)

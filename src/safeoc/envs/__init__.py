@@ -192,7 +192,9 @@ def make_env(env_id: str, **kwargs: object) -> gym.Env:
     except ImportError as err:
         raise ValueError(f"environment {env_id!r}: {str(err).splitlines()[0]}") from None
     except TypeError as err:
-        raise ValueError(f"bad env_kwargs {kwargs!r} for {env_id!r} ({err})") from None
+        # Gymnasium appends the creator's whole kwargs (a grid layout, say) to the cause.
+        cause = str(err).split(" was raised from the environment creator")[0]
+        raise ValueError(f"bad env_kwargs {kwargs!r} for {env_id!r} ({cause})") from None
 
 
 __all__ = [

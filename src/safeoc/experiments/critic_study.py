@@ -25,9 +25,11 @@ CHECK_FILE = "critic_check.json"
 
 
 def study_runs(runs_dir: Path) -> list[Path]:
-    """The deep run folders under ``runs_dir`` that hold a checkpoint, by name."""
+    """The deep run folders under ``runs_dir`` that hold a checkpoint, by name (``runs_dir``
+    itself where it is one)."""
     found = []
-    for folder in sorted(p for p in runs_dir.iterdir() if p.is_dir()):
+    folders = [runs_dir] if RunFolder(runs_dir).has_config() else sorted(runs_dir.iterdir())
+    for folder in (p for p in folders if p.is_dir()):
         run = RunFolder(folder)
         if run.has_config() and run.trainer() == "deep" and (folder / "checkpoint.pt").is_file():
             found.append(folder)

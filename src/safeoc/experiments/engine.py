@@ -43,7 +43,7 @@ from safeoc.experiments.stats import (
     sample_std,
     std_ratio,
 )
-from safeoc.io import made_folder, read_json, write_json, write_text
+from safeoc.io import check_own_output, made_folder, read_json, write_json, write_text
 from safeoc.runs import FINAL_UPDATES, RunFolder, deep_final_return
 
 FILES = Path(__file__).parent  # the experiments that ship with safeoc: NAME.toml
@@ -1958,6 +1958,7 @@ def reproduce(
         path = out / f"{exp.stage_prefix}_stage{k}.toml"
         run_stage(path, text, runs_dir, backend, workers, address, echo)
 
+    check_experiment_folder(exp, out)
     with made_folder(out):
         record_provenance(out)
     tuned = None
@@ -1980,6 +1981,37 @@ def reproduce(
     return report(exp, out)
 
 
+def check_experiment_folder(exp: Experiment, out: Path) -> None:
+    """Refuse an ``--out`` that holds anything but this experiment's own earlier launch: its
+    stage files, its report (``summary.json`` naming it; a study's: its filed checks) or only
+    a provenance record; a folder with another experiment's stage files or report is refused
+    by name."""
+    summary = read_json(out / "summary.json") if (out / "summary.json").is_file() else None
+    other = summary.get("experiment") if isinstance(summary, dict) else None
+    if other is not None and other != exp.name:
+        raise ExperimentError(
+            f"{out} holds experiment {other!r}, not {exp.name!r}; choose another --out"
+        )
+
+    def own(folder: Path) -> bool:
+        stages = {p.name.split("_stage")[0] for p in folder.glob("*_stage*.toml")}
+        if stages:
+            return exp.stage_prefix in stages
+        if isinstance(summary, dict):
+            return other == exp.name or bool(
+                exp.study and "targets" in summary and "checks" in summary
+            )
+        return sorted(p.name for p in folder.iterdir()) in (
+            [PROVENANCE_FILE],
+            [".safeoc", PROVENANCE_FILE],
+        )
+
+    try:
+        check_own_output(out, own, f"the runs and report of experiment {exp.name!r}")
+    except ValueError as err:
+        raise ExperimentError(str(err)) from None
+
+
 def study_header(exp: Experiment) -> dict[str, Any]:
     """A critic study's report head: its title, its two commands and its design."""
     run = f"safeoc reproduce {exp.name}"
@@ -1995,6 +2027,7 @@ def run_study(exp: Experiment, out: Path, workers: int, echo: Echo, report_only:
     s = exp.study
     assert s is not None
     if not report_only:
+        check_experiment_folder(exp, out)
         path = out / f"{exp.stage_prefix}_stage1.toml"
         with made_folder(out):
             write_text(path, stage_text(exp, 1, planned(exp, None), exp.base))

@@ -274,7 +274,10 @@ def reproduce_fourrooms(
     staging = target.parent / f".{target.name}.partial-{os.getpid()}"
     shutil.rmtree(staging, ignore_errors=True)
     try:
-        mark_folder(staging, "reproduction")
+        try:
+            mark_folder(staging, "reproduction")
+        except OSError as err:  # named by the folder asked for, not by its staging copy
+            raise OSError(err.errno, err.strerror, str(Path(out))) from None
         summary = run_stages(staging, settings, echo)
         write_text(staging / "report.md", render_report(summary))
         write_json(staging / "summary.json", summary)

@@ -20,7 +20,6 @@ Then every claim's final reading (``final_reading``, results/power_plan.md).
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -34,7 +33,7 @@ from safeoc.experiments.stats import (
     seeds_for_power,
     with_effect,
 )
-from safeoc.io import write_json, write_text
+from safeoc.io import read_json, write_json, write_text
 
 EFFECT_STATISTICS = ("mean_ratio", "mean_difference", "std_ratio")
 # The verdict rules that decide by the side of the bound the interval lies on. "comparable"
@@ -281,7 +280,11 @@ def power_analysis(exp: Any, out: Path, settings: PowerSettings) -> dict[str, An
     path = out / "summary.json"
     if not path.is_file():
         raise ValueError(f"{out} holds no summary.json: run safeoc reproduce {exp.name} first")
-    summary = json.loads(path.read_text())
+    summary = read_json(path)
+    found = summary.get("experiment") if isinstance(summary, dict) else None
+    if found != exp.name:
+        which = f" but of experiment {found!r}" if found else ""
+        raise ValueError(f"{path} is not the report of experiment {exp.name!r}{which}")
     unfinished = [
         f"{task}: {pair}"
         for task, t in summary["tasks"].items()

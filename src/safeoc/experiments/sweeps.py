@@ -76,6 +76,7 @@ from safeoc.io import (
     Interrupted,
     RunMismatch,
     atomic_write,
+    check_own_output,
     made_folder,
     read_json,
     read_parquet,
@@ -634,9 +635,9 @@ def duration_text(seconds: float) -> str:
     return f"{seconds / 60:.1f} min" if seconds < 3600 else f"{seconds / 3600:.1f} h"
 
 
-def run_ray(
-    tasks: list[RunSpec | BatchSpec], address: str, retries: int, echo: Callable[[str], None]
-) -> tuple[list[dict[str, Any]], list[tuple[str, str]]]:
+def connect_ray(address: str) -> Any:
+    """Ray, connected to the cluster at ``address`` (again: a no-op), or a one-line
+    ``SweepError``."""
     try:
         import ray
     except ImportError:
@@ -646,6 +647,13 @@ def run_ray(
     except Exception as err:  # connection, authentication: one line for the user
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise SweepError(f"cannot connect to the Ray cluster at {address}: {first}") from None
+    return ray
+
+
+def run_ray(
+    tasks: list[RunSpec | BatchSpec], address: str, retries: int, echo: Callable[[str], None]
+) -> tuple[list[dict[str, Any]], list[tuple[str, str]]]:
+    ray = connect_ray(address)
     try:
         remote = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=True)(run_task)
         pending = {remote.remote(task): task for task in tasks}
@@ -728,8 +736,11 @@ def run_sweep(
     address: str | None = None,
     retries: int = 3,
     echo: Callable[[str], None] = print,
+    own_folder: bool = True,
 ) -> SweepOutcome:
-    """Run every unfinished run of a sweep; write ``results.parquet`` and the sweep file."""
+    """Run every unfinished run of a sweep; write ``results.parquet`` and the sweep file.
+    The sweep folder is the sweep's own (``own_folder``: one holding another sweep or other
+    files is refused), or, for an experiment's stages, shared by them."""
     if backend not in ("local", "ray"):
         raise SweepError(f"backend must be 'local' or 'ray', got {backend!r}")
     if backend == "ray" and not address:
@@ -745,6 +756,10 @@ def run_sweep(
         except RunMismatch as err:
             raise SweepError(str(err)) from None
     folder = Path(sweep.runs[0].folder).parent
+    if own_folder:
+        check_sweep_folder(folder, sweep, Path(sweep_file).read_text())
+    if backend == "ray" and todo_count(sweep):
+        connect_ray(address or "")  # before anything is written
     with made_folder(folder):
         write_text(folder / "sweep.toml", Path(sweep_file).read_text())
         write_json(
@@ -792,6 +807,44 @@ def run_sweep(
     return SweepOutcome(rows=all_rows, failures=failures, skipped=len(sweep.runs) - len(todo))
 
 
+def check_sweep_folder(folder: Path, sweep: Sweep, text: str) -> None:
+    """Refuse a sweep folder that holds files that are no sweep's, or runs of another sweep
+    (its ``sweep.json`` names another) that this one does not have, which its results would
+    drop; a folder with this sweep's ``sweep.json``, or with the very sweep file (``text``,
+    as ``sweep.toml``: a committed sweep's folder), is its own."""
+    index = folder / "sweep.json"
+    try:
+        found = read_json(index).get("name") if index.is_file() else None
+    except (ValueError, AttributeError):
+        found = None
+    if found is not None and found != sweep.name:
+        planned = {Path(s.folder).name for s in sweep.runs}
+        others = [
+            p for p in folder.iterdir() if RunFolder(p).has_config() and p.name not in planned
+        ]
+        if others:
+            raise SweepError(
+                f"{folder} holds runs of sweep {found!r} ({len(others)}) that {sweep.name!r} "
+                "has not; choose another --out"
+            )
+    try:
+        check_own_output(
+            folder,
+            lambda f: found is not None or same_text(f / "sweep.toml", text),
+            f"the runs of sweep {sweep.name!r}",
+        )
+    except ValueError as err:
+        raise SweepError(str(err)) from None
+
+
+def same_text(path: Path, text: str) -> bool:
+    return path.is_file() and path.read_text() == text
+
+
+def todo_count(sweep: Sweep) -> int:
+    return sum(not RunFolder(s.folder).is_finished() for s in sweep.runs)
+
+
 def run_stage(
     path: Path,
     text: str,
@@ -821,7 +874,7 @@ def run_stage(
         SweepError: when a run failed (launching the command again resumes it).
     """
     write_text(path, text)
-    outcome = run_sweep(path, out, backend, workers, address, echo=echo)
+    outcome = run_sweep(path, out, backend, workers, address, echo=echo, own_folder=False)
     if outcome.failures:
         raise SweepError(f"{len(outcome.failures)} runs failed; launch the command again")
     return outcome
