@@ -709,7 +709,8 @@ def test_the_last_bad_inputs_name_their_value(
     assert hashes(workspace) == before and not (workspace / "new").exists()
 
 
-TINY_SWEEP = str(Path(__file__).parents[1] / "examples/sweeps/tiny.toml")
+REPO = Path(__file__).parents[1]
+TINY_SWEEP = str(REPO / "examples/sweeps/tiny.toml")
 
 
 @pytest.mark.parametrize(
@@ -718,6 +719,10 @@ TINY_SWEEP = str(Path(__file__).parents[1] / "examples/sweeps/tiny.toml")
         (["reproduce", "critic-study", "--out", "report"], "another report than a critic study"),
         (["reproduce", "critic-study", "--out", "precious"], "not a critic study"),
         (["reproduce", "critic-study", "--out", "exp"], "another report than a critic study"),
+        (
+            ["reproduce", "critic-study", "--out", "study", "--report-only"],
+            "holds the study of experiment critic_study: safeoc reproduce critic_study",
+        ),
         (["sweep", TINY_SWEEP, "--out", "precious"], "not the runs of sweep 'tiny'"),
         (["sweep", TINY_SWEEP, "--out", "report"], "not the runs of sweep 'tiny'"),
         (
@@ -745,6 +750,9 @@ def test_no_command_writes_into_a_folder_that_holds_something_else(
     (workspace / "sw").mkdir()  # another sweep's folder
     (workspace / "sw" / "sweep.json").write_text('{"name": "other"}')
     shutil.copytree(workspace / "run", workspace / "sw" / "run")
+    (workspace / "study").mkdir()  # a shipped study's report
+    for name in ("report.md", "summary.json"):
+        shutil.copy(REPO / "results" / "critic_study" / name, workspace / "study" / name)
     (workspace / "exp").mkdir()  # another experiment's folder
     (workspace / "exp" / "summary.json").write_text('{"experiment": "mujoco", "checks": []}')
     before = hashes(workspace)

@@ -197,6 +197,15 @@ def is_study_summary(summary: dict) -> bool:
     return "targets" in summary and "checks" in summary and "experiment" not in summary
 
 
+def experiment_of_report(out: Path) -> str | None:
+    """The shipped experiment whose title heads ``out/report.md``, if any."""
+    path = out / "report.md"
+    if not path.is_file():
+        return None
+    head = path.read_text().partition("\n")[0].removeprefix("# ")
+    return next((n for n in shipped_experiments() if experiment_title(n) == head), None)
+
+
 def read_summary(out: Path) -> dict:
     from safeoc.io import read_table
 
@@ -704,6 +713,12 @@ def reproduce_critic_study_cmd(
         if (out / "summary.json").is_file() and not is_study_summary(read_summary(out)):
             raise UserError(
                 f"{out} holds another report than a critic study's; choose another --out"
+            )
+        study = experiment_of_report(out)
+        if study is not None:
+            raise UserError(
+                f"{out} holds the study of experiment {study}: "
+                f"safeoc reproduce {study} --report-only rebuilds its report"
             )
     if not writes_out:
         summary = {"checks": []}  # only the calibration below
