@@ -232,9 +232,9 @@ def test_ctrl_c_keeps_the_checkpoint_says_how_to_resume_and_exits_130(tmp_path: 
 def test_ctrl_c_stops_a_sweep_at_once_and_no_run_starts_after_it(
     tmp_path: Path, group: bool
 ) -> None:
-    # Eight runs of about a second each on one worker, Ctrl-C once the first has finished:
-    # the sweep exits 130 at once, and no run finishes after it (a pool's worker left to
-    # itself would train all eight).
+    # Eight runs of about a second each on two workers, Ctrl-C once the first has finished:
+    # the sweep exits 130 at once with one line, and no run finishes after it (a pool's
+    # workers left to themselves would train all eight).
     sweep = tmp_path / "s.toml"
     sweep.write_text(
         'trainer = "tabular"\nseeds = [0, 1, 2, 3, 4, 5, 6, 7]\n[base]\ntrials = 2\n'
@@ -245,10 +245,10 @@ def test_ctrl_c_stops_a_sweep_at_once_and_no_run_starts_after_it(
     def finished() -> int:
         return len(list(out.glob("*/result.json")))
 
-    args = ["sweep", str(sweep), "--out", str(out), "--workers", "1"]
+    args = ["sweep", str(sweep), "--out", str(out), "--workers", "2"]
     result = interrupted(args, lambda: finished() >= 1, tmp_path, group=group)
     assert result.returncode == 130, result.stderr
-    assert result.stderr.startswith("interrupted: ") and "Traceback" not in result.stderr
+    assert result.stderr.startswith("interrupted: ") and result.stderr.count("\n") == 1
     done = finished()
     time.sleep(3)
     assert finished() == done < 8
@@ -725,9 +725,14 @@ TINY_SWEEP = str(REPO / "examples/sweeps/tiny.toml")
         ),
         (["sweep", TINY_SWEEP, "--out", "precious"], "not the runs of sweep 'tiny'"),
         (["sweep", TINY_SWEEP, "--out", "report"], "not the runs of sweep 'tiny'"),
+        (["sweep", TINY_SWEEP, "--out", "sw"], "holds 1 runs that sweep 'tiny' does not plan"),
+        (["reproduce", "fourrooms_deep", "--report-only", "--out", "exp"], "holds experiment"),
+        (["reproduce", "critic_loss_study", "--out", "study"], "experiment 'critic_loss_study'"),
+        (["reproduce", "critic-study", "--out", "running"], "is an experiment's folder"),
+        (["reproduce", "critic-study", "--out", "new", "--fig5-out", "exp"], "no filed checks"),
         (
-            ["sweep", TINY_SWEEP, "--out", "sw"],
-            "holds runs of sweep 'other' (1) that 'tiny' has not",
+            ["reproduce", "critic-study", "--out", "study", "--fig5-out", "report"],
+            "--fig5-out report is not the folder of an experiment",
         ),
         (["reproduce", "fourrooms_deep", "--out", "report"], "experiment 'fourrooms_deep'"),
         (["reproduce", "fourrooms_deep", "--out", "exp"], "holds experiment 'mujoco', not"),
@@ -753,7 +758,10 @@ def test_no_command_writes_into_a_folder_that_holds_something_else(
     (workspace / "study").mkdir()  # a shipped study's report
     for name in ("report.md", "summary.json"):
         shutil.copy(REPO / "results" / "critic_study" / name, workspace / "study" / name)
-    (workspace / "exp").mkdir()  # another experiment's folder
+    (workspace / "running" / "runs").mkdir(parents=True)  # an experiment under way
+    (workspace / "running" / "fourrooms_deep_stage1.toml").write_text("")
+    (workspace / "study" / "runs").mkdir()
+    (workspace / "exp" / "runs").mkdir(parents=True)  # another experiment's folder
     (workspace / "exp" / "summary.json").write_text('{"experiment": "mujoco", "checks": []}')
     before = hashes(workspace)
     assert_refused(safeoc(args, workspace), message)
@@ -773,6 +781,20 @@ def test_own_earlier_output_is_resumed_or_replaced(workspace: Path) -> None:
     assert safeoc(["sweep", TINY_SWEEP, "--out", "sw2"], workspace).returncode == 0
     again = safeoc(["sweep", TINY_SWEEP, "--out", "sw2"], workspace)
     assert again.returncode == 0 and "(4 were already)" in again.stdout, again.stdout
+    # The file renamed, a seed added, kept in its own folder: its four runs are kept.
+    grown = Path(TINY_SWEEP).read_text().replace("seeds = [0, 1]", "seeds = [0, 1, 2]")
+    assert grown != Path(TINY_SWEEP).read_text()
+    (workspace / "sw2" / "grown.toml").write_text(grown)
+    again = safeoc(["sweep", "sw2/grown.toml", "--out", "sw2"], workspace)
+    assert again.returncode == 0 and "(4 were already)" in again.stdout, again.stdout
+    (workspace / "sw3").mkdir()  # a sweep file alone in the folder it names
+    (workspace / "sw3" / "tiny.toml").write_text(Path(TINY_SWEEP).read_text())
+    assert safeoc(["sweep", "sw3/tiny.toml", "--out", "sw3"], workspace).returncode == 0
+    # A sweep of other settings under the same name would drop the six runs: refused.
+    other = workspace / "other" / "tiny.toml"
+    other.parent.mkdir()
+    other.write_text(grown.replace("psi = [0.0, 0.1]", "psi = [0.3]"))
+    assert_refused(safeoc(["sweep", str(other), "--out", "sw2"], workspace), "holds 6 runs")
     for _ in range(2):
         result = safeoc(["evaluate", "run", "--exact", "--out", "ev"], workspace)
         assert result.returncode == 0, result.stderr

@@ -206,6 +206,28 @@ def experiment_of_report(out: Path) -> str | None:
     return next((n for n in shipped_experiments() if experiment_title(n) == head), None)
 
 
+def check_fig5_folder(out: Path, fig5_out: Path) -> None:
+    """``--fig5-out`` is a folder with a calibration already or an experiment's report that
+    shows one, and OUT holds filed checks to calibrate it from."""
+    if not (out / "runs").is_dir():
+        raise UserError(f"{out} holds no filed checks (no runs/): nothing to write to {fig5_out}")
+    if (fig5_out / "critic_calibration.json").is_file():
+        return
+    from safeoc.experiments.engine import ExperimentError, load_experiment
+
+    name = (
+        read_summary(fig5_out).get("experiment") if (fig5_out / "summary.json").is_file() else None
+    )
+    try:
+        shows = name is not None and "critic_calibration" in load_experiment(name).sections
+    except ExperimentError:
+        shows = False
+    if not shows:
+        raise UserError(
+            f"--fig5-out {fig5_out} is not the folder of an experiment that shows the calibration"
+        )
+
+
 def read_summary(out: Path) -> dict:
     from safeoc.io import read_table
 
@@ -710,6 +732,8 @@ def reproduce_critic_study_cmd(
     writes_out = not (runs is None and fig5_out is not None and not report_only)
     if writes_out:
         check_out_folder(out, ("summary.json", "runs"), "a critic study")
+        if any(out.glob("*_stage*.toml")) or (out / "provenance.json").is_file():
+            raise UserError(f"{out} is an experiment's folder, not a critic study's")
         if (out / "summary.json").is_file() and not is_study_summary(read_summary(out)):
             raise UserError(
                 f"{out} holds another report than a critic study's; choose another --out"
@@ -734,6 +758,8 @@ def reproduce_critic_study_cmd(
         typer.echo(f"{len(summary['checks'])} checks; wrote {out}/report.md and summary.json")
     if fig5_out is not None:
         from safeoc.experiments.critic_study import fig5_calibration
+
+        check_fig5_folder(out, fig5_out)
 
         fig5_calibration(out, fig5_out)
         typer.echo(f"wrote {fig5_out}/critic_calibration.json")

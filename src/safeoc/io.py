@@ -207,13 +207,20 @@ def prepare_output_folder(folder: Path, kind: str, overwrite: bool, exists_hint:
     mark_folder(folder, kind)
 
 
-def check_own_output(folder: Path, own: Callable[[Path], bool], what: str) -> None:
+def check_own_output(
+    folder: Path, own: Callable[[Path], bool], what: str, inputs: tuple[Path, ...] = ()
+) -> None:
     """Refuse (``ValueError``, one line) an output folder that holds anything but ``what``:
-    ``folder`` may be new, empty (its marker aside) or ``own(folder)``, a folder of this
-    command's own earlier output, which is then added to or replaced."""
+    ``folder`` may be new, empty (its marker and the command's ``inputs``, such as its sweep
+    file, aside) or ``own(folder)``, a folder of this command's own earlier output, which is
+    then added to or replaced."""
     if folder.exists() and not folder.is_dir():
         raise ValueError(f"{folder} is a file, not a folder")
-    held = folder.is_dir() and any(p.name != MARKER_FILE for p in folder.iterdir())
+    kept = {MARKER_FILE}
+    skip = {p.resolve() for p in inputs}
+    held = folder.is_dir() and any(
+        p.name not in kept and p.resolve() not in skip for p in folder.iterdir()
+    )
     if held and not own(folder):
         raise ValueError(f"{folder} holds files that are not {what}; choose an empty or new folder")
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -156,15 +155,15 @@ def check_arms(
     """``check_arm`` on each of ``runs`` not checked yet at ``states`` x ``rollouts`` in
     ``out/checks_dir`` (a check filed with other settings is done again), ``workers`` at a
     time (one thread each); the filed checks of all of them."""
-    from safeoc.experiments.sweeps import single_thread
+    from safeoc.experiments.sweeps import submit, worker_pool
 
     todo = [r for r in runs if not filed_with(out / checks_dir / r.name, states, rollouts)]
     for run in todo:
         echo(f"check-critic {run.name} ({states} states x {rollouts} roll-outs)")
     if todo:
-        with ProcessPoolExecutor(max_workers=workers, initializer=single_thread) as pool:
+        with worker_pool(workers) as pool:
             futures = [
-                pool.submit(check_arm, r, out, scratch, states, rollouts, checks_dir) for r in todo
+                submit(pool, check_arm, r, out, scratch, states, rollouts, checks_dir) for r in todo
             ]
             for run, future in zip(todo, futures, strict=True):
                 echo(f"checked {run.name}: {future.result()['checkpoint']}")

@@ -103,17 +103,16 @@ def train_and_check(
     (``check_run``), then trained to its end; ``workers`` runs at a time. Resumable: a run
     resumes from its checkpoint, a filed check is not made again, and a run whose checks are
     all filed is not trained again (its folder may be gone: the checks are the results)."""
-    from concurrent.futures import ProcessPoolExecutor
-
-    from safeoc.experiments.sweeps import load_sweep, single_thread
+    from safeoc.experiments.sweeps import load_sweep, submit, worker_pool
 
     sweep = load_sweep(sweep_file, runs_dir)
     if sweep.trainer != "deep":
         raise ValueError(f"{sweep_file}: the critic study checks deep runs, not {sweep.trainer!r}")
     jobs = [(spec, tuple(sorted(at_steps)), out, states, rollouts, seed) for spec in sweep.runs]
-    with ProcessPoolExecutor(max_workers=workers, initializer=single_thread) as pool:
-        for n, folder in enumerate(pool.map(stage_run, jobs), start=1):
-            echo(f"[{n}/{len(jobs)}] trained and checked {folder.name}")
+    with worker_pool(workers) as pool:
+        futures = [submit(pool, stage_run, job) for job in jobs]
+        for n, future in enumerate(futures, start=1):
+            echo(f"[{n}/{len(jobs)}] trained and checked {future.result().name}")
 
 
 def stage_run(job: tuple[Any, tuple[int, ...], Path, int, int, int]) -> Path:

@@ -1952,6 +1952,7 @@ def reproduce(
     if report_only:
         if not (out / "runs").is_dir():
             raise ExperimentError(f"{out / 'runs'} holds no runs to report on")
+        check_experiment_folder(exp, out)
         return report(exp, out)
 
     def stage(k: int, text: str, runs_dir: Path) -> None:
@@ -1998,18 +1999,24 @@ def check_experiment_folder(exp: Experiment, out: Path) -> None:
         if stages:
             return exp.stage_prefix in stages
         if isinstance(summary, dict):
-            return other == exp.name or bool(
-                exp.study and "targets" in summary and "checks" in summary
-            )
+            return other == exp.name or (bool(exp.study) and report_title(folder) == exp.title)
         return sorted(p.name for p in folder.iterdir()) in (
             [PROVENANCE_FILE],
             [".safeoc", PROVENANCE_FILE],
         )
 
     try:
-        check_own_output(out, own, f"the runs and report of experiment {exp.name!r}")
+        check_own_output(
+            out, own, f"the runs and report of experiment {exp.name!r}", inputs=(exp.path,)
+        )
     except ValueError as err:
         raise ExperimentError(str(err)) from None
+
+
+def report_title(folder: Path) -> str | None:
+    """The title heading ``folder/report.md``, if there is one."""
+    path = folder / "report.md"
+    return path.read_text().partition("\n")[0].removeprefix("# ") if path.is_file() else None
 
 
 def study_header(exp: Experiment) -> dict[str, Any]:
@@ -2036,4 +2043,6 @@ def run_study(exp: Experiment, out: Path, workers: int, echo: Echo, report_only:
         )
     elif not (out / "runs").is_dir():
         raise ExperimentError(f"{out / 'runs'} holds no filed checks to report on")
+    else:
+        check_experiment_folder(exp, out)
     return critic_study.study_report(out, study_header(exp))

@@ -51,8 +51,8 @@ import re
 import signal
 import sys
 import time
-from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -558,9 +558,8 @@ def run_local(
 ) -> tuple[list[dict[str, Any]], list[tuple[str, str]]]:
     rows, failures, started = [], [], time.monotonic()
     tally = Tally(sum(len(task_runs(t)) for t in tasks), echo)
-    pool = ProcessPoolExecutor(max_workers=workers, initializer=single_thread)
-    try:
-        futures = {pool.submit(run_task_in_worker, task): task for task in tasks}
+    with worker_pool(workers) as pool:
+        futures = {submit(pool, run_task, task): task for task in tasks}
         for future in as_completed(futures):
             task = futures[future]
             try:
@@ -568,25 +567,63 @@ def run_local(
                 tally.done(task, time.monotonic() - started)
             except Exception as err:  # a failed run is reported, the others go on
                 failures += tally.failed(task, err)
-    except BaseException:  # Ctrl-C, or a worker's: no run starts after it
-        stop_workers(pool)
-        raise
-    pool.shutdown()
     return rows, failures
 
 
-def run_task_in_worker(task: RunSpec | BatchSpec) -> list[dict[str, Any]]:
-    """``run_task`` in a pool's worker, which Ctrl-C ends (exit status 130) once the run has
-    cleaned up, so that the worker never goes on to the next run, as a pool's worker would."""
+@contextlib.contextmanager
+def worker_pool(workers: int) -> Iterator[ProcessPoolExecutor]:
+    """A pool of ``workers`` processes, one thread each, which Ctrl-C (or any error in the
+    block) stops at once: the calls not started are cancelled and the workers stopped
+    (``stop_workers``), where a pool left to itself would run every call submitted."""
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=start_worker)
     try:
-        return run_task(task)
+        yield pool
+    except BaseException:
+        stop_workers(pool)
+        raise
+    pool.shutdown()
+
+
+def submit(pool: ProcessPoolExecutor, fn: Callable[..., Any], *args: Any) -> Future:
+    """``fn(*args)`` in a worker of ``worker_pool``."""
+    return pool.submit(call_in_worker, fn, *args)
+
+
+_IN_CALL = False  # in a worker: whether a call is under way
+
+
+def start_worker() -> None:
+    """A worker's initialiser: one thread, and Ctrl-C as ``worker_ctrl_c`` has it (unless
+    the sweep ignores Ctrl-C, as a background job of a shell does: then so does the worker)."""
+    single_thread()
+    if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
+        signal.signal(signal.SIGINT, worker_ctrl_c)
+
+
+def worker_ctrl_c(signum: int, frame: Any) -> None:
+    """Ctrl-C in a worker: a ``KeyboardInterrupt`` in the call under way (its run cleans up
+    and keeps its last checkpoint); a worker waiting for a call just exits."""
+    if _IN_CALL:
+        raise KeyboardInterrupt
+    os._exit(130)
+
+
+def call_in_worker(fn: Callable[..., Any], *args: Any) -> Any:
+    """``fn(*args)`` in a pool's worker, which Ctrl-C ends (exit status 130) once the call has
+    cleaned up, so that the worker never goes on to the next call, as a pool's worker would."""
+    global _IN_CALL
+    _IN_CALL = True
+    try:
+        return fn(*args)
     except KeyboardInterrupt:
         os._exit(130)
+    finally:
+        _IN_CALL = False
 
 
 def stop_workers(pool: ProcessPoolExecutor, grace_s: float = 10.0) -> None:
-    """Cancel the runs not started and stop the workers' runs under way: each worker is sent
-    Ctrl-C (its run keeps its last checkpoint, every file being written atomically), then
+    """Cancel the calls not started and stop the workers' calls under way: each worker is sent
+    Ctrl-C (a run keeps its last checkpoint, every file being written atomically), then
     terminated if it has not exited within ``grace_s``."""
     workers = list(getattr(pool, "_processes", {}).values())  # the pool has no public handle
     pool.shutdown(wait=False, cancel_futures=True)
@@ -757,7 +794,7 @@ def run_sweep(
             raise SweepError(str(err)) from None
     folder = Path(sweep.runs[0].folder).parent
     if own_folder:
-        check_sweep_folder(folder, sweep, Path(sweep_file).read_text())
+        check_sweep_folder(folder, sweep, Path(sweep_file))
     if backend == "ray" and todo_count(sweep):
         connect_ray(address or "")  # before anything is written
     with made_folder(folder):
@@ -807,38 +844,31 @@ def run_sweep(
     return SweepOutcome(rows=all_rows, failures=failures, skipped=len(sweep.runs) - len(todo))
 
 
-def check_sweep_folder(folder: Path, sweep: Sweep, text: str) -> None:
-    """Refuse a sweep folder that holds files that are no sweep's, or runs of another sweep
-    (its ``sweep.json`` names another) that this one does not have, which its results would
-    drop; a folder with this sweep's ``sweep.json``, or with the very sweep file (``text``,
-    as ``sweep.toml``: a committed sweep's folder), is its own."""
-    index = folder / "sweep.json"
-    try:
-        found = read_json(index).get("name") if index.is_file() else None
-    except (ValueError, AttributeError):
-        found = None
-    if found is not None and found != sweep.name:
-        planned = {Path(s.folder).name for s in sweep.runs}
-        others = [
-            p for p in folder.iterdir() if RunFolder(p).has_config() and p.name not in planned
-        ]
-        if others:
-            raise SweepError(
-                f"{folder} holds runs of sweep {found!r} ({len(others)}) that {sweep.name!r} "
-                "has not; choose another --out"
-            )
+def check_sweep_folder(folder: Path, sweep: Sweep, sweep_file: Path) -> None:
+    """Refuse a sweep folder that holds files that are no sweep's (a sweep's has its
+    ``sweep.json`` or ``sweep.toml``; the sweep file itself may lie there), or runs this
+    sweep does not plan, which its ``results.parquet`` would leave out (another sweep's, or
+    those of settings taken out of the file)."""
     try:
         check_own_output(
             folder,
-            lambda f: found is not None or same_text(f / "sweep.toml", text),
+            lambda f: (f / "sweep.json").is_file() or (f / "sweep.toml").is_file(),
             f"the runs of sweep {sweep.name!r}",
+            inputs=(sweep_file,),
         )
     except ValueError as err:
         raise SweepError(str(err)) from None
-
-
-def same_text(path: Path, text: str) -> bool:
-    return path.is_file() and path.read_text() == text
+    if not folder.is_dir():
+        return
+    planned = {Path(s.folder).name for s in sweep.runs}
+    others = sorted(
+        p.name for p in folder.iterdir() if p.name not in planned and RunFolder(p).has_config()
+    )
+    if others:
+        raise SweepError(
+            f"{folder} holds {len(others)} runs that sweep {sweep.name!r} does not plan (such as "
+            f"{others[0]}), which its results would leave out; choose another --out"
+        )
 
 
 def todo_count(sweep: Sweep) -> int:
