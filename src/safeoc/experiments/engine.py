@@ -1952,7 +1952,7 @@ def reproduce(
     if report_only:
         if not (out / "runs").is_dir():
             raise ExperimentError(f"{out / 'runs'} holds no runs to report on")
-        check_experiment_folder(exp, out)
+        check_experiment_folder(exp, out, report_only=True)
         return report(exp, out)
 
     def stage(k: int, text: str, runs_dir: Path) -> None:
@@ -1982,11 +1982,11 @@ def reproduce(
     return report(exp, out)
 
 
-def check_experiment_folder(exp: Experiment, out: Path) -> None:
+def check_experiment_folder(exp: Experiment, out: Path, report_only: bool = False) -> None:
     """Refuse an ``--out`` that holds anything but this experiment's own earlier launch: its
-    stage files, its report (``summary.json`` naming it; a study's: its filed checks) or only
-    a provenance record; a folder with another experiment's stage files or report is refused
-    by name."""
+    stage files, its report (``summary.json`` naming it; a study's: its title heading
+    ``report.md``) or only a provenance record (``report_only``: or runs with no report yet);
+    a folder with another experiment's stage files or report is refused by name."""
     summary = read_json(out / "summary.json") if (out / "summary.json").is_file() else None
     other = summary.get("experiment") if isinstance(summary, dict) else None
     if other is not None and other != exp.name:
@@ -2000,6 +2000,8 @@ def check_experiment_folder(exp: Experiment, out: Path) -> None:
             return exp.stage_prefix in stages
         if isinstance(summary, dict):
             return other == exp.name or (bool(exp.study) and report_title(folder) == exp.title)
+        if report_only:  # runs without a report yet: the report is made from them
+            return True
         return sorted(p.name for p in folder.iterdir()) in (
             [PROVENANCE_FILE],
             [".safeoc", PROVENANCE_FILE],
@@ -2044,5 +2046,5 @@ def run_study(exp: Experiment, out: Path, workers: int, echo: Echo, report_only:
     elif not (out / "runs").is_dir():
         raise ExperimentError(f"{out / 'runs'} holds no filed checks to report on")
     else:
-        check_experiment_folder(exp, out)
+        check_experiment_folder(exp, out, report_only=True)
     return critic_study.study_report(out, study_header(exp))
