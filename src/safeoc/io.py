@@ -216,10 +216,9 @@ def check_own_output(
     then added to or replaced."""
     if folder.exists() and not folder.is_dir():
         raise ValueError(f"{folder} is a file, not a folder")
-    kept = {MARKER_FILE}
     skip = {p.resolve() for p in inputs}
     held = folder.is_dir() and any(
-        p.name not in kept and p.resolve() not in skip for p in folder.iterdir()
+        p.name != MARKER_FILE and p.resolve() not in skip for p in folder.iterdir()
     )
     if held and not own(folder):
         raise ValueError(f"{folder} holds files that are not {what}; choose an empty or new folder")

@@ -776,8 +776,9 @@ def run_sweep(
     own_folder: bool = True,
 ) -> SweepOutcome:
     """Run every unfinished run of a sweep; write ``results.parquet`` and the sweep file.
-    The sweep folder is the sweep's own (``own_folder``: one holding another sweep or other
-    files is refused), or, for an experiment's stages, shared by them."""
+    The sweep folder is the sweep's own (``own_folder``: one holding runs the sweep does not
+    plan or files that are no sweep's is refused), or, for an experiment's stages, shared by
+    them."""
     if backend not in ("local", "ray"):
         raise SweepError(f"backend must be 'local' or 'ray', got {backend!r}")
     if backend == "ray" and not address:
