@@ -768,11 +768,20 @@ def test_no_command_writes_into_a_folder_that_holds_something_else(
     assert hashes(workspace) == before
 
 
-def test_a_sweep_on_a_ray_cluster_it_cannot_reach_writes_nothing(tmp_path: Path) -> None:
-    args = ["sweep", TINY_SWEEP, "--backend", "ray", "--address", "127.0.0.1:9", "--out", "new"]
-    result = safeoc(args, tmp_path)
-    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
-    assert result.stderr.splitlines()[-1].startswith("error: ") and not (tmp_path / "new").exists()
+def test_a_sweep_on_a_ray_cluster_it_cannot_reach_writes_nothing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The connection is tried before anything is written (a real unreachable address can
+    # take minutes to give up, so the connection's failure is made at once here).
+    from safeoc.experiments import sweeps
+
+    def unreachable(address: str) -> None:
+        raise sweeps.SweepError(f"cannot connect to the Ray cluster at {address}: refused")
+
+    monkeypatch.setattr(sweeps, "connect_ray", unreachable)
+    with pytest.raises(sweeps.SweepError, match="cannot connect"):
+        sweeps.run_sweep(TINY_SWEEP, tmp_path / "new", backend="ray", address="127.0.0.1:9")
+    assert not (tmp_path / "new").exists()
 
 
 def test_own_earlier_output_is_resumed_or_replaced(workspace: Path) -> None:
