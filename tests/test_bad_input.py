@@ -812,6 +812,30 @@ def test_own_earlier_output_is_resumed_or_replaced(workspace: Path) -> None:
         assert result.returncode == 0, result.stderr
 
 
+def test_an_evaluation_is_not_written_over_another_runs(workspace: Path) -> None:
+    # An --out folder of one run's evaluation or critic check takes that run's again, and
+    # refuses another run's (a copy under another name is another run); nothing is changed.
+    deep = ["train", "deep", "--env", "safeoc/FrozenFourRooms-v0", "--options", "2"]
+    deep += ["--steps", "256", "--num-envs", "2", "--n-steps", "128", "--no-compile"]
+    assert main([*deep, "--no-tensorboard", "--no-progress", "--out", str(workspace / "d")]) == 0
+    for run in ("run", "d"):
+        shutil.copytree(workspace / run, workspace / f"{run}2")
+    cases = [
+        (["evaluate", "RUN", "--exact"], "run", "ev", "an evaluation of run 'run'"),
+        (["evaluate", "RUN", "--exact"], "d", "dx", "an exact evaluation of run 'd'"),
+        (["evaluate", "RUN", "--exact", "--from-tables"], "d", "dx", "of run 'd', not of d2"),
+        (["check-critic", "RUN", "--states", "2", "--rollouts", "2"], "d", "cc", "check of run"),
+    ]
+    assert safeoc(["evaluate", "run", "--exact", "--out", "ev"], workspace).returncode == 0
+    for args, run, out, message in cases:  # its own earlier output is replaced
+        result = safeoc([run if a == "RUN" else a for a in args] + ["--out", out], workspace)
+        assert result.returncode == 0, result.stderr
+        before = hashes(workspace)
+        other = [f"{run}2" if a == "RUN" else a for a in args] + ["--out", out]
+        assert_refused(safeoc(other, workspace), message)
+        assert hashes(workspace) == before
+
+
 def test_a_critic_study_of_one_run_folder_checks_that_run(tmp_path: Path) -> None:
     from safeoc.experiments.critic_study import study_runs
 

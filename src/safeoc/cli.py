@@ -20,7 +20,7 @@ from typer.core import TyperGroup
 import safeoc  # registers the environments; its version for --version
 from safeoc.checks import Diverged
 from safeoc.deep.config import PPOCConfig
-from safeoc.io import Interrupted, check_own_output, run_lock
+from safeoc.io import Interrupted, check_own_output, check_same_run, run_lock
 from safeoc.options import ConfigOption, config_options, with_config_options
 from safeoc.tabular.config import TabularRunConfig
 from safeoc.tabular.soc import SOCConfig
@@ -179,14 +179,19 @@ def check_seed(seed: int | None, flag: str = "--seed") -> None:
         raise UserError(f"{flag} must be >= 0, got {seed}")
 
 
-def check_out_folder(out: Path | None, own: str | tuple[str, ...], what: str) -> None:
+def check_out_folder(
+    out: Path | None, own: str | tuple[str, ...], what: str, run: Path | None = None
+) -> None:
     """An ``--out`` folder may be new, empty or hold this command's own earlier output (one
-    of the files or folders ``own`` there), which is added to or replaced; anything else is
-    refused in one line."""
+    of the files or folders ``own`` there), which is added to or replaced, and, given the
+    ``run`` it is of, only that run's (``io.check_same_run`` on the first of ``own``);
+    anything else is refused in one line."""
     names = (own,) if isinstance(own, str) else own
     if out is not None:
         try:
             check_own_output(out, lambda f: any((f / n).exists() for n in names), what)
+            if run is not None:
+                check_same_run(out, names[0], run, what)
         except ValueError as err:
             raise UserError(str(err)) from None
 
@@ -544,8 +549,7 @@ def evaluate_cmd(
         if exact:
             from safeoc.experiments.evaluation import deep_exact_lines, evaluate_deep_exact
 
-            if not from_tables:
-                check_out_folder(out, "exact.json", "an exact evaluation")
+            check_out_folder(out, "exact.json", "an exact evaluation", run)
 
             try:
                 with run_lock(run):
@@ -580,7 +584,7 @@ def evaluate_cmd(
         raise UserError(f"--monte-carlo must be >= 2, got {monte_carlo}")
     if horizon is not None and horizon < 1:
         raise UserError(f"--horizon must be >= 1, got {horizon}")
-    check_out_folder(out, "variance_map.json", "an evaluation")
+    check_out_folder(out, "variance_map.json", "an evaluation", run)
     with run_lock(run):
         summary = evaluate_run(
             run,
@@ -615,7 +619,7 @@ def check_critic_cmd(
         ) from None
     check_settings(states, rollouts, horizon, prefix="--")
     check_seed(seed)
-    check_out_folder(out, "critic_check.json", "a critic check")
+    check_out_folder(out, "critic_check.json", "a critic check", run)
     with stopped_by_ctrl_c(lambda: "stopped: nothing written"):
         result = check_critic(run, states, rollouts, seed, horizon, out, progress=progress)
     typer.echo(summary_table(result))

@@ -224,6 +224,28 @@ def check_own_output(
         raise ValueError(f"{folder} holds files that are not {what}; choose an empty or new folder")
 
 
+def recorded_run(path: Path) -> str | None:
+    """The name of the run folder a result file (``path``, JSON) records in its ``run``
+    field, or None where it records none (an older file) or cannot be read."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    run = data.get("run") if isinstance(data, dict) else None
+    return Path(run).name if isinstance(run, str) and run else None
+
+
+def check_same_run(folder: Path, file: str, run: Path, what: str) -> None:
+    """Refuse (``ValueError``, one line) an output folder whose ``file`` records another run
+    than ``run``: its result would be replaced by this run's. Runs are told apart by their
+    folder's name (a deep run's name carries a hash of its settings)."""
+    found = recorded_run(folder / file)
+    if found is not None and found != run.resolve().name:
+        raise ValueError(
+            f"{folder} holds {what} of run {found!r}, not of {run}; choose another folder"
+        )
+
+
 LOCK_FILE = ".lock"
 
 

@@ -8,9 +8,10 @@ Outputs in the evaluation folder (default ``RUN/eval_exact`` or ``RUN/eval_mc``)
     each start state, the first option drawn from mu; ``se_mean``, ``se_var`` (Monte Carlo
     only): their standard errors; ``start_states`` (the states evaluated); ``method``.
 ``variance_map.json``
-    ``method``, ``gamma``, ``n_rollouts`` and ``horizon`` (Monte Carlo), ``trials``, and per
-    trial ``mean_return`` and ``mean_variance`` (averages over the start states), with
-    ``mean_over_trials`` of both.
+    ``run`` (the run folder's name: ``safeoc evaluate --out`` refuses a folder of another
+    run's evaluation), ``method``, ``gamma``, ``n_rollouts`` and ``horizon`` (Monte Carlo),
+    ``trials``, and per trial ``mean_return`` and ``mean_variance`` (averages over the start
+    states), with ``mean_over_trials`` of both.
 ``variance_map.png``, ``mean_map.png``
     heat maps over the grid of the variance and mean per start state, averaged over trials
     (grid worlds only).
@@ -59,7 +60,12 @@ def evaluate_run(
     gamma = state.cfg.soc.gamma
     starts = np.flatnonzero(problem.model.start > 0)
     arrays: dict[str, np.ndarray] = {"start_states": starts, "method": np.array(method)}
-    summary: dict[str, Any] = {"method": method, "gamma": gamma, "trials": state.cfg.trials}
+    summary: dict[str, Any] = {
+        "run": run.resolve().name,
+        "method": method,
+        "gamma": gamma,
+        "trials": state.cfg.trials,
+    }
     if method == "exact":
         values = evaluate(policy, problem.model, gamma)
         mean, var = values.start_mean, values.start_var
@@ -317,8 +323,9 @@ def evaluate_deep_exact(
     steps that pay its random reward) are counted within the environment's time limit
     (``episode_visits``), as its episodes are; the discounted mean and variance are those of
     the uncut return (the time limit's tail, gamma^T of it, is left out). Writes ``exact.json``
-    and ``exact.npz`` in ``out`` (default ``RUN/eval_exact``), and the grid maps of the mean
-    and variance per start cell on a grid world. ``from_tables``: no checkpoint is read; the
+    (its ``run``: the run folder's name) and ``exact.npz`` in ``out`` (default
+    ``RUN/eval_exact``), and the grid maps of the mean and variance per start cell on a grid
+    world. ``from_tables``: no checkpoint is read; the
     tables an earlier exact evaluation saved in ``out`` (its ``exact.npz``) are evaluated again
     with this code, and its files replaced.
     """
@@ -333,6 +340,7 @@ def evaluate_deep_exact(
         agent = load_agent(run)
         summary, arrays = exact_agent(agent)
         env_id, env_kwargs = agent.cfg.env, agent.cfg.env_kwargs
+    summary = {"run": run.resolve().name} | summary
     with written_together(folder) as staging:
         save_arrays(staging / "exact.npz", arrays, EXACT_KIND)
         write_json(staging / "exact.json", summary)
