@@ -363,6 +363,42 @@ def test_the_command_writes_the_json_and_the_figure(
     assert (tiny_run / "critic_check" / "critic_check.json").is_file()
 
 
+def test_the_figure_counts_the_lower_error_bars_it_cuts(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # A log axis cannot show x - se <= 0: bars whose lower end lies below 0.1x are cut there
+    # and the title says how many (here the 2nd and 3rd states'; the 1st ends at 0.4x).
+    from matplotlib.axes import Axes
+
+    from safeoc.plotting.calibration import save_calibration_figure
+
+    titles: list[str] = []
+    set_title = Axes.set_title
+    monkeypatch.setattr(
+        Axes,
+        "set_title",
+        lambda ax, label, **kw: titles.append(label) or set_title(ax, label, **kw),
+    )
+    stats = {"median_ratio": 1.0, "within_factor_2": 1.0, "spearman": 1.0, "calibrated": True}
+    x = np.array([1.0, 2.0, 4.0])
+    save_calibration_figure(
+        tmp_path / "c.png",
+        q=x,
+        mc_mean=x,
+        se_mean=0.1 * x,
+        mc_var=x,
+        se_var=np.array([0.6, 1.9, 5.0]),
+        estimates={"td": x, "deviation": 2 * x},
+        summary={
+            "constant_baseline": None,
+            "variance": {"td": stats, "deviation": stats},
+            "q": stats,
+        },
+        title="t",
+    )
+    assert [t.count("2 lower error bars below 0.1x cut there") for t in titles] == [1, 1, 0]
+
+
 def write_config(folder: Path, data: dict[str, Any]) -> Path:
     folder.mkdir(parents=True)
     (folder / "config.json").write_text(json.dumps(data))

@@ -41,8 +41,9 @@ def save_calibration_figure(
     title: str,
 ) -> Path:
     """One log-log panel per variance head (estimate against MC variance, horizontal error
-    bars of one standard error, the diagonal, the band within a factor 2 and the constant
-    baseline as a dotted line), then the Q panel (Q against the MC mean, linear axes)."""
+    bars of one standard error, those whose lower end lies below 0.1x cut there and counted in
+    the panel's title, the diagonal, the band within a factor 2 and the constant baseline as a
+    dotted line), then the Q panel (Q against the MC mean, linear axes)."""
     names = list(estimates)
     n = len(names) + 1
     cols = min(n, 3)
@@ -55,6 +56,7 @@ def save_calibration_figure(
     for ax, name in zip(flat, names, strict=False):
         y = np.asarray(estimates[name], dtype=np.float64)
         ok = (x > 0) & (y > 0) & np.isfinite(x) & np.isfinite(y)
+        cut = int((err[ok] > 0.9 * x[ok]).sum())  # a log axis cannot show x - se <= 0
         if ok.any():
             values = np.concatenate([x[ok], y[ok]])
             lo, hi = values.min() / 3.0, values.max() * 3.0
@@ -63,7 +65,7 @@ def save_calibration_figure(
             line = np.geomspace(lo, hi, 50)
             ax.fill_between(line, line / 2, line * 2, color="tab:green", alpha=0.15, lw=0)
             ax.plot(line, line, color="black", lw=0.8)
-            lower = np.minimum(err[ok], 0.9 * x[ok])  # a log axis cannot show x - se <= 0
+            lower = np.minimum(err[ok], 0.9 * x[ok])
             ax.errorbar(x[ok], y[ok], xerr=[lower, err[ok]], fmt="o", ms=3, lw=0.6, color="tab:red")
             if baseline is not None and baseline > 0:
                 ax.axhline(baseline, color="grey", ls=":", lw=1.0, label="constant baseline")
@@ -76,6 +78,8 @@ def save_calibration_figure(
                 axis.set_minor_formatter(NullFormatter())
         dropped = int((~ok).sum())
         note = f" ({dropped} states <= 0 not shown)" if dropped else ""
+        if cut:
+            note += f"\n({cut} lower error bars below 0.1x cut there)"
         ax.set_xlabel("Monte Carlo variance of G")
         ax.set_ylabel(f"sigma '{name}'")
         ax.set_title(f"'{name}'{note}\n{_describe(summary['variance'][name])}", fontsize=8)
