@@ -18,7 +18,15 @@ import pandas as pd
 import pytest
 
 from safeoc.cli import main
-from safeoc.experiments.sweeps import SweepError, load_sweep, progress_clock, run_sweep
+from safeoc.experiments.sweeps import (
+    RunSpec,
+    SweepError,
+    Tally,
+    load_sweep,
+    progress_clock,
+    run_sweep,
+    work_left,
+)
 
 TINY = """
 trainer = "tabular"
@@ -140,11 +148,37 @@ def test_each_finished_run_says_the_time_so_far_and_the_time_left(tmp_path: Path
     assert progress_clock(1, 4, 30.0) == "(30 s so far, about 1.5 min left)"
     assert progress_clock(2, 6, 5400.0) == "(1.5 h so far, about 3.0 h left)"
     assert progress_clock(3, 3, 150.0) == "(2.5 min so far)"
+    assert progress_clock(0.0, 2, 10.0) == "(10 s so far)"
     lines: list[str] = []
     run_sweep(write(tmp_path, TINY), tmp_path / "out", echo=lines.append)
     done = [x for x in lines if "] done " in x]
     assert [x.split()[0] for x in done] == ["[1/4]", "[2/4]", "[3/4]", "[4/4]"]
     assert all(" so far, about " in x for x in done[:3]) and done[3].endswith(" so far)")
+
+
+def test_the_time_left_counts_a_resumed_run_by_the_work_it_had_left(tmp_path: Path) -> None:
+    # A run resumed at step 192 of 256 has a quarter of its work left: finishing it after a
+    # minute says 60 / 0.25 x 2 = 8 min for the two runs not started, not 60 / 1 x 2; the
+    # next, after 9 min, 540 / 1.25 x 1 = 7.2 min.
+    def spec(name: str, step: int | None) -> RunSpec:
+        folder = tmp_path / name
+        folder.mkdir()
+        if step is not None:
+            (folder / "progress.csv").write_text(f"global_step,update\n{step // 2},1\n{step},2\n")
+        return RunSpec("deep", {}, {"total_steps": 256}, str(folder))
+
+    resumed, fresh = spec("resumed", 192), [spec("a", None), spec("b", None)]
+    assert [work_left(s) for s in (resumed, *fresh, spec("c", 64))] == [0.25, 1.0, 1.0, 0.75]
+    lines: list[str] = []
+    tally = Tally([resumed, *fresh], lines.append)
+    tally.done(resumed, 60.0)
+    tally.done(fresh[0], 540.0)
+    tally.done(fresh[1], 780.0)
+    assert lines == [
+        "[1/3] done resumed (1.0 min so far, about 8.0 min left)",
+        "[2/3] done a (9.0 min so far, about 7.2 min left)",
+        "[3/3] done b (13.0 min so far)",
+    ]
 
 
 def test_aggregate_and_plots(local_sweep: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -557,7 +557,7 @@ def run_local(
     tasks: list[RunSpec | BatchSpec], workers: int, echo: Callable[[str], None]
 ) -> tuple[list[dict[str, Any]], list[tuple[str, str]]]:
     rows, failures, started = [], [], time.monotonic()
-    tally = Tally(sum(len(task_runs(t)) for t in tasks), echo)
+    tally = Tally(tasks, echo)
     with worker_pool(workers) as pool:
         futures = {submit(pool, run_task, task): task for task in tasks}
         for future in as_completed(futures):
@@ -640,29 +640,47 @@ def stop_workers(pool: ProcessPoolExecutor, grace_s: float = 10.0) -> None:
 
 
 class Tally:
-    """Progress lines of a sweep, counted in runs: ``[done/total] done NAME (time)``."""
+    """Progress lines of a sweep, counted in runs: ``[done/total] done NAME (time)``; the time
+    left is reckoned in runs' work (``work_left``), so that runs resumed near their end do not
+    make the pace look faster than it is."""
 
-    def __init__(self, total: int, echo: Callable[[str], None]) -> None:
-        self.total, self.count, self.echo = total, 0, echo
+    def __init__(self, tasks: list[RunSpec | BatchSpec], echo: Callable[[str], None]) -> None:
+        self.work = {id(t): sum(work_left(spec) for spec in task_runs(t)) for t in tasks}
+        self.total, self.count, self.echo = sum(len(task_runs(t)) for t in tasks), 0, echo
+        self.total_work, self.work_done = sum(self.work.values()), 0.0
 
     def done(self, task: RunSpec | BatchSpec, elapsed_s: float) -> None:
         self.count += len(task_runs(task))
-        clock = progress_clock(self.count, self.total, elapsed_s)
+        self.work_done += self.work[id(task)]
+        clock = progress_clock(self.work_done, self.total_work, elapsed_s)
         self.echo(f"[{self.count}/{self.total}] done {task_name(task)} {clock}")
 
     def failed(self, task: RunSpec | BatchSpec, err: Exception) -> list[tuple[str, str]]:
         self.count += len(task_runs(task))
+        self.total_work -= self.work[id(task)]
         self.echo(f"[{self.count}/{self.total}] FAILED {task_name(task)}: {err}")
         message = f"{type(err).__name__}: {err}"
         return [(Path(spec.folder).name, message) for spec in task_runs(task)]
 
 
-def progress_clock(n: int, total: int, elapsed_s: float) -> str:
-    """How long a sweep has run after ``n`` of ``total`` runs, and the time left at the mean
-    pace so far, elapsed / n x (total - n)."""
-    left = elapsed_s / n * (total - n)
+def work_left(spec: RunSpec) -> float:
+    """The share of a run's training still to do as the sweep starts: 1 - step / total for a
+    deep run under way (its last logged step), else 1 (a run not started, or a tabular run,
+    whose progress is not logged in steps)."""
+    state = run_state(spec)
+    if state.step is None or not state.total:
+        return 1.0
+    return min(1.0, max(0.0, 1.0 - state.step / state.total))
+
+
+def progress_clock(done: float, total: float, elapsed_s: float) -> str:
+    """How long a sweep has run after ``done`` of ``total`` runs' work, and the time left at
+    the mean pace so far, elapsed / done x (total - done) (not said before any work is done,
+    nor once all of it is)."""
     text = f"({duration_text(elapsed_s)} so far"
-    return text + (f", about {duration_text(left)} left)" if n < total else ")")
+    if done <= 0 or done >= total - 1e-9:  # sums of shares: rounding
+        return text + ")"
+    return text + f", about {duration_text(elapsed_s / done * (total - done))} left)"
 
 
 def duration_text(seconds: float) -> str:
@@ -695,7 +713,7 @@ def run_ray(
         remote = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=True)(run_task)
         pending = {remote.remote(task): task for task in tasks}
         rows, failures, started = [], [], time.monotonic()
-        tally = Tally(sum(len(task_runs(t)) for t in tasks), echo)
+        tally = Tally(tasks, echo)
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)
             task = pending.pop(done[0])
