@@ -1003,3 +1003,37 @@ def test_an_experiments_stages_pack_seeds_only_when_its_file_says_so(tmp_path: P
             stage = tmp_path / f"stage{packed}_{k}.toml"
             stage.write_text(text)
             assert load_sweep(stage, tmp_path / "runs").pack_seeds == packed
+
+
+def test_status_says_where_each_stage_stands_and_writes_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # A launch of mujoco with stage 1 planned: one run finished, one under way, the rest not
+    # started; stage 2 waits for psi*.
+    out = tmp_path / "out"
+    out.mkdir()
+    stage1 = out / "fig5_stage1.toml"
+    shutil.copy(ROOT / "results" / "mujoco" / "fig5_stage1.toml", stage1)
+    runs = load_sweep(stage1, out / "runs").runs
+    done, going = Path(runs[0].folder), Path(runs[1].folder)
+    done.mkdir(parents=True)
+    (done / "result.json").write_text("{}")
+    going.mkdir(parents=True)
+    (going / "progress.csv").write_text("global_step,update\n4096,1\n8192,2\n")
+    before = sorted(p.relative_to(out) for p in out.rglob("*"))
+    assert main(["reproduce", "mujoco", "--status", "--out", str(out)]) == 0
+    total = runs[1].config["total_steps"]
+    assert capsys.readouterr().out.splitlines() == [
+        "stage 1 (fig5_stage1.toml):",
+        f"  sweep fig5: {len(runs)} runs: 1 finished, 1 under way, {len(runs) - 2} not started",
+        f"    under way {going.name}: step 8,192 of {total:,} ({8192 / total:.0%})",
+        "stage 2: not planned yet (it needs psi*)",
+    ]
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
+    for args, message in (
+        (["--out", str(tmp_path / "none")], "holds no launch of mujoco"),
+        (["--out", str(out), "--report-only"], "give one of --status and --report-only"),
+        (["--out", str(ROOT / "results" / "minatar")], "holds experiment 'minatar', not"),
+    ):
+        assert main(["reproduce", "mujoco", "--status", *args]) == 2
+        assert message in capsys.readouterr().err

@@ -781,9 +781,22 @@ def experiment_cmd(
     report_only: Annotated[
         bool, Opt(help="Only rebuild the report and figures from the finished runs in OUT.")
     ] = False,
+    status: Annotated[
+        bool,
+        Opt(
+            "--status",
+            help="Only say where a launch in OUT stands, per stage: its runs finished, under "
+            "way (with their last logged step) and not started; nothing is trained or written.",
+        ),
+    ] = False,
 ) -> None:
     """Run an experiment file stage by stage (resumable), its checks, and its report."""
-    from safeoc.experiments.engine import ExperimentError, load_experiment, reproduce
+    from safeoc.experiments.engine import (
+        ExperimentError,
+        launch_status,
+        load_experiment,
+        reproduce,
+    )
 
     name = ctx.info_name or ""
     if workers < 1:
@@ -793,8 +806,13 @@ def experiment_cmd(
     except ExperimentError as err:
         also = " (and the commands fourrooms, critic-study)" if "known: " in str(err) else ""
         raise UserError(f"{err}{also}") from None
+    if status and report_only:
+        raise UserError("give one of --status and --report-only")
     try:
         folder = out if out is not None else Path("results") / exp.name
+        if status:
+            typer.echo("\n".join(launch_status(exp, folder)))
+            return
         with stopped_by_ctrl_c(lambda: SWEEP_STOP):
             summary = reproduce(
                 exp, folder, backend.value, workers, address, report_only, typer.echo

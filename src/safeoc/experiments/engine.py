@@ -1955,31 +1955,61 @@ def reproduce(
         check_experiment_folder(exp, out, report_only=True)
         return report(exp, out)
 
-    def stage(k: int, text: str, runs_dir: Path) -> None:
+    def stage(k: int, text: str) -> None:
         path = out / f"{exp.stage_prefix}_stage{k}.toml"
-        run_stage(path, text, runs_dir, backend, workers, address, echo)
+        run_stage(path, text, stage_runs_folder(exp, out, k), backend, workers, address, echo)
 
     check_experiment_folder(exp, out)
     with made_folder(out):
         record_provenance(out)
     tuned = None
     if exp.tuning:
-        stage(0, tuning_text(exp), out / "tuning")
+        stage(0, tuning_text(exp))
         tuned = tuned_settings(choose_tuning(exp, out), exp)
         echo(f"tuned: {tuned}")
     base = stage_base(exp, tuned)
-    stage(1, stage_text(exp, 1, planned(exp, None), base), out / "runs")
+    stage(1, stage_text(exp, 1, planned(exp, None), base))
     psi: dict[str, float] = {}
     if exp.psi_rule:
         psi = psi_used(choose_psi(exp, Runs(exp, out, tuned)))
         echo(f"psi* = {psi}")
-        stage(2, stage_text(exp, 2, planned(exp, psi), base), out / "runs")
+        stage(2, stage_text(exp, 2, planned(exp, psi), base))
     if exp.data.get("exact", False):
         evaluate_exactly(exp, out, tuned, psi, echo)
     run_checks(exp, out, workers, echo, psi)
     if "point_fourrooms" in exp.figures:
         file_point_maps(exp, out, echo)
     return report(exp, out)
+
+
+def stage_runs_folder(exp: Experiment, out: Path, k: int) -> Path:
+    """Where stage ``k``'s runs are: ``OUT/tuning`` for the tuning (stage 0), a study's runs
+    folder for its one stage, else ``OUT/runs``."""
+    if exp.study:
+        return Path(exp.study.runs)
+    return out / ("tuning" if k == 0 else "runs")
+
+
+def launch_status(exp: Experiment, out: Path) -> list[str]:
+    """Where a launch of ``exp`` in ``out`` stands, nothing trained or written
+    (``safeoc reproduce NAME --status``): for each stage, its file's runs as
+    ``safeoc sweep FILE --status`` counts them, or why the stage has no file yet."""
+    from safeoc.experiments.sweeps import status_lines, sweep_status
+
+    if not out.is_dir():
+        raise ExperimentError(f"{out} holds no launch of {exp.name}: nothing has started")
+    check_experiment_folder(exp, out, report_only=True)
+    stages = ([0] if exp.tuning else []) + [1] + ([2] if exp.psi_rule else [])
+    lines = []
+    for k in stages:
+        path = out / f"{exp.stage_prefix}_stage{k}.toml"
+        if not path.is_file():
+            needs = {1: " (it needs the tuning)" if exp.tuning else "", 2: " (it needs psi*)"}
+            lines.append(f"stage {k}: not planned yet{needs.get(k, '')}")
+            continue
+        name, states = sweep_status(path, stage_runs_folder(exp, out, k))
+        lines += [f"stage {k} ({path.name}):"] + [f"  {x}" for x in status_lines(name, states)]
+    return lines
 
 
 def check_experiment_folder(exp: Experiment, out: Path, report_only: bool = False) -> None:
