@@ -14,6 +14,7 @@ from scipy import stats
 from safeoc.cli import main
 from safeoc.experiments.stats import (
     as_population,
+    bootstrap_interval,
     decided_share,
     mean_ratio,
     sample_std,
@@ -92,6 +93,20 @@ def test_the_fewest_seeds_with_the_power_are_found() -> None:
     assert seeds_for_power(lambda n: n / 100, 0.8, 100) == (80, 0.8)
     assert seeds_for_power(lambda n: n / 100, 0.8, 50) == (None, 0.5)
     assert seeds_for_power(lambda n: 0.9, 0.8, 30) == (2, 0.9)
+    # The power from which it stays at the target: not 2 seeds, where a too narrow interval
+    # decides, when 3 fall short (as the percentile bootstrap does); nor below a dip.
+    early = {2: 0.83, 3: 0.76}
+    assert seeds_for_power(lambda n: early.get(n, 0.8 + n / 1000), 0.8, 20) == (4, 0.804)
+    assert seeds_for_power(lambda n: 0.7 if n == 10 else 0.9, 0.8, 30) == (11, 0.9)
+
+
+def test_an_experiment_with_a_resample_of_zero_over_zero_is_not_decided() -> None:
+    # Arm a without spread, arm b of two values: the std ratio of a resample is 0 / s or, where
+    # b's resample is one value, 0 / 0. SciPy's bootstrap (the experiment's interval) is then
+    # NaN and decides nothing; so must the simulation, which would otherwise read [0, 0].
+    a, b = np.full(3, 5.0), np.array([0.0, 1.0, 0.0])
+    assert np.isnan(bootstrap_interval((a, b), std_ratio, 200, 0)).all()
+    assert decided_share(a, b, 3, std_ratio, "below", 1.0, 50, 200, 0) == 0.0
 
 
 def test_the_effect_changes_arm_as_statistic_by_the_stated_amount() -> None:
@@ -103,8 +118,35 @@ def test_the_effect_changes_arm_as_statistic_by_the_stated_amount() -> None:
     assert std_ratio(spread, b) == pytest.approx(0.75)
     assert spread.mean() == pytest.approx(a.mean())
     assert sample_std(spread) == pytest.approx(0.75 * sample_std(b))
+    few = with_effect(a[:10], b, "std_ratio", "below", 0.25)  # sample stds, whatever the sizes
+    assert np.std(few, ddof=1) / np.std(b, ddof=1) == pytest.approx(0.75)
+    # A difference of 20% of the size of a negative mean: -10 -> -12 below, -8 above.
+    lower = with_effect(-a, -b, "mean_difference", "below", 0.2)
+    assert lower.mean() - (-b).mean() == pytest.approx(-0.2 * b.mean())
+    higher = with_effect(-a, -b, "mean_difference", "above", 0.2)
+    assert higher.mean() - (-b).mean() == pytest.approx(0.2 * b.mean())
     with pytest.raises(ValueError, match="no effect size"):
         with_effect(a, b, "first_mean", "below", 0.2)
+
+
+def test_a_claims_power_and_false_positives_are_of_its_own_arms_and_side() -> None:
+    # Arm a's pilot lies far below arm b's (ratio 0.5) with little spread: the claim is given
+    # the stated effect (a ratio of 0.8 below 1, 1.2 above), which every experiment decides;
+    # the false-positive rate draws both arms from arm b (ratio 1): rarely decided, where
+    # arm a's own pilot, or the shifted one, would be decided every time.
+    from safeoc.experiments.power import PowerSettings, claim_power
+
+    rng = np.random.default_rng(5)
+    a, b = rng.normal(5.0, 0.1, 8), rng.normal(10.0, 0.2, 8)
+    s = PowerSettings(max_seeds=6, experiments=50, resamples=200)
+    for side in ("below", "above"):
+        claim = {"task": "t", "pair": "A vs B", "claim": "c", "statistic": "mean_ratio"}
+        claim |= {"side": side, "bound": 1.0, "rule": "holds", "pilot": [a, b]}
+        row = claim_power(claim, s)
+        assert row["power_at_pilot"] == 1.0 and row["seeds_needed"] == 2, row
+        assert row["false_positive_rate"] < 0.4, row
+    claim["bound"] = 0.9  # an effect from 1 says nothing of a bound elsewhere
+    assert "bound 0.9" in claim_power(claim, s)["why"]
 
 
 def test_the_command_analyses_a_committed_experiments_undecided_claims(

@@ -9,7 +9,8 @@ so that each arm varies by its sample variance: ``stats.as_population``) and app
 own test (its 95% percentile bootstrap interval wholly on the claimed side of its bound,
 ``stats.decided_share``; the rules "holds" and "reproduced", whose p-value condition, where a
 claim names one, is not simulated). The power at n is the share of simulated experiments the test
-decides; the seeds needed are the fewest n with the target power (80% by default); the
+decides; the seeds needed are the fewest n from which the power stays at the target (80% by
+default) up to the most seeds looked at (``stats.seeds_for_power``); the
 false-positive rate at that n is the share decided when both arms are drawn from arm b's values
 (no effect). Only the interval's side is simulated: a "holds" verdict's return condition is
 a separate point condition, reported by the experiment itself (Colas, Sigaud and Oudeyer, 2018,
@@ -129,6 +130,13 @@ def claim_power(claim: dict[str, Any], settings: PowerSettings) -> dict[str, Any
         return row | comparable_power(claim, settings)
     if claim["statistic"] not in EFFECT_STATISTICS or min(len(a), len(b)) < 2:
         return row | {"seeds_needed": None, "why": "no effect size for this statistic or pilot"}
+    no_change = 0.0 if claim["statistic"] == "mean_difference" else 1.0
+    if claim["bound"] != no_change:
+        return row | {
+            "seeds_needed": None,
+            "why": f"the effect is a change from {no_change:g}, this claim's bound "
+            f"{claim['bound']:g}",
+        }
     function = STATISTICS[claim["statistic"]][0]
     shifted = with_effect(a, b, claim["statistic"], claim["side"], settings.effect)
     s = settings

@@ -101,7 +101,8 @@ def percentile_intervals(
     xs = x[rows, rng.integers(n, size=(experiments, resamples, n))]
     ys = y[rows, rng.integers(m, size=(experiments, resamples, m))]
     values = statistic(xs, ys, axis=-1)
-    return np.nanpercentile(values, [2.5, 97.5], axis=1).T
+    # NaN where any resample's statistic is (0 / 0), as SciPy's bootstrap gives the experiment
+    return np.percentile(values, [2.5, 97.5], axis=1).T
 
 
 def decided_share(
@@ -216,26 +217,24 @@ def with_effect(
 def seeds_for_power(
     power_at: Callable[[int], float], target: float, max_seeds: int
 ) -> tuple[int | None, float]:
-    """The fewest seeds n in [2, ``max_seeds``] with ``power_at(n) >= target`` (power taken to
-    grow with n: a bisection), and the power there; (None, power at ``max_seeds``) when even
-    that falls short. The bootstrap test's power need not grow with n where a small pilot's
-    values are mostly one value (at few seeds, draws of that value alone give degenerate
-    intervals that decide): a power reached only at few seeds and lost at ``max_seeds`` counts
-    as not reached."""
+    """The fewest seeds n in [2, ``max_seeds``] from which ``power_at`` stays at or above
+    ``target`` up to ``max_seeds`` (every n checked, from ``max_seeds`` down), and the power at
+    n; (None, power at ``max_seeds``) when even that falls short. The bootstrap test's power
+    need not grow with n: at two or three seeds its percentile interval is too narrow (its
+    false-positive rate several times its level) and decides more often than at four, and
+    where a small pilot's values are mostly one value, draws of that value alone give
+    degenerate intervals that decide; a power reached at few seeds and lost at more is not
+    counted."""
     top = power_at(max_seeds)
     if top < target:
         return None, top
-    low, high, at_high = 2, max_seeds, top  # power_at(high) >= target
-    if power_at(low) >= target:
-        return low, power_at(low)
-    while high - low > 1:
-        middle = (low + high) // 2
-        value = power_at(middle)
-        if value >= target:
-            high, at_high = middle, value
-        else:
-            low = middle
-    return high, at_high
+    n, at = max_seeds, top
+    while n > 2:
+        below = power_at(n - 1)
+        if below < target:
+            break
+        n, at = n - 1, below
+    return n, at
 
 
 # -- aggregates across tasks (Agarwal et al., 2021: rliable's definitions) -----------------------
