@@ -89,6 +89,19 @@ def test_the_stratified_bootstrap_resamples_within_each_task() -> None:
     assert low < iqm_across_tasks(spread) < high
 
 
+def test_the_stratified_draws_are_independent_across_tasks_and_groups() -> None:
+    # Two groups of two equal tasks, values 0-9: shared indices would make the resampled means
+    # equal (correlation 1); independent draws are uncorrelated (2,000 resamples: s.e. 0.022).
+    from safeoc.experiments.stats import stratified_draws
+
+    task = np.arange(10.0)
+    drawn = stratified_draws([[task, task], [task, task]], 2000, np.random.default_rng(0))
+    means = [d.mean(axis=1) for group in drawn for d in group]
+    assert all(d.shape == (2000, 10) for group in drawn for d in group)
+    correlation = np.corrcoef(means)
+    assert np.abs(correlation[np.triu_indices(4, 1)]).max() < 0.1, correlation
+
+
 def test_the_performance_profile_counts_runs_above_each_threshold() -> None:
     from safeoc.experiments.stats import performance_profile
 
