@@ -246,6 +246,12 @@ def test_every_claim_ends_with_a_reading_by_the_plans_rules() -> None:
     assert final_reading("inconclusive", reaching, s) == (
         "does not hold at a 20% effect (its 95% interval still reaches a 20% effect)"
     )
+    # Where the rule asks for a p-value too, the simulated power bounds the rule's from above.
+    with_test = powered | {"p_value_not_simulated": "levene_p"}
+    assert final_reading("inconclusive", with_test, s) == (
+        "undecided (its power for a 20% effect is at most the interval's: its levene_p "
+        "condition is not simulated)"
+    )
     lost = {"power_at_pilot": 0.85, "seeds_needed": None}
     assert final_reading("inconclusive", lost, s) == "undecidable with up to 50 seeds per arm"
     why = {"seeds_needed": None, "why": "the comparable rule is not analysed"}

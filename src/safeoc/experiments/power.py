@@ -93,6 +93,7 @@ def undecided(exp: Any, summary: dict[str, Any]) -> list[dict[str, Any]]:
                         "side": claim.side,
                         "bound": claim.bound,
                         "rule": claim.rule,
+                        "test": claim.test,
                         "value": c.get(claim.comparison),
                         "interval": c.get(claim.comparison + "_ci95"),
                         "pilot": [v[np.isfinite(v)] for v in values],
@@ -123,6 +124,8 @@ def claim_power(claim: dict[str, Any], settings: PowerSettings) -> dict[str, Any
     a, b = claim["pilot"]
     row = {k: claim[k] for k in ("task", "pair", "claim", "statistic", "side", "bound")}
     row["pilot_seeds"] = [len(a), len(b)]
+    if claim.get("test"):  # its power is at most the interval's: see final_reading
+        row["p_value_not_simulated"] = claim["test"]
     why = unanalysed_why(claim)
     if why is not None:
         return row | {"seeds_needed": None, "why": why}
@@ -236,8 +239,10 @@ def final_reading(verdict: str, row: dict[str, Any] | None, s: PowerSettings) ->
     at a return cost" where the verdict says so) or "does not hold"; an inconclusive claim "does
     not hold at a 20% effect" where its seeds had the target power for the stated effect (and
     ``max_seeds`` have it too: see ``seeds_for_power``), said with a caveat where its interval
-    still reaches that effect, else "undecidable below N seeds per arm" (N from ``row``, its
-    analysis), or "undecided (why)" where its analysis gives no power (e.g. its rule)."""
+    still reaches that effect, and "undecided" instead where the claim's rule asks for a
+    p-value too (whose power is then only bounded by the interval's), else "undecidable below
+    N seeds per arm" (N from ``row``, its analysis), or "undecided (why)" where its analysis
+    gives no power (e.g. its rule)."""
     if verdict == "holds at a return cost":
         return verdict
     if verdict in HOLDS:
@@ -247,6 +252,11 @@ def final_reading(verdict: str, row: dict[str, Any] | None, s: PowerSettings) ->
     if row is None or "why" in row:
         return f"undecided ({row['why'] if row else 'not analysed'})"
     has_power = row["power_at_pilot"] >= s.power and row["seeds_needed"] is not None
+    if has_power and row.get("p_value_not_simulated"):
+        return (
+            f"undecided (its power for a {s.effect:.0%} effect is at most the interval's: its "
+            f"{row['p_value_not_simulated']} condition is not simulated)"
+        )
     if has_power and not row.get("equivalence"):
         caveat = f" (its 95% interval still reaches a {s.effect:.0%} effect)"
         return f"does not hold at a {s.effect:.0%} effect" + (
