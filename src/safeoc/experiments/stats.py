@@ -202,7 +202,8 @@ def with_effect(
     0 for a difference): for ``mean_ratio`` a scaled to mean (1 -/+ effect) mean(b); for
     ``mean_difference`` a shifted to mean mean(b) -/+ effect |mean(b)|; for ``std_ratio`` a's
     deviations from its mean scaled to sample std (1 -/+ effect) std(b). Arm a's own shape is
-    kept."""
+    kept (for ``mean_ratio`` where a's and b's means differ in sign, a's values are mirrored:
+    its spread kept, its skew reversed)."""
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     sign = -1.0 if side == "below" else 1.0
     if statistic == "mean_ratio":
