@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import threading
 from pathlib import Path
 
@@ -52,3 +53,24 @@ def test_read_parquet_sees_whole_versions_while_another_thread_rewrites(tmp_path
     finally:
         stop.set()
         writer.join()
+
+
+def test_a_result_file_names_its_run_by_the_run_folders_name(tmp_path: Path) -> None:
+    from safeoc.io import check_same_run, recorded_run
+
+    file = tmp_path / "result.json"
+    for data, name in (
+        ({"run": "/old/place/runs/env=Hopper_seed=0_ab12"}, "env=Hopper_seed=0_ab12"),
+        ({"run": "runs/mine/"}, "mine"),
+        ({"run": "."}, None),  # names no folder: taken as no record
+        ({"method": "exact"}, None),  # an older file
+        ([1, 2], None),
+    ):
+        file.write_text(json.dumps(data))
+        assert recorded_run(file) == name, data
+    file.write_text("{not json")
+    assert recorded_run(file) is None and recorded_run(tmp_path / "none.json") is None
+    file.write_text(json.dumps({"run": "/elsewhere/mine"}))
+    check_same_run(tmp_path, "result.json", tmp_path / "mine", "an evaluation")  # moved: same
+    with pytest.raises(ValueError, match="holds an evaluation of run 'mine', not of"):
+        check_same_run(tmp_path, "result.json", tmp_path / "other", "an evaluation")

@@ -232,7 +232,8 @@ def recorded_run(path: Path) -> str | None:
     except (OSError, ValueError):
         return None
     run = data.get("run") if isinstance(data, dict) else None
-    return Path(run).name if isinstance(run, str) and run else None
+    name = Path(run).name if isinstance(run, str) else ""
+    return name if name not in ("", "..") else None  # "." and ".." name no folder
 
 
 def check_same_run(folder: Path, file: str, run: Path, what: str) -> None:
