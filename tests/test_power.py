@@ -167,8 +167,13 @@ def test_the_command_analyses_a_committed_experiments_undecided_claims(
     ]
     assert [(r["task"], r["pair"], r["claim"]) for r in result["claims"]] == inconclusive
     assert result["settings"]["effect"] == 0.2 and (tmp_path / "power.md").is_file()
-    for r in result["claims"]:
-        assert r["claim"] in said and r.get("why", r.get("reading")) in said
+    lines = said.splitlines()  # one line per claim as it is analysed, then the files
+    assert len(lines) == len(result["claims"]) + 1 and lines[-1].startswith("wrote ")
+    for k, r in enumerate(result["claims"]):
+        text = r.get("why") or r["reading"]
+        assert (
+            lines[k] == f"[{k + 1}/{len(lines) - 1}] {r['task']} {r['pair']}: {r['claim']}: {text}"
+        )
         if r.get("why") is None:
             assert r["pilot_seeds"] == [20, 20] and 0 <= r["power_at_pilot"] <= 1
             assert r.get("equivalence") or 0 <= r["false_positive_rate"] <= 1

@@ -870,12 +870,10 @@ def power_cmd(
         settings.check()
         exp = load_experiment(name)
         folder = out if out is not None else Path("results") / exp.name
-        result = power_analysis(exp, folder, settings)
+        with stopped_by_ctrl_c(lambda: f"stopped: {folder}/power.md is left as it was"):
+            power_analysis(exp, folder, settings, typer.echo)
     except (ExperimentError, ValueError) as err:
         raise UserError(str(err)) from None
-    for r in result["claims"]:
-        text = r.get("why") or r["reading"]
-        typer.echo(f"{r['task']} {r['pair']}: {r['claim']}: {text}")
     typer.echo(f"wrote {folder}/power.md and power.json")
 
 

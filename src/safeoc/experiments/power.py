@@ -21,6 +21,7 @@ Then every claim's final reading (``final_reading``, results/power_plan.md).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -291,9 +292,12 @@ def every_claim(
     return out
 
 
-def power_analysis(exp: Any, out: Path, settings: PowerSettings) -> dict[str, Any]:
+def power_analysis(
+    exp: Any, out: Path, settings: PowerSettings, echo: Callable[[str], None] | None = None
+) -> dict[str, Any]:
     """The analysis of every undecided claim of the experiment whose report is in ``out``
-    (``summary.json``); written to ``out/power.json`` and ``out/power.md``."""
+    (``summary.json``); written to ``out/power.json`` and ``out/power.md`` once every claim is
+    analysed, each claim's line given to ``echo`` as it is."""
     settings.check()
     path = out / "summary.json"
     if not path.is_file():
@@ -314,7 +318,13 @@ def power_analysis(exp: Any, out: Path, settings: PowerSettings) -> dict[str, An
             f"{exp.name} has unfinished pairs ({'; '.join(unfinished)}): nothing is analysed "
             f"until every seed has finished, and {out / 'power.md'} is left as it is"
         )
-    rows = [claim_power(c, settings) for c in undecided(exp, summary)]
+    claims, rows = undecided(exp, summary), []
+    for k, claim in enumerate(claims, 1):
+        rows.append(claim_power(claim, settings))
+        if echo is not None:
+            r = rows[-1]
+            said = r.get("why") or r["reading"]
+            echo(f"[{k}/{len(claims)}] {r['task']} {r['pair']}: {r['claim']}: {said}")
     readings = every_claim(summary, rows, settings)
     result = {
         "experiment": exp.name,
