@@ -147,6 +147,12 @@ def test_a_claims_power_and_false_positives_are_of_its_own_arms_and_side() -> No
         assert row["false_positive_rate"] < 0.4, row
     claim["bound"] = 0.9  # an effect from 1 says nothing of a bound elsewhere
     assert "bound 0.9" in claim_power(claim, s)["why"]
+    # Pilots of 3 and 8 seeds: the power "at the pilot's seeds" is at the smaller count.
+    noisy_a, noisy_b = rng.normal(10.0, 3.0, 3), rng.normal(10.0, 3.0, 8)
+    claim |= {"side": "below", "bound": 1.0, "pilot": [noisy_a, noisy_b]}
+    shifted = with_effect(noisy_a, noisy_b, "mean_ratio", "below", 0.2)
+    at = [decided_share(shifted, noisy_b, n, mean_ratio, "below", 1.0, 50, 200, 0) for n in (3, 8)]
+    assert at[0] != at[1] and claim_power(claim, s)["power_at_pilot"] == at[0], at
 
 
 def test_the_command_analyses_a_committed_experiments_undecided_claims(
