@@ -834,6 +834,12 @@ def test_an_evaluation_is_not_written_over_another_runs(workspace: Path) -> None
         other = [f"{run}2" if a == "RUN" else a for a in args] + ["--out", out]
         assert_refused(safeoc(other, workspace), message)
         assert hashes(workspace) == before
+    # The same run by a link to it, or as "." from inside it, is the same run.
+    (workspace / "link").symlink_to(workspace / "d")
+    check = ["check-critic", "link", "--states", "2", "--rollouts", "2", "--out", "cc"]
+    assert safeoc(check, workspace).returncode == 0
+    inside = ["check-critic", ".", "--states", "2", "--rollouts", "2", "--out", "../cc"]
+    assert safeoc(inside, workspace / "d").returncode == 0
 
 
 def test_a_critic_study_of_one_run_folder_checks_that_run(tmp_path: Path) -> None:

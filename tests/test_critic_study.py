@@ -36,7 +36,7 @@ def test_checks_are_filed_per_step_and_the_report_rebuilds_byte_for_byte(tmp_pat
     assert files == {"critic_check.json", "calibration.png", "progress.csv"}
     assert (out / "runs" / "cartpole" / "config.json").is_file()
     # The check names the run, not the temporary copy it was made on.
-    assert read_json(filed / "critic_check.json")["run"] == str(runs / "cartpole")
+    assert read_json(filed / "critic_check.json")["run"] == str((runs / "cartpole").resolve())
     report = (out / "report.md").read_bytes()
     assert b"| CartPole-v1 | 0.0 | 128 |" in report
     # A second pass finds nothing new to check; the report is rebuilt from the files alone.

@@ -1030,10 +1030,35 @@ def test_status_says_where_each_stage_stands_and_writes_nothing(
         "stage 2: not planned yet (it needs psi*)",
     ]
     assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
+    (tmp_path / "notes.txt").write_text("mine")
+    empty = tmp_path / "empty"
+    empty.mkdir()
     for args, message in (
         (["--out", str(tmp_path / "none")], "holds no launch of mujoco"),
+        (["--out", str(tmp_path)], "holds files that are not the runs and report of"),
+        (["--out", str(empty)], "holds no launch of mujoco"),
+        (["--out", str(tmp_path / "notes.txt")], "notes.txt is a file, not a folder"),
         (["--out", str(out), "--report-only"], "give one of --status and --report-only"),
         (["--out", str(ROOT / "results" / "minatar")], "holds experiment 'minatar', not"),
     ):
         assert main(["reproduce", "mujoco", "--status", *args]) == 2
         assert message in capsys.readouterr().err
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
+
+
+def test_a_studys_status_counts_a_run_finished_once_its_checks_are_filed(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    # The committed critic loss study: every run's two checks filed (its runs are not in the
+    # repository); the committed critic study: no stage file, its checks alone.
+    assert main(["reproduce", "critic_loss_study", "--status"]) == 0
+    assert capsys.readouterr().out.splitlines() == [
+        "20 checks filed under results/critic_loss_study/runs, its report written",
+        "stage 1 (critic_loss_study_stage1.toml), a run finished once each of its checks is filed:",
+        "  sweep critic_loss_study: 10 runs: 10 finished, 0 under way, 0 not started",
+    ]
+    assert main(["reproduce", "critic_study", "--status"]) == 0
+    assert capsys.readouterr().out.splitlines() == [
+        "15 checks filed under results/critic_study/runs, its report written",
+        "no stage file in results/critic_study: its runs are not counted",
+    ]

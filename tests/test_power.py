@@ -145,6 +145,10 @@ def test_a_claims_power_and_false_positives_are_of_its_own_arms_and_side() -> No
         row = claim_power(claim, s)
         assert row["power_at_pilot"] == 1.0 and row["seeds_needed"] == 2, row
         assert row["false_positive_rate"] < 0.4, row
+    # A p-value named by a claim is a condition of the "reproduced" rule alone.
+    assert "p_value_not_simulated" not in claim_power(claim | {"test": "levene_p"}, s)
+    marked = claim_power(claim | {"test": "levene_p", "rule": "reproduced"}, s)
+    assert marked["p_value_not_simulated"] == "levene_p"
     claim["bound"] = 0.9  # an effect from 1 says nothing of a bound elsewhere
     assert "bound 0.9" in claim_power(claim, s)["why"]
     # Pilots of 3 and 8 seeds: the power "at the pilot's seeds" is at the smaller count.

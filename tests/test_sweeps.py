@@ -157,7 +157,7 @@ def test_each_finished_run_says_the_time_so_far_and_the_time_left(tmp_path: Path
 
 
 def test_the_time_left_counts_a_resumed_run_by_the_work_it_had_left(tmp_path: Path) -> None:
-    # A run resumed at step 192 of 256 has a quarter of its work left: finishing it after a
+    # A run resumed at step 3,072 of 4,096 has a quarter of its work left: finishing it after a
     # minute says 60 / 0.25 x 2 = 8 min for the two runs not started, not 60 / 1 x 2; the
     # next, after 9 min, 540 / 1.25 x 1 = 7.2 min.
     def spec(name: str, step: int | None) -> RunSpec:
@@ -165,10 +165,10 @@ def test_the_time_left_counts_a_resumed_run_by_the_work_it_had_left(tmp_path: Pa
         folder.mkdir()
         if step is not None:
             (folder / "progress.csv").write_text(f"global_step,update\n{step // 2},1\n{step},2\n")
-        return RunSpec("deep", {}, {"total_steps": 256}, str(folder))
+        return RunSpec("deep", {}, {"total_steps": 4096}, str(folder))
 
-    resumed, fresh = spec("resumed", 192), [spec("a", None), spec("b", None)]
-    assert [work_left(s) for s in (resumed, *fresh, spec("c", 64))] == [0.25, 1.0, 1.0, 0.75]
+    resumed, fresh = spec("resumed", 3072), [spec("a", None), spec("b", None)]
+    assert [work_left(s) for s in (resumed, *fresh, spec("c", 1024))] == [0.25, 1.0, 1.0, 0.75]
     lines: list[str] = []
     tally = Tally([resumed, *fresh], lines.append)
     tally.done(resumed, 60.0)

@@ -577,7 +577,7 @@ def check_critic(
     )
     steps = int(m.lengths.sum())
     result: dict[str, Any] = {
-        "run": str(run),
+        "run": str(Path(run).resolve()),  # so --out tells this run's check from another's
         "env": cfg.env,
         "global_step": agent.global_step,
         "update": agent.update,

@@ -69,6 +69,7 @@ def check_run(
     from safeoc.deep.training import TRAINER, load_checkpoint
     from safeoc.experiments.critic_check import check_critic, summary_table
 
+    run = run.resolve()  # "." names no folder to file the check under
     with tempfile.TemporaryDirectory() as tmp:
         # A still-running run rewrites its checkpoint: check a copy of it.
         frozen = Path(tmp) / run.name
@@ -117,16 +118,13 @@ def train_and_check(
 
 def stage_run(job: tuple[Any, tuple[int, ...], Path, int, int, int]) -> Path:
     """One run of ``train_and_check``: train to each checked update, check, train to the end."""
-    import math
-
     from safeoc.experiments.sweeps import build_config, check_run_settings
 
     spec, at_steps, out, states, rollouts, seed = job
     folder, cfg = Path(spec.folder), build_config("deep", spec.config)
     check_run_settings(folder, "deep", cfg)
-    checks = sorted({min(math.ceil(step / cfg.batch_size), cfg.n_updates) for step in at_steps})
-    filed = [out / "runs" / folder.name / f"step_{u * cfg.batch_size:07d}" for u in checks]
-    if all((where / CHECK_FILE).is_file() for where in filed):
+    checks = checked_updates(cfg, at_steps)
+    if all(path.is_file() for path in check_files(spec, at_steps, out)):
         return folder  # nothing left for the study to learn from this run: not trained again
     for goal in sorted({*checks, cfg.n_updates}):
         train_until(folder, cfg, goal)
@@ -134,6 +132,23 @@ def stage_run(job: tuple[Any, tuple[int, ...], Path, int, int, int]) -> Path:
             where = check_run(folder, out, states, rollouts, seed, echo=lambda line: None)
             print(f"{folder.name}: checked at update {goal} ({where})", flush=True)
     return folder
+
+
+def checked_updates(cfg: Any, at_steps: tuple[int, ...]) -> list[int]:
+    """The updates a run is checked at: the first at or after each of ``at_steps``, at most
+    its last."""
+    import math
+
+    return sorted({min(math.ceil(step / cfg.batch_size), cfg.n_updates) for step in at_steps})
+
+
+def check_files(spec: Any, at_steps: tuple[int, ...], out: Path) -> list[Path]:
+    """The check files a study files for the run ``spec`` (``OUT/runs/RUN/step_S/``)."""
+    from safeoc.experiments.sweeps import build_config
+
+    cfg, name = build_config("deep", spec.config), Path(spec.folder).name
+    steps = [u * cfg.batch_size for u in checked_updates(cfg, at_steps)]
+    return [out / "runs" / name / f"step_{step:07d}" / CHECK_FILE for step in steps]
 
 
 def train_until(folder: Path, cfg: Any, update: int) -> None:

@@ -1996,9 +1996,17 @@ def launch_status(exp: Experiment, out: Path) -> list[str]:
     ``safeoc sweep FILE --status`` counts them, or why the stage has no file yet."""
     from safeoc.experiments.sweeps import status_lines, sweep_status
 
+    if out.exists() and not out.is_dir():
+        raise ExperimentError(f"{out} is a file, not a folder")
     if not out.is_dir():
         raise ExperimentError(f"{out} holds no launch of {exp.name}: nothing has started")
-    check_experiment_folder(exp, out, report_only=True)
+    launched = any(out.glob(f"{exp.stage_prefix}_stage*.toml"))
+    shipped_study = bool(exp.study) and not launched and (out / "report.md").is_file()
+    check_experiment_folder(exp, out, report_only=shipped_study)  # as a launch does
+    if exp.study and (launched or shipped_study):
+        return study_status(exp, out)
+    if not launched:
+        raise ExperimentError(f"{out} holds no launch of {exp.name}: nothing has started")
     stages = ([0] if exp.tuning else []) + [1] + ([2] if exp.psi_rule else [])
     lines = []
     for k in stages:
@@ -2010,6 +2018,33 @@ def launch_status(exp: Experiment, out: Path) -> list[str]:
         name, states = sweep_status(path, stage_runs_folder(exp, out, k))
         lines += [f"stage {k} ({path.name}):"] + [f"  {x}" for x in status_lines(name, states)]
     return lines
+
+
+def study_status(exp: Experiment, out: Path) -> list[str]:
+    """A critic study's launch: its checks filed, and, from its stage file, each run as
+    finished once every check of it is filed (as the study counts it), else as trained so
+    far; a study's folder without its stage file (a committed one: its runs are elsewhere)
+    gives its checks alone."""
+    from safeoc.experiments.critic_study import CHECK_FILE, check_files
+    from safeoc.experiments.sweeps import RunState, load_sweep, run_state, status_lines
+
+    assert exp.study is not None
+    filed = len(list(out.glob(f"runs/*/step_*/{CHECK_FILE}")))
+    report = ", its report written" if (out / "report.md").is_file() else ""
+    lines = [f"{filed} checks filed under {out / 'runs'}{report}"]
+    path = out / f"{exp.stage_prefix}_stage1.toml"
+    if not path.is_file():
+        return [*lines, f"no stage file in {out}: its runs are not counted"]
+    sweep = load_sweep(path, stage_runs_folder(exp, out, 1))
+    at = exp.study.check_at
+    states = [
+        RunState(Path(spec.folder).name, "finished")
+        if all(p.is_file() for p in check_files(spec, at, out))
+        else run_state(spec)
+        for spec in sweep.runs
+    ]
+    lines.append(f"stage 1 ({path.name}), a run finished once each of its checks is filed:")
+    return lines + [f"  {x}" for x in status_lines(sweep.name, states)]
 
 
 def check_experiment_folder(exp: Experiment, out: Path, report_only: bool = False) -> None:

@@ -125,7 +125,7 @@ def claim_power(claim: dict[str, Any], settings: PowerSettings) -> dict[str, Any
     a, b = claim["pilot"]
     row = {k: claim[k] for k in ("task", "pair", "claim", "statistic", "side", "bound")}
     row["pilot_seeds"] = [len(a), len(b)]
-    if claim.get("test"):  # its power is at most the interval's: see final_reading
+    if claim.get("test") and claim["rule"] == "reproduced":  # the rule that asks for it
         row["p_value_not_simulated"] = claim["test"]
     why = unanalysed_why(claim)
     if why is not None:

@@ -711,9 +711,9 @@ def run_ray(
     ray = connect_ray(address)
     try:
         remote = ray.remote(num_cpus=1, max_retries=retries, retry_exceptions=True)(run_task)
+        tally = Tally(tasks, echo)  # the work left read before any worker starts
         pending = {remote.remote(task): task for task in tasks}
         rows, failures, started = [], [], time.monotonic()
-        tally = Tally(tasks, echo)
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)
             task = pending.pop(done[0])
@@ -754,8 +754,17 @@ def run_state(spec: RunSpec) -> RunState:
             step = int(steps.iloc[-1]) if len(steps) else None
         except (OSError, ValueError, KeyError, IndexError):  # a log being written, or empty
             step = None
-    total = spec.config.get("total_steps") if spec.trainer == "deep" else None
-    return RunState(name, "under way", step, None if total is None else int(total))
+    total = deep_total_steps(spec.config) if spec.trainer == "deep" else None
+    return RunState(name, "under way", step, total)
+
+
+def deep_total_steps(settings: dict[str, Any]) -> int | None:
+    """A deep run's total steps, its settings' or the configuration's default; None where
+    the settings make no configuration."""
+    try:
+        return int(build_config("deep", settings).total_steps)
+    except (TypeError, ValueError):
+        return None
 
 
 def sweep_status(
